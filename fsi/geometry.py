@@ -1,0 +1,309 @@
+"""Cells in the flow box as one conforming gmsh mesh (OCC boolean fragments), read into dolfinx.
+
+2D is the x–z section (gmsh's y is the physical z); 3D is the 200 × 200 × 75 µm box with the cells as
+spheroidal caps (or truncated spheres) bonded to the substrate. Coordinates are in **µm**: the scene
+solver works in µm for conditioning (element sizes of order one) and converts results to SI.
+
+Physical groups are the members of :class:`Tag`; cell ``i`` gets ``Tag.CELL + i`` (its volume),
+``Tag.INTERFACE + i`` (its wetted surface) and ``Tag.FOOTPRINT + i`` (its bonded base).
+
+Examples
+--------
+>>> from fsi.problem import Cell, Scene
+>>> cm = build_cell_mesh(Scene(cells=(Cell(0.0, 0.0),), dim=2))   # doctest: +SKIP
+>>> cm.mesh.topology.dim                                             # doctest: +SKIP
+2
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+import numpy as np
+
+from fsi.errors import MeshError
+from fsi.problem import Cell, Scene
+
+
+class Tag(enum.IntEnum):
+    """Physical group tags, named the same in gmsh (lower case).
+
+    The two side walls (3D) are separate tags: a free-slip wall must be one plane.
+    """
+
+    FLUID = 1
+    INLET = 2
+    OUTLET = 3
+    TOP = 4
+    SIDE_Y0 = 5
+    SUBSTRATE = 6
+    SIDE_Y1 = 7
+    CELL = 100
+    INTERFACE = 200
+    FOOTPRINT = 300
+
+
+@dataclasses.dataclass
+class SubMesh:
+    """A fluid or solid submesh with its facet (and cell) tags carried over from the parent mesh."""
+
+    mesh: object
+    facet_tags: object
+    cell_tags: object
+    cell_map: object
+    vertex_map: object
+
+
+@dataclasses.dataclass
+class CellMesh:
+    """The conforming fluid + cells mesh of a scene (coordinates in µm).
+
+    Attributes
+    ----------
+    mesh, cell_tags, facet_tags
+        dolfinx mesh and its :class:`Tag` markers.
+    cells : tuple of Cell
+        The cells in box coordinates, index ``i`` matching ``Tag.CELL + i``.
+    dim : int
+    num_cells_gmsh : int
+        Number of mesh cells (elements) written by gmsh.
+    mesh_time_s : float
+        Wall time of gmsh meshing.
+    """
+
+    mesh: object
+    cell_tags: object
+    facet_tags: object
+    cells: tuple[Cell, ...]
+    dim: int
+    num_cells_gmsh: int
+    mesh_time_s: float
+
+    def _submesh(self, cell_markers: list[int]) -> SubMesh:
+        import dolfinx.mesh
+
+        tdim = self.mesh.topology.dim
+        entities = np.unique(np.concatenate([self.cell_tags.find(m) for m in cell_markers])).astype(np.int32)
+        sub, cell_map, vertex_map, _ = dolfinx.mesh.create_submesh(self.mesh, tdim, entities)
+        self.mesh.topology.create_connectivity(tdim - 1, tdim)
+        facets = dolfinx.mesh.transfer_meshtags_to_submesh(self.facet_tags, sub, vertex_map, cell_map)
+        cells = dolfinx.mesh.transfer_meshtags_to_submesh(self.cell_tags, sub, vertex_map, cell_map)
+        sub.topology.create_connectivity(tdim - 1, tdim)
+        return SubMesh(sub, facets, cells, cell_map, vertex_map)
+
+    def fluid_submesh(self) -> SubMesh:
+        """The fluid subdomain with inlet, outlet, top, sides, substrate and interface tags."""
+        return self._submesh([int(Tag.FLUID)])
+
+    def solid_submesh(self) -> SubMesh:
+        """All cells together, with footprint and interface tags."""
+        return self._submesh([int(Tag.CELL) + i for i in range(len(self.cells))])
+
+
+def _cell_entity(occ, cell: Cell, dim: int) -> int:
+    """Create one cell body (above z = 0) and return its OCC tag."""
+    s = cell.shape
+    margin = s.max_radius_um + 1.0
+    if dim == 2:
+        if s.kind == "cap":
+            # OCC disks need rx >= ry: build the tall ones lying down and turn them up
+            rx, rz = s.footprint_radius_um, s.height_um
+            body = occ.addDisk(cell.x_um, 0.0, 0.0, max(rx, rz), min(rx, rz))
+            if rz > rx:
+                occ.rotate([(2, body)], cell.x_um, 0.0, 0.0, 0.0, 0.0, 1.0, math.pi / 2)
+        else:
+            body = occ.addDisk(cell.x_um, s.sphere_centre_height_um, 0.0, s.sphere_radius_um, s.sphere_radius_um)
+        keep = occ.addRectangle(cell.x_um - margin, 0.0, 0.0, 2 * margin, s.height_um + 1.0)
+        out, _ = occ.intersect([(2, body)], [(2, keep)])
+        return out[0][1]
+    if s.kind == "cap":
+        body = occ.addSphere(cell.x_um, cell.y_um, 0.0, 1.0)
+        occ.dilate([(3, body)], cell.x_um, cell.y_um, 0.0, s.footprint_radius_um, s.footprint_radius_um, s.height_um)
+    else:
+        body = occ.addSphere(cell.x_um, cell.y_um, s.sphere_centre_height_um, s.sphere_radius_um)
+    keep = occ.addBox(cell.x_um - margin, cell.y_um - margin, 0.0, 2 * margin, 2 * margin, s.height_um + 1.0)
+    out, _ = occ.intersect([(3, body)], [(3, keep)])
+    return out[0][1]
+
+
+def _classify_boundary(gmsh, scene: Scene, cells: tuple[Cell, ...], cell_children: list[list[int]],
+                       fluid: list[int]) -> dict[int, list[int]]:
+    """Group the boundary entities of the fragments into :class:`Tag` physical groups."""
+    dim = scene.dim
+    box = scene.box
+    length, width, height = box.length_um, box.width_um, box.height_um
+    eps = 1e-6 * max(length, height)
+    groups: dict[int, list[int]] = {}
+
+    def add(tag: int, entity: int) -> None:
+        groups.setdefault(int(tag), []).append(entity)
+
+    cell_surface: set[int] = set()
+    for i, children in enumerate(cell_children):
+        for _, b in gmsh.model.getBoundary([(dim, t) for t in children], combined=True, oriented=False):
+            cell_surface.add(abs(b))
+            # OCC bounding boxes are loose; the centre of mass of a footprint lies on the substrate
+            centre_z = gmsh.model.occ.getCenterOfMass(dim - 1, abs(b))[dim - 1]
+            add(Tag.FOOTPRINT + i if abs(centre_z) < eps else Tag.INTERFACE + i, abs(b))
+    for _, b in gmsh.model.getBoundary([(dim, t) for t in fluid], combined=True, oriented=False):
+        b = abs(b)
+        if b in cell_surface:
+            continue
+        # the box faces are planar: their centre of mass lies on their plane
+        x, y, z = gmsh.model.occ.getCenterOfMass(dim - 1, b)
+        vertical = y if dim == 2 else z  # the physical z
+        if abs(x) < eps:
+            add(Tag.INLET, b)
+        elif abs(x - length) < eps:
+            add(Tag.OUTLET, b)
+        elif abs(vertical - height) < eps:
+            add(Tag.TOP, b)
+        elif abs(vertical) < eps:
+            add(Tag.SUBSTRATE, b)
+        elif dim == 3 and abs(y) < eps:
+            add(Tag.SIDE_Y0, b)
+        elif dim == 3 and abs(y - width) < eps:
+            add(Tag.SIDE_Y1, b)
+        else:
+            raise MeshError(f"boundary entity {b} centred at ({x:.3g}, {y:.3g}, {z:.3g}) µm belongs to no known boundary")
+    return groups
+
+
+def _size_fields(gmsh, scene: Scene, cells: tuple[Cell, ...], groups: dict[int, list[int]]) -> None:
+    """Fine at the cells, finer in narrow gaps and at contact lines, coarse far away."""
+    dim = scene.dim
+    field = gmsh.model.mesh.field
+    h_cell, h_far = scene.mesh.cell_size_um, scene.mesh.far_size_um
+    interfaces = [e for i in range(len(cells)) for e in groups[int(Tag.INTERFACE) + i]]
+    fields = []
+
+    dist = field.add("Distance")
+    field.setNumbers(dist, "CurvesList" if dim == 2 else "SurfacesList", interfaces)
+    field.setNumber(dist, "Sampling", 400 if dim == 2 else 60)
+    grow = field.add("Threshold")
+    field.setNumber(grow, "InField", dist)
+    field.setNumber(grow, "SizeMin", h_cell)
+    field.setNumber(grow, "SizeMax", h_far)
+    field.setNumber(grow, "DistMin", 2.0 * h_cell)  # a layer of uniformly fine elements on the cell
+    field.setNumber(grow, "DistMax", 4.0 * h_far)  # then grow gently (size ratio ~1.25 per element)
+    fields.append(grow)
+
+    # narrow gaps: at least ~4 elements across the gap at its narrowest (the substrate)
+    for i in range(len(cells)):
+        for j in range(i + 1, len(cells)):
+            a, b = cells[i], cells[j]
+            d = math.hypot(a.x_um - b.x_um, a.y_um - b.y_um)
+            gap = d - a.shape.max_radius_um - b.shape.max_radius_um
+            if gap >= 4.0 * h_cell:
+                continue
+            t = (a.shape.max_radius_um + 0.5 * gap) / d
+            ball = field.add("Ball")
+            field.setNumber(ball, "XCenter", a.x_um + t * (b.x_um - a.x_um))
+            field.setNumber(ball, "YCenter", 0.0 if dim == 2 else a.y_um + t * (b.y_um - a.y_um))
+            field.setNumber(ball, "ZCenter", 0.0)
+            field.setNumber(ball, "Radius", max(2.0 * gap, 2.0 * h_cell))
+            field.setNumber(ball, "VIn", gap / 4.0)
+            field.setNumber(ball, "VOut", h_far)
+            fields.append(ball)
+
+    # the fluid wedge at the contact line of a truncated sphere
+    for i, c in enumerate(cells):
+        if c.shape.kind != "truncated-sphere":
+            continue
+        feet = groups[int(Tag.FOOTPRINT) + i]
+        edges = {abs(e[1]) for e in gmsh.model.getBoundary([(dim - 1, f) for f in feet], combined=True,
+                                                           oriented=False)}
+        wedge = field.add("Distance")
+        field.setNumbers(wedge, "PointsList" if dim == 2 else "CurvesList", sorted(edges))
+        near = field.add("Threshold")
+        field.setNumber(near, "InField", wedge)
+        field.setNumber(near, "SizeMin", h_cell / 4.0)
+        field.setNumber(near, "SizeMax", h_far)
+        field.setNumber(near, "DistMin", 0.5 * c.shape.footprint_radius_um)
+        field.setNumber(near, "DistMax", 3.0 * c.shape.footprint_radius_um)
+        fields.append(near)
+
+    smallest = field.add("Min")
+    field.setNumbers(smallest, "FieldsList", fields)
+    field.setAsBackgroundMesh(smallest)
+    for option in ("Mesh.MeshSizeExtendFromBoundary", "Mesh.MeshSizeFromPoints", "Mesh.MeshSizeFromCurvature"):
+        gmsh.option.setNumber(option, 0)
+
+
+def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
+    """Mesh the flow box with the scene's cells (µm) and read it into dolfinx.
+
+    Overlapping cells, gaps too thin to mesh and cells outside the box are rejected with a
+    :class:`~fsi.errors.MeshError` when the :class:`~fsi.problem.Scene` is built, before gmsh runs.
+    gmsh runs on rank 0; dolfinx distributes the mesh over ``comm``.
+
+    Parameters
+    ----------
+    scene : Scene
+    comm : mpi4py communicator, optional
+        Defaults to ``MPI.COMM_WORLD``.
+
+    Returns
+    -------
+    CellMesh
+    """
+    import time
+
+    import dolfinx_solver  # noqa: F401  (finds the MPI library before dolfinx is imported)
+    import gmsh
+    from dolfinx.io import gmsh as gmshio
+    from mpi4py import MPI
+
+    comm = MPI.COMM_WORLD if comm is None else comm
+    cells = scene.placed_cells()
+    dim = scene.dim
+    box = scene.box
+    started = time.perf_counter()
+    initialized_here = not gmsh.isInitialized()
+    if initialized_here:
+        gmsh.initialize(interruptible=False)
+    num_elements = 0
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("cellmap-scene")
+        if comm.rank == 0:
+            occ = gmsh.model.occ
+            if dim == 2:
+                outer = occ.addRectangle(0.0, 0.0, 0.0, box.length_um, box.height_um)
+            else:
+                outer = occ.addBox(0.0, 0.0, 0.0, box.length_um, box.width_um, box.height_um)
+            bodies = [_cell_entity(occ, c, dim) for c in cells]
+            _, children = occ.fragment([(dim, outer)], [(dim, b) for b in bodies])
+            occ.synchronize()
+            cell_children = [[t for _, t in children[1 + i]] for i in range(len(cells))]
+            inside = {t for ch in cell_children for t in ch}
+            fluid = [t for _, t in children[0] if t not in inside]
+            if not fluid or any(not ch for ch in cell_children):
+                raise MeshError("gmsh fragments lost the fluid or a cell: check the cell positions")
+            groups = _classify_boundary(gmsh, scene, cells, cell_children, fluid)
+            gmsh.model.addPhysicalGroup(dim, fluid, int(Tag.FLUID), name="fluid")
+            for i, ch in enumerate(cell_children):
+                gmsh.model.addPhysicalGroup(dim, ch, int(Tag.CELL) + i, name=f"cell_{i}")
+            for tag, entities in sorted(groups.items()):
+                if tag >= Tag.CELL:
+                    base = Tag(tag - (tag - 100) % 100)
+                    name = f"{base.name.lower()}_{tag - base}"
+                else:
+                    name = Tag(tag).name.lower()
+                gmsh.model.addPhysicalGroup(dim - 1, entities, tag, name=name)
+            _size_fields(gmsh, scene, cells, groups)
+            gmsh.option.setNumber("Mesh.Algorithm", 6)
+            gmsh.option.setNumber("Mesh.Algorithm3D", 1)
+            gmsh.model.mesh.generate(dim)
+            types, tags, _ = gmsh.model.mesh.getElements(dim)
+            num_elements = int(sum(len(t) for t in tags))
+        num_elements = comm.bcast(num_elements, root=0)
+        data = gmshio.model_to_mesh(gmsh.model, comm, 0, gdim=dim)
+    finally:
+        gmsh.model.remove() if gmsh.model.list() else None
+        if initialized_here:
+            gmsh.finalize()
+    mesh_time = time.perf_counter() - started
+    return CellMesh(data.mesh, data.cell_tags, data.facet_tags, cells, dim, num_elements, mesh_time)

@@ -1,0 +1,511 @@
+"""The pair problem as data: cells, shapes, flow, material, fidelity rung and mesh level (SPEC §6).
+
+Every object is a frozen dataclass validated on construction; ``from_dict`` rejects unknown keys. Lengths
+are in µm (the unit of positions and shapes at the interface), everything else is SI. The solver does not
+know which problem it solves: :mod:`fsi.scene` turns a :class:`Scene` into meshes and forms.
+
+Examples
+--------
+>>> scene = Scene(cells=(Cell(0.0, 0.0), Cell(25.0, 0.0)), dim=2)
+>>> [round(c.x_um, 1) for c in scene.placed_cells()]
+[87.5, 112.5]
+>>> round(shape_preset("flat ellipsoid").footprint_radius_um, 2)
+20.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+HEMISPHERE_RADIUS_UM = 10.0
+#: Volume every preset conserves: the hemisphere of radius 10 µm, 2/3·π·10³ µm³ (SPEC §6).
+CELL_VOLUME_UM3 = 2.0 / 3.0 * math.pi * HEMISPHERE_RADIUS_UM**3
+#: Contact-patch radius of the "sphere" preset. A sphere touching the substrate in a point is a singular
+#: mesh; a patch of 3 µm leaves a fluid wedge of about 22° at the contact line, which meshes cleanly.
+SPHERE_CONTACT_RADIUS_UM = 3.0
+#: Smallest gap between two cells, or between a cell and a side wall, that the mesher is asked to resolve.
+MIN_GAP_UM = 0.5
+
+
+class ProblemError(ValueError):
+    """A scene, shape, flow or material that is not physically meaningful or not supported."""
+
+
+def _from_mapping(cls, data: Mapping[str, Any]):
+    """Build dataclass ``cls`` from a mapping, rejecting keys it does not know."""
+    if not isinstance(data, Mapping):
+        raise ProblemError(f"{cls.__name__}: expected a mapping, got {type(data).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ProblemError(f"{cls.__name__}: unknown key(s) {unknown}; expected some of {sorted(names)}")
+    return cls(**data)
+
+
+def _require_positive(owner: str, **values: float) -> None:
+    for name, value in values.items():
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ProblemError(f"{owner}: {name} must be a finite number > 0, got {value!r}")
+
+
+# ----------------------------------------------------------------------------------------------------
+# shapes
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CellShape:
+    """Shape of one adherent cell, bonded to the substrate over its footprint.
+
+    Parameters
+    ----------
+    footprint_radius_um : float
+        Radius of the bonded footprint (µm). For ``kind="cap"`` also the widest radius.
+    height_um : float
+        Height of the cell top above the substrate (µm).
+    kind : {"cap", "truncated-sphere"}
+        ``"cap"``: half-spheroid with semi-axes (a, a, h). ``"truncated-sphere"``: a sphere of radius
+        ``sphere_radius_um`` cut by the substrate in a contact disc of radius ``footprint_radius_um``.
+    sphere_radius_um : float, optional
+        Only for ``kind="truncated-sphere"``.
+    name : str
+        Preset name or ``"custom"``; recorded in outputs.
+    """
+
+    footprint_radius_um: float
+    height_um: float
+    kind: str = "cap"
+    sphere_radius_um: float | None = None
+    name: str = "custom"
+
+    def __post_init__(self) -> None:
+        _require_positive("CellShape", footprint_radius_um=self.footprint_radius_um, height_um=self.height_um)
+        if self.kind == "cap":
+            if self.sphere_radius_um is not None:
+                raise ProblemError("CellShape: sphere_radius_um applies only to kind='truncated-sphere'")
+        elif self.kind == "truncated-sphere":
+            if self.sphere_radius_um is None:
+                raise ProblemError("CellShape: kind='truncated-sphere' needs sphere_radius_um")
+            r, c = self.sphere_radius_um, self.footprint_radius_um
+            if not c < r:
+                raise ProblemError(f"CellShape: contact radius {c} µm must be below the sphere radius {r} µm")
+            expected = r + math.sqrt(r * r - c * c)
+            if not math.isclose(self.height_um, expected, rel_tol=1e-9):
+                raise ProblemError(
+                    f"CellShape: a truncated sphere of radius {r} µm and contact radius {c} µm is "
+                    f"{expected:.6g} µm high, got height_um={self.height_um}"
+                )
+        else:
+            raise ProblemError(f"CellShape: kind must be 'cap' or 'truncated-sphere', got {self.kind!r}")
+
+    @property
+    def max_radius_um(self) -> float:
+        """Largest horizontal radius (µm): where neighbours come closest."""
+        return self.sphere_radius_um if self.kind == "truncated-sphere" else self.footprint_radius_um
+
+    @property
+    def sphere_centre_height_um(self) -> float:
+        """Height of the sphere centre above the substrate (truncated sphere only)."""
+        if self.kind != "truncated-sphere":
+            raise ProblemError("CellShape: only a truncated sphere has a sphere centre")
+        return self.height_um - self.sphere_radius_um
+
+    @property
+    def volume_um3(self) -> float:
+        """Volume of the 3D cell (µm³)."""
+        if self.kind == "cap":
+            return 2.0 / 3.0 * math.pi * self.footprint_radius_um**2 * self.height_um
+        r = self.sphere_radius_um
+        cut = 2.0 * r - self.height_um  # height of the spherical cap below the substrate
+        return 4.0 / 3.0 * math.pi * r**3 - math.pi * cut**2 * (3.0 * r - cut) / 3.0
+
+    @property
+    def section_area_um2(self) -> float:
+        """Area of the x–z section through the cell centre (µm²): the 2D cell."""
+        if self.kind == "cap":
+            return 0.5 * math.pi * self.footprint_radius_um * self.height_um
+        r, zc = self.sphere_radius_um, self.sphere_centre_height_um
+        # circle minus the segment below z = 0 (chord at distance zc from the centre)
+        theta = 2.0 * math.acos(zc / r)
+        return math.pi * r * r - 0.5 * r * r * (theta - math.sin(theta))
+
+    def half_width_at_um(self, z_um: float) -> float:
+        """Horizontal radius of the cell at height ``z_um`` above the substrate (µm)."""
+        if not 0 <= z_um <= self.height_um:
+            return 0.0
+        if self.kind == "cap":
+            return self.footprint_radius_um * math.sqrt(max(0.0, 1.0 - (z_um / self.height_um) ** 2))
+        dz = z_um - self.sphere_centre_height_um
+        return math.sqrt(max(0.0, self.sphere_radius_um**2 - dz * dz))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> CellShape:
+        return _from_mapping(cls, data)
+
+
+def cap_for_height(height_um: float, *, volume_um3: float = CELL_VOLUME_UM3, name: str = "custom") -> CellShape:
+    """Half-spheroid cap of the given height with the given volume: a = √(3V / (2πh))."""
+    _require_positive("cap_for_height", height_um=height_um, volume_um3=volume_um3)
+    return CellShape(math.sqrt(3.0 * volume_um3 / (2.0 * math.pi * height_um)), height_um, name=name)
+
+
+def truncated_sphere(contact_radius_um: float = SPHERE_CONTACT_RADIUS_UM, *,
+                     volume_um3: float = CELL_VOLUME_UM3, name: str = "sphere") -> CellShape:
+    """Sphere cut by the substrate in a contact disc, with the given volume (radius by bisection)."""
+    _require_positive("truncated_sphere", contact_radius_um=contact_radius_um, volume_um3=volume_um3)
+
+    def volume(r: float) -> float:
+        cut = r - math.sqrt(r * r - contact_radius_um**2)
+        return 4.0 / 3.0 * math.pi * r**3 - math.pi * cut**2 * (3.0 * r - cut) / 3.0
+
+    lo, hi = contact_radius_um * (1 + 1e-12), max(2.0 * contact_radius_um, 2.0 * volume_um3 ** (1 / 3))
+    if volume(lo) > volume_um3:
+        raise ProblemError(f"truncated_sphere: contact radius {contact_radius_um} µm is too large for "
+                           f"volume {volume_um3} µm³")
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if volume(mid) < volume_um3 else (lo, mid)
+    r = 0.5 * (lo + hi)
+    return CellShape(contact_radius_um, r + math.sqrt(r * r - contact_radius_um**2), kind="truncated-sphere",
+                     sphere_radius_um=r, name=name)
+
+
+SHAPE_PRESETS = ("sphere", "hemisphere", "high ellipsoid", "flat ellipsoid")
+
+
+def shape_preset(name: str) -> CellShape:
+    """One of the four volume-conserving shapes of SPEC §6 (V = 2094.4 µm³).
+
+    ``"sphere"``: a truncated sphere of radius 7.95 µm with a 3 µm contact disc, 15.3 µm high (the quoted
+    18 µm does not conserve the volume); ``"hemisphere"``: r = 10 µm; ``"high ellipsoid"``: h = 5 µm,
+    a = 14.1 µm; ``"flat ellipsoid"``: h = 2.5 µm, a = 20 µm. Underscores and hyphens are accepted.
+    """
+    key = name.strip().lower().replace("_", " ").replace("-", " ")
+    if key == "sphere":
+        return truncated_sphere()
+    if key == "hemisphere":
+        return CellShape(HEMISPHERE_RADIUS_UM, HEMISPHERE_RADIUS_UM, name="hemisphere")
+    if key == "high ellipsoid":
+        return cap_for_height(5.0, name="high ellipsoid")
+    if key == "flat ellipsoid":
+        return cap_for_height(2.5, name="flat ellipsoid")
+    raise ProblemError(f"unknown shape {name!r}; expected one of {list(SHAPE_PRESETS)} or a custom cap")
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One cell at (x, y) µm in the scene's frame (x along the flow, y across)."""
+
+    x_um: float
+    y_um: float
+    shape: CellShape = dataclasses.field(default_factory=lambda: shape_preset("hemisphere"))
+
+    def __post_init__(self) -> None:
+        for name in ("x_um", "y_um"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ProblemError(f"Cell: {name} must be a finite number, got {value!r}")
+        if not isinstance(self.shape, CellShape):
+            raise ProblemError(f"Cell: shape must be a CellShape, got {type(self.shape).__name__}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Cell:
+        data = dict(data)
+        if isinstance(data.get("shape"), Mapping):
+            data["shape"] = CellShape.from_dict(data["shape"])
+        elif isinstance(data.get("shape"), str):
+            data["shape"] = shape_preset(data["shape"])
+        return _from_mapping(cls, data)
+
+
+# ----------------------------------------------------------------------------------------------------
+# box, fluid, flow, material
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class FlowBox:
+    """The fluid box (µm): x from inlet to outlet, y across, z up from the substrate (SPEC §6)."""
+
+    length_um: float = 200.0
+    width_um: float = 200.0
+    height_um: float = 75.0
+
+    def __post_init__(self) -> None:
+        _require_positive("FlowBox", length_um=self.length_um, width_um=self.width_um, height_um=self.height_um)
+
+
+@dataclasses.dataclass(frozen=True)
+class Fluid:
+    """Newtonian fluid; defaults: water at 37 °C."""
+
+    density_kg_m3: float = 993.3
+    viscosity_pa_s: float = 0.6913e-3
+
+    def __post_init__(self) -> None:
+        _require_positive("Fluid", density_kg_m3=self.density_kg_m3, viscosity_pa_s=self.viscosity_pa_s)
+
+
+INFLOW_KINDS = ("mean", "at-height", "wall-shear-stress")
+
+
+@dataclasses.dataclass(frozen=True)
+class Inflow:
+    """The inlet load, given in one of three equivalent ways (SPEC §6); ``given`` records which.
+
+    The developed profile under a free-slip top at height H is u(z) = 1.5·U_mean·(2z/H − z²/H²), so
+    u(z) = U_mean·1.5·(2z/H − z²/H²) and the wall shear stress is τ_w = μ·du/dz(0) = 3·μ·U_mean/H.
+
+    Parameters
+    ----------
+    given : {"mean", "at-height", "wall-shear-stress"}
+    value : float
+        m/s for the velocities, Pa for the wall shear stress.
+    height_um : float, optional
+        The height of the given velocity (only for ``"at-height"``).
+    """
+
+    given: str = "mean"
+    value: float = 0.01
+    height_um: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.given not in INFLOW_KINDS:
+            raise ProblemError(f"Inflow: given must be one of {list(INFLOW_KINDS)}, got {self.given!r}")
+        _require_positive("Inflow", value=self.value)
+        if self.given == "at-height":
+            if self.height_um is None:
+                raise ProblemError("Inflow: a velocity at a height needs height_um")
+            _require_positive("Inflow", height_um=self.height_um)
+        elif self.height_um is not None:
+            raise ProblemError(f"Inflow: height_um applies only to given='at-height', not {self.given!r}")
+
+    @staticmethod
+    def profile_factor(z_um: float, box_height_um: float) -> float:
+        """u(z) / U_mean of the developed free-slip-top profile."""
+        s = z_um / box_height_um
+        return 1.5 * (2.0 * s - s * s)
+
+    def mean_velocity_m_s(self, box: FlowBox, fluid: Fluid) -> float:
+        """The mean inlet velocity (m/s) this inflow amounts to."""
+        if self.given == "mean":
+            return self.value
+        if self.given == "at-height":
+            if self.height_um > box.height_um:
+                raise ProblemError(f"Inflow: height {self.height_um} µm is above the box top {box.height_um} µm")
+            return self.value / self.profile_factor(self.height_um, box.height_um)
+        return self.value * box.height_um * 1e-6 / (3.0 * fluid.viscosity_pa_s)
+
+    def velocity_at_height_m_s(self, z_um: float, box: FlowBox, fluid: Fluid) -> float:
+        """Inlet velocity (m/s) at height ``z_um``."""
+        return self.mean_velocity_m_s(box, fluid) * self.profile_factor(z_um, box.height_um)
+
+    def wall_shear_stress_pa(self, box: FlowBox, fluid: Fluid) -> float:
+        """Wall shear stress (Pa) of the undisturbed developed profile."""
+        return 3.0 * fluid.viscosity_pa_s * self.mean_velocity_m_s(box, fluid) / (box.height_um * 1e-6)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Inflow:
+        return _from_mapping(cls, data)
+
+
+@dataclasses.dataclass(frozen=True)
+class Material:
+    """The cell material: Young's modulus and Poisson ratio (quasi-incompressible by default)."""
+
+    young_pa: float = 10e3
+    poisson_ratio: float = 0.49
+
+    def __post_init__(self) -> None:
+        _require_positive("Material", young_pa=self.young_pa)
+        if not (isinstance(self.poisson_ratio, (int, float)) and -1.0 < self.poisson_ratio < 0.5):
+            raise ProblemError(f"Material: poisson_ratio must lie in (-1, 0.5), got {self.poisson_ratio!r}")
+
+    @property
+    def shear_modulus_pa(self) -> float:
+        return self.young_pa / (2.0 * (1.0 + self.poisson_ratio))
+
+    @property
+    def lame_lambda_pa(self) -> float:
+        nu = self.poisson_ratio
+        return self.young_pa * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+
+    @property
+    def bulk_modulus_pa(self) -> float:
+        return self.young_pa / (3.0 * (1.0 - 2.0 * self.poisson_ratio))
+
+
+# ----------------------------------------------------------------------------------------------------
+# fidelity rung and mesh level
+# ----------------------------------------------------------------------------------------------------
+
+FLOW_MODELS = ("stokes", "navier-stokes")
+SOLID_MODELS = ("linear", "neo-hookean")
+COUPLINGS = ("one-way", "two-way")
+
+
+@dataclasses.dataclass(frozen=True)
+class Fidelity:
+    """One rung of the fidelity ladder (SPEC §7): flow model, solid model, coupling.
+
+    The name is ``"<flow>/<solid>/<coupling>"``, e.g. ``"navier-stokes/linear/one-way"``; short forms
+    ``ns`` and ``nh`` are accepted by :meth:`parse`.
+    """
+
+    flow: str = "navier-stokes"
+    solid: str = "linear"
+    coupling: str = "one-way"
+
+    def __post_init__(self) -> None:
+        for field, allowed in (("flow", FLOW_MODELS), ("solid", SOLID_MODELS), ("coupling", COUPLINGS)):
+            if getattr(self, field) not in allowed:
+                raise ProblemError(f"Fidelity: {field} must be one of {list(allowed)}, got {getattr(self, field)!r}")
+
+    @property
+    def name(self) -> str:
+        return f"{self.flow}/{self.solid}/{self.coupling}"
+
+    @classmethod
+    def parse(cls, text: str) -> Fidelity:
+        """Parse ``"ns/nh/two-way"``, ``"stokes/linear/one-way"`` or a full name."""
+        aliases = {"ns": "navier-stokes", "nh": "neo-hookean", "neohookean": "neo-hookean", "le": "linear",
+                   "oneway": "one-way", "twoway": "two-way"}
+        parts = [aliases.get(p.strip().lower(), p.strip().lower()) for p in text.split("/")]
+        if len(parts) != 3:
+            raise ProblemError(f"fidelity must read FLOW/SOLID/COUPLING (e.g. ns/linear/one-way), got {text!r}")
+        return cls(*parts)
+
+
+#: Mesh levels: element size at the cell surfaces and far away (µm), per dimension. Each level halves
+#: (2D) or shrinks by ~1.4 (3D) the sizes of the one before, so convergence studies see a steady ratio.
+MESH_LEVELS: dict[int, dict[str, tuple[float, float]]] = {
+    2: {"coarse": (1.0, 10.0), "default": (0.5, 5.0), "fine": (0.25, 2.5), "finer": (0.125, 1.25),
+        "finest": (0.0625, 0.625)},
+    3: {"coarse": (2.0, 20.0), "default": (1.4, 14.0), "fine": (1.0, 10.0), "finer": (0.7, 7.0),
+        "finest": (0.5, 5.0)},
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshLevel:
+    """A named mesh level with its element sizes (µm) at the cells and far from them."""
+
+    name: str = "default"
+    cell_size_um: float = 0.5
+    far_size_um: float = 5.0
+
+    def __post_init__(self) -> None:
+        _require_positive("MeshLevel", cell_size_um=self.cell_size_um, far_size_um=self.far_size_um)
+        if self.far_size_um < self.cell_size_um:
+            raise ProblemError("MeshLevel: far_size_um must be at least cell_size_um")
+
+    @classmethod
+    def named(cls, name: str, dim: int) -> MeshLevel:
+        if dim not in MESH_LEVELS:
+            raise ProblemError(f"dim must be 2 or 3, got {dim!r}")
+        if name not in MESH_LEVELS[dim]:
+            raise ProblemError(f"unknown mesh level {name!r}; expected one of {list(MESH_LEVELS[dim])}")
+        cell, far = MESH_LEVELS[dim][name]
+        return cls(name, cell, far)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the scene
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Cells in a flow box with everything needed to solve it.
+
+    Positions are relative: the midpoint of the cells' bounding box sits at the middle of the box floor
+    unless ``origin_um`` gives the box position (µm from the inlet-side corner) of the scene's (0, 0).
+    In 2D (the x–z section) every cell must have the same y.
+    """
+
+    cells: tuple[Cell, ...]
+    dim: int = 2
+    box: FlowBox = FlowBox()
+    fluid: Fluid = Fluid()
+    inflow: Inflow = Inflow()
+    material: Material = Material()
+    fidelity: Fidelity = Fidelity()
+    mesh: MeshLevel | None = None
+    origin_um: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise ProblemError(f"Scene: dim must be 2 or 3, got {self.dim!r}")
+        cells = tuple(self.cells)
+        if not cells:
+            raise ProblemError("Scene: needs at least one cell")
+        if len(cells) > 99:
+            raise ProblemError(f"Scene: at most 99 cells, got {len(cells)}")
+        if not all(isinstance(c, Cell) for c in cells):
+            raise ProblemError("Scene: cells must be Cell objects")
+        object.__setattr__(self, "cells", cells)
+        if self.mesh is None:
+            object.__setattr__(self, "mesh", MeshLevel.named("default", self.dim))
+        if self.origin_um is not None:
+            origin = tuple(float(v) for v in self.origin_um)
+            if len(origin) != 2:
+                raise ProblemError(f"Scene: origin_um must be (x, y), got {self.origin_um!r}")
+            object.__setattr__(self, "origin_um", origin)
+        if self.dim == 2 and len({c.y_um for c in cells}) > 1:
+            raise ProblemError("Scene: 2D is the x–z section, every cell needs the same y_um; "
+                               f"got {sorted({c.y_um for c in cells})}")
+        self._check_placement()
+
+    def placed_cells(self) -> tuple[Cell, ...]:
+        """The cells in box coordinates (µm from the inlet-side corner of the substrate)."""
+        if self.origin_um is None:
+            xs, ys = [c.x_um for c in self.cells], [c.y_um for c in self.cells]
+            ox = 0.5 * self.box.length_um - 0.5 * (min(xs) + max(xs))
+            oy = 0.5 * self.box.width_um - 0.5 * (min(ys) + max(ys))
+        else:
+            ox, oy = self.origin_um
+        if self.dim == 2:
+            oy = 0.5 * self.box.width_um - self.cells[0].y_um  # the section through the cell centres
+        return tuple(dataclasses.replace(c, x_um=c.x_um + ox, y_um=c.y_um + oy) for c in self.cells)
+
+    def reference_scene(self, index: int) -> Scene:
+        """The same scene with only cell ``index``, at the same box position (for ψ)."""
+        placed = self.placed_cells()[index]
+        return dataclasses.replace(self, cells=(placed,), origin_um=(0.0, 0.0))
+
+    def _check_placement(self) -> None:
+        """Overlaps, gaps too thin to mesh and cells outside the box: one clear error, before gmsh."""
+        from fsi.errors import MeshError  # part A's error hierarchy
+
+        placed = self.placed_cells()
+        box = self.box
+        for i, c in enumerate(placed):
+            r = c.shape.max_radius_um
+            if c.shape.height_um > box.height_um - MIN_GAP_UM:
+                raise MeshError(f"cell {i} is {c.shape.height_um:g} µm high: it does not fit under the box top "
+                                f"at {box.height_um:g} µm")
+            walls = {"inlet": c.x_um - r, "outlet": box.length_um - c.x_um - r}
+            if self.dim == 3:
+                walls.update({"side y=0": c.y_um - r, f"side y={box.width_um:g}": box.width_um - c.y_um - r})
+            for wall, gap in walls.items():
+                if gap < MIN_GAP_UM:
+                    raise MeshError(f"cell {i} at ({c.x_um:g}, {c.y_um:g}) µm in the box leaves a gap of {gap:.3g} µm "
+                                    f"to the {wall} wall; at least {MIN_GAP_UM} µm is needed (check origin_um)")
+        for i in range(len(placed)):
+            for j in range(i + 1, len(placed)):
+                a, b = placed[i], placed[j]
+                d = math.hypot(a.x_um - b.x_um, a.y_um - b.y_um) if self.dim == 3 else abs(a.x_um - b.x_um)
+                gap = d - a.shape.max_radius_um - b.shape.max_radius_um
+                if gap <= 0:
+                    raise MeshError(f"cells {i} and {j} overlap: centres {d:.3g} µm apart, gap {gap:.3g} µm; "
+                                    f"they need a gap of at least {MIN_GAP_UM} µm")
+                if gap < MIN_GAP_UM:
+                    raise MeshError(f"cells {i} and {j} leave a gap of {gap:.3g} µm, too thin to mesh; "
+                                    f"at least {MIN_GAP_UM} µm is needed")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Canonical JSON-ready parameters (for outputs and cache keys)."""
+        return dataclasses.asdict(self) | {"fidelity": self.fidelity.name}
