@@ -236,9 +236,10 @@ def read_ground_truth(path: str | os.PathLike) -> np.ndarray:
 
             data = tifffile.imread(path)
         else:
-            import imageio.v3 as iio
+            from PIL import Image
 
-            data = iio.imread(path)
+            with Image.open(path) as picture:
+                data = np.asarray(picture)
     except Exception as exc:  # noqa: BLE001 - any reader failure is a bad ground-truth file
         raise GroundTruthError(f"cannot read ground truth {path}: {exc}") from None
     data = np.asarray(data)
