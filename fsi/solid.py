@@ -21,7 +21,9 @@ load_tags=(), traction=None, petsc_options=None)``
     ``clamped_tags``: bonded (u = 0) facets. ``gravity_m_s2``: body acceleration vector (dead load
     ρ g per reference volume). ``fluid_stress``: a Cauchy stress tensor Function (Pa) defined on this solid
     mesh (see :func:`fsi.coupling.transfer_fluid_stress`), applied on ``load_tags`` as the follower load
-    ``J σ_f F⁻ᵀ N`` (``σ_f N`` for ``"linear"``). ``traction``: ``{tag: vector}`` dead tractions (Pa).
+    ``J σ_f F⁻ᵀ N`` (``σ_f N`` for ``"linear"``). ``reference_traction``: a vector Function on this mesh (Pa per reference area, e.g.
+    :class:`fsi.coupling.InterfaceLoad`), applied on ``load_tags`` as a dead load (the consistent fluid
+    load; preferred). ``traction``: ``{tag: vector}`` constant dead tractions (Pa).
     ``.solve(load_steps=1)`` -> :class:`SolidSolution`; call again after changing ``fluid_stress`` values.
 ``solve_solid(mesh, facet_tags, material, *, load_steps=1, **same keywords) -> SolidSolution``
 ``SolidSolution(u, p, material, newton_iterations, num_dofs, wall_time_s)``
@@ -241,12 +243,23 @@ def max_displacement_m(solution: SolidSolution) -> float:
     return float(solution.u.function_space.mesh.comm.allreduce(local, op=MPI.MAX))
 
 
+def _displacement_space(msh: dmesh.Mesh) -> fem.FunctionSpace:
+    """The P2 vector space of solid displacements (and of reference tractions) on ``msh``."""
+    return fem.functionspace(msh, ("Lagrange", 2, (msh.geometry.dim,)))
+
+
+def displacement_space(msh: dmesh.Mesh) -> fem.FunctionSpace:
+    """Public alias: the P2 vector space for displacements and reference tractions on a solid mesh."""
+    return _displacement_space(msh)
+
+
 class SolidProblem:
     """Static elastic solid; see the module docstring for the keywords."""
 
     def __init__(self, mesh: dmesh.Mesh, facet_tags: dmesh.MeshTags, material: SolidMaterial, *,
                  clamped_tags: Sequence[int], gravity_m_s2: Sequence[float] | None = None,
                  fluid_stress: fem.Function | None = None, load_tags: Sequence[int] = (),
+                 reference_traction: fem.Function | None = None,
                  traction: dict[int, Sequence[float]] | None = None, petsc_options: dict | None = None):
         self.mesh = mesh
         self.material = material
@@ -315,6 +328,10 @@ class SolidProblem:
             for tag in _as_tags(load_tags):
                 _facets_of(facet_tags, tag)
                 residual -= self.load_factor * ufl.dot(load, v) * ds(tag)
+        if reference_traction is not None:
+            for tag in _as_tags(load_tags):
+                _facets_of(facet_tags, tag)
+                residual -= self.load_factor * ufl.dot(reference_traction, v) * ds(tag)
         for tag, vector in (traction or {}).items():
             t = fem.Constant(mesh, np.asarray(vector, dtype=default_scalar_type)[:gdim])
             residual -= self.load_factor * ufl.dot(t, v) * ds(int(tag))
