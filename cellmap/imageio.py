@@ -446,7 +446,7 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, str, float | None, str | None]
                 img = img.convert("RGB")
             elif img.mode in ("1", "LA", "PA"):
                 img = img.convert("L" if img.mode != "LA" else "LA")
-            array = np.asarray(img)
+            array = np.array(img)
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise ImageReadError(f"cannot read {path.name} (truncated or damaged?): {exc}") from exc
     if array.ndim == 3 and array.shape[2] == 2:  # grey + alpha

@@ -51,7 +51,8 @@ def import_labels(source, *, shape: tuple[int, int] | None = None) -> np.ndarray
 
     name = Path(source).name if isinstance(source, (str, os.PathLike)) else "the label array"
     array = _read_label_file(Path(source)) if isinstance(source, (str, os.PathLike)) else np.asarray(source)
-    array = np.squeeze(array)
+    if array.ndim > 2:  # e.g. a (1, Y, X) stack written by a notebook
+        array = np.squeeze(array)
     if array.ndim != 2:
         raise LabelImageError(f"{name}: expected a 2D label image, got shape {array.shape}")
     if shape is not None and tuple(array.shape) != tuple(shape):
@@ -226,7 +227,7 @@ def _read_pillow_raw(path: Path):
             if img.mode in ("RGB", "RGBA"):
                 raise LabelImageError(
                     f"{path.name}: expected a single-channel label image, got {img.mode} colours")
-            return np.asarray(img)
+            return np.array(img)
     except (UnidentifiedImageError, OSError, SyntaxError) as exc:
         raise LabelImageError(f"cannot read {path.name}: {exc}") from None
 

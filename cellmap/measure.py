@@ -225,7 +225,7 @@ def write_cells_csv(cells: pd.DataFrame, path: str | os.PathLike) -> Path:
     path = Path(path)
     sidecar = path.with_name(path.name + ".json")
     with atomic_path(path) as tmp:
-        cells.to_csv(tmp, index=False, float_format="%.6g")
+        cells.to_csv(tmp, index=False, float_format="%.8g")
     write_text_atomic(sidecar, json.dumps(_jsonable(cells.attrs), indent=1, sort_keys=True) + "\n")
     return sidecar
 
@@ -242,6 +242,10 @@ def read_cells_csv(path: str | os.PathLike) -> pd.DataFrame:
     missing = [c for c in ("id", "x_um", "y_um") if c not in cells.columns]
     if missing:
         raise ValueError(f"the cell table {path.name} lacks the columns {', '.join(missing)}")
+    # A float written as "13" reads back as an integer; the measured columns are floats.
+    for column in CELL_COLUMNS[1:-1]:
+        if column in cells.columns:
+            cells[column] = cells[column].astype(float)
     sidecar = path.with_name(path.name + ".json")
     if sidecar.is_file():
         cells.attrs.update(json.loads(sidecar.read_text(encoding="utf-8")))

@@ -1,0 +1,177 @@
+"""Overlays: colours where the cells are, scale bar length, flow arrow direction, labels, file output."""
+
+import math
+
+import matplotlib
+import numpy as np
+import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.patches import Rectangle
+from PIL import Image
+
+from cellmap.measure import measure_cells
+from cellmap.overlay import column_label, nice_length, plot_overlay, save_figure
+
+PX = 0.5
+
+
+def _scene():
+    """A 60 x 100 px image: cell 1 top-left (value 0), cell 2 bottom-right (value 1)."""
+    rng = np.random.default_rng(1)
+    image = rng.normal(100, 5, (60, 100)).astype(np.float32)
+    labels = np.zeros((60, 100), np.int32)
+    labels[5:17, 8:20] = 1
+    labels[40:54, 75:90] = 2
+    image[labels > 0] += 50
+    cells = measure_cells(labels, pixel_size_um=PX)
+    cells["psi_critical"] = [0.0, 1.0]
+    return image, labels, cells
+
+
+def _rendered(fig):
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].astype(float) / 255
+
+
+def _pixel_at(fig, ax, x_um, y_um, rgb):
+    """The rendered colour at a data point (display y runs up, buffer rows run down)."""
+    x_disp, y_disp = ax.transData.transform((x_um, y_um))
+    height = rgb.shape[0]
+    return rgb[int(round(height - y_disp)), int(round(x_disp))]
+
+
+def test_fills_have_the_colour_of_their_value_where_the_cells_are():
+    image, labels, cells = _scene()
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, fill_alpha=1.0)
+    ax = fig.axes[0]
+    rgb = _rendered(fig)
+    viridis = matplotlib.colormaps["viridis"]
+    for _, cell in cells.iterrows():
+        expected = np.array(viridis(cell["psi_critical"])[:3])
+        seen = _pixel_at(fig, ax, cell["x_um"], cell["y_um"], rgb)
+        assert np.abs(seen - expected).max() < 0.03, (cell["id"], seen, expected)
+    # cell 1 lies in the upper part of the figure, as in the image (no rows-down mirror)
+    _, y1 = ax.transData.transform((cells["x_um"][0], cells["y_um"][0]))
+    _, y2 = ax.transData.transform((cells["x_um"][1], cells["y_um"][1]))
+    assert y1 > y2
+
+
+def test_outlines_leave_the_inside_grey_and_colour_the_edge():
+    image, labels, cells = _scene()
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, style="outline")
+    ax = fig.axes[0]
+    rgb = _rendered(fig)
+    inside = _pixel_at(fig, ax, cells["x_um"][1], cells["y_um"][1], rgb)
+    assert np.ptp(inside) < 0.02  # grey
+    edge_x = (labels.nonzero()[1][labels[labels > 0] == 2].max()) * PX  # rightmost column of cell 2
+    edge = _pixel_at(fig, ax, edge_x, cells["y_um"][1], rgb)
+    assert np.abs(edge - np.array(matplotlib.colormaps["viridis"](1.0)[:3])).max() < 0.05
+
+
+def test_scale_bar_has_its_stated_length_on_screen():
+    image, labels, cells = _scene()
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX)
+    ax = fig.axes[0]
+    FigureCanvasAgg(fig).draw()
+    bars = [p for p in ax.patches if isinstance(p, Rectangle)]
+    assert len(bars) == 1
+    bar = bars[0]
+    width_um = 100 * PX
+    assert bar.get_width() == nice_length(width_um / 5) == 10.0
+    assert any(t.get_text() == "10 µm" for t in ax.texts)
+    (x0, _), (x1, _) = ax.transData.transform([(bar.get_x(), 0), (bar.get_x() + bar.get_width(), 0)])
+    axes_width_px = ax.get_window_extent().width
+    assert (x1 - x0) / axes_width_px == pytest.approx(10.0 / width_um, rel=0.01)
+
+
+@pytest.mark.parametrize("flow", [0.0, 30.0, 90.0, 180.0, -45.0])
+def test_flow_arrow_points_counterclockwise_from_right_as_displayed(flow):
+    image, labels, cells = _scene()
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, flow_angle_deg=flow)
+    ax = fig.axes[0]
+    FigureCanvasAgg(fig).draw()
+    (arrow,) = [t for t in ax.texts if getattr(t, "arrow_patch", None) is not None]
+    tail = ax.transData.transform(arrow.xyann)
+    head = ax.transData.transform(arrow.xy)
+    # display coordinates have y up, as a viewer sees the figure
+    shown = math.degrees(math.atan2(head[1] - tail[1], head[0] - tail[0]))
+    assert (shown - flow + 180) % 360 - 180 == pytest.approx(0, abs=0.5)
+
+
+def test_colour_bar_is_labelled_with_the_unit():
+    image, labels, cells = _scene()
+    fig = plot_overlay(image, labels, cells, column="area_um2", pixel_size_um=PX)
+    assert fig.axes[1].get_ylabel() == "area (µm²)"
+    lo, hi = fig.axes[1].get_ylim()
+    assert (lo, hi) == (pytest.approx(cells["area_um2"].min()), pytest.approx(cells["area_um2"].max()))
+    assert column_label("psi_critical") == "ψ critical (1)"
+    assert column_label("tau_effective_pa") == "tau effective (Pa)"
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, colorbar_label="ψ_Mis")
+    assert fig.axes[1].get_ylabel() == "ψ_Mis"
+
+
+def test_critical_areas_and_links_are_drawn_where_the_cells_are():
+    image, labels, cells = _scene()
+    angles = np.arange(0, 360, 30.0)
+    radii = np.where(angles == 0, 8.0, 3.0)
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, flow_angle_deg=90,
+                       critical_radii_um=radii, critical_angles_deg=angles, links=[(1, 2)])
+    ax = fig.axes[0]
+    (polygons,) = [c for c in ax.collections if isinstance(c, PatchCollection)]
+    paths = polygons.get_paths()
+    assert len(paths) == 2
+    first = paths[0].vertices[0]  # α = 0 with the flow pointing up: 8 µm above cell 1
+    assert first == pytest.approx([cells["x_um"][0], cells["y_um"][0] + 8.0])
+    (lines,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+    segment = lines.get_segments()[0]
+    assert segment == pytest.approx(cells[["x_um", "y_um"]].to_numpy())
+
+
+def test_without_labels_cells_are_ellipses_and_nan_is_grey():
+    image, _, cells = _scene()
+    cells.loc[1, "psi_critical"] = np.nan
+    fig = plot_overlay(image, None, cells, column="psi_critical", pixel_size_um=PX, fill_alpha=1.0)
+    ax = fig.axes[0]
+    rgb = _rendered(fig)
+    grey = _pixel_at(fig, ax, cells["x_um"][1], cells["y_um"][1], rgb)
+    assert grey == pytest.approx([0.6, 0.6, 0.6], abs=0.03)
+    coloured = _pixel_at(fig, ax, cells["x_um"][0], cells["y_um"][0], rgb)
+    assert np.ptp(coloured) > 0.1
+
+
+def test_bad_overlay_arguments():
+    image, labels, cells = _scene()
+    with pytest.raises(KeyError, match="psi_missing"):
+        plot_overlay(image, labels, cells, column="psi_missing", pixel_size_um=PX)
+    with pytest.raises(ValueError, match="shape"):
+        plot_overlay(image, labels[:, :-1], cells, column="psi_critical", pixel_size_um=PX)
+    with pytest.raises(KeyError, match="not in the table"):
+        plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, links=[(1, 99)])
+    with pytest.raises(ValueError, match="critical_angles_deg"):
+        plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, critical_radii_um=[1, 2, 3])
+
+
+def test_save_figure_writes_png_at_300_dpi_svg_and_pdf(tmp_path):
+    image, labels, cells = _scene()
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, width_in=4.0)
+    written = save_figure(fig, tmp_path / "fig.png")
+    assert [p.name for p in written] == ["fig.png", "fig.svg", "fig.pdf"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fig.pdf", "fig.png", "fig.svg"]
+    with Image.open(written[0]) as png:
+        assert png.info["dpi"] == pytest.approx((300, 300), abs=0.5)
+        assert png.size[0] == pytest.approx(4.0 * 300, abs=2)
+    assert written[1].read_text().lstrip().startswith("<?xml")
+    assert written[2].read_bytes().startswith(b"%PDF")
+
+
+def test_save_figure_refuses_a_missing_folder(tmp_path):
+    image, labels, cells = _scene()
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX)
+    with pytest.raises(FileNotFoundError):
+        save_figure(fig, tmp_path / "absent" / "fig.png")
+
+
+def test_nice_length():
+    assert [nice_length(v) for v in (0.3, 1, 7, 19.9, 20, 460)] == [0.2, 1, 5, 10, 20, 200]
