@@ -31,7 +31,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy import ndimage as ndi
-from skimage.feature import peak_local_max
 from skimage.filters import threshold_otsu
 from skimage.segmentation import watershed
 
@@ -172,13 +171,18 @@ def _remove_small(mask: np.ndarray, min_area_px: float) -> np.ndarray:
 
 
 def _fill_holes(mask: np.ndarray, max_hole_area_px: float | None = None) -> np.ndarray:
-    """Fill enclosed background; with ``max_hole_area_px`` only the holes up to that area."""
-    filled = ndi.binary_fill_holes(mask)
-    if max_hole_area_px is None:
-        return filled
-    holes = filled & ~mask
-    big_holes = _remove_small(holes, max_hole_area_px + 1)
-    return filled & ~big_holes
+    """Fill enclosed background; with ``max_hole_area_px`` only the holes up to that area.
+
+    Holes are the background pixels that a flood from the image border does not reach.
+    """
+    padded = np.zeros((mask.shape[0] + 2, mask.shape[1] + 2), np.uint8)
+    padded[1:-1, 1:-1] = mask
+    flood_mask = np.zeros((padded.shape[0] + 2, padded.shape[1] + 2), np.uint8)
+    cv2.floodFill(padded, flood_mask, (0, 0), 2, flags=4)
+    holes = padded[1:-1, 1:-1] == 0
+    if max_hole_area_px is not None:
+        holes &= ~_remove_small(holes, max_hole_area_px + 1)
+    return mask | holes
 
 
 def _background(image: np.ndarray, pixel_size_um: float, radius_um: float,
@@ -210,18 +214,25 @@ def _background(image: np.ndarray, pixel_size_um: float, radius_um: float,
 
 def _split_watershed(mask: np.ndarray, pixel_size_um: float, seed_separation_um: float,
                      distance_smoothing_um: float) -> np.ndarray:
-    """Split touching objects: marker watershed on the smoothed distance transform of ``mask``."""
+    """Split touching objects: marker watershed on the smoothed distance transform of ``mask``.
+
+    A marker is a local maximum of the distance within a square of half-width ``seed_separation_um``
+    (a plateau is one marker); a component without any such maximum keeps one label of its own.
+    """
     if not mask.any():
         return np.zeros(mask.shape, np.int32)
     distance = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5)
     if distance_smoothing_um > 0:
         distance = cv2.GaussianBlur(distance, (0, 0), distance_smoothing_um / pixel_size_um)
-    components, _ = ndi.label(mask)
-    peaks = peak_local_max(distance, min_distance=max(1, int(round(seed_separation_um / pixel_size_um))),
-                           labels=components, exclude_border=False)
-    markers = np.zeros(mask.shape, np.int32)
-    markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
+        distance[~mask] = 0
+    size = 2 * max(1, int(round(seed_separation_um / pixel_size_um))) + 1
+    peaks = (distance >= cv2.dilate(distance, np.ones((size, size), np.uint8))) & mask
+    n_markers, markers = cv2.connectedComponents(peaks.astype(np.uint8), connectivity=8)
     labels = watershed(-distance, markers, mask=mask)
+    orphans = mask & (labels == 0)
+    if orphans.any():
+        extra, n_extra = ndi.label(orphans)
+        labels[orphans] = extra[orphans] + n_markers
     return labels.astype(np.int32)
 
 

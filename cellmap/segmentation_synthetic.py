@@ -33,26 +33,26 @@ def place_cells(size_um: tuple[float, float], *, n_cells: int, radius_um: float 
                 max_tries: int = 20000) -> np.ndarray:
     """Random non-overlapping elliptical cells in a field of ``size_um`` = (height, width).
 
-    ``min_gap_um`` < 0 lets neighbours overlap by that much (touching cells), measured between
-    bounding circles. Returns an array (n, 5): x_um, y_um, a_um, b_um, angle_rad; fewer than
+    ``min_gap_um`` < 0 lets neighbours overlap by that much (touching cells), measured between circles
+    of each cell's mean semi-axis. Returns an array (n, 5): x_um, y_um, a_um, b_um, angle_rad; fewer than
     ``n_cells`` if the field is full.
     """
     rng = np.random.default_rng(seed)
     height, width = size_um
-    cells: list[tuple[float, float, float, float, float]] = []
-    tries = 0
-    while len(cells) < n_cells and tries < max_tries:
-        tries += 1
+    cells = np.zeros((max(n_cells, 0), 5))
+    n = 0
+    for _ in range(max_tries):
+        if n >= n_cells:
+            break
         r = radius_um * rng.uniform(0.8, 1.2)
         a, b = r * math.sqrt(elongation), r / math.sqrt(elongation)
         x, y = rng.uniform(0, width), rng.uniform(0, height)
-        ok = True
-        for cx, cy, ca, cb, _ in cells:
-            if math.hypot(cx - x, cy - y) < (ca + a) * 0.5 + (cb + b) * 0.5 + min_gap_um:
-                ok = False
-                break
-        if ok:
-            cells.append((x, y, a, b, rng.uniform(0, math.pi)))
+        placed = cells[:n]
+        reach = 0.5 * (placed[:, 2] + a) + 0.5 * (placed[:, 3] + b) + min_gap_um
+        if np.all(np.hypot(placed[:, 0] - x, placed[:, 1] - y) >= reach):
+            cells[n] = (x, y, a, b, rng.uniform(0, math.pi))
+            n += 1
+    cells = cells[:n]
     return np.array(cells, dtype=np.float64).reshape(-1, 5)
 
 

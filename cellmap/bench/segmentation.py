@@ -1,0 +1,409 @@
+"""``cellmap bench segmentation``: accuracy against time of every method and its main settings.
+
+Measures, on the real images of ``../shared/data`` (BBBC039 nuclei, Usiigaci phase contrast):
+
+* every method (``nuclei``, ``phase``, and the untuned classical ``baseline`` of the data README) with
+  its defaults and one-at-a-time changes of its main settings: AP@0.5, DSB mean, centroid F1 and the
+  median wall time per image -> ``accuracy.csv`` and ``speed_accuracy.png``;
+* a leave-one-out check of the nuclei defaults: for each BBBC039 image, the setting variant that scores
+  best on the other eight, evaluated on the held-out one -> ``leave_one_out.csv``;
+* stability: accuracy as noise, blur and uneven illumination are pushed on the real images, and as cell
+  density is pushed on synthetic scenes, until each method fails -> ``stability.csv``,
+  ``stability.png``;
+* speed and memory: a 2048 x 2048 image (median of repeats), and with ``--large`` a 16k x 16k image
+  segmented in tiles in a subprocess whose peak memory is recorded -> ``speed.csv``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from cellmap.atomicio import atomic_path, write_bytes_atomic, write_text_atomic
+from cellmap.metrics import evaluate, read_ground_truth
+from cellmap.segmentation import NUCLEI_DEFAULTS, PHASE_DEFAULTS, segment_nuclei, segment_phase
+from cellmap.segmentation_synthetic import (add_blur, add_noise, add_uneven_illumination, nuclei_scene,
+                                            phase_scene)
+
+BBBC039_PIXEL_UM = 0.645   # MetaMorph UIC1tag (read from the files when cellmap.imageio can)
+USIIGACI_PIXEL_UM = 0.87   # derived from the optics (data README); the files carry no calibration
+
+#: One-at-a-time variants of the main settings: (method, setting, value); None = defaults.
+VARIANTS: list[tuple[str, str | None, float | None]] = [
+    ("nuclei", None, None),
+    ("nuclei", "seed_separation_um", 3.0), ("nuclei", "seed_separation_um", 6.0),
+    ("nuclei", "edge_fraction", 0.3), ("nuclei", "edge_fraction", 0.5),
+    ("nuclei", "smoothing_um", 0.5), ("nuclei", "smoothing_um", 2.0),
+    ("nuclei", "distance_smoothing_um", 1.0), ("nuclei", "distance_smoothing_um", 3.0),
+    ("nuclei", "streak_length_um", 0.0),
+    ("nuclei", "min_area_um2", 3.0), ("nuclei", "min_area_um2", 30.0),
+    ("phase", None, None),
+    ("phase", "seed_separation_um", 10.0), ("phase", "seed_separation_um", 25.0),
+    ("phase", "texture_um", 2.0),
+    ("phase", "halo_erosion_um", 0.0), ("phase", "halo_erosion_um", 3.0),
+    ("phase", "min_area_um2", 300.0),
+    ("baseline", None, None),
+]
+
+
+def segment_baseline(image: np.ndarray, *, pixel_size_um: float) -> np.ndarray:
+    """The untuned classical baseline of the data README: Gaussian blur, global Otsu, hole filling,
+    distance-transform watershed (one marker per local maximum 5 µm apart)."""
+    from scipy import ndimage as ndi
+    from skimage.feature import peak_local_max
+    from skimage.filters import gaussian, threshold_otsu
+    from skimage.segmentation import watershed
+
+    smooth = gaussian(image.astype(np.float32), 1.0 / pixel_size_um)
+    mask = ndi.binary_fill_holes(smooth > threshold_otsu(smooth))
+    distance = ndi.distance_transform_edt(mask)
+    components, _ = ndi.label(mask)
+    peaks = peak_local_max(distance, min_distance=max(1, int(5.0 / pixel_size_um)), labels=components,
+                           exclude_border=False)
+    markers = np.zeros(mask.shape, np.int32)
+    markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
+    return watershed(-distance, markers, mask=mask).astype(np.int32)
+
+
+def _segmenter(method: str, setting: str | None, value: float | None) -> Callable[..., np.ndarray]:
+    overrides = {} if setting is None else {setting: value}
+    if method == "nuclei":
+        return lambda image, px: segment_nuclei(image, pixel_size_um=px, **overrides)
+    if method == "phase":
+        return lambda image, px: segment_phase(image, pixel_size_um=px, **overrides)
+    return lambda image, px: segment_baseline(image, pixel_size_um=px)
+
+
+def variant_name(method: str, setting: str | None, value: float | None) -> str:
+    return f"{method} defaults" if setting is None else f"{method} {setting}={value:g}"
+
+
+def load_datasets(data_dir: Path) -> list[dict]:
+    """The real images with their ground truth and pixel size (from the file where it has one)."""
+    try:
+        from cellmap.imageio import read_image
+    except ImportError:  # image reading not available: the pixel sizes of the data README
+        read_image = None
+    items = []
+    bbbc = sorted((data_dir / "bbbc039" / "images").glob("*.tif"))
+    usiigaci = sorted((data_dir / "usiigaci").glob("set*/raw.tif"),
+                      key=lambda p: int(p.parent.name.removeprefix("set")))
+    if not bbbc and not usiigaci:
+        raise FileNotFoundError(f"no BBBC039 or Usiigaci images under {data_dir} (expected "
+                                f"bbbc039/images/*.tif and usiigaci/set*/raw.tif)")
+    for path in bbbc:
+        if read_image is not None:
+            picture = read_image(path)
+            image, px, source = picture.data, picture.pixel_size_um, picture.pixel_size_source
+        else:
+            import tifffile
+
+            image, px, source = tifffile.imread(path), BBBC039_PIXEL_UM, "data README"
+        truth = read_ground_truth(data_dir / "bbbc039" / "masks" / f"{path.stem}.png")
+        items.append(dict(dataset="bbbc039", image=path.stem, data=image, truth=truth, pixel_size_um=px,
+                          pixel_size_source=source))
+    for path in usiigaci:
+        if read_image is not None:
+            image = read_image(path, pixel_size_um=USIIGACI_PIXEL_UM).data
+        else:
+            import tifffile
+
+            image = tifffile.imread(path)
+        truth = read_ground_truth(path.parent / "instances_ids.png")
+        items.append(dict(dataset="usiigaci", image=path.parent.name, data=image, truth=truth,
+                          pixel_size_um=USIIGACI_PIXEL_UM, pixel_size_source="data README (optics)"))
+    return items
+
+
+def _timed(function: Callable[[], np.ndarray], repeats: int) -> tuple[np.ndarray, float]:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        labels = function()
+        times.append(time.perf_counter() - start)
+    return labels, float(np.median(times))
+
+
+def _scores(labels: np.ndarray, truth: np.ndarray) -> dict:
+    result = evaluate(labels, truth)
+    return {k: result[k] for k in ("ap50", "dsb_mean", "centroid_f1", "n_pred", "n_true")}
+
+
+def measure_accuracy(items: list[dict], *, repeats: int, cross: bool = True) -> pd.DataFrame:
+    """Every variant on the images of its own kind; with ``cross``, the defaults on the other kind too."""
+    native = {"bbbc039": {"nuclei", "baseline"}, "usiigaci": {"phase", "baseline"}}
+    jobs = []
+    for item in items:
+        for method, setting, value in VARIANTS:
+            own = method in native[item["dataset"]]
+            if own or (cross and setting is None):
+                jobs.append((item, method, setting, value))
+    rows = []
+    for item, method, setting, value in tqdm(jobs, desc="bench segmentation: accuracy", file=sys.stderr):
+        run = _segmenter(method, setting, value)
+        labels, seconds = _timed(lambda: run(item["data"], item["pixel_size_um"]), repeats)
+        rows.append(dict(dataset=item["dataset"], image=item["image"], method=method,
+                         variant=variant_name(method, setting, value), setting=setting or "",
+                         value=np.nan if value is None else value, pixel_size_um=item["pixel_size_um"],
+                         pixel_size_source=item["pixel_size_source"], time_s=seconds,
+                         **_scores(labels, item["truth"])))
+    return pd.DataFrame(rows)
+
+
+def leave_one_out(accuracy: pd.DataFrame, *, dataset: str = "bbbc039", method: str = "nuclei") -> pd.DataFrame:
+    """For each image, the variant with the best mean AP@0.5 on the others, scored on that image."""
+    table = accuracy[(accuracy.dataset == dataset) & (accuracy.method == method)]
+    rows = []
+    for held_out in sorted(table.image.unique()):
+        training = table[table.image != held_out].groupby("variant").ap50.mean()
+        best = training.idxmax()
+        test = table[(table.image == held_out) & (table.variant == best)].iloc[0]
+        rows.append(dict(dataset=dataset, held_out_image=held_out, chosen_variant=best,
+                         ap50=test.ap50, centroid_f1=test.centroid_f1, dsb_mean=test.dsb_mean))
+    return pd.DataFrame(rows)
+
+
+#: Degradation levels of the stability benchmark.
+NOISE_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.4)           # SD / (99th - 1st percentile)
+BLUR_LEVELS_UM = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0)           # Gaussian sigma
+ILLUMINATION_LEVELS = (0.0, 0.2, 0.4, 0.6, 0.8, 0.95)     # ramp amplitude
+DENSITY_LEVELS_PER_MM2 = (250, 500, 1000, 1500, 2000, 3000)   # requested; the achieved is recorded
+
+
+def measure_stability(items: list[dict], *, images_per_dataset: int = 3, seed: int = 0) -> pd.DataFrame:
+    """Accuracy of each method's defaults as one degradation at a time is pushed."""
+    chosen = []
+    for dataset in ("bbbc039", "usiigaci"):
+        chosen += [i for i in items if i["dataset"] == dataset][:images_per_dataset]
+    method_of = {"bbbc039": "nuclei", "usiigaci": "phase"}
+    jobs = []
+    for item in chosen:
+        for axis, levels in (("noise", NOISE_LEVELS), ("blur_um", BLUR_LEVELS_UM),
+                             ("illumination", ILLUMINATION_LEVELS)):
+            for level in levels:
+                jobs.append((axis, level, item))
+    for method in ("nuclei", "phase"):
+        for level in DENSITY_LEVELS_PER_MM2:
+            for repeat in range(2):
+                jobs.append(("density_per_mm2", level, dict(method=method, repeat=repeat)))
+    rows = []
+    for axis, level, item in tqdm(jobs, desc="bench segmentation: stability", file=sys.stderr):
+        if axis == "density_per_mm2":
+            method, px = item["method"], (0.645 if item["method"] == "nuclei" else 0.87)
+            shape = (512, 512)
+            area_mm2 = shape[0] * shape[1] * px**2 * 1e-6
+            maker = nuclei_scene if method == "nuclei" else phase_scene
+            # Touching cells (overlap of bounding circles up to 2 µm): the realistic way density fails.
+            scene = maker(shape=shape, pixel_size_um=px, n_cells=int(round(level * area_mm2)),
+                          min_gap_um=-2.0, seed=seed + 17 * item["repeat"] + int(level))
+            image, truth, name = scene.image, scene.labels, f"synthetic {method} #{item['repeat']}"
+            achieved = (truth.max()) / area_mm2
+        else:
+            method, px = method_of[item["dataset"]], item["pixel_size_um"]
+            image, truth, name = item["data"].astype(np.float32), item["truth"], item["image"]
+            if axis == "noise":
+                image = add_noise(image, level, seed=seed)
+            elif axis == "blur_um":
+                image = add_blur(image, level, px)
+            else:
+                image = add_uneven_illumination(image, level)
+            achieved = level
+        run = _segmenter(method, None, None)
+        start = time.perf_counter()
+        try:
+            labels = run(image, px)
+            failure = ""
+        except ValueError as exc:  # a degraded image the method refuses is a failure, not a crash
+            labels, failure = np.zeros(truth.shape, np.int32), str(exc).splitlines()[0]
+        seconds = time.perf_counter() - start
+        rows.append(dict(axis=axis, level=level, achieved_level=achieved, method=method, image=name,
+                         time_s=seconds, error=failure, **_scores(labels, truth)))
+    return pd.DataFrame(rows)
+
+
+_LARGE_SCRIPT = r"""
+import json, resource, sys, time
+import numpy as np
+from cellmap.segmentation import segment_nuclei
+from cellmap.segmentation_synthetic import nuclei_scene
+size, block = int(sys.argv[1]), 2048
+scene = nuclei_scene(shape=(block, block), pixel_size_um=0.645, n_cells=1500, seed=5)
+image = np.tile(scene.image.astype(np.uint16), (size // block, size // block))
+del scene
+start = time.perf_counter()
+labels = segment_nuclei(image, pixel_size_um=0.645)
+seconds = time.perf_counter() - start
+print(json.dumps(dict(size_px=size, time_s=seconds, n_cells=int(labels.max()),
+                      peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)))
+"""
+
+
+def measure_speed(*, repeats: int, large: bool) -> pd.DataFrame:
+    """Median time on 2048 x 2048 synthetic images; with ``large``, a tiled 16k x 16k run."""
+    rows = []
+    scenes = {"nuclei": nuclei_scene(shape=(2048, 2048), pixel_size_um=0.645, n_cells=1500, seed=5),
+              "phase": phase_scene(shape=(2048, 2048), pixel_size_um=0.87, n_cells=300, seed=5)}
+    for method, scene in tqdm(scenes.items(), desc="bench segmentation: speed", file=sys.stderr):
+        run = _segmenter(method, None, None)
+        image = scene.image.astype(np.uint16)
+        labels, seconds = _timed(lambda: run(image, scene.pixel_size_um), repeats)
+        rows.append(dict(method=method, size_px=2048, time_s=seconds, repeats=repeats,
+                         n_cells=int(labels.max()), peak_rss_gb=np.nan, **_scores(labels, scene.labels)))
+    if large:
+        done = subprocess.run([sys.executable, "-c", _LARGE_SCRIPT, "16384"], capture_output=True,
+                              text=True, check=True)
+        result = json.loads(done.stdout.strip().splitlines()[-1])
+        rows.append(dict(method="nuclei (tiled)", repeats=1, **result))
+    return pd.DataFrame(rows)
+
+
+# ------------------------------------------------------------------------------------------------
+# charts (data in, Figure out)
+# ------------------------------------------------------------------------------------------------
+
+_COLOURS = {"nuclei": "#0072B2", "phase": "#D55E00", "baseline": "#7F7F7F"}   # Okabe-Ito
+
+
+def plot_speed_accuracy(accuracy: pd.DataFrame):
+    """Accuracy (AP@0.5 and centroid F1) against median time per image, one point per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    datasets = [d for d in ("bbbc039", "usiigaci") if d in set(accuracy.dataset)]
+    fig, axes = plt.subplots(2, len(datasets), figsize=(6.2 * len(datasets), 8.5), squeeze=False)
+    for col, dataset in enumerate(datasets):
+        table = accuracy[accuracy.dataset == dataset]
+        means = table.groupby(["variant", "method"], as_index=False)[["time_s", "ap50", "centroid_f1"]].mean()
+        for row, (metric, label) in enumerate((("ap50", "AP@0.5"), ("centroid_f1", "centroid F1"))):
+            ax = axes[row, col]
+            for _, point in means.iterrows():
+                is_default = point.variant.endswith("defaults")
+                ax.scatter(point.time_s, point[metric], color=_COLOURS[point.method],
+                           marker="*" if is_default else "o", s=160 if is_default else 36,
+                           edgecolor="black" if is_default else "none", zorder=3)
+                ax.annotate(point.variant.replace(f"{point.method} ", ""), (point.time_s, point[metric]),
+                            fontsize=6.5, xytext=(4, 2), textcoords="offset points")
+            ax.set_xscale("log")
+            ax.set_xlabel("median time per image (s, log scale)")
+            ax.set_ylabel(f"mean {label} over {table.image.nunique()} images")
+            ax.set_title(f"{dataset}: {label} against time")
+            ax.set_ylim(0, 1)
+            ax.grid(alpha=0.3)
+            goal = {("bbbc039", "ap50"): 0.80, ("bbbc039", "centroid_f1"): 0.92,
+                    ("usiigaci", "centroid_f1"): 0.75}.get((dataset, metric))
+            if goal is not None:
+                ax.axhline(goal, color="black", ls=":", lw=1)
+                ax.text(ax.get_xlim()[0], goal + 0.01, f" goal {goal:g}", fontsize=7)
+    handles = [plt.Line2D([], [], color=c, marker="o", ls="", label=m) for m, c in _COLOURS.items()]
+    handles.append(plt.Line2D([], [], color="grey", marker="*", ls="", markersize=12, label="defaults"))
+    fig.legend(handles=handles, loc="upper center", ncol=4, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    return fig
+
+
+def plot_stability(stability: pd.DataFrame):
+    """Accuracy of each method as one degradation at a time is pushed (one panel per degradation)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    axes_info = [("noise", "noise SD / (p99 - p1) of the image"), ("blur_um", "defocus blur sigma (µm)"),
+                 ("illumination", "illumination ramp amplitude (±)"),
+                 ("density_per_mm2", "synthetic density (cells/mm²)")]
+    fig, axes = plt.subplots(1, 4, figsize=(17, 4.4), sharey=True)
+    for ax, (axis, label) in zip(axes, axes_info):
+        table = stability[stability.axis == axis]
+        for method in ("nuclei", "phase"):
+            sub = table[table.method == method]
+            if sub.empty:
+                continue
+            # Density: the achieved density (a full field holds fewer cells than requested).
+            mean = sub.groupby("level")[["achieved_level", "ap50", "centroid_f1"]].mean()
+            mean.index = mean.achieved_level
+            ax.plot(mean.index, mean.ap50, "-o", color=_COLOURS[method], label=f"{method} AP@0.5")
+            ax.plot(mean.index, mean.centroid_f1, "--s", color=_COLOURS[method], mfc="white",
+                    label=f"{method} centroid F1")
+        ax.set_xlabel(label)
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("accuracy (mean over images)")
+    axes[0].legend(fontsize=8, loc="lower left")
+    fig.suptitle("Stability: real images (nuclei: BBBC039, phase: Usiigaci) degraded one way at a time; "
+                 "density on synthetic scenes")
+    fig.tight_layout()
+    return fig
+
+
+def _write_csv(frame: pd.DataFrame, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        frame.to_csv(tmp, index=False, float_format="%.6g")
+
+
+def _write_figure(fig, path: Path) -> None:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=150)
+    write_bytes_atomic(path, buffer.getvalue())
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) -> dict:
+    """The figures quoted against the goals of the issue."""
+    summary: dict = {}
+    means = accuracy.groupby(["dataset", "variant"])[["ap50", "dsb_mean", "centroid_f1", "time_s"]].mean()
+    worst = accuracy.groupby(["dataset", "variant"]).time_s.max()
+    for (dataset, variant), row in means.iterrows():
+        if variant.endswith("defaults"):
+            summary[f"{dataset} / {variant}"] = {**{k: round(float(v), 4) for k, v in row.items()},
+                                                 "time_s_max": round(float(worst[(dataset, variant)]), 4)}
+    if not loo.empty:
+        summary["bbbc039 / nuclei leave-one-out"] = {"ap50": round(float(loo.ap50.mean()), 4),
+                                                     "centroid_f1": round(float(loo.centroid_f1.mean()), 4)}
+    for _, row in speed.iterrows():
+        summary[f"speed {row.method} {int(row.size_px)} px"] = {
+            "time_s": round(float(row.time_s), 3),
+            "peak_rss_gb": None if pd.isna(row.peak_rss_gb) else round(float(row.peak_rss_gb), 2)}
+    return summary
+
+
+def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int = 3,
+        large: bool = False, stability: bool = True) -> dict:
+    """Run the whole benchmark and write its CSVs, charts and ``summary.json`` to ``out_dir``.
+
+    Returns the summary (the figures compared with the goals).
+    """
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    items = load_datasets(data_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    accuracy = measure_accuracy(items, repeats=repeats)
+    loo = leave_one_out(accuracy) if (accuracy.dataset == "bbbc039").any() else pd.DataFrame()
+    speed = measure_speed(repeats=repeats, large=large)
+    _write_csv(accuracy, out_dir / "accuracy.csv")
+    if not loo.empty:
+        _write_csv(loo, out_dir / "leave_one_out.csv")
+    _write_csv(speed, out_dir / "speed.csv")
+    _write_figure(plot_speed_accuracy(accuracy), out_dir / "speed_accuracy.png")
+    if stability:
+        table = measure_stability(items)
+        _write_csv(table, out_dir / "stability.csv")
+        _write_figure(plot_stability(table), out_dir / "stability.png")
+    summary = summarize(accuracy, loo, speed)
+    summary["settings"] = {"nuclei": NUCLEI_DEFAULTS, "phase": PHASE_DEFAULTS}
+    write_text_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
