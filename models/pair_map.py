@@ -1,0 +1,561 @@
+"""Pair influence maps psi_pair(d, alpha): storage, file format and interpolation.
+
+A :class:`PairMap` holds the influence factor of an observed cell with one neighbour at distance ``d``
+(centre to centre, µm) and direction ``alpha`` (degrees, counterclockwise from the flow; 0° = neighbour
+downstream, 180° = neighbour upstream), for one cell shape, flow and stiffness (SPEC §3).
+
+File format
+-----------
+``NAME.csv`` with the header ``d_um,alpha_deg,psi_mis[,psi_sz_ap][,psi_sz_bp]``: one row per node of a
+full grid (every distance with every angle), ``0 <= alpha_deg <= 180`` (the map is mirror-symmetric, so
+the other half is implied). ``NAME.json`` beside it holds the metadata (see :meth:`PairMap.metadata`):
+what produced the map, units, shape, flow, stiffness, angular coverage and whether psi has reached 1 at
+the largest distance (per angle node).
+
+Interpolation
+-------------
+Along every node line the map is a monotonicity-preserving PCHIP interpolant (Fritsch–Carlson slopes as
+in :class:`scipy.interpolate.PchipInterpolator`): in ``d`` for each angle node, in ``alpha`` for each
+distance node, where the alpha slopes are taken on the mirrored, periodic extension of the data so they
+are exactly zero at 0° and 180°. Between node lines the surface is the C¹ bicubic Hermite patch with
+those node slopes (zero twist). The result is exact at the nodes, mirror-symmetric
+(alpha <-> 360° - alpha), periodic in alpha, never overshoots along node lines, and is evaluated by one
+gather of 16 coefficients per query (vectorised for millions of pairs).
+
+A map from 2D simulations covers only alpha = 0° and 180° (``alpha_coverage="nodes"``): any other angle is
+an error, never an extrapolation. Distances below the smallest node are an error; beyond the largest node
+the map returns exactly 1 only at angles where its metadata says psi has reached 1 there.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+
+from models.errors import CoverageError, ModelError, PairMapFormatError
+
+MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp")
+"""Measurands a map may hold (SPEC §3); ``psi_mis`` is required and the default."""
+
+FORMAT_NAME = "cellmap-pair-map"
+FORMAT_VERSION = 1
+REACH_TOLERANCE = 0.02
+"""Where a map says psi has reached 1 at its largest distance, every node value there must lie within
+this distance of 1 (otherwise returning exactly 1 beyond it would be a jump)."""
+ALPHA_NODE_TOLERANCE_DEG = 1e-6
+"""Angles this close to a node count as the node (floating-point rounding of atan2 on aligned rows)."""
+_DISTANCE_RTOL = 1e-9
+_CHUNK = 1 << 15
+
+_METADATA_KEYS = {"format", "version", "produced_by", "units", "shape", "flow", "stiffness_pa",
+                  "alpha_coverage", "psi_reaches_one", "footprint_radius_um", "notes"}
+_UNITS = {"d": "um", "alpha": "deg", "psi": "1"}
+
+# Cubic Hermite basis: p(t) = [1, t, t², t³] @ _HERMITE @ [p0, p1, m0, m1].
+_HERMITE = np.array([[1.0, 0.0, 0.0, 0.0],
+                     [0.0, 0.0, 1.0, 0.0],
+                     [-3.0, 3.0, -2.0, -1.0],
+                     [2.0, -2.0, 1.0, 1.0]])
+
+
+def fold_alpha_deg(alpha_deg: np.ndarray | float) -> np.ndarray:
+    """Map any angle (degrees) to [0, 180] using periodicity and the mirror symmetry alpha <-> 360 - alpha.
+
+    Examples
+    --------
+    >>> fold_alpha_deg([-30.0, 30.0, 330.0, 540.0]).tolist()
+    [30.0, 30.0, 30.0, 180.0]
+    """
+    a = np.mod(np.asarray(alpha_deg, dtype=float), 360.0)
+    return np.where(a > 180.0, 360.0 - a, a)
+
+
+def _readonly(values, name: str, ndim: int) -> np.ndarray:
+    arr = np.array(values, dtype=float, copy=True)
+    if arr.ndim != ndim:
+        raise ModelError(f"{name} must be a {ndim}-D array, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ModelError(f"{name} contains NaN or infinite values")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class PairMap:
+    """Influence factor of a cell with one neighbour, psi_pair(d, alpha), for one shape/flow/stiffness.
+
+    Parameters
+    ----------
+    d_um : array (n_d,)
+        Distance nodes (centre to centre, µm), strictly increasing, at least two.
+    alpha_deg : array (n_alpha,)
+        Angle nodes in degrees, strictly increasing within [0, 180].
+    psi : mapping measurand -> array (n_d, n_alpha)
+        Node values of each measurand; ``psi_mis`` is required, ``psi_sz_ap`` and ``psi_sz_bp`` optional.
+    produced_by : str
+        What produced the map (solver, fidelity, version, or "synthetic" for made-up values).
+    psi_reaches_one : bool or sequence of bool (n_alpha,)
+        Whether psi has reached 1 at the largest distance, per angle node (a single bool applies to all).
+        Only there does the map return 1 beyond ``d_um[-1]``.
+    alpha_coverage : {"interval", "nodes"}
+        ``"interval"``: every angle whose folded value lies within [alpha_deg[0], alpha_deg[-1]] (the full
+        circle when the nodes include 0 and 180). ``"nodes"``: the angle nodes only (2D simulations).
+    shape, flow, stiffness_pa, footprint_radius_um, notes
+        Descriptive metadata stored in the JSON sidecar (``flow`` is a mapping such as
+        ``{"velocity_mean_m_s": 0.2}``).
+
+    Examples
+    --------
+    >>> m = PairMap.from_ante_post([20, 40, 80], [0.9, 0.97, 1.0], [0.6, 0.85, 1.0],
+    ...                            psi_reaches_one=True, produced_by="example values")
+    >>> float(m(40.0, 180.0)), float(m(120.0, 0.0))
+    (0.85, 1.0)
+    """
+
+    d_um: np.ndarray
+    alpha_deg: np.ndarray
+    psi: Mapping[str, np.ndarray]
+    produced_by: str
+    psi_reaches_one: tuple[bool, ...] | bool
+    alpha_coverage: Literal["interval", "nodes"] = "interval"
+    shape: str = "unknown"
+    flow: Mapping[str, float | str] = field(default_factory=dict)
+    stiffness_pa: float | None = None
+    footprint_radius_um: float | None = None
+    notes: str = ""
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        d = _readonly(self.d_um, "d_um", 1)
+        a = _readonly(self.alpha_deg, "alpha_deg", 1)
+        if d.size < 2 or np.any(np.diff(d) <= 0) or d[0] < 0:
+            raise ModelError(f"d_um must hold at least two strictly increasing distances >= 0, got {d.tolist()}")
+        if a.size < 1 or np.any(np.diff(a) <= 0) or a[0] < 0 or a[-1] > 180:
+            raise ModelError(f"alpha_deg must be strictly increasing within [0, 180] (the map is mirror-"
+                             f"symmetric), got {a.tolist()}")
+        if self.alpha_coverage not in ("interval", "nodes"):
+            raise ModelError(f"alpha_coverage must be 'interval' or 'nodes', got {self.alpha_coverage!r}")
+        if self.alpha_coverage == "interval" and a.size < 2:
+            raise ModelError("alpha_coverage='interval' needs at least two angle nodes; use 'nodes'")
+        if "psi_mis" not in self.psi:
+            raise ModelError(f"a pair map needs psi_mis; got measurands {sorted(self.psi)}")
+        psi = {}
+        for name, values in self.psi.items():
+            if name not in MEASURANDS:
+                raise ModelError(f"unknown measurand {name!r}; expected one of {', '.join(MEASURANDS)}")
+            arr = _readonly(values, name, 2)
+            if arr.shape != (d.size, a.size):
+                raise ModelError(f"{name} must have shape (n_d, n_alpha) = {(d.size, a.size)}, got {arr.shape}")
+            if np.any(arr <= 0):
+                raise ModelError(f"{name} must be > 0 everywhere (psi is a ratio of stresses)")
+            psi[name] = arr
+        reach = self.psi_reaches_one
+        reach = (bool(reach),) * a.size if isinstance(reach, (bool, np.bool_)) else tuple(bool(r) for r in reach)
+        if len(reach) != a.size:
+            raise ModelError(f"psi_reaches_one needs one flag per angle node ({a.size}), got {len(reach)}")
+        for name, arr in psi.items():
+            off = [float(a[k]) for k in range(a.size) if reach[k] and abs(arr[-1, k] - 1.0) > REACH_TOLERANCE]
+            if off:
+                raise ModelError(f"{name} at the largest distance {d[-1]:g} µm is not within {REACH_TOLERANCE} "
+                                 f"of 1 at alpha {off} deg, yet psi_reaches_one says it has reached 1 there")
+        if not self.produced_by:
+            raise ModelError("produced_by must say what produced the map")
+        object.__setattr__(self, "d_um", d)
+        object.__setattr__(self, "alpha_deg", a)
+        object.__setattr__(self, "psi", psi)
+        object.__setattr__(self, "psi_reaches_one", reach)
+        object.__setattr__(self, "flow", dict(self.flow))
+
+    # ------------------------------------------------------------------------------------------------
+    # construction
+    # ------------------------------------------------------------------------------------------------
+
+    @classmethod
+    def from_ante_post(cls, d_um: Sequence[float], psi_ante: Sequence[float], psi_post: Sequence[float], *,
+                       psi_reaches_one: bool | tuple[bool, bool], produced_by: str,
+                       extra: Mapping[str, tuple[Sequence[float], Sequence[float]]] | None = None,
+                       **metadata) -> PairMap:
+        """Build a 2D map (alpha = 0° and 180° only) from the aligned-pair curves psi_ante(d), psi_post(d).
+
+        Parameters
+        ----------
+        d_um : sequence (n,)
+            Distances (µm), strictly increasing.
+        psi_ante, psi_post : sequence (n,)
+            psi_mis of the anterior cell (neighbour downstream, alpha = 0°) and of the posterior cell
+            (neighbour upstream, alpha = 180°).
+        psi_reaches_one : bool or (bool, bool)
+            Whether psi has reached 1 at the largest distance (for ante, post).
+        produced_by : str
+            What produced the values.
+        extra : mapping, optional
+            Further measurands as ``{"psi_sz_ap": (ante, post), ...}``.
+        **metadata
+            ``shape``, ``flow``, ``stiffness_pa``, ``footprint_radius_um``, ``notes``.
+        """
+        psi = {"psi_mis": np.column_stack([psi_ante, psi_post])}
+        for name, (ante, post) in (extra or {}).items():
+            psi[name] = np.column_stack([ante, post])
+        return cls(d_um=np.asarray(d_um, dtype=float), alpha_deg=np.array([0.0, 180.0]), psi=psi,
+                   produced_by=produced_by, psi_reaches_one=psi_reaches_one, alpha_coverage="nodes",
+                   **metadata)
+
+    # ------------------------------------------------------------------------------------------------
+    # properties
+    # ------------------------------------------------------------------------------------------------
+
+    @property
+    def measurands(self) -> tuple[str, ...]:
+        """Measurands held by the map, ``psi_mis`` first."""
+        return tuple(m for m in MEASURANDS if m in self.psi)
+
+    @property
+    def d_min_um(self) -> float:
+        """Smallest calibrated distance (µm); closer pairs are outside the coverage."""
+        return float(self.d_um[0])
+
+    @property
+    def d_max_um(self) -> float:
+        """Largest calibrated distance (µm)."""
+        return float(self.d_um[-1])
+
+    @property
+    def reaches_one_everywhere(self) -> bool:
+        """True when psi has reached 1 at the largest distance at every angle node."""
+        return all(self.psi_reaches_one)
+
+    @property
+    def covers_full_circle(self) -> bool:
+        """True when every angle is covered (interval coverage from 0° to 180°)."""
+        return self.alpha_coverage == "interval" and self.alpha_deg[0] == 0.0 and self.alpha_deg[-1] == 180.0
+
+    def describe_coverage(self) -> str:
+        """One line describing the coverage, for error messages and reports."""
+        if self.alpha_coverage == "nodes":
+            angles = "alpha = " + ", ".join(f"{v:g}°" for v in self.alpha_deg) + " only"
+        elif self.covers_full_circle:
+            angles = "every alpha"
+        else:
+            angles = f"alpha within {self.alpha_deg[0]:g}°..{self.alpha_deg[-1]:g}° (and mirrored)"
+        return f"d = {self.d_min_um:g}..{self.d_max_um:g} µm, {angles}"
+
+    def metadata(self) -> dict:
+        """The JSON sidecar content."""
+        return {
+            "format": FORMAT_NAME, "version": FORMAT_VERSION, "produced_by": self.produced_by,
+            "units": dict(_UNITS), "shape": self.shape, "flow": dict(self.flow),
+            "stiffness_pa": self.stiffness_pa, "alpha_coverage": self.alpha_coverage,
+            "psi_reaches_one": list(self.psi_reaches_one), "footprint_radius_um": self.footprint_radius_um,
+            "notes": self.notes,
+        }
+
+    # ------------------------------------------------------------------------------------------------
+    # evaluation
+    # ------------------------------------------------------------------------------------------------
+
+    def __call__(self, d_um, alpha_deg, measurand: str = "psi_mis") -> np.ndarray:
+        """psi_pair at distances ``d_um`` (µm) and angles ``alpha_deg`` (degrees), broadcast together.
+
+        Raises :class:`~models.errors.CoverageError` for any query outside the map's coverage.
+        """
+        d, a = np.broadcast_arrays(np.asarray(d_um, dtype=float), np.asarray(alpha_deg, dtype=float))
+        values = self.evaluate_folded(d.ravel(), fold_alpha_deg(a.ravel()), measurand, beyond="raise")
+        return values.reshape(d.shape)
+
+    def evaluate_folded(self, d_um: np.ndarray, alpha_folded_deg: np.ndarray, measurand: str = "psi_mis",
+                        *, beyond: Literal["raise", "nan"] = "raise") -> np.ndarray:
+        """Evaluate at 1-D arrays of distances and angles already folded to [0, 180].
+
+        ``beyond="nan"`` returns NaN (instead of raising) where ``d`` exceeds the largest distance at an
+        angle where psi has not reached 1; everything else outside the coverage still raises.
+        """
+        d = np.asarray(d_um, dtype=float)
+        a = np.asarray(alpha_folded_deg, dtype=float)
+        if measurand not in self.psi:
+            raise ModelError(f"this pair map has no {measurand!r}; it holds {', '.join(self.measurands)}")
+        if d.size == 0:
+            return np.empty(0)
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(a))):
+            raise ModelError("distances and angles must be finite")
+        dmin = self.d_min_um
+        if d.min() < dmin * (1 - _DISTANCE_RTOL):
+            raise CoverageError(f"distance {d.min():.6g} µm is below the pair map's smallest calibrated distance "
+                                f"{dmin:g} µm (the map never extrapolates; coverage: {self.describe_coverage()})")
+        value = np.empty(d.size)
+        beyond_mask = np.zeros(d.size, dtype=bool)
+        node_reach = np.zeros(d.size, dtype=bool)
+        for start in range(0, d.size, _CHUNK):  # chunks keep the temporaries in cache
+            sl = slice(start, start + _CHUNK)
+            value[sl], beyond_mask[sl], node_reach[sl] = self._evaluate_chunk(d[sl], a[sl], measurand)
+        if np.any(beyond_mask):
+            reached = node_reach[beyond_mask]
+            if not np.all(reached):
+                if beyond == "raise":
+                    k = np.flatnonzero(beyond_mask)[~reached][0]
+                    raise CoverageError(
+                        f"distance {d[k]:.6g} µm at alpha {a[k]:.6g}° is beyond the pair map's largest distance "
+                        f"{self.d_max_um:g} µm, and the map does not say psi has reached 1 there")
+                value[np.flatnonzero(beyond_mask)[~reached]] = np.nan
+            value[np.flatnonzero(beyond_mask)[reached]] = 1.0
+        return value
+
+    def _evaluate_chunk(self, d: np.ndarray, a: np.ndarray, measurand: str):
+        d_locator = self._cached("d_locator", lambda: _IntervalLocator(self.d_um))
+        dc = np.minimum(np.maximum(d, self.d_um[0]), self.d_um[-1])
+        i, t = d_locator(dc)
+        beyond_mask = d > self.d_um[-1] * (1 + _DISTANCE_RTOL)
+        j, u = self._alpha_index(a)
+        coef = self._coefficients(measurand)  # (4, 4, n_patches)
+        patch = i * self.alpha_deg.size + j
+        if self.alpha_coverage == "nodes":
+            c = [coef[r, 0][patch] for r in range(4)]
+            value = ((c[3] * t + c[2]) * t + c[1]) * t + c[0]
+        else:
+            rows = []
+            for r in range(4):
+                c = coef[r]
+                rows.append(((c[3][patch] * u + c[2][patch]) * u + c[1][patch]) * u + c[0][patch])
+            value = ((rows[3] * t + rows[2]) * t + rows[1]) * t + rows[0]
+        node_reach = np.zeros(d.size, dtype=bool)
+        if beyond_mask.any():
+            reach = np.array(self.psi_reaches_one)
+            reach_next = np.append(reach[1:], reach[-1])
+            node_reach = np.where(u == 0.0, reach[j], reach[j] & reach_next[j])
+        return value, beyond_mask, node_reach
+
+    def _alpha_index(self, a: np.ndarray):
+        nodes = self.alpha_deg
+        if self.alpha_coverage == "nodes":
+            j = np.abs(a[:, None] - nodes[None, :]).argmin(axis=1) if nodes.size > 1 else np.zeros(a.size, int)
+            off = np.abs(a - nodes[j]) > ALPHA_NODE_TOLERANCE_DEG
+            if np.any(off):
+                bad = a[off][0]
+                hint = "; a map from 2D simulations covers alpha = 0° and 180° only" if nodes.size == 2 else ""
+                raise CoverageError(f"alpha {bad:.6g}° is outside the pair map's coverage "
+                                    f"({self.describe_coverage()}{hint})")
+            return j, np.zeros(a.size)
+        lo, hi = nodes[0], nodes[-1]
+        if lo > 0.0 or hi < 180.0:
+            out = (a < lo - ALPHA_NODE_TOLERANCE_DEG) | (a > hi + ALPHA_NODE_TOLERANCE_DEG)
+            if np.any(out):
+                raise CoverageError(f"alpha {a[out][0]:.6g}° (folded to 0..180) is outside the pair map's "
+                                    f"coverage ({self.describe_coverage()})")
+        locator = self._cached("alpha_locator", lambda: _IntervalLocator(nodes))
+        return locator(np.minimum(np.maximum(a, lo), hi))
+
+    def _cached(self, key, build):
+        if key not in self._cache:
+            self._cache[key] = build()
+        return self._cache[key]
+
+    def _coefficients(self, measurand: str) -> np.ndarray:
+        """Patch coefficients (4, 4, n_d * n_alpha): value = sum_ab C[a, b] t^a u^b on each patch."""
+        return self._cached(("coef", measurand), lambda: _patch_coefficients(
+            self.d_um, self.alpha_deg, self.psi[measurand], self.alpha_coverage == "interval"))
+
+    def node_slopes(self, measurand: str = "psi_mis") -> tuple[np.ndarray, np.ndarray]:
+        """PCHIP slopes at the nodes: (d psi / d d per µm, d psi / d alpha per degree), each (n_d, n_alpha)."""
+        return _node_slopes(self.d_um, self.alpha_deg, self.psi[measurand], self.alpha_coverage == "interval")
+
+    # ------------------------------------------------------------------------------------------------
+    # files
+    # ------------------------------------------------------------------------------------------------
+
+    def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
+        """Write ``NAME.csv`` and its sidecar ``NAME.json`` atomically; return both paths."""
+        from cellmap.atomicio import write_text_atomic  # stdlib-only helper
+
+        csv_path = Path(path)
+        if csv_path.suffix.lower() != ".csv":
+            raise ModelError(f"a pair map is saved as NAME.csv (with NAME.json beside it), got {csv_path.name}")
+        names = self.measurands
+        lines = [",".join(("d_um", "alpha_deg") + names)]
+        for i, d in enumerate(self.d_um):
+            for k, a in enumerate(self.alpha_deg):
+                lines.append(",".join(repr(float(v)) for v in (d, a, *(self.psi[m][i, k] for m in names))))
+        json_path = sidecar_path(csv_path)
+        write_text_atomic(json_path, json.dumps(self.metadata(), indent=2) + "\n")
+        write_text_atomic(csv_path, "\n".join(lines) + "\n")
+        return csv_path, json_path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> PairMap:
+        """Read ``NAME.csv`` and its sidecar ``NAME.json`` (see the module docstring for the format)."""
+        csv_path = Path(path)
+        json_path = sidecar_path(csv_path)
+        try:
+            with open(csv_path, newline="", encoding="utf-8") as fh:
+                rows = list(csv.reader(fh))
+        except OSError as exc:
+            raise PairMapFormatError(f"cannot read pair map {csv_path}: {exc.strerror or exc}") from None
+        except UnicodeDecodeError:
+            raise PairMapFormatError(f"pair map {csv_path} is not a UTF-8 text CSV") from None
+        rows = [r for r in rows if r and any(c.strip() for c in r)]
+        if not rows:
+            raise PairMapFormatError(f"pair map {csv_path} is empty")
+        header = [h.strip() for h in rows[0]]
+        required = ["d_um", "alpha_deg", "psi_mis"]
+        if header[:3] != required or any(h not in MEASURANDS[1:] for h in header[3:]) or len(set(header)) != len(header):
+            raise PairMapFormatError(f"pair map {csv_path.name} has columns {','.join(header)}; expected "
+                                     "d_um,alpha_deg,psi_mis[,psi_sz_ap][,psi_sz_bp]")
+        try:
+            data = np.array([[float(c) for c in r] for r in rows[1:]], dtype=float).reshape(-1, len(header))
+        except ValueError:
+            raise PairMapFormatError(f"pair map {csv_path.name} has a non-numeric or missing value") from None
+        if data.shape[0] == 0 or not np.all(np.isfinite(data)):
+            raise PairMapFormatError(f"pair map {csv_path.name} has no rows or contains NaN/inf values")
+        d_nodes, a_nodes = np.unique(data[:, 0]), np.unique(data[:, 1])
+        if data.shape[0] != d_nodes.size * a_nodes.size:
+            raise PairMapFormatError(
+                f"pair map {csv_path.name} is not a full grid: {data.shape[0]} rows for {d_nodes.size} distances x "
+                f"{a_nodes.size} angles (every distance needs every angle, once)")
+        i = np.searchsorted(d_nodes, data[:, 0])
+        k = np.searchsorted(a_nodes, data[:, 1])
+        seen = np.zeros((d_nodes.size, a_nodes.size), dtype=bool)
+        seen[i, k] = True
+        if not seen.all():
+            raise PairMapFormatError(f"pair map {csv_path.name} lists a (d_um, alpha_deg) node twice")
+        psi = {}
+        for col, name in enumerate(header[2:], start=2):
+            grid = np.empty((d_nodes.size, a_nodes.size))
+            grid[i, k] = data[:, col]
+            psi[name] = grid
+        meta = _read_sidecar(json_path)
+        try:
+            return cls(d_um=d_nodes, alpha_deg=a_nodes, psi=psi, **meta)
+        except ModelError as exc:
+            raise PairMapFormatError(f"pair map {csv_path.name}: {exc}") from None
+
+
+def sidecar_path(csv_path: str | os.PathLike) -> Path:
+    """The JSON sidecar of a pair-map CSV: ``NAME.csv`` -> ``NAME.json``."""
+    return Path(csv_path).with_suffix(".json")
+
+
+def _read_sidecar(json_path: Path) -> dict:
+    try:
+        meta = json.loads(json_path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PairMapFormatError(f"pair-map metadata {json_path} not found (every NAME.csv needs NAME.json with "
+                                 "produced_by, alpha_coverage and psi_reaches_one)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PairMapFormatError(f"cannot read pair-map metadata {json_path}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise PairMapFormatError(f"pair-map metadata {json_path.name} must be a JSON object")
+    unknown = set(meta) - _METADATA_KEYS
+    if unknown:
+        raise PairMapFormatError(f"pair-map metadata {json_path.name} has unknown keys {sorted(unknown)}; expected "
+                                 f"{sorted(_METADATA_KEYS)}")
+    if meta.get("format", FORMAT_NAME) != FORMAT_NAME or meta.get("version", FORMAT_VERSION) != FORMAT_VERSION:
+        raise PairMapFormatError(f"pair-map metadata {json_path.name} is format {meta.get('format')!r} version "
+                                 f"{meta.get('version')!r}; expected {FORMAT_NAME!r} version {FORMAT_VERSION}")
+    units = meta.get("units", _UNITS)
+    if units != _UNITS:
+        raise PairMapFormatError(f"pair-map metadata {json_path.name} has units {units}; expected {_UNITS}")
+    for key in ("produced_by", "alpha_coverage", "psi_reaches_one"):
+        if key not in meta:
+            raise PairMapFormatError(f"pair-map metadata {json_path.name} lacks {key!r}")
+    return {k: v for k, v in meta.items() if k not in ("format", "version", "units")}
+
+
+class _IntervalLocator:
+    """Interval index and local coordinate of queries on sorted nodes, in O(1) per query.
+
+    Equivalent to ``i = searchsorted(nodes, x, side="right") - 1`` for ``nodes[0] <= x <= nodes[-1]``
+    (the last node gets its own index with local coordinate 0), but through a bucket table of width
+    half the smallest node spacing, about ten times faster than a binary search for millions of queries.
+    """
+
+    def __init__(self, nodes: np.ndarray) -> None:
+        self.nodes = nodes
+        self.ext = np.append(nodes, np.inf)
+        self.inv_width = np.append(1.0 / np.diff(nodes), 0.0) if nodes.size > 1 else np.zeros(1)
+        span = nodes[-1] - nodes[0]
+        width = np.diff(nodes).min() / 2 if nodes.size > 1 else 1.0
+        n_buckets = int(np.ceil(span / width)) + 2 if nodes.size > 1 else 1
+        self.inv_bucket = 1.0 / width
+        starts = nodes[0] + np.arange(n_buckets) * width
+        self.table = np.clip(np.searchsorted(nodes, starts, side="right") - 1, 0, nodes.size - 1)
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        b = ((x - self.nodes[0]) * self.inv_bucket).astype(np.intp)
+        np.clip(b, 0, self.table.size - 1, out=b)
+        i = self.table[b]
+        i += x >= self.ext[i + 1]  # the bucket may hold one node boundary (or one rounding step)
+        i -= x < self.nodes[i]
+        return i, (x - self.nodes[i]) * self.inv_width[i]
+
+
+def _node_slopes(d: np.ndarray, a: np.ndarray, values: np.ndarray, interval: bool):
+    slope_d = PchipInterpolator(d, values, axis=0).derivative()(d)
+    if not interval:
+        return slope_d, np.zeros_like(values)
+    ext_a, ext_v = a, values
+    if a[0] == 0.0 and a.size > 1:  # mirror about 0°: psi(-alpha) = psi(alpha)
+        ext_a = np.concatenate([-a[:0:-1], ext_a])
+        ext_v = np.concatenate([values[:, :0:-1], ext_v], axis=1)
+    if a[-1] == 180.0 and a.size > 1:  # mirror about 180°: psi(360 - alpha) = psi(alpha)
+        ext_a = np.concatenate([ext_a, 360.0 - a[-2::-1]])
+        ext_v = np.concatenate([ext_v, values[:, -2::-1]], axis=1)
+    slope_a = PchipInterpolator(ext_a, ext_v, axis=1).derivative()(a)
+    slope_a[:, a == 0.0] = 0.0  # exactly zero by symmetry (PCHIP gives it up to rounding)
+    slope_a[:, a == 180.0] = 0.0
+    return slope_d, slope_a
+
+
+def _patch_coefficients(d: np.ndarray, a: np.ndarray, values: np.ndarray, interval: bool) -> np.ndarray:
+    slope_d, slope_a = _node_slopes(d, a, values, interval)
+    n_d, n_a = values.shape
+    # The last node in each direction owns a degenerate patch (constant), so queries on it are exact.
+    nxt_d = np.minimum(np.arange(n_d) + 1, n_d - 1)
+    nxt_a = np.minimum(np.arange(n_a) + 1, n_a - 1)
+    h = np.append(np.diff(d), 0.0)[:, None]
+    k = np.append(np.diff(a), 0.0)[None, :] if n_a > 1 else np.zeros((1, 1))
+    f = values
+    g = np.zeros((n_d, n_a, 4, 4))
+    g[..., 0, 0] = f
+    g[..., 0, 1] = f[:, nxt_a]
+    g[..., 1, 0] = f[nxt_d, :]
+    g[..., 1, 1] = f[nxt_d][:, nxt_a]
+    g[..., 2, 0] = slope_d * h
+    g[..., 2, 1] = slope_d[:, nxt_a] * h
+    g[..., 3, 0] = slope_d[nxt_d, :] * h
+    g[..., 3, 1] = slope_d[nxt_d][:, nxt_a] * h
+    g[..., 0, 2] = slope_a * k
+    g[..., 0, 3] = slope_a[:, nxt_a] * k
+    g[..., 1, 2] = slope_a[nxt_d, :] * k
+    g[..., 1, 3] = slope_a[nxt_d][:, nxt_a] * k
+    coef = np.einsum("ap,ijpq,bq->ijab", _HERMITE, g, _HERMITE)
+    coef[..., 0, 0] = f  # exactly the node value (the product above adds exact zeros; keep it explicit)
+    return np.ascontiguousarray(coef.reshape(n_d * n_a, 4, 4).transpose(1, 2, 0))
+
+
+def synthetic_pair_map(*, d_min_um: float = 10.0, d_max_um: float = 60.0, n_d: int = 11,
+                       alpha_step_deg: float = 30.0, depth_ante: float = 0.15, depth_post: float = 0.40) -> PairMap:
+    """An illustrative full-circle map of made-up values (not physics), for demos and benchmarks.
+
+    psi_mis = 1 - A(alpha) * ((d_max - d) / (d_max - d_min))**2 with A rising smoothly from ``depth_ante``
+    at 0° to ``depth_post`` at 180° (the strongest shielding upstream, SPEC §7); psi reaches exactly 1 at
+    ``d_max_um``.
+    """
+    d = np.linspace(d_min_um, d_max_um, n_d)
+    a = np.arange(0.0, 180.0 + alpha_step_deg / 2, alpha_step_deg)
+    a[-1] = 180.0
+    depth = depth_ante + (depth_post - depth_ante) * (1 - np.cos(np.radians(a))) / 2
+    s = ((d_max_um - d) / (d_max_um - d_min_um)) ** 2
+    psi = 1.0 - s[:, None] * depth[None, :]
+    return PairMap(d_um=d, alpha_deg=a, psi={"psi_mis": psi}, psi_reaches_one=True,
+                   produced_by="synthetic: cellmap models.pair_map.synthetic_pair_map (made-up values, not physics)",
+                   shape="hemisphere", footprint_radius_um=10.0,
+                   notes=f"1 - A(alpha) ((d_max - d)/(d_max - d_min))^2, A = {depth_ante}..{depth_post}")
+
+
+__all__ = ["MEASURANDS", "PairMap", "fold_alpha_deg", "sidecar_path", "synthetic_pair_map"]

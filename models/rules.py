@@ -1,0 +1,373 @@
+"""Many cells from pairs: the product rule and the neighbourhood rule (SPEC §4), for any cell layout.
+
+Rules
+-----
+``product``
+    psi_j = prod over every other cell k of psi_pair(d_jk, alpha_jk). Pairs beyond the map's largest
+    distance contribute exactly 1 where the map says psi has reached 1 there, so only pairs within that
+    reach are visited (KD-tree). If the map has not reached 1, the factor of a cell with any partner
+    beyond the map is unknown: it is NaN and the result says so in ``notes``.
+``nearest``
+    Neighbourhood rule over the first shell: the neighbours adjacent to the cell in the Delaunay sense.
+    By default (``first_shell="gabriel"``) a Delaunay edge only counts when no other cell lies inside or
+    on the circle over it as diameter (the Gabriel graph): a cell hidden behind another cell, as on the
+    thin hull triangles of an almost straight row, is not first shell, and a perfect square grid has its
+    four lateral neighbours (not an arbitrary diagonal). Collinear layouts (rows) take their two adjacent
+    cells; two cells are each other's first shell. On an aligned row this is exactly the row formula
+    psi_j = psi_post(d_{j-1,j}) psi_ante(d_{j,j+1}).
+``critical``
+    Neighbourhood rule over every neighbour inside the critical area at the threshold, i.e. with
+    psi_pair(d, alpha) < threshold (SPEC §3).
+
+A cell is *influenced* when at least one neighbour lies inside its critical area, else *isolated*.
+Exact duplicate positions are one cell listed twice: they are merged (every copy gets the same result)
+and reported in ``notes``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import Delaunay, QhullError, cKDTree
+
+from models.critical import DEFAULT_THRESHOLD, _check_threshold, critical_area
+from models.errors import LayoutError, ModelError
+from models.pair_map import PairMap
+
+RULES = ("product", "nearest", "critical")
+_PAIR_CHUNK = 1 << 16
+_RIGHT_ANGLE_TOL = 1e-9
+_COLLINEAR_RTOL = 1e-10
+
+
+@dataclass(frozen=True, eq=False)
+class Neighbours:
+    """Neighbour lists in compressed form: the neighbours of row ``r`` are ``rows[indptr[r]:indptr[r+1]]``."""
+
+    indptr: np.ndarray
+    rows: np.ndarray
+
+    def of(self, row: int) -> np.ndarray:
+        """Rows of the neighbours of ``row`` that counted, sorted."""
+        return self.rows[self.indptr[row]:self.indptr[row + 1]]
+
+    def counts(self) -> np.ndarray:
+        return np.diff(self.indptr)
+
+
+@dataclass(frozen=True, eq=False)
+class InfluenceResult:
+    """Per-cell result of :func:`influence` (arrays in the order of the input positions).
+
+    Attributes
+    ----------
+    psi : dict rule -> ndarray (n,)
+        psi by each requested rule (NaN where the map cannot tell; see ``notes``).
+    neighbours : dict rule -> Neighbours
+        Rows of the neighbours that counted, for the rules in ``neighbours_for``: for ``product`` the
+        partners whose pair factor differs from 1, for ``nearest`` the first shell, for ``critical`` the
+        neighbours inside the critical area.
+    n_relevant : ndarray (n,) of int
+        Number of neighbours inside the critical area at the threshold.
+    influenced : ndarray (n,) of bool
+        True when ``n_relevant > 0`` (else the cell is isolated).
+    notes : tuple of str
+        What the caller must know (merged duplicates, unknown factors, ...).
+    """
+
+    positions_um: np.ndarray
+    flow_angle_deg: float
+    threshold: float
+    measurand: str
+    psi: dict
+    neighbours: dict
+    n_relevant: np.ndarray
+    influenced: np.ndarray
+    notes: tuple[str, ...]
+
+    @property
+    def state(self) -> np.ndarray:
+        """``"influenced"`` or ``"isolated"`` per cell."""
+        return np.where(self.influenced, "influenced", "isolated")
+
+
+def _validate_positions(positions_um) -> np.ndarray:
+    pts = np.asarray(positions_um, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise LayoutError(f"positions must be an (n, 2) array of x_um, y_um; got shape {pts.shape}")
+    if pts.shape[0] == 0:
+        raise LayoutError("no cells given (positions is empty)")
+    if not np.all(np.isfinite(pts)):
+        row = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
+        raise LayoutError(f"cell position in row {row} is NaN or infinite")
+    return pts
+
+
+def _merge_duplicates(pts: np.ndarray):
+    """Representative row of each position (the first row with exactly that position)."""
+    dup = cKDTree(pts).query_pairs(0.0, output_type="ndarray")
+    rep = np.arange(pts.shape[0])
+    if dup.size:
+        np.minimum.at(rep, dup[:, 1], dup[:, 0])
+    return rep
+
+
+class _PairEvaluator:
+    """psi for both directions of undirected pairs (i, j), in chunks on a small thread pool."""
+
+    def __init__(self, pts: np.ndarray, pair_map: PairMap, flow_angle_deg: float, measurand: str,
+                 workers: int) -> None:
+        self.pts = pts
+        self.map = pair_map
+        self.flow = float(flow_angle_deg)
+        self.measurand = measurand
+        self.workers = max(1, int(workers))
+
+    def _chunk(self, i: np.ndarray, j: np.ndarray, beyond: str):
+        delta = self.pts[j] - self.pts[i]
+        d = np.hypot(delta[:, 0], delta[:, 1])
+        # direction from the observed cell i to its neighbour j, counterclockwise from the flow
+        alpha = np.mod(np.degrees(np.arctan2(delta[:, 1], delta[:, 0])) - self.flow, 360.0)
+        folded = np.where(alpha > 180.0, 360.0 - alpha, alpha)
+        fwd = self.map.evaluate_folded(d, folded, self.measurand, beyond=beyond)
+        # seen from j the neighbour i lies at alpha + 180°, whose folded angle is 180° - folded
+        bwd = self.map.evaluate_folded(d, 180.0 - folded, self.measurand, beyond=beyond)
+        return fwd, bwd
+
+    def __call__(self, i: np.ndarray, j: np.ndarray, beyond: str = "raise"):
+        fwd = np.empty(i.size)
+        bwd = np.empty(i.size)
+        starts = range(0, i.size, _PAIR_CHUNK)
+
+        def run(start):
+            sl = slice(start, start + _PAIR_CHUNK)
+            fwd[sl], bwd[sl] = self._chunk(i[sl], j[sl], beyond)
+
+        if self.workers == 1 or i.size <= _PAIR_CHUNK:
+            for s in starts:
+                run(s)
+        else:  # numpy releases the GIL inside these array operations
+            with ThreadPoolExecutor(self.workers) as pool:
+                list(pool.map(run, starts))
+        return fwd, bwd
+
+
+def first_shell_edges(points_um, *, method: str = "gabriel") -> np.ndarray:
+    """Undirected first-shell edges (k, 2) with ``i < j``, sorted, of distinct positions.
+
+    Parameters
+    ----------
+    points_um : array (n, 2)
+        Distinct positions (µm).
+    method : {"gabriel", "delaunay"}
+        ``"delaunay"``: every Delaunay edge. ``"gabriel"``: Delaunay edges with no other cell inside or
+        on their diametral circle (see the module docstring).
+
+    Examples
+    --------
+    >>> first_shell_edges([[0, 0], [10, 0], [20, 0]]).tolist()
+    [[0, 1], [1, 2]]
+    """
+    pts = np.asarray(points_um, dtype=float)
+    if method not in ("gabriel", "delaunay"):
+        raise ModelError(f"first-shell method must be 'gabriel' or 'delaunay', got {method!r}")
+    n = pts.shape[0]
+    if n < 2:
+        return np.empty((0, 2), dtype=np.intp)
+    if n == 2:
+        return np.array([[0, 1]], dtype=np.intp)
+    centred = pts - pts.mean(axis=0)
+    s = np.linalg.svd(centred, compute_uv=False)
+    if s[1] <= _COLLINEAR_RTOL * s[0]:  # a row: neighbours are the adjacent cells along it
+        return _row_edges(centred)
+    try:
+        tri = Delaunay(pts, qhull_options="Qbb Qz Q12")
+    except QhullError:
+        tri = Delaunay(pts, qhull_options="Qbb Qz Q12 QJ")  # nearly flat layouts: joggled triangulation
+    simplices = tri.simplices
+    edges = np.concatenate([simplices[:, [0, 1]], simplices[:, [1, 2]], simplices[:, [2, 0]]])
+    opposite = np.concatenate([simplices[:, 2], simplices[:, 0], simplices[:, 1]])
+    edges.sort(axis=1)
+    key = edges[:, 0].astype(np.int64) * n + edges[:, 1]
+    unique_key, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    unique_edges = edges[first]
+    if method == "delaunay":
+        return unique_edges
+    pa, pb, pc = pts[edges[:, 0]], pts[edges[:, 1]], pts[opposite]
+    va, vb = pa - pc, pb - pc
+    dot = np.einsum("ij,ij->i", va, vb)
+    # the opposite cell lies inside or on the diametral circle when its angle is >= 90°
+    blocked_here = dot <= _RIGHT_ANGLE_TOL * np.linalg.norm(va, axis=1) * np.linalg.norm(vb, axis=1)
+    blocked = np.zeros(unique_key.size, dtype=bool)
+    blocked[inverse[blocked_here]] = True
+    return unique_edges[~blocked]
+
+
+def _row_edges(centred: np.ndarray) -> np.ndarray:
+    direction = np.linalg.svd(centred, full_matrices=False)[2][0]
+    order = np.argsort(centred @ direction, kind="stable")
+    edges = np.column_stack([order[:-1], order[1:]])
+    edges.sort(axis=1)
+    return edges[np.lexsort((edges[:, 1], edges[:, 0]))]
+
+
+def _exact_products(obs: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """prod of ``values`` grouped by ``obs`` (1 where a cell has none), multiplied directly (no logs)."""
+    out = np.ones(n)
+    if obs.size == 0:
+        return out
+    order = np.argsort(obs, kind="stable")
+    o = obs[order]
+    starts = np.flatnonzero(np.r_[True, o[1:] != o[:-1]])
+    out[o[starts]] = np.multiply.reduceat(values[order], starts)
+    return out
+
+
+def _csr(obs: np.ndarray, nb: np.ndarray, n: int) -> Neighbours:
+    order = np.lexsort((nb, obs))
+    indptr = np.zeros(n + 1, dtype=np.intp)
+    np.cumsum(np.bincount(obs, minlength=n), out=indptr[1:])
+    return Neighbours(indptr=indptr, rows=nb[order])
+
+
+def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_map: PairMap) -> None:
+    close = tree.query_pairs(pair_map.d_min_um * (1 - 1e-9), output_type="ndarray")
+    close = close[np.hypot(*(pts[close[:, 1]] - pts[close[:, 0]]).T) < pair_map.d_min_um * (1 - 1e-9)] \
+        if close.size else close
+    if close.size:
+        a, b = close[0]
+        d = float(np.hypot(*(pts[b] - pts[a])))
+        raise LayoutError(f"cells in rows {rows[a]} and {rows[b]} are {d:.4g} µm apart, below the pair map's smallest "
+                          f"calibrated distance {pair_map.d_min_um:g} µm ({close.shape[0]} such pairs); the map "
+                          "never extrapolates")
+
+
+def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
+              threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
+              neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2) -> InfluenceResult:
+    """psi of every cell by the product and neighbourhood rules (SPEC §4).
+
+    Parameters
+    ----------
+    positions_um : array (n, 2)
+        Cell centres (x_um, y_um) in the scene frame (µm).
+    pair_map : PairMap
+        psi_pair(d, alpha) for the cells' shape, flow and stiffness.
+    flow_angle_deg : float
+        Flow direction, counterclockwise from the scene's +x axis (degrees).
+    threshold : float
+        psi_thr of the critical area (default 0.95).
+    rules : sequence of {"product", "nearest", "critical"}
+        Rules to evaluate (the critical-area state is always evaluated).
+    measurand : str
+        Which measurand of the map (default ``psi_mis``).
+    neighbours_for : sequence of rule names
+        Rules whose counted neighbours are returned (lists for millions of cells cost memory and time).
+    first_shell : {"gabriel", "delaunay"}
+        First-shell definition of the ``nearest`` rule.
+    workers : int
+        Threads evaluating pair factors.
+
+    Examples
+    --------
+    >>> m = PairMap.from_ante_post([10, 50], [0.9, 1.0], [0.6, 1.0], psi_reaches_one=True, produced_by="ex")
+    >>> r = influence([[0, 0], [20, 0], [40, 0]], m, rules=("nearest",))
+    >>> r.psi["nearest"].round(4).tolist()   # psi_ante(20), psi_post(20) psi_ante(20), psi_post(20)
+    [0.925, 0.6475, 0.7]
+    """
+    pts_in = _validate_positions(positions_um)
+    threshold = _check_threshold(threshold)
+    if not np.isfinite(flow_angle_deg):
+        raise ModelError(f"flow angle must be finite, got {flow_angle_deg}")
+    unknown = [r for r in (*rules, *neighbours_for) if r not in RULES]
+    if unknown:
+        raise ModelError(f"unknown rule {unknown[0]!r}; expected one of {', '.join(RULES)}")
+    if measurand not in pair_map.psi:
+        raise ModelError(f"the pair map has no {measurand!r}; it holds {', '.join(pair_map.measurands)}")
+    notes: list[str] = []
+    rep = _merge_duplicates(pts_in)
+    unique_rows = np.flatnonzero(rep == np.arange(rep.size))
+    if unique_rows.size < rep.size:
+        notes.append(f"{rep.size - unique_rows.size} cell(s) share the exact position of another cell and were merged "
+                     f"with it (same result for every copy), e.g. row {int(np.flatnonzero(rep != np.arange(rep.size))[0])}")
+    to_unique = np.searchsorted(unique_rows, rep)
+    pts = pts_in[unique_rows]
+    m = pts.shape[0]
+    tree = cKDTree(pts)
+    _check_min_distance(tree, pts, unique_rows, pair_map)
+    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers)
+    psi_u: dict[str, np.ndarray] = {}
+    nb_u: dict[str, Neighbours] = {}
+
+    # product rule and critical area share one pass over the pairs within reach
+    area = critical_area(pair_map, threshold=threshold, measurand=measurand)
+    crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05)
+    radius = pair_map.d_max_um if "product" in rules else crit_radius
+    pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
+    i, j = pairs[:, 0], pairs[:, 1]
+    fwd, bwd = evaluate(i, j)
+    obs = np.concatenate([i, j])
+    nb = np.concatenate([j, i])
+    val = np.concatenate([fwd, bwd])
+    del fwd, bwd
+    if "product" in rules:
+        log_sum = np.bincount(obs, weights=np.log(val), minlength=m)
+        psi_product = np.exp(log_sum)
+        if not pair_map.reaches_one_everywhere:
+            partners_within = np.bincount(obs, minlength=m)
+            unknown_cells = partners_within < m - 1
+            if np.any(unknown_cells):
+                psi_product[unknown_cells] = np.nan
+                notes.append(f"psi_product is unknown (NaN) for {int(unknown_cells.sum())} cell(s): the pair map has not "
+                             f"reached psi = 1 at its largest distance {pair_map.d_max_um:g} µm, so partners beyond it "
+                             "have unknown factors (use a map that reaches 1, or the neighbourhood rule)")
+        psi_u["product"] = psi_product
+        if "product" in neighbours_for:
+            differs = val != 1.0
+            nb_u["product"] = _csr(obs[differs], nb[differs], m)
+    relevant = val < threshold
+    obs_r, nb_r, val_r = obs[relevant], nb[relevant], val[relevant]
+    del obs, nb, val
+    n_relevant = np.bincount(obs_r, minlength=m)
+    if "critical" in rules:
+        psi_u["critical"] = _exact_products(obs_r, val_r, m)
+    if "critical" in neighbours_for:
+        nb_u["critical"] = _csr(obs_r, nb_r, m)
+
+    if "nearest" in rules or "nearest" in neighbours_for:
+        edges = first_shell_edges(pts, method=first_shell)
+        ei, ej = edges[:, 0], edges[:, 1]
+        fwd, bwd = evaluate(ei, ej, beyond="nan")
+        obs_n = np.concatenate([ei, ej])
+        val_n = np.concatenate([fwd, bwd])
+        psi_nearest = _exact_products(obs_n, val_n, m)
+        if np.any(np.isnan(psi_nearest)):
+            notes.append(f"psi_nearest is unknown (NaN) for {int(np.isnan(psi_nearest).sum())} cell(s): a first-shell "
+                         f"neighbour lies beyond the pair map's largest distance {pair_map.d_max_um:g} µm where the map "
+                         "has not reached psi = 1")
+        psi_u["nearest"] = psi_nearest
+        if "nearest" in neighbours_for:
+            nb_u["nearest"] = _csr(obs_n, np.concatenate([ej, ei]), m)
+
+    # back to the input rows; neighbours are named by the representative row of their position
+    neighbours = {}
+    for rule, lists in nb_u.items():
+        counts = lists.counts()[to_unique]
+        indptr = np.zeros(rep.size + 1, dtype=np.intp)
+        np.cumsum(counts, out=indptr[1:])
+        if unique_rows.size == rep.size:
+            rows = unique_rows[lists.rows]
+        else:
+            rows = np.concatenate([unique_rows[lists.of(u)] for u in to_unique]) if counts.sum() else \
+                np.empty(0, dtype=np.intp)
+        neighbours[rule] = Neighbours(indptr=indptr, rows=rows)
+    n_rel = n_relevant[to_unique]
+    return InfluenceResult(positions_um=pts_in, flow_angle_deg=float(flow_angle_deg), threshold=threshold,
+                           measurand=measurand, psi={r: psi_u[r][to_unique] for r in RULES if r in rules},
+                           neighbours=neighbours, n_relevant=n_rel, influenced=n_rel > 0, notes=tuple(notes))
+
+
+__all__ = ["RULES", "InfluenceResult", "Neighbours", "first_shell_edges", "influence"]
