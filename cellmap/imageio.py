@@ -178,11 +178,13 @@ def read_image(path: str | os.PathLike, *, channel: int | None = None, z: int | 
     path = Path(path)
     kind = _sniff(path)
     if kind == "tiff":
-        array, axes, file_size, file_source = _read_tiff(path)
+        plane, selection, axes, shape, dtype, file_size, file_source = _read_tiff_plane(
+            path, channel=channel, z=z, frame=frame)
     else:
         array, axes, file_size, file_source = _read_pillow(path)
-    plane, selection = select_plane(array, axes, channel=channel, z=z, frame=frame)
-    check_plane(plane, source_dtype=array.dtype)
+        plane, selection = select_plane(array, axes, channel=channel, z=z, frame=frame)
+        shape, dtype = tuple(array.shape), array.dtype
+    check_plane(plane, source_dtype=dtype)
     if isinstance(file_size, PixelSizeError):
         if pixel_size_um is None:
             raise file_size
@@ -197,8 +199,8 @@ def read_image(path: str | os.PathLike, *, channel: int | None = None, z: int | 
             "give it with --pixel-size-um"
         )
     return MicroscopyImage(
-        data=plane, pixel_size_um=size, pixel_size_source=source, axes=axes, shape=tuple(array.shape),
-        dtype=str(array.dtype), path=str(path), sha256=file_sha256(path), selection=selection,
+        data=plane, pixel_size_um=size, pixel_size_source=source, axes=axes, shape=shape,
+        dtype=str(dtype), path=str(path), sha256=file_sha256(path), selection=selection,
         file_pixel_size_um=file_size, file_pixel_size_source=file_source,
     )
 
@@ -225,21 +227,34 @@ def select_plane(array: np.ndarray, axes: str, *, channel: int | None = None, z:
         2D array.
     selection : tuple of (axis, index)
     """
-    if len(axes) != array.ndim or "Y" not in axes or "X" not in axes:
-        raise AxisSelectionError(f"cannot find the Y and X axes in axes {axes!r} of shape {array.shape}")
-    describe = " x ".join(f"{a}={n}" for a, n in zip(axes, array.shape))
+    plan = _plan_selection(array.shape, axes, channel=channel, z=z, frame=frame)
+    return _apply_plan(array, axes, plan), plan.selection
+
+
+@dataclasses.dataclass(frozen=True)
+class _Plan:
+    index: tuple  # an int or slice(None) per axis
+    luminance_axis: int | None
+    selection: tuple[tuple[str, int], ...]
+
+
+def _plan_selection(shape: tuple[int, ...], axes: str, *, channel, z, frame) -> _Plan:
+    """Decide which index of every non-YX axis to take, from the shape alone (no pixels read)."""
+    if len(axes) != len(shape) or "Y" not in axes or "X" not in axes:
+        raise AxisSelectionError(f"cannot find the Y and X axes in axes {axes!r} of shape {tuple(shape)}")
+    describe = " x ".join(f"{a}={n}" for a, n in zip(axes, shape))
     wanted = {"channel": (channel, _CHANNEL_AXES), "z": (z, _Z_AXES), "frame": (frame, _FRAME_AXES)}
     selection: list[tuple[str, int]] = []
-    index: list[int | slice] = [slice(None)] * array.ndim
+    index: list[int | slice] = [slice(None)] * len(shape)
     luminance_axis = None
     used: set[int] = set()
     for name, (choice, codes) in wanted.items():
-        candidates = [i for i, a in enumerate(axes) if a in codes and array.shape[i] > 1]
+        candidates = [i for i, a in enumerate(axes) if a in codes and shape[i] > 1]
         if len(candidates) > 1:
             raise AxisSelectionError(
                 f"{name} is ambiguous: axes {', '.join(axes[i] for i in candidates)} of {describe}")
         if choice is None:
-            if candidates and axes[candidates[0]] == "S" and array.shape[candidates[0]] in (3, 4):
+            if candidates and axes[candidates[0]] == "S" and shape[candidates[0]] in (3, 4):
                 luminance_axis = candidates[0]
             continue
         if not isinstance(choice, (int, np.integer)) or isinstance(choice, bool):
@@ -249,31 +264,34 @@ def select_plane(array: np.ndarray, axes: str, *, channel: int | None = None, z:
                 continue  # a single plane is plane 0
             raise AxisSelectionError(f"the image has no {name} axis to choose {choice} from (axes {describe})")
         axis = candidates[0]
-        if not 0 <= choice < array.shape[axis]:
+        if not 0 <= choice < shape[axis]:
             raise AxisSelectionError(
-                f"{name} {choice} is out of range: axis {axes[axis]} has {array.shape[axis]} entries "
-                f"(0..{array.shape[axis] - 1}) in {describe}")
+                f"{name} {choice} is out of range: axis {axes[axis]} has {shape[axis]} entries "
+                f"(0..{shape[axis] - 1}) in {describe}")
         index[axis] = int(choice)
         used.add(axis)
         selection.append((axes[axis], int(choice)))
     left = [i for i, a in enumerate(axes) if a not in "YX" and i not in used and i != luminance_axis
-            and array.shape[i] > 1]
+            and shape[i] > 1]
     if left:
         flags = {**{c: "--channel" for c in _CHANNEL_AXES}, "Z": "--z", **{c: "--frame" for c in _FRAME_AXES}}
-        hints = ", ".join(f"{axes[i]} ({array.shape[i]}): {flags.get(axes[i], 'not selectable')}" for i in left)
+        hints = ", ".join(f"{axes[i]} ({shape[i]}): {flags.get(axes[i], 'not selectable')}" for i in left)
         raise AxisSelectionError(f"the image has more than one plane (axes {describe}); choose {hints}")
     for i, a in enumerate(axes):  # every remaining length-1 axis
         if a not in "YX" and i not in used and i != luminance_axis:
             index[i] = 0
-    plane = array[tuple(index)]
-    kept_axes = "".join(a for i, a in enumerate(axes) if isinstance(index[i], slice))
-    if luminance_axis is not None:
-        plane = np.moveaxis(plane, kept_axes.index("S"), -1)
-        plane = _luminance(plane)
+    return _Plan(tuple(index), luminance_axis, tuple(selection))
+
+
+def _apply_plan(array: np.ndarray, axes: str, plan: _Plan) -> np.ndarray:
+    plane = array[plan.index]
+    kept_axes = "".join(a for i, a in enumerate(axes) if isinstance(plan.index[i], slice))
+    if plan.luminance_axis is not None:
+        plane = _luminance(np.moveaxis(plane, kept_axes.index("S"), -1))
         kept_axes = "YX"
     if kept_axes == "XY":
         plane = plane.T
-    return np.ascontiguousarray(plane), tuple(selection)
+    return np.ascontiguousarray(plane)
 
 
 def check_plane(plane: np.ndarray, *, source_dtype: np.dtype | None = None) -> None:
@@ -325,22 +343,72 @@ def _sniff(path: Path) -> str:
 
 
 def _read_tiff(path: Path) -> tuple[np.ndarray, str, float | None, str | None]:
+    """The whole first series of a TIFF, its axes and pixel size (for label images)."""
     import tifffile
 
     try:
         with tifffile.TiffFile(path) as tif:
             series = tif.series[0]
-            axes = series.axes
+            _check_tiff_dtype(series.dtype, path)
             array = series.asarray()
             size, source = _tiff_pixel_size(tif, series)
-    except (tifffile.TiffFileError, ValueError, OSError, EOFError, IndexError, KeyError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ImageReadError(f"cannot read TIFF {path.name} (truncated or damaged?): {first}") from exc
+    except (ImageReadError, AxisSelectionError, PixelSizeError):
+        raise
+    except _TIFF_ERRORS as exc:
+        raise _tiff_error(path, exc) from exc
     if array.size == 0:
         raise ImageReadError(f"the TIFF {path.name} holds no pixels (shape {array.shape})")
-    if np.iscomplexobj(array) or array.dtype.kind not in "uifb":
-        raise ImageReadError(f"unsupported pixel type {array.dtype} in {path.name}; expected integer or float")
-    return array, axes, size, source
+    return array, series.axes, size, source
+
+
+def _read_tiff_plane(path: Path, *, channel, z, frame):
+    """One plane of the first series; of a multi-page file only that plane's page is read."""
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            series = tif.series[0]
+            axes, shape, dtype = series.axes, tuple(series.shape), series.dtype
+            _check_tiff_dtype(dtype, path)
+            if 0 in shape:
+                raise ImageReadError(f"the TIFF {path.name} holds no pixels (shape {shape})")
+            plan = _plan_selection(shape, axes, channel=channel, z=z, frame=frame)
+            array, plan = _read_planned_pages(series, shape, plan)
+            plane = _apply_plan(array, axes, plan)
+            size, source = _tiff_pixel_size(tif, series)
+    except (ImageReadError, AxisSelectionError, PixelSizeError):
+        raise
+    except _TIFF_ERRORS as exc:
+        raise _tiff_error(path, exc) from exc
+    return plane, plan.selection, axes, shape, dtype, size, source
+
+
+def _read_planned_pages(series, shape, plan: _Plan):
+    """Read only the page that holds the planned plane when the pages tile the leading axes."""
+    pages = list(series.pages)
+    page_shape = tuple(series.keyframe.shape) if series.keyframe is not None else None
+    n_lead = len(shape) - len(page_shape) if page_shape else -1
+    lead_index = plan.index[:n_lead] if n_lead > 0 else ()
+    if (n_lead > 0 and tuple(shape[n_lead:]) == page_shape and len(pages) == int(np.prod(shape[:n_lead]))
+            and all(isinstance(i, int) for i in lead_index) and all(p is not None for p in pages)):
+        flat = int(np.ravel_multi_index(lead_index, shape[:n_lead]))
+        array = pages[flat].asarray().reshape((1,) * n_lead + page_shape)
+        return array, dataclasses.replace(plan, index=(0,) * n_lead + plan.index[n_lead:])
+    return series.asarray(), plan
+
+
+_TIFF_ERRORS = (ValueError, OSError, EOFError, IndexError, KeyError)
+
+
+def _tiff_error(path: Path, exc: Exception) -> ImageReadError:
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return ImageReadError(f"cannot read TIFF {path.name} (truncated or damaged?): {first}")
+
+
+def _check_tiff_dtype(dtype, path: Path) -> None:
+    dtype = np.dtype(dtype)
+    if dtype.kind not in "uifb":
+        raise ImageReadError(f"unsupported pixel type {dtype} in {path.name}; expected integer or float")
 
 
 def _tiff_pixel_size(tif, series) -> tuple[float | None, str | None]:
@@ -365,7 +433,10 @@ def _tiff_pixel_size(tif, series) -> tuple[float | None, str | None]:
 def _ome_pixel_size(ome_xml: str | None) -> float | None:
     if not ome_xml:
         return None
-    root = ET.fromstring(ome_xml)
+    try:
+        root = ET.fromstring(ome_xml)
+    except ET.ParseError:
+        return None  # damaged OME-XML: fall through to the other sources
     pixels = next((el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"), None)
     if pixels is None or "PhysicalSizeX" not in pixels.attrib:
         return None

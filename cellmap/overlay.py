@@ -35,7 +35,7 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                  cmap: str = DEFAULT_CMAP, vmin: float | None = None, vmax: float | None = None,
                  colorbar_label: str | None = None, title: str | None = None,
                  scale_bar_um: float | None = None, fill_alpha: float = 0.6,
-                 width_in: float = 7.0):
+                 width_in: float = 7.0, max_display_px: int = 4096):
     """Draw the image with its cells coloured by ``cells[column]``.
 
     Parameters
@@ -72,6 +72,10 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
         Opacity of fills.
     width_in : float
         Figure width in inches.
+    max_display_px : int
+        Larger images are shown resampled to this many pixels along their longer side (area average for
+        the image, nearest for the labels), which bounds memory and file size; at 300 dpi a 7-inch figure
+        shows about 2000 pixels anyway. Positions stay exact: the extent is that of the full image.
 
     Returns
     -------
@@ -113,11 +117,12 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
     fig_height = width_in * height_um / width_um * (width_in - colorbar_width_in) / width_in
     fig = Figure(figsize=(width_in, max(fig_height, 2.5) + (0.35 if title else 0.0)), layout="constrained")
     ax = fig.add_subplot()
-    ax.imshow(_stretch(image), cmap="gray", extent=extent, origin="upper", interpolation="nearest",
+    shown_image, shown_labels = _display_resolution(image, labels, max_display_px)
+    ax.imshow(_stretch(shown_image), cmap="gray", extent=extent, origin="upper", interpolation="nearest",
               vmin=0, vmax=1)
 
     if labels is not None:
-        ax.imshow(_label_layer(np.asarray(labels), cells["id"].to_numpy(), values, colormap, norm, style,
+        ax.imshow(_label_layer(shown_labels, cells["id"].to_numpy(), values, colormap, norm, style,
                                fill_alpha),
                   extent=extent, origin="upper", interpolation="nearest")
     else:
@@ -222,6 +227,24 @@ def nice_length(target: float) -> float:
     return float(power)
 
 
+def _display_resolution(image: np.ndarray, labels, max_display_px: int):
+    """Image and labels resampled so that the longer side has at most ``max_display_px`` pixels."""
+    n_rows, n_cols = image.shape
+    factor = max(n_rows, n_cols) / max_display_px
+    if factor <= 1:
+        return image, (None if labels is None else np.asarray(labels))
+    import cv2
+
+    new_rows, new_cols = max(1, round(n_rows / factor)), max(1, round(n_cols / factor))
+    shown = cv2.resize(image.astype(np.float32, copy=False), (new_cols, new_rows), interpolation=cv2.INTER_AREA)
+    if labels is None:
+        return shown, None
+    # Nearest sampling at the centres of the display pixels, in the same frame as the image.
+    rows = np.minimum(((np.arange(new_rows) + 0.5) * n_rows / new_rows).astype(np.int64), n_rows - 1)
+    cols = np.minimum(((np.arange(new_cols) + 0.5) * n_cols / new_cols).astype(np.int64), n_cols - 1)
+    return shown, np.asarray(labels)[np.ix_(rows, cols)]
+
+
 def _stretch(image: np.ndarray) -> np.ndarray:
     data = image.astype(np.float32, copy=False)
     lo, hi = np.percentile(data, (0.5, 99.5))
@@ -235,23 +258,23 @@ def _label_layer(labels, ids, values, colormap, norm, style, fill_alpha) -> np.n
     from skimage.segmentation import expand_labels, find_boundaries
 
     max_id = int(max(labels.max(initial=0), ids.max(initial=0)))
-    lut = np.zeros((max_id + 1, 4), dtype=np.float32)
+    lut = np.zeros((max_id + 1, 4), dtype=np.uint8)  # uint8 RGBA: a quarter of float32's memory
     colours = colormap(norm(np.nan_to_num(values, nan=0.0)))
     colours[~np.isfinite(values)] = (0.6, 0.6, 0.6, 1.0)
-    lut[ids.astype(np.int64)] = colours
-    lut[0] = 0.0
+    lut[ids.astype(np.int64)] = np.round(colours * 255).astype(np.uint8)
+    lut[0] = 0
     in_table = np.zeros(max_id + 1, dtype=bool)
     in_table[ids.astype(np.int64)] = True
     if style == "fill":
         layer = lut[labels]
         known = in_table[labels]
-        layer[..., 3] = np.where(known, fill_alpha, 0.0)
-        layer[find_boundaries(labels, mode="inner") & known, 3] = 1.0
+        layer[..., 3] = np.where(known, round(255 * fill_alpha), 0)
+        layer[find_boundaries(labels, mode="inner") & known, 3] = 255
         return layer
     # Outlines two pixels wide (one inside, one outside each cell), so they stay visible when printed.
     grown = expand_labels(labels, distance=1)
     layer = lut[grown]
-    layer[..., 3] = np.where(find_boundaries(labels, mode="thick") & in_table[grown], 1.0, 0.0)
+    layer[..., 3] = np.where(find_boundaries(labels, mode="thick") & in_table[grown], 255, 0)
     return layer
 
 

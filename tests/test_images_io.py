@@ -89,6 +89,26 @@ def test_ome_tiff_wins_over_resolution_tags_and_converts_units(tmp_path):
     np.testing.assert_array_equal(image.data, data[1, 0])
 
 
+def test_one_plane_of_a_large_stack_is_read_without_the_rest(tmp_path):
+    import tracemalloc
+
+    stack = np.random.default_rng(0).integers(0, 4000, (16, 3, 512, 512)).astype(np.uint16)  # 25 MB
+    for name, options in {"ij.tif": {"imagej": True, "metadata": {"axes": "TCYX", "unit": "um"},
+                                     "resolution": (2.0, 2.0)},
+                          "ome.tif": {"ome": True, "metadata": {"axes": "TCYX", "PhysicalSizeX": 0.5,
+                                                                "PhysicalSizeY": 0.5}}}.items():
+        tifffile.imwrite(tmp_path / name, stack, **options)
+        tracemalloc.start()
+        try:
+            image = read_image(tmp_path / name, frame=9, channel=2)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        np.testing.assert_array_equal(image.data, stack[9, 2])
+        # one plane is 0.5 MB; tifffile's own bookkeeping adds about 2 MB
+        assert peak < stack.nbytes / 5, f"{name}: peak {peak} bytes to read one plane of {stack.nbytes}"
+
+
 def test_multi_page_tiff_pages_are_frames(tmp_path):
     path = tmp_path / "pages.tif"
     pages = [_noise((12, 14), seed=k) for k in range(3)]

@@ -175,3 +175,20 @@ def test_save_figure_refuses_a_missing_folder(tmp_path):
 
 def test_nice_length():
     assert [nice_length(v) for v in (0.3, 1, 7, 19.9, 20, 460)] == [0.2, 1, 5, 10, 20, 200]
+
+
+def test_large_images_are_shown_resampled_with_cells_in_place():
+    labels = np.zeros((3000, 5000), np.int32)
+    labels[1200:1400, 1500:1700] = 1  # away from the flow arrow in the top-left corner
+    labels[2500:2800, 4400:4700] = 2
+    image = np.where(labels > 0, 200, 100).astype(np.uint16)
+    cells = measure_cells(labels, pixel_size_um=PX)
+    cells["psi_critical"] = [0.0, 1.0]
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, fill_alpha=1.0,
+                       max_display_px=1000)
+    ax = fig.axes[0]
+    assert all(max(im.get_array().shape[:2]) <= 1000 for im in ax.get_images())
+    rgb = _rendered(fig)
+    for _, cell in cells.iterrows():
+        expected = np.array(matplotlib.colormaps["viridis"](cell["psi_critical"])[:3])
+        assert np.abs(_pixel_at(fig, ax, cell["x_um"], cell["y_um"], rgb) - expected).max() < 0.03
