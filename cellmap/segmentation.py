@@ -16,8 +16,10 @@ set of defaults works across magnifications. Two classical pipelines:
 
 ``phase`` (phase contrast / bright field)
     The cells differ from the flat background by texture, not brightness: local standard deviation of
-    the illumination-flattened image, thresholded by Otsu on its log; small holes are filled, the halo
-    band is eroded away, and touching cells are split by a distance-transform watershed.
+    the illumination-flattened image, thresholded by Otsu on its log; small holes are filled, the bright
+    halo band around each cell is eroded away, touching cells are split by a distance-transform
+    watershed, and splits without a real neck (saddle >= ``merge_ratio`` x the lower peak) are merged
+    back; objects smaller than a spread cell are dropped.
 
 Large images are processed in overlapping tiles whose labels are stitched across the seams, so memory
 stays bounded (see :func:`segment`).
@@ -31,6 +33,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy import ndimage as ndi
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from skimage.filters import threshold_otsu
 from skimage.segmentation import watershed
 
@@ -45,19 +49,22 @@ NUCLEI_DEFAULTS: dict[str, float] = {
     "edge_window_um": 8.0,
     "seed_separation_um": 4.0,
     "distance_smoothing_um": 2.0,
+    "merge_ratio": 1.0,
     "min_area_um2": 10.0,
 }
 
-#: Defaults of :func:`segment_phase` (lengths in µm, areas in µm²).
+#: Defaults of :func:`segment_phase` (lengths in µm, areas in µm²). Chosen on the 3 Usiigaci images;
+#: the minimum area is that of a spread adherent cell (400 µm², a disc of 11 µm radius).
 PHASE_DEFAULTS: dict[str, float] = {
     "flatten_um": 30.0,
     "texture_um": 1.0,
     "closing_um": 1.0,
     "max_hole_area_um2": 100.0,
-    "halo_erosion_um": 1.5,
-    "seed_separation_um": 15.0,
+    "halo_erosion_um": 3.0,
+    "seed_separation_um": 20.0,
     "distance_smoothing_um": 3.0,
-    "min_area_um2": 150.0,
+    "merge_ratio": 0.8,
+    "min_area_um2": 400.0,
 }
 
 #: Images with more pixels than this are segmented in overlapping tiles (bounded memory).
@@ -213,7 +220,7 @@ def _background(image: np.ndarray, pixel_size_um: float, radius_um: float,
 
 
 def _split_watershed(mask: np.ndarray, pixel_size_um: float, seed_separation_um: float,
-                     distance_smoothing_um: float) -> np.ndarray:
+                     distance_smoothing_um: float, merge_ratio: float = 1.0) -> np.ndarray:
     """Split touching objects: marker watershed on the smoothed distance transform of ``mask``.
 
     A marker is a local maximum of the distance within a square of half-width ``seed_separation_um``
@@ -233,7 +240,47 @@ def _split_watershed(mask: np.ndarray, pixel_size_um: float, seed_separation_um:
     if orphans.any():
         extra, n_extra = ndi.label(orphans)
         labels[orphans] = extra[orphans] + n_markers
+    if merge_ratio < 1:
+        labels = _merge_weak_splits(labels, distance, merge_ratio)
     return labels.astype(np.int32)
+
+
+def _merge_weak_splits(labels: np.ndarray, distance: np.ndarray, ratio: float) -> np.ndarray:
+    """Merge neighbouring regions separated by no real neck.
+
+    Two touching regions are one object when the highest distance value along their shared boundary
+    (the saddle) reaches ``ratio`` times the lower of their two peak distances: a true contact between
+    two round objects is a narrow waist, an over-split elongated object is not.
+    """
+    n = int(labels.max())
+    if n < 2:
+        return labels
+    peak = np.zeros(n + 1, np.float32)
+    np.maximum.at(peak, labels.ravel(), distance.ravel())
+    saddle_pairs, saddle_values = [], []
+    for a_lab, b_lab, a_d, b_d in ((labels[:, :-1], labels[:, 1:], distance[:, :-1], distance[:, 1:]),
+                                   (labels[:-1, :], labels[1:, :], distance[:-1, :], distance[1:, :])):
+        touching = (a_lab != b_lab) & (a_lab > 0) & (b_lab > 0)
+        a, b = a_lab[touching].astype(np.int64), b_lab[touching].astype(np.int64)
+        saddle_pairs.append(np.minimum(a, b) * (n + 1) + np.maximum(a, b))
+        saddle_values.append(np.minimum(a_d[touching], b_d[touching]))
+    keys = np.concatenate(saddle_pairs)
+    if keys.size == 0:
+        return labels
+    values = np.concatenate(saddle_values)
+    unique_keys, inverse = np.unique(keys, return_inverse=True)
+    saddle = np.zeros(len(unique_keys), np.float32)
+    np.maximum.at(saddle, inverse, values)
+    a, b = np.divmod(unique_keys, n + 1)
+    merge = saddle >= ratio * np.minimum(peak[a], peak[b])
+    if not merge.any():
+        return labels
+    graph = coo_matrix((np.ones(int(merge.sum())), (a[merge], b[merge])), shape=(n + 1, n + 1))
+    _, group = connected_components(graph, directed=False)
+    # Renumber the groups 1..m; label 0 (background, a group of its own) sorts first and stays 0.
+    group = np.where(group == group[0], -1, group)
+    _, new_id = np.unique(group, return_inverse=True)
+    return new_id.astype(np.int32)[labels]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -255,7 +302,8 @@ def _nuclei_tile(image: np.ndarray, pixel_size_um: float, s: dict[str, float]) -
     mask = (smooth > detect) & (smooth > s["edge_fraction"] * local_peak)
     mask = _fill_holes(mask)
     mask = _remove_small(mask, s["min_area_um2"] / px**2)
-    labels = _split_watershed(mask, px, s["seed_separation_um"], s["distance_smoothing_um"])
+    labels = _split_watershed(mask, px, s["seed_separation_um"], s["distance_smoothing_um"],
+                              s["merge_ratio"])
     return _drop_small_labels(labels, s["min_area_um2"] / px**2)
 
 
@@ -280,7 +328,8 @@ def _phase_tile(image: np.ndarray, pixel_size_um: float, s: dict[str, float]) ->
         mask = cv2.erode(mask.astype(np.uint8), _disc(max(1, int(round(s["halo_erosion_um"] / px))))
                          ).astype(bool)
     mask = _remove_small(mask, s["min_area_um2"] / px**2)
-    labels = _split_watershed(mask, px, s["seed_separation_um"], s["distance_smoothing_um"])
+    labels = _split_watershed(mask, px, s["seed_separation_um"], s["distance_smoothing_um"],
+                              s["merge_ratio"])
     return _drop_small_labels(labels, s["min_area_um2"] / px**2)
 
 

@@ -95,7 +95,7 @@ def nuclei_scene(*, shape: tuple[int, int], pixel_size_um: float, n_cells: int, 
     return Scene(image=image.astype(np.float32), labels=labels, cells=cells, pixel_size_um=pixel_size_um)
 
 
-def phase_scene(*, shape: tuple[int, int], pixel_size_um: float, n_cells: int, radius_um: float = 12.0,
+def phase_scene(*, shape: tuple[int, int], pixel_size_um: float, n_cells: int, radius_um: float = 15.0,
                 min_gap_um: float = 3.0, seed: int = 0) -> Scene:
     """Phase-contrast-like cells: a textured dark body inside a bright halo ring on a mid-grey field."""
     rng = np.random.default_rng(seed + 1)

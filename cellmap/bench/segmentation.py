@@ -45,13 +45,14 @@ VARIANTS: list[tuple[str, str | None, float | None]] = [
     ("nuclei", "edge_fraction", 0.3), ("nuclei", "edge_fraction", 0.5),
     ("nuclei", "smoothing_um", 0.5), ("nuclei", "smoothing_um", 2.0),
     ("nuclei", "distance_smoothing_um", 1.0), ("nuclei", "distance_smoothing_um", 3.0),
-    ("nuclei", "streak_length_um", 0.0),
+    ("nuclei", "streak_length_um", 0.0), ("nuclei", "merge_ratio", 0.9),
     ("nuclei", "min_area_um2", 3.0), ("nuclei", "min_area_um2", 30.0),
     ("phase", None, None),
-    ("phase", "seed_separation_um", 10.0), ("phase", "seed_separation_um", 25.0),
+    ("phase", "seed_separation_um", 12.0), ("phase", "seed_separation_um", 30.0),
     ("phase", "texture_um", 2.0),
-    ("phase", "halo_erosion_um", 0.0), ("phase", "halo_erosion_um", 3.0),
-    ("phase", "min_area_um2", 300.0),
+    ("phase", "halo_erosion_um", 1.5), ("phase", "halo_erosion_um", 5.0),
+    ("phase", "merge_ratio", 1.0), ("phase", "merge_ratio", 0.6),
+    ("phase", "min_area_um2", 150.0), ("phase", "min_area_um2", 800.0),
     ("baseline", None, None),
 ]
 
