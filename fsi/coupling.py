@@ -29,7 +29,8 @@ clamped_tags, fluid_interface_tags, solid_interface_tags, solid_options=None)``
     ``flow_options``: keywords of :class:`fsi.fluid.FlowProblem` (the interface must be among its
     ``no_slip_tags``). ``.solve(rtol=1e-5, max_iterations=50)`` -> :class:`FsiSolution`: fixed-point
     iterations with Aitken relaxation until the relative change of the interface displacement is below
-    ``rtol``. Leaves the fluid mesh deformed; ``.reset_mesh()`` moves it back.
+    ``rtol``. Leaves the fluid mesh deformed; ``.reset_mesh()`` moves it back; ``.move_fluid_mesh(d)``
+    applies the mesh extension of a solid displacement ``d``.
 ``check_mesh_orientation(mesh, reference_signs, what, step=None)``
     Raise :class:`fsi.errors.InvertedElementError` if any cell flipped or collapsed.
 """
@@ -333,7 +334,14 @@ class SteadyFsi:
         """Move the fluid mesh back to its reference position."""
         self.fluid_mesh.geometry.x[:] = self.x_reference
 
-    def _move_fluid_mesh(self, solid_displacement: fem.Function, step: int) -> None:
+    def move_fluid_mesh(self, solid_displacement: fem.Function, step: int | None = None) -> None:
+        """Move the fluid mesh by the extension of a solid displacement (a Function on ``solid_problem.V``).
+
+        Raises
+        ------
+        InvertedElementError
+            When a fluid cell is inverted by the move.
+        """
         self.reset_mesh()
         self._solid_u_for_transfer.x.array[:] = solid_displacement.x.array
         carrier = fem.Function(self.E)
@@ -375,7 +383,7 @@ class SteadyFsi:
         flow = solid = None
         for iteration in range(1, max_iterations + 1):
             if iteration > 1:
-                self._move_fluid_mesh(relaxed, step=iteration)
+                self.move_fluid_mesh(relaxed, step=iteration)
             flow = self.flow_problem.solve()
             self._load_solid(flow)
             solid = self.solid_problem.solve(load_steps=load_steps if iteration == 1 else 1)

@@ -23,7 +23,8 @@ load_tags=(), traction=None, petsc_options=None)``
     mesh (see :func:`fsi.coupling.transfer_fluid_stress`), applied on ``load_tags`` as the follower load
     ``J σ_f F⁻ᵀ N`` (``σ_f N`` for ``"linear"``). ``reference_traction``: a vector Function on this mesh (Pa per reference area, e.g.
     :class:`fsi.coupling.InterfaceLoad`), applied on ``load_tags`` as a dead load (the consistent fluid
-    load; preferred). ``traction``: ``{tag: vector}`` constant dead tractions (Pa).
+    load; preferred). ``traction``: ``{tag: vector}`` constant dead tractions (Pa). ``pressure``: ``{tag: Pa}`` normal pressure
+    (follower for the nonlinear models). ``symmetry_tags``: roller walls, u·n = 0 on axis-aligned planes.
     ``.solve(load_steps=1)`` -> :class:`SolidSolution`; call again after changing ``fluid_stress`` values.
 ``solve_solid(mesh, facet_tags, material, *, load_steps=1, **same keywords) -> SolidSolution``
 ``SolidSolution(u, p, material, newton_iterations, num_dofs, wall_time_s)``
@@ -52,7 +53,7 @@ from dolfinx.fem.petsc import NonlinearProblem
 from mpi4py import MPI
 
 from fsi.errors import SolverDivergedError
-from fsi.fluid import _as_tags, _facets_of, check_converged
+from fsi.fluid import _as_tags, _facets_of, check_converged, wall_normal_axis
 
 MODELS = ("linear", "svk", "neo-hookean")
 """Solid models, from the small-strain rung to the hyperelastic ones."""
@@ -257,10 +258,11 @@ class SolidProblem:
     """Static elastic solid; see the module docstring for the keywords."""
 
     def __init__(self, mesh: dmesh.Mesh, facet_tags: dmesh.MeshTags, material: SolidMaterial, *,
-                 clamped_tags: Sequence[int], gravity_m_s2: Sequence[float] | None = None,
+                 clamped_tags: Sequence[int] = (), gravity_m_s2: Sequence[float] | None = None,
                  fluid_stress: fem.Function | None = None, load_tags: Sequence[int] = (),
                  reference_traction: fem.Function | None = None,
-                 traction: dict[int, Sequence[float]] | None = None, petsc_options: dict | None = None):
+                 traction: dict[int, Sequence[float]] | None = None, pressure: dict[int, float] | None = None,
+                 symmetry_tags: Sequence[int] = (), petsc_options: dict | None = None):
         self.mesh = mesh
         self.material = material
         gdim = mesh.geometry.dim
@@ -291,8 +293,16 @@ class SolidProblem:
             else:
                 dofs = fem.locate_dofs_topological((displacement_space, self.V), fdim, facets)
                 bcs.append(fem.dirichletbc(zero, dofs, displacement_space))
+        for tag in _as_tags(symmetry_tags):
+            facets = _facets_of(facet_tags, tag)
+            axis = wall_normal_axis(mesh, facets, tag=tag)
+            sub = (displacement_space if displacement_space is not None else self.W).sub(axis)
+            Vc, _ = sub.collapse()
+            dofs = fem.locate_dofs_topological((sub, Vc), fdim, facets)
+            bcs.append(fem.dirichletbc(fem.Function(Vc), dofs, sub))
         if not bcs:
-            raise ValueError("clamped_tags is empty; expected at least one bonded boundary (else rigid motion)")
+            raise ValueError("clamped_tags and symmetry_tags are empty; expected a bonded boundary "
+                             "(else rigid motion)")
         self.bcs = bcs
 
         # forms: internal virtual work minus the external loads, scaled by the load factor
@@ -332,6 +342,14 @@ class SolidProblem:
             for tag in _as_tags(load_tags):
                 _facets_of(facet_tags, tag)
                 residual -= self.load_factor * ufl.dot(reference_traction, v) * ds(tag)
+        for tag, value in (pressure or {}).items():
+            N = ufl.FacetNormal(mesh)
+            if material.model == "linear":
+                normal_load = -value * N
+            else:  # follower pressure on the deformed surface, pulled back (Nanson)
+                F2 = ufl.Identity(gdim) + ufl.grad(u)
+                normal_load = -value * ufl.det(F2) * ufl.dot(ufl.inv(F2).T, N)
+            residual -= self.load_factor * ufl.dot(normal_load, v) * ds(int(tag))
         for tag, vector in (traction or {}).items():
             t = fem.Constant(mesh, np.asarray(vector, dtype=default_scalar_type)[:gdim])
             residual -= self.load_factor * ufl.dot(t, v) * ds(int(tag))
