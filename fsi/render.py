@@ -47,6 +47,7 @@ def write_vtk(solution, folder: str | os.PathLike) -> list[Path]:
     Lengths in the files are µm (the mesh unit). Files are written to a temporary folder next to
     ``folder`` and moved in when complete, so a failure leaves nothing half-written.
     """
+    import gc
     import shutil
     import tempfile
 
@@ -74,9 +75,12 @@ def write_vtk(solution, folder: str | os.PathLike) -> list[Path]:
     names = []
     for name, function in (("fluid_velocity", velocity), ("fluid_pressure", pressure),
                            ("cells_displacement", displacement), ("cells_sigma_zz", sigma_zz)):
-        with VTKFile(comm, str(tmp / f"{name}.pvd"), "w") as vtk:
-            vtk.write_function(function, 0.0)
+        vtk = VTKFile(comm, str(tmp / f"{name}.pvd"), "w")
+        vtk.write_function(function, 0.0)
+        vtk.close()
+        del vtk  # the writer rewrites its .pvd when destroyed: destroy it before the files move
         names.append(name)
+    gc.collect()
     comm.barrier()
     written = []
     if comm.rank == 0:

@@ -99,13 +99,13 @@ def solve_flow_around_cells(scene: Scene, cell_mesh: CellMesh):
 
     Returns
     -------
-    (fsi.fluid.FlowSolution, fsi.geometry.SubMesh)
+    (fsi.fluid.FlowProblem, fsi.fluid.FlowSolution, fsi.geometry.SubMesh)
     """
     from fsi.fluid import FlowProblem
 
     fluid_sub = cell_mesh.fluid_submesh()
     problem = FlowProblem(fluid_sub.mesh, fluid_sub.facet_tags, **flow_options(scene, len(cell_mesh.cells)))
-    return problem.solve(), fluid_sub
+    return problem, problem.solve(), fluid_sub
 
 
 def flow_measurands(scene: Scene, cell_mesh: CellMesh, flow, fluid_sub) -> list[dict[str, float]]:
@@ -150,9 +150,9 @@ def _solid_material(scene: Scene):
     return SolidMaterial(scene.fidelity.solid, scene.material.young_pa, scene.material.poisson_ratio)
 
 
-def belt_points_um(scene: Scene, cell: Cell) -> np.ndarray:
-    """AP and BP of ``cell`` (rows), 1 nm above the substrate and 1 nm inside the cell surface (µm)."""
-    half = cell.shape.half_width_at_um(BELT_HEIGHT_UM) - BELT_HEIGHT_UM
+def belt_points_um(scene: Scene, cell: Cell, inset_um: float = BELT_HEIGHT_UM) -> np.ndarray:
+    """AP and BP of ``cell`` (rows), 1 nm above the substrate and ``inset_um`` inside its surface (µm)."""
+    half = cell.shape.half_width_at_um(BELT_HEIGHT_UM) - inset_um
     ap = [cell.x_um - half, cell.y_um, BELT_HEIGHT_UM]
     bp = [cell.x_um + half, cell.y_um, BELT_HEIGHT_UM]
     points = np.array([ap, bp])
@@ -188,9 +188,13 @@ def solid_measurands(scene: Scene, cell_mesh: CellMesh, solid_sub, solution) -> 
     tdim = msh.topology.dim
     rows = []
     for i, cell in enumerate(cell_mesh.cells):
-        points = belt_points_um(scene, cell)
-        sigma = evaluate_at_points(stress, points)
-        if np.isnan(sigma).any():
+        # the faceted surface lies inside the true one: step inwards until the points are in the mesh
+        for inset in BELT_HEIGHT_UM * 2.0 ** np.arange(14):
+            points = belt_points_um(scene, cell, inset)
+            sigma = evaluate_at_points(stress, points)
+            if not np.isnan(sigma).any():
+                break
+        else:
             raise RuntimeError(f"AP/BP of cell {i} at {points.tolist()} µm lie outside the cell mesh")
         volume = comm.allreduce(fem.assemble_scalar(fem.form(1.0 * dx(int(Tag.CELL) + i))), op=MPI.SUM)
         change = comm.allreduce(fem.assemble_scalar(fem.form(dilatation * dx(int(Tag.CELL) + i))), op=MPI.SUM)
@@ -236,9 +240,10 @@ def solve_scene(scene: Scene, *, keep_fields: bool = False, comm=None) -> SceneS
     if fid.coupling == "one-way":
         from fsi.coupling import solve_one_way
 
-        flow, fluid_sub = solve_flow_around_cells(scene, cell_mesh)
-        solid = solve_one_way(flow, solid_sub.mesh, solid_sub.facet_tags, material, clamped_tags=clamped,
-                              interface_tags=interfaces)
+        flow_problem, flow, fluid_sub = solve_flow_around_cells(scene, cell_mesh)
+        # the consistent nodal reactions of the fluid on the interface load the cells
+        solid = solve_one_way(flow_problem, fluid_sub.facet_tags, interfaces, solid_sub.mesh, solid_sub.facet_tags,
+                              material, clamped_tags=clamped, solid_interface_tags=interfaces)
         flow_time, solid_time = flow.wall_time_s, solid.wall_time_s
     else:
         from fsi.coupling import SteadyFsi
