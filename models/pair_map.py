@@ -307,23 +307,53 @@ class PairMap:
             value[np.flatnonzero(beyond_mask)[reached]] = 1.0
         return value
 
+    def evaluate_both_directions(self, d_um: np.ndarray, alpha_folded_deg: np.ndarray, measurand: str = "psi_mis",
+                                 *, beyond: Literal["raise", "nan"] = "raise") -> tuple[np.ndarray, np.ndarray]:
+        """psi at (d, alpha) and at (d, 180° - alpha): both cells of a pair, sharing the distance lookup.
+
+        The same as two calls of :meth:`evaluate_folded` (seen from the neighbour, the observed cell lies
+        at alpha + 180°, whose folded angle is 180° - alpha), at about 60 % of their cost.
+        """
+        d = np.asarray(d_um, dtype=float)
+        a = np.asarray(alpha_folded_deg, dtype=float)
+        if d.size == 0 or d.max() > self.d_um[-1] * (1 + _DISTANCE_RTOL) or measurand not in self.psi:
+            return (self.evaluate_folded(d, a, measurand, beyond=beyond),
+                    self.evaluate_folded(d, 180.0 - a, measurand, beyond=beyond))
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(a))):
+            raise ModelError("distances and angles must be finite")
+        if d.min() < self.d_min_um * (1 - _DISTANCE_RTOL):
+            raise CoverageError(f"distance {d.min():.6g} µm is below the pair map's smallest calibrated distance "
+                                f"{self.d_min_um:g} µm (the map never extrapolates; coverage: "
+                                f"{self.describe_coverage()})")
+        fwd, bwd = np.empty(d.size), np.empty(d.size)
+        d_locator = self._cached("d_locator", lambda: _IntervalLocator(self.d_um))
+        coef = self._coefficients(measurand)
+        for start in range(0, d.size, _CHUNK):
+            sl = slice(start, start + _CHUNK)
+            i, t = d_locator(np.maximum(d[sl], self.d_um[0]))
+            fwd[sl] = self._patch_values(coef, i, t, a[sl])
+            bwd[sl] = self._patch_values(coef, i, t, 180.0 - a[sl])
+        return fwd, bwd
+
+    def _patch_values(self, coef: np.ndarray, i: np.ndarray, t: np.ndarray, a: np.ndarray) -> np.ndarray:
+        j, u = self._alpha_index(a)
+        patch = i * self.alpha_deg.size + j
+        if self.alpha_coverage == "nodes":
+            c = [coef[r, 0][patch] for r in range(4)]
+            return ((c[3] * t + c[2]) * t + c[1]) * t + c[0]
+        rows = []
+        for r in range(4):
+            c = coef[r]
+            rows.append(((c[3][patch] * u + c[2][patch]) * u + c[1][patch]) * u + c[0][patch])
+        return ((rows[3] * t + rows[2]) * t + rows[1]) * t + rows[0]
+
     def _evaluate_chunk(self, d: np.ndarray, a: np.ndarray, measurand: str):
         d_locator = self._cached("d_locator", lambda: _IntervalLocator(self.d_um))
         dc = np.minimum(np.maximum(d, self.d_um[0]), self.d_um[-1])
         i, t = d_locator(dc)
         beyond_mask = d > self.d_um[-1] * (1 + _DISTANCE_RTOL)
         j, u = self._alpha_index(a)
-        coef = self._coefficients(measurand)  # (4, 4, n_patches)
-        patch = i * self.alpha_deg.size + j
-        if self.alpha_coverage == "nodes":
-            c = [coef[r, 0][patch] for r in range(4)]
-            value = ((c[3] * t + c[2]) * t + c[1]) * t + c[0]
-        else:
-            rows = []
-            for r in range(4):
-                c = coef[r]
-                rows.append(((c[3][patch] * u + c[2][patch]) * u + c[1][patch]) * u + c[0][patch])
-            value = ((rows[3] * t + rows[2]) * t + rows[1]) * t + rows[0]
+        value = self._patch_values(self._coefficients(measurand), i, t, a)
         node_reach = np.zeros(d.size, dtype=bool)
         if beyond_mask.any():
             reach = np.array(self.psi_reaches_one)

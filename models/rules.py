@@ -41,6 +41,9 @@ RULES = ("product", "nearest", "critical")
 _PAIR_CHUNK = 1 << 16
 _RIGHT_ANGLE_TOL = 1e-9
 _COLLINEAR_RTOL = 1e-10
+_KNN_FROM = 20_000
+_KNN_START, _KNN_MAX = 10, 160
+_KNN_CHUNK = 16_384
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,20 +125,20 @@ class _PairEvaluator:
                  workers: int) -> None:
         self.pts = pts
         self.map = pair_map
-        self.flow = float(flow_angle_deg)
+        self.flow_unit = (np.cos(np.radians(flow_angle_deg)), np.sin(np.radians(flow_angle_deg)))
         self.measurand = measurand
         self.workers = max(1, int(workers))
 
     def _chunk(self, i: np.ndarray, j: np.ndarray, beyond: str):
-        delta = self.pts[j] - self.pts[i]
-        d = np.hypot(delta[:, 0], delta[:, 1])
-        # direction from the observed cell i to its neighbour j, counterclockwise from the flow
-        alpha = np.mod(np.degrees(np.arctan2(delta[:, 1], delta[:, 0])) - self.flow, 360.0)
-        folded = np.where(alpha > 180.0, 360.0 - alpha, alpha)
-        fwd = self.map.evaluate_folded(d, folded, self.measurand, beyond=beyond)
-        # seen from j the neighbour i lies at alpha + 180°, whose folded angle is 180° - folded
-        bwd = self.map.evaluate_folded(d, 180.0 - folded, self.measurand, beyond=beyond)
-        return fwd, bwd
+        dx = self.pts[j, 0] - self.pts[i, 0]
+        dy = self.pts[j, 1] - self.pts[i, 1]
+        d = np.sqrt(dx * dx + dy * dy)
+        # direction from the observed cell i to its neighbour j against the flow, folded to 0..180° by
+        # the mirror symmetry: atan2(|cross|, dot) is accurate at 0° and 180° (aligned rows)
+        fx, fy = self.flow_unit
+        folded = np.degrees(np.arctan2(np.abs(fx * dy - fy * dx), fx * dx + fy * dy))
+        # seen from j, the neighbour i lies at alpha + 180°, whose folded angle is 180° - folded
+        return self.map.evaluate_both_directions(d, folded, self.measurand, beyond=beyond)
 
     def __call__(self, i: np.ndarray, j: np.ndarray, beyond: str = "raise"):
         fwd = np.empty(i.size)
@@ -155,7 +158,7 @@ class _PairEvaluator:
         return fwd, bwd
 
 
-def first_shell_edges(points_um, *, method: str = "gabriel") -> np.ndarray:
+def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "auto") -> np.ndarray:
     """Undirected first-shell edges (k, 2) with ``i < j``, sorted, of distinct positions.
 
     Parameters
@@ -165,6 +168,10 @@ def first_shell_edges(points_um, *, method: str = "gabriel") -> np.ndarray:
     method : {"gabriel", "delaunay"}
         ``"delaunay"``: every Delaunay edge. ``"gabriel"``: Delaunay edges with no other cell inside or
         on their diametral circle (see the module docstring).
+    algorithm : {"auto", "delaunay", "knn"}
+        How the Gabriel graph is found: filtering a Delaunay triangulation, or (same edges, faster for
+        large layouts) testing each cell's nearest neighbours with a proof that no farther cell can be a
+        Gabriel neighbour (see :func:`_gabriel_knn`). ``auto`` uses knn from 20 000 cells on.
 
     Examples
     --------
@@ -183,6 +190,12 @@ def first_shell_edges(points_um, *, method: str = "gabriel") -> np.ndarray:
     s = np.linalg.svd(centred, compute_uv=False)
     if s[1] <= _COLLINEAR_RTOL * s[0]:  # a row: neighbours are the adjacent cells along it
         return _row_edges(centred)
+    if algorithm not in ("auto", "delaunay", "knn"):
+        raise ModelError(f"first-shell algorithm must be 'auto', 'delaunay' or 'knn', got {algorithm!r}")
+    if method == "gabriel" and (algorithm == "knn" or (algorithm == "auto" and n >= _KNN_FROM)):
+        edges = _gabriel_knn(pts)
+        if edges is not None:
+            return edges
     try:
         tri = Delaunay(pts, qhull_options="Qbb Qz Q12")
     except QhullError:
@@ -199,11 +212,104 @@ def first_shell_edges(points_um, *, method: str = "gabriel") -> np.ndarray:
     pa, pb, pc = pts[edges[:, 0]], pts[edges[:, 1]], pts[opposite]
     va, vb = pa - pc, pb - pc
     dot = np.einsum("ij,ij->i", va, vb)
-    # the opposite cell lies inside or on the diametral circle when its angle is >= 90°
-    blocked_here = dot <= _RIGHT_ANGLE_TOL * np.linalg.norm(va, axis=1) * np.linalg.norm(vb, axis=1)
+    # the opposite cell lies inside or on the diametral circle when its angle is >= 90° (the same
+    # relative tolerance as in _gabriel_knn, so both find the same edges)
+    blocked_here = dot <= _RIGHT_ANGLE_TOL * (np.einsum("ij,ij->i", va, va) + np.einsum("ij,ij->i", pb - pa, pb - pa))
     blocked = np.zeros(unique_key.size, dtype=bool)
     blocked[inverse[blocked_here]] = True
     return unique_edges[~blocked]
+
+
+def _arcs_cover_circle(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Whether the open arcs (centre ± half) (radians, rows of arcs) cover the whole circle, per row."""
+    valid = half > 0
+    start = np.where(valid, np.mod(centre - half, 2 * np.pi), np.inf)
+    end = np.where(valid, start + 2 * half, -np.inf)
+    starts = np.concatenate([start, start + 2 * np.pi], axis=1)  # doubled: arcs wrapping past 2π
+    ends = np.concatenate([end, end + 2 * np.pi], axis=1)
+    order = np.argsort(starts, axis=1)
+    starts = np.take_along_axis(starts, order, axis=1)
+    ends = np.maximum.accumulate(np.take_along_axis(ends, order, axis=1), axis=1)
+    goal = starts[:, :1] + 2 * np.pi
+    gap = (starts[:, 1:] > ends[:, :-1]) & (starts[:, 1:] <= goal)
+    first_gap = np.where(gap.any(axis=1), np.argmax(gap, axis=1), ends.shape[1] - 1)
+    return np.isfinite(goal[:, 0]) & (ends[np.arange(ends.shape[0]), first_gap] >= goal[:, 0])
+
+
+def _neighbour_arcs_overlap(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Quick sufficient test of :func:`_arcs_cover_circle`: arcs sorted by centre overlap their successor."""
+    order = np.argsort(centre, axis=1)
+    c = np.take_along_axis(centre, order, axis=1)
+    h = np.take_along_axis(half, order, axis=1)
+    gaps = np.diff(np.concatenate([c, c[:, :1] + 2 * np.pi], axis=1), axis=1)
+    return np.all(gaps < h + np.roll(h, -1, axis=1), axis=1)
+
+
+def _gabriel_knn(pts: np.ndarray) -> np.ndarray | None:
+    """The Gabriel graph from nearest-neighbour lists, exact, or None when a fallback is needed.
+
+    For cell i with its k nearest neighbours (the farthest at distance R), a listed neighbour j is a
+    Gabriel neighbour iff no other listed cell lies inside or on the circle over i-j (every such cell is
+    nearer to i than j, so it is listed). A cell beyond R in direction u is hidden by a listed cell q when
+    cos(u, q) > |q|/R, and cannot exist where the circle of radius R around i leaves the convex hull
+    (cos(u, n_f) > h_f/R for a hull side f at distance h_f). When those arcs cover every direction the
+    list is complete; otherwise k is doubled for that cell.
+    """
+    from scipy.spatial import ConvexHull
+
+    n = pts.shape[0]
+    tree = cKDTree(pts)
+    hull = ConvexHull(pts)
+    normals, offsets = hull.equations[:, :2], hull.equations[:, 2]
+    normal_angle = np.arctan2(normals[:, 1], normals[:, 0])
+    pending = np.arange(n)
+    k = _KNN_START
+    found = []
+    first_round = True
+    while pending.size:
+        kk = min(k, n - 1)
+        still = []
+        chunk = max(256, _KNN_CHUNK * _KNN_START**2 // kk**2)  # bounded (m, k, k) temporaries
+        for start in range(0, pending.size, chunk):
+            cells = pending[start:start + chunk]
+            dist, idx = tree.query(pts[cells], k=kk + 1, workers=2)
+            dist, idx = dist[:, 1:], idx[:, 1:]  # column 0 is the cell itself (positions are distinct)
+            q = pts[idx] - pts[cells, None, :]
+            qx, qy = q[..., 0], q[..., 1]
+            r2 = dist**2
+            # listed cell t blocks candidate s when its angle over i-s is >= 90°, i.e. when
+            # |q_t|² - q_t.q_s <= 0 (with a relative tolerance, so cells on the circle block)
+            lhs = r2[:, :, None] - (qx[:, :, None] * qx[:, None, :] + qy[:, :, None] * qy[:, None, :])
+            blocked = lhs <= _RIGHT_ANGLE_TOL * (r2[:, :, None] + r2[:, None, :])
+            blocked[:, np.arange(kk), np.arange(kk)] = False
+            gabriel = ~blocked.any(axis=1)
+            rows, cols = np.nonzero(gabriel)
+            found.append(np.column_stack([cells[rows], idx[rows, cols]]))
+            if kk == n - 1:
+                continue  # every cell was listed: complete
+            radius = dist[:, -1:]
+            centre = np.arctan2(q[..., 1], q[..., 0])
+            half = np.arccos(np.clip(dist / radius, -1.0, 1.0))
+            if not first_round:  # hull sides within reach (interior cells are settled in round one)
+                h = -(pts[cells] @ normals.T + offsets)  # distance to each hull side, >= 0 inside
+                near = h < radius
+                centre = np.concatenate([centre, np.broadcast_to(normal_angle, h.shape)], axis=1)
+                half = np.concatenate([half, np.where(near, np.arccos(np.clip(h / radius, 0.0, 1.0)), 0.0)],
+                                      axis=1)
+            covered = _neighbour_arcs_overlap(centre, half) if first_round else np.zeros(cells.size, dtype=bool)
+            if not covered.all():
+                covered[~covered] = _arcs_cover_circle(centre[~covered], half[~covered])
+            still.append(cells[~covered])
+        pending = np.concatenate(still) if still else np.empty(0, dtype=np.intp)
+        first_round = False
+        if pending.size and k >= _KNN_MAX:
+            return None
+        k *= 2
+    edges = np.concatenate(found)
+    edges.sort(axis=1)
+    key = np.sort(edges[:, 0].astype(np.int64) * n + edges[:, 1])
+    key = key[np.r_[True, key[1:] != key[:-1]]]
+    return np.column_stack([key // n, key % n]).astype(np.intp)
 
 
 def _row_edges(centred: np.ndarray) -> np.ndarray:

@@ -8,7 +8,7 @@ from scipy.spatial import Delaunay
 
 from models.errors import LayoutError, ModelError
 from models.pair_map import PairMap
-from models.rules import first_shell_edges, influence
+from models.rules import _gabriel_knn, first_shell_edges, influence
 
 ROW_D = np.array([12.0, 18.0, 25.0, 40.0, 60.0, 90.0])
 ANTE = np.array([0.88, 0.92, 0.95, 0.985, 0.997, 1.0])
@@ -239,3 +239,25 @@ def test_first_shell_of_an_almost_straight_row_skips_hidden_cells():
     x = np.arange(8) * 20.0
     pts = np.column_stack([x, 1e-3 * (-1.0) ** np.arange(8)])
     assert first_shell_edges(pts).tolist() == [[k, k + 1] for k in range(7)]
+
+
+def _layouts():
+    rng = np.random.default_rng(11)
+    g = np.stack(np.meshgrid(np.arange(40), np.arange(40)), -1).reshape(-1, 2) * 20.0
+    theta = np.radians(17.0)
+    rot = np.array([[np.cos(theta), np.sin(theta)], [-np.sin(theta), np.cos(theta)]])
+    return {
+        "uniform random": rng.uniform(0, 1000, (2500, 2)),
+        "jittered grid": g + rng.uniform(-5, 5, g.shape),
+        "perfect grid": g,
+        "rotated perfect grid": g @ rot,
+        "clusters and gaps": np.concatenate([rng.normal(c, 25, (150, 2)) for c in rng.uniform(0, 3000, (10, 2))]),
+    }
+
+
+@pytest.mark.parametrize("name", list(_layouts()))
+def test_nearest_neighbour_algorithm_finds_the_same_first_shell_as_delaunay(name):
+    pts = _layouts()[name]
+    assert np.array_equal(first_shell_edges(pts, algorithm="knn"), first_shell_edges(pts, algorithm="delaunay"))
+    if name != "clusters and gaps":  # there the neighbour lists cannot prove completeness: Delaunay fallback
+        assert _gabriel_knn(pts) is not None
