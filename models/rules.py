@@ -110,12 +110,13 @@ def _validate_positions(positions_um) -> np.ndarray:
 
 
 def _merge_duplicates(pts: np.ndarray):
-    """Representative row of each position (the first row with exactly that position)."""
-    dup = cKDTree(pts).query_pairs(0.0, output_type="ndarray")
+    """Representative row of each position (the first row with exactly that position), and the KD-tree."""
+    tree = cKDTree(pts)
+    dup = tree.query_pairs(0.0, output_type="ndarray")
     rep = np.arange(pts.shape[0])
     if dup.size:
         np.minimum.at(rep, dup[:, 1], dup[:, 0])
-    return rep
+    return rep, tree
 
 
 class _PairEvaluator:
@@ -158,7 +159,8 @@ class _PairEvaluator:
         return fwd, bwd
 
 
-def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "auto") -> np.ndarray:
+def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "auto",
+                      tree: cKDTree | None = None) -> np.ndarray:
     """Undirected first-shell edges (k, 2) with ``i < j``, sorted, of distinct positions.
 
     Parameters
@@ -172,6 +174,8 @@ def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "a
         How the Gabriel graph is found: filtering a Delaunay triangulation, or (same edges, faster for
         large layouts) testing each cell's nearest neighbours with a proof that no farther cell can be a
         Gabriel neighbour (see :func:`_gabriel_knn`). ``auto`` uses knn from 20 000 cells on.
+    tree : cKDTree, optional
+        A KD-tree of ``points_um`` already built (saves building it again).
 
     Examples
     --------
@@ -193,7 +197,7 @@ def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "a
     if algorithm not in ("auto", "delaunay", "knn"):
         raise ModelError(f"first-shell algorithm must be 'auto', 'delaunay' or 'knn', got {algorithm!r}")
     if method == "gabriel" and (algorithm == "knn" or (algorithm == "auto" and n >= _KNN_FROM)):
-        edges = _gabriel_knn(pts)
+        edges = _gabriel_knn(pts, tree)
         if edges is not None:
             return edges
     try:
@@ -245,7 +249,7 @@ def _neighbour_arcs_overlap(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
     return np.all(gaps < h + np.roll(h, -1, axis=1), axis=1)
 
 
-def _gabriel_knn(pts: np.ndarray) -> np.ndarray | None:
+def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None) -> np.ndarray | None:
     """The Gabriel graph from nearest-neighbour lists, exact, or None when a fallback is needed.
 
     For cell i with its k nearest neighbours (the farthest at distance R), a listed neighbour j is a
@@ -258,7 +262,7 @@ def _gabriel_knn(pts: np.ndarray) -> np.ndarray | None:
     from scipy.spatial import ConvexHull
 
     n = pts.shape[0]
-    tree = cKDTree(pts)
+    tree = cKDTree(pts) if tree is None else tree
     hull = ConvexHull(pts)
     normals, offsets = hull.equations[:, :2], hull.equations[:, 2]
     normal_angle = np.arctan2(normals[:, 1], normals[:, 0])
@@ -394,7 +398,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     if measurand not in pair_map.psi:
         raise ModelError(f"the pair map has no {measurand!r}; it holds {', '.join(pair_map.measurands)}")
     notes: list[str] = []
-    rep = _merge_duplicates(pts_in)
+    rep, tree = _merge_duplicates(pts_in)
     unique_rows = np.flatnonzero(rep == np.arange(rep.size))
     if unique_rows.size < rep.size:
         notes.append(f"{rep.size - unique_rows.size} cell(s) share the exact position of another cell and were merged "
@@ -402,7 +406,8 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     to_unique = np.searchsorted(unique_rows, rep)
     pts = pts_in[unique_rows]
     m = pts.shape[0]
-    tree = cKDTree(pts)
+    if m < rep.size:
+        tree = cKDTree(pts)
     _check_min_distance(tree, pts, unique_rows, pair_map)
     evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers)
     psi_u: dict[str, np.ndarray] = {}
@@ -415,15 +420,12 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
     i, j = pairs[:, 0], pairs[:, 1]
     fwd, bwd = evaluate(i, j)
-    obs = np.concatenate([i, j])
-    nb = np.concatenate([j, i])
-    val = np.concatenate([fwd, bwd])
-    del fwd, bwd
     if "product" in rules:
-        log_sum = np.bincount(obs, weights=np.log(val), minlength=m)
+        # sum of logs per cell, from both sides of every pair (no concatenated copies of the pair list)
+        log_sum = np.bincount(i, weights=np.log(fwd), minlength=m) + np.bincount(j, weights=np.log(bwd), minlength=m)
         psi_product = np.exp(log_sum)
         if not pair_map.reaches_one_everywhere:
-            partners_within = np.bincount(obs, minlength=m)
+            partners_within = np.bincount(i, minlength=m) + np.bincount(j, minlength=m)
             unknown_cells = partners_within < m - 1
             if np.any(unknown_cells):
                 psi_product[unknown_cells] = np.nan
@@ -432,11 +434,13 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
                              "have unknown factors (use a map that reaches 1, or the neighbourhood rule)")
         psi_u["product"] = psi_product
         if "product" in neighbours_for:
-            differs = val != 1.0
-            nb_u["product"] = _csr(obs[differs], nb[differs], m)
-    relevant = val < threshold
-    obs_r, nb_r, val_r = obs[relevant], nb[relevant], val[relevant]
-    del obs, nb, val
+            df, db = fwd != 1.0, bwd != 1.0
+            nb_u["product"] = _csr(np.concatenate([i[df], j[db]]), np.concatenate([j[df], i[db]]), m)
+    rf, rb = fwd < threshold, bwd < threshold
+    obs_r = np.concatenate([i[rf], j[rb]])
+    nb_r = np.concatenate([j[rf], i[rb]])
+    val_r = np.concatenate([fwd[rf], bwd[rb]])
+    del fwd, bwd, rf, rb, pairs, i, j
     n_relevant = np.bincount(obs_r, minlength=m)
     if "critical" in rules:
         psi_u["critical"] = _exact_products(obs_r, val_r, m)
@@ -444,7 +448,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         nb_u["critical"] = _csr(obs_r, nb_r, m)
 
     if "nearest" in rules or "nearest" in neighbours_for:
-        edges = first_shell_edges(pts, method=first_shell)
+        edges = first_shell_edges(pts, method=first_shell, tree=tree)
         ei, ej = edges[:, 0], edges[:, 1]
         fwd, bwd = evaluate(ei, ej, beyond="nan")
         obs_n = np.concatenate([ei, ej])
