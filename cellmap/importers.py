@@ -17,6 +17,10 @@ import pandas as pd
 from cellmap.measure import CELL_COLUMNS, TABLE_SCHEMA_VERSION, LabelImageError
 
 
+# Label ids below this are relabelled through a lookup table (linear time, 4 bytes per possible id).
+_DENSE_ID_LIMIT = 1 << 26
+
+
 class PointsTableError(ValueError):
     """A centroid table that lacks coordinates or holds invalid values."""
 
@@ -47,8 +51,6 @@ def import_labels(source, *, shape: tuple[int, int] | None = None) -> np.ndarray
     >>> import_labels(np.array([[0, 7, 7], [3, 0, 9]])).tolist()
     [[0, 2, 2], [1, 0, 3]]
     """
-    from skimage.segmentation import relabel_sequential
-
     name = Path(source).name if isinstance(source, (str, os.PathLike)) else "the label array"
     array = _read_label_file(Path(source)) if isinstance(source, (str, os.PathLike)) else np.asarray(source)
     if array.ndim > 2:  # e.g. a (1, Y, X) stack written by a notebook
@@ -67,8 +69,24 @@ def import_labels(source, *, shape: tuple[int, int] | None = None) -> np.ndarray
         raise LabelImageError(f"{name}: expected integer instance labels, got dtype {array.dtype}")
     if array.size and array.min() < 0:
         raise LabelImageError(f"{name}: expected labels >= 0 (0 = background), got {array.min()}")
-    ids = np.unique(array)
-    ids = ids[ids > 0]
+    return _relabel_sequential(array, name)
+
+
+def _relabel_sequential(array: np.ndarray, name: str) -> np.ndarray:
+    """Ids 1..n in the order of the original values; linear time (a lookup table) when ids are dense."""
+    top = int(array.max(initial=0))
+    dense = top < _DENSE_ID_LIMIT
+    if dense:
+        present = np.zeros(top + 1, dtype=bool)
+        rows_per_chunk = max(1, (1 << 22) // max(array.shape[1], 1))
+        for start in range(0, array.shape[0], rows_per_chunk):  # chunks keep the int copies small
+            chunk = array[start:start + rows_per_chunk].ravel().astype(np.intp, copy=False)
+            present |= np.bincount(chunk, minlength=top + 1) > 0
+        present[0] = False
+        ids = np.flatnonzero(present)
+    else:  # sparse huge ids (hashes): sort instead
+        ids = np.unique(array)
+        ids = ids[ids > 0]
     if len(ids) == 1:
         from scipy import ndimage as ndi
 
@@ -79,8 +97,13 @@ def import_labels(source, *, shape: tuple[int, int] | None = None) -> np.ndarray
                 "instance labels (one id per cell)")
     if len(ids) >= np.iinfo(np.int32).max:
         raise LabelImageError(f"{name}: too many labels ({len(ids)})")
-    relabelled, _, _ = relabel_sequential(array)
-    return relabelled.astype(np.int32, copy=False)
+    if dense:
+        lookup = np.zeros(top + 1, dtype=np.int32)
+        lookup[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
+        return lookup[array]
+    from skimage.segmentation import relabel_sequential
+
+    return relabel_sequential(array)[0].astype(np.int32, copy=False)
 
 
 def import_points(source, *, pixel_size_um: float, image_shape: tuple[int, int]) -> pd.DataFrame:

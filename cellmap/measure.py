@@ -67,20 +67,12 @@ def measure_cells(labels: np.ndarray, *, pixel_size_um: float, **metadata) -> pd
     >>> bool(cells.loc[0, "touches_border"])
     True
     """
-    from skimage.measure import regionprops_table
-
     labels = check_labels(labels)
     _check_positive(pixel_size_um, "pixel_size_um")
     px = float(pixel_size_um)
     n_rows, n_cols = labels.shape
-    props = regionprops_table(labels, properties=("label", "area", "centroid", "moments_central"))
-    ids = props["label"].astype(np.int64)
-    area_px = props["area"].astype(float)
-    row, col = props["centroid-0"], props["centroid-1"]
+    ids, area_px, row, col, mu_rr, mu_cc, mu_rc = _label_moments(labels)
     # Second moments in the physical frame (x = col, y = -row): the sign of the xy term flips.
-    mu_rr = props["moments_central-2-0"] / area_px if len(ids) else np.zeros(0)
-    mu_cc = props["moments_central-0-2"] / area_px if len(ids) else np.zeros(0)
-    mu_rc = props["moments_central-1-1"] / area_px if len(ids) else np.zeros(0)
     cov_xx, cov_yy, cov_xy = mu_cc, mu_rr, -mu_rc
     half_trace = (cov_xx + cov_yy) / 2
     spread = np.sqrt(((cov_xx - cov_yy) / 2) ** 2 + cov_xy**2)
@@ -110,6 +102,49 @@ def measure_cells(labels: np.ndarray, *, pixel_size_um: float, **metadata) -> pd
         **metadata,
     })
     return cells
+
+
+def _label_moments(labels: np.ndarray, *, pixels_per_chunk: int = 1 << 22):
+    """Per label: id, pixel count, centroid (row, col) and central second moments per pixel.
+
+    Sums of 1, r, c, r², c², rc over the cell pixels are accumulated with ``numpy.bincount`` over chunks
+    of rows: linear in the pixels, memory for one chunk only, and many times faster than per-region
+    properties when there are tens of thousands of cells. Integer coordinates keep the sums exact in
+    float64 up to 2**53.
+    """
+    n_rows, n_cols = labels.shape
+    n_bins = int(labels.max(initial=0)) + 1
+    if n_bins > 1 << 22:  # large ids (6 sums of 8 bytes per possible id): count over 1..n, map back
+        from skimage.segmentation import relabel_sequential
+
+        compact, _, inverse = relabel_sequential(labels)
+        ids, *rest = _label_moments(compact, pixels_per_chunk=pixels_per_chunk)
+        return (np.asarray(inverse[ids], dtype=np.int64), *rest)
+    rows_per_chunk = max(1, pixels_per_chunk // max(n_cols, 1))
+    sums = np.zeros((6, n_bins))
+    for start in range(0, n_rows, rows_per_chunk):
+        block = labels[start:start + rows_per_chunk]
+        # Only the cell pixels: a sparse layer is mostly background.
+        where = np.flatnonzero(block)
+        if where.size == 0:
+            continue
+        flat = block.ravel()[where].astype(np.intp, copy=False)
+        r = (where // n_cols + start).astype(np.float64)
+        c = (where % n_cols).astype(np.float64)
+        sums[0] += np.bincount(flat, minlength=n_bins)
+        sums[1] += np.bincount(flat, r, minlength=n_bins)
+        sums[2] += np.bincount(flat, c, minlength=n_bins)
+        sums[3] += np.bincount(flat, r * r, minlength=n_bins)
+        sums[4] += np.bincount(flat, c * c, minlength=n_bins)
+        sums[5] += np.bincount(flat, r * c, minlength=n_bins)
+    ids = np.flatnonzero(sums[0])
+    ids = ids[ids > 0]
+    n, s_r, s_c, s_rr, s_cc, s_rc = sums[:, ids]
+    row, col = s_r / n, s_c / n
+    mu_rr = np.maximum(s_rr / n - row**2, 0.0)
+    mu_cc = np.maximum(s_cc / n - col**2, 0.0)
+    mu_rc = s_rc / n - row * col
+    return ids.astype(np.int64), n, row, col, mu_rr, mu_cc, mu_rc
 
 
 def flag_uncertain(cells: pd.DataFrame, *, image_shape: tuple[int, int], pixel_size_um: float,

@@ -35,7 +35,7 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                  cmap: str = DEFAULT_CMAP, vmin: float | None = None, vmax: float | None = None,
                  colorbar_label: str | None = None, title: str | None = None,
                  scale_bar_um: float | None = None, fill_alpha: float = 0.6,
-                 width_in: float = 7.0, max_display_px: int = 4096):
+                 width_in: float = 7.0, max_display_px: int = 2400):
     """Draw the image with its cells coloured by ``cells[column]``.
 
     Parameters
@@ -74,8 +74,9 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
         Figure width in inches.
     max_display_px : int
         Larger images are shown resampled to this many pixels along their longer side (area average for
-        the image, nearest for the labels), which bounds memory and file size; at 300 dpi a 7-inch figure
-        shows about 2000 pixels anyway. Positions stay exact: the extent is that of the full image.
+        the image, nearest for the labels), which bounds time, memory and file size; a 7-inch figure at
+        300 dpi has about 1800 pixels across its image anyway. Positions stay exact: the extent is that
+        of the full image.
 
     Returns
     -------
@@ -118,14 +119,16 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
     fig = Figure(figsize=(width_in, max(fig_height, 2.5) + (0.35 if title else 0.0)), layout="constrained")
     ax = fig.add_subplot()
     shown_image, shown_labels = _display_resolution(image, labels, max_display_px)
-    ax.imshow(_stretch(shown_image), cmap="gray", extent=extent, origin="upper", interpolation="nearest",
-              vmin=0, vmax=1)
-
+    grey = _stretch(shown_image)
     if labels is not None:
-        ax.imshow(_label_layer(shown_labels, cells["id"].to_numpy(), values, colormap, norm, style,
-                               fill_alpha),
-                  extent=extent, origin="upper", interpolation="nearest")
+        # One RGB image, blended here: cheaper to render and save than two layers colour-mapped by matplotlib.
+        layer = _label_layer(shown_labels, cells["id"].to_numpy(), values, colormap, norm, style, fill_alpha)
+        alpha = layer[..., 3:].astype(np.float32) / 255
+        rgb = grey[..., None] * (1 - alpha) + layer[..., :3].astype(np.float32) / 255 * alpha
+        ax.imshow(np.round(rgb * 255).astype(np.uint8), extent=extent, origin="upper", interpolation="nearest")
     else:
+        ax.imshow(grey, cmap="gray", extent=extent, origin="upper", interpolation="nearest", vmin=0, vmax=1)
+    if labels is None:
         patches, colours = [], []
         for x, y, row, value in zip(cells["x_um"], cells["y_um"], cells.itertuples(), values):
             major = getattr(row, "major_axis_um", np.nan)
@@ -302,7 +305,8 @@ def _add_flow_arrow(ax, flow_angle_deg, width_um, height_um, extent) -> None:
     ax.annotate("", xy=(centre_x + dx / 2, centre_y + dy / 2), xytext=(centre_x - dx / 2, centre_y - dy / 2),
                 arrowprops={"arrowstyle": "-|>,head_width=0.4,head_length=0.8", "color": "white", "lw": 2.0,
                             "path_effects": _outline()}, zorder=6)
-    ax.text(centre_x, centre_y - length * 0.6, "flow", color="white", ha="center", va="top", fontsize=9,
+    label_y = centre_y - abs(dy) / 2 - 0.02 * min(width_um, height_um)  # just below the arrow
+    ax.text(centre_x, label_y, "flow", color="white", ha="center", va="top", fontsize=9,
             zorder=6, path_effects=_outline())
 
 

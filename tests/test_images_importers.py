@@ -108,3 +108,8 @@ def test_points_become_discs_split_between_close_neighbours():
     assert labels[10, 10] == 1 and labels[10, 16] == 2 and labels[30, 40] == 3
     assert labels[10, 12] == 1 and labels[10, 14] == 2  # the overlap goes to the nearer centre
     assert (labels == 3).sum() == pytest.approx(np.pi * 9, rel=0.15)
+
+
+def test_sparse_huge_ids_are_relabelled_too():
+    labels = np.array([[0, 2**40], [5, 2**40]], dtype=np.int64)
+    np.testing.assert_array_equal(import_labels(labels), [[0, 2], [1, 2]])

@@ -162,3 +162,30 @@ def test_reading_a_table_without_coordinates_is_an_error(tmp_path):
     (tmp_path / "t.csv").write_text("a,b\n1,2\n")
     with pytest.raises(ValueError, match="x_um"):
         read_cells_csv(tmp_path / "t.csv")
+
+
+def test_moments_match_scikit_image_regionprops():
+    from skimage.measure import regionprops_table
+    from skimage.segmentation import expand_labels
+
+    rng = np.random.default_rng(5)
+    seeds = np.zeros((300, 400), np.int32)
+    seeds[rng.integers(0, 300, 60), rng.integers(0, 400, 60)] = rng.permutation(np.arange(1, 61)) * 7
+    labels = expand_labels(seeds, distance=12)
+    cells = measure_cells(labels, pixel_size_um=1.0)
+    props = regionprops_table(labels, properties=("label", "area", "centroid", "axis_major_length",
+                                                  "axis_minor_length"))
+    assert cells["id"].tolist() == props["label"].tolist()
+    np.testing.assert_allclose(cells["area_um2"], props["area"])
+    np.testing.assert_allclose(cells["x_um"], props["centroid-1"])
+    np.testing.assert_allclose(cells["y_um"], 299 - props["centroid-0"])
+    np.testing.assert_allclose(cells["major_axis_um"], props["axis_major_length"], rtol=1e-9)
+    np.testing.assert_allclose(cells["minor_axis_um"], props["axis_minor_length"], rtol=1e-9, atol=1e-9)
+
+
+def test_huge_sparse_ids_are_measured_under_their_own_ids():
+    labels = np.zeros((20, 20), np.int64)
+    labels[2:5, 2:5] = 2**40
+    labels[10:14, 10:12] = 3
+    cells = measure_cells(labels, pixel_size_um=1.0)
+    assert cells["id"].tolist() == [3, 2**40] and cells["area_um2"].tolist() == [8.0, 9.0]
