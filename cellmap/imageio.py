@@ -8,8 +8,10 @@ The pixel size is taken from the first of these that the file carries, and the s
 
 1. ``"ome"``: OME-XML ``PhysicalSizeX``/``PhysicalSizeY`` with their units;
 2. ``"imagej"``: the ImageJ ``unit`` string (µm, um, micron, nm, mm, ...) with the resolution tags;
-3. ``"metamorph"``: the MetaMorph ``UIC1tag`` ``XCalibration``/``YCalibration`` (STK) or the MetaSeries
-   ``spatial-calibration-x``/``-y`` of the image description;
+3. vendor tags: ``"metamorph"``, the MetaMorph ``UIC1tag`` ``XCalibration``/``YCalibration`` (STK) or
+   the MetaSeries ``spatial-calibration-x``/``-y`` of the image description; ``"nis-elements"``, the Nikon
+   NIS-Elements private tag 65326 (µm per pixel), trusted only beside NIS's own ``SLx`` metadata tags
+   (65330/65331), since a private tag number means nothing on its own;
 4. ``"resolution-tags"``: the baseline TIFF ``XResolution``/``YResolution`` in inch or cm (PNG: ``pHYs``
    in metres), ignoring unit-less values and screen/print defaults (coarser than 1000 dpi, e.g. 72 dpi);
 5. ``"user"``: the caller's ``pixel_size_um``, which overrides all of the above.
@@ -28,7 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
-PIXEL_SIZE_SOURCES = ("ome", "imagej", "metamorph", "resolution-tags", "user")
+PIXEL_SIZE_SOURCES = ("ome", "imagej", "metamorph", "nis-elements", "resolution-tags", "user")
+
+# Nikon NIS-Elements private tags: calibration in µm/px, and the binary metadata blocks that prove the
+# writer (they hold "SLx..." class names in UTF-16).
+_NIS_CALIBRATION_TAG = 65326
+_NIS_METADATA_TAGS = (65330, 65331)
 
 # Length units as written by OME, ImageJ, MetaMorph and others, in µm per unit.
 _UNIT_IN_UM = {
@@ -86,7 +93,8 @@ class MicroscopyImage:
     pixel_size_um : float
         Side of a (square) pixel in µm.
     pixel_size_source : str
-        Where ``pixel_size_um`` came from: one of ``PIXEL_SIZE_SOURCES``.
+        Where ``pixel_size_um`` came from: one of ``PIXEL_SIZE_SOURCES`` (``"ome"``, ``"imagej"``,
+        ``"metamorph"``, ``"nis-elements"``, ``"resolution-tags"``, ``"user"``).
     axes : str
         The axes of the file's data as tifffile names them (e.g. ``"TZCYX"``, ``"YXS"``), before selection.
     shape : tuple of int
@@ -195,7 +203,8 @@ def read_image(path: str | os.PathLike, *, channel: int | None = None, z: int | 
         size, source = file_size, file_source
     else:
         raise PixelSizeError(
-            f"no pixel size in {path.name} (no OME, ImageJ, MetaMorph or calibrated resolution tags); "
+            f"no pixel size in {path.name} (no OME, ImageJ, MetaMorph, NIS-Elements or calibrated "
+            "resolution tags); "
             "give it with --pixel-size-um"
         )
     return MicroscopyImage(
@@ -418,6 +427,7 @@ def _tiff_pixel_size(tif, series) -> tuple[float | None, str | None]:
         ("ome", lambda: _ome_pixel_size(tif.ome_metadata) if tif.is_ome else None),
         ("imagej", lambda: _imagej_pixel_size(tif.imagej_metadata, page) if tif.is_imagej else None),
         ("metamorph", lambda: _metamorph_pixel_size(tif)),
+        ("nis-elements", lambda: _nis_elements_pixel_size(page)),
         ("resolution-tags", lambda: _resolution_tag_pixel_size(page)),
     )
     for source, reader in readers:
@@ -482,6 +492,21 @@ def _metamorph_pixel_size(tif) -> float | None:
                      if k in plane]
             return _isotropic(sizes, "MetaSeries spatial-calibration")
     return None
+
+
+def _nis_elements_pixel_size(page) -> float | None:
+    if _NIS_CALIBRATION_TAG not in page.tags:
+        return None
+    signature = "SLx".encode("utf-16-le")
+    if not any(isinstance(page.tags[t].value, bytes) and signature in page.tags[t].value
+               for t in _NIS_METADATA_TAGS if t in page.tags):
+        return None
+    value = page.tags[_NIS_CALIBRATION_TAG].value
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return None
+    if value == 1.0:
+        return None  # exactly 1 µm/px looks like a default, not a calibration: refuse it, never assume it
+    return _isotropic([float(value)], "NIS-Elements calibration tag 65326")
 
 
 def _resolution_tag_pixel_size(page) -> float | None:

@@ -174,11 +174,27 @@ def test_user_pixel_size_overrides_the_file_and_the_file_value_is_kept(shared_da
 
 
 @pytest.mark.data
-def test_uncalibrated_usiigaci_image_needs_the_user_size(shared_data):
-    path = shared_data / "usiigaci" / "set1" / "raw.tif"
-    with pytest.raises(PixelSizeError, match="--pixel-size-um"):
-        read_image(path)
-    assert read_image(path, pixel_size_um=0.87).pixel_size_um == 0.87
+def test_usiigaci_nis_elements_calibration_matches_the_optics(shared_data):
+    """The README derives about 0.87 µm/px from the optics; NIS-Elements wrote 0.8708 in its tag 65326."""
+    image = read_image(shared_data / "usiigaci" / "set1" / "raw.tif")
+    assert image.pixel_size_source == "nis-elements"
+    assert image.pixel_size_um == pytest.approx(0.87, abs=0.005)
+
+
+def _nis_tags(calibration, signature=True):
+    block = ("SLxPictureMetadata" if signature else "SomethingElse").encode("utf-16-le")
+    return [(65326, "d", 1, calibration, True), (65331, 7, len(block), block, True)]
+
+
+def test_nis_elements_tag_counts_only_beside_its_own_metadata(tmp_path):
+    path = tmp_path / "nis.tif"
+    tifffile.imwrite(path, _noise((10, 10)), extratags=_nis_tags(0.33))
+    assert (read_image(path).pixel_size_um, read_image(path).pixel_size_source) == (0.33, "nis-elements")
+    for name, tags in {"foreign.tif": _nis_tags(0.33, signature=False), "uncalibrated.tif": _nis_tags(1.0),
+                       "bare.tif": _nis_tags(0.33)[:1]}.items():
+        tifffile.imwrite(tmp_path / name, _noise((10, 10)), extratags=tags)
+        with pytest.raises(PixelSizeError, match="no pixel size"):
+            read_image(tmp_path / name)
 
 
 @pytest.mark.parametrize("resolution, unit", [((72, 72), "INCH"), ((96, 96), "INCH"), ((1, 1), "NONE"),
