@@ -17,6 +17,9 @@ The pixel size is taken from the first of these that the file carries, and the s
 5. ``"user"``: the caller's ``pixel_size_um``, which overrides all of the above.
 
 With none of them the reader raises :class:`PixelSizeError`; it never assumes 1 µm/px.
+
+Of a multi-page TIFF (hyperstack, OME, page sequence) only the page of the chosen plane is read, so one
+plane of a many-gigabyte time lapse costs the memory of that plane.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                  cmap: str = DEFAULT_CMAP, vmin: float | None = None, vmax: float | None = None,
                  colorbar_label: str | None = None, title: str | None = None,
                  scale_bar_um: float | None = None, fill_alpha: float = 0.6,
-                 width_in: float = 7.0, max_display_px: int = 2400):
+                 width_in: float = 7.0, max_display_px: int = 2400, mark_uncertain: bool = True):
     """Draw the image with its cells coloured by ``cells[column]``.
 
     Parameters
@@ -77,6 +77,9 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
         the image, nearest for the labels), which bounds time, memory and file size; a 7-inch figure at
         300 dpi has about 1800 pixels across its image anyway. Positions stay exact: the extent is that
         of the full image.
+    mark_uncertain : bool
+        Mark the cells of a boolean ``uncertain`` column (see :func:`cellmap.measure.flag_uncertain`)
+        with a red cross.
 
     Returns
     -------
@@ -168,6 +171,16 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                 raise KeyError(f"link ({a}, {b}) names a cell id not in the table")
             segments.append([position[int(a)], position[int(b)]])
         ax.add_collection(LineCollection(segments, colors="#ff7f0e", linewidths=0.9, label="neighbour link"))
+
+    if mark_uncertain and "uncertain" in cells.columns:
+        flagged = cells["uncertain"].astype(bool).to_numpy()
+        if flagged.any():
+            ax.scatter(cells["x_um"].to_numpy()[flagged], cells["y_um"].to_numpy()[flagged], marker="x",
+                       s=14, linewidths=0.9, color="#ff4040", zorder=4,
+                       label="uncertain (critical area past the border)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="lower left", fontsize=7, facecolor="black", edgecolor="none", framealpha=0.6,
+                  labelcolor="white")
 
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])

@@ -192,3 +192,16 @@ def test_large_images_are_shown_resampled_with_cells_in_place():
     for _, cell in cells.iterrows():
         expected = np.array(matplotlib.colormaps["viridis"](cell["psi_critical"])[:3])
         assert np.abs(_pixel_at(fig, ax, cell["x_um"], cell["y_um"], rgb) - expected).max() < 0.03
+
+
+def test_uncertain_cells_are_marked_and_explained_in_a_legend():
+    image, labels, cells = _scene()
+    cells["uncertain"] = [True, False]
+    fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, links=[(1, 2)])
+    ax = fig.axes[0]
+    (marks,) = ax.collections[-1:]
+    assert marks.get_offsets().tolist() == [[cells["x_um"][0], cells["y_um"][0]]]
+    texts = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert texts == ["neighbour link", "uncertain (critical area past the border)"]
+    plain = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, mark_uncertain=False)
+    assert plain.axes[0].get_legend() is None
