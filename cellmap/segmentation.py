@@ -68,7 +68,7 @@ PHASE_DEFAULTS: dict[str, float] = {
 }
 
 #: Images with more pixels than this are segmented in overlapping tiles (bounded memory).
-DEFAULT_TILE_PX = 4096
+DEFAULT_TILE_PX = 2048
 
 
 class SegmentationError(ValueError):
@@ -167,6 +167,18 @@ def _line(length_px: int, angle_rad: float) -> np.ndarray:
     dx, dy = c * math.cos(angle_rad), c * math.sin(angle_rad)
     cv2.line(kernel, (round(c - dx), round(c - dy)), (round(c + dx), round(c + dy)), 1, 1)
     return kernel
+
+
+def _blur(image: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian blur; wide ones (sigma > 8 px) on a grid 4 px per sigma finer than needed, then
+    interpolated back (the result is smooth at that scale anyway, and 20x faster)."""
+    if sigma_px <= 8:
+        return cv2.GaussianBlur(image, (0, 0), sigma_px)
+    factor = int(sigma_px // 4)
+    rows, cols = image.shape
+    small = cv2.resize(image, (max(1, cols // factor), max(1, rows // factor)), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma_px / factor, borderType=cv2.BORDER_REFLECT)
+    return cv2.resize(small, (cols, rows), interpolation=cv2.INTER_LINEAR)
 
 
 def _remove_small(mask: np.ndarray, min_area_px: float) -> np.ndarray:
@@ -310,7 +322,7 @@ def _nuclei_tile(image: np.ndarray, pixel_size_um: float, s: dict[str, float]) -
 def _phase_tile(image: np.ndarray, pixel_size_um: float, s: dict[str, float]) -> np.ndarray:
     px = pixel_size_um
     data = image.astype(np.float32)
-    illumination = cv2.GaussianBlur(data, (0, 0), s["flatten_um"] / px)
+    illumination = _blur(data, s["flatten_um"] / px)
     # Relative contrast; the offset keeps a zero-valued background finite.
     flat = data / np.maximum(illumination, 1e-6 * max(float(np.abs(illumination).max()), 1e-30)) - 1.0
     sigma = s["texture_um"] / px
@@ -386,10 +398,13 @@ def segment_tiled(image: np.ndarray, tile_function, *, tile_px: int, overlap_px:
             n = int(labels.max())
             if n == 0:
                 continue
-            index = np.arange(1, n + 1)
-            centroid = np.array(ndi.center_of_mass(np.ones(labels.shape), labels, index)).reshape(-1, 2)
-            centroid = np.nan_to_num(centroid, nan=-1.0)
-            cr, cc = centroid[:, 0] + R0, centroid[:, 1] + C0
+            rows_fg, cols_fg = np.nonzero(labels)
+            ids = labels[rows_fg, cols_fg]
+            count = np.maximum(np.bincount(ids, minlength=n + 1)[1:], 1)
+            cr = np.bincount(ids, rows_fg, minlength=n + 1)[1:] / count + R0
+            cc = np.bincount(ids, cols_fg, minlength=n + 1)[1:] / count + C0
+            # an id absent from the tile has no centroid: place it outside every core
+            cr[np.bincount(ids, minlength=n + 1)[1:] == 0] = -1.0
             own = (cr >= r0) & (cr < r1) & (cc >= c0) & (cc < c1)
             new_id = np.zeros(n + 1, np.int32)
             new_id[1:][own] = np.arange(next_id, next_id + int(own.sum()), dtype=np.int32)
@@ -398,8 +413,11 @@ def segment_tiled(image: np.ndarray, tile_function, *, tile_px: int, overlap_px:
             view = out[R0:R1, C0:C1]
             write = (mapped > 0) & (view == 0)
             view[write] = mapped[write]
-    # Renumber: an object fully overwritten by a neighbour's would leave a gap.
-    return _drop_small_labels(out, 1)
+    # Renumber only if an object was fully covered by a neighbour's (a gap in the ids): saves a copy.
+    present = np.bincount(out.ravel(), minlength=next_id)
+    if (present[1:] == 0).any():
+        return _drop_small_labels(out, 1)
+    return out
 
 
 # ------------------------------------------------------------------------------------------------

@@ -163,3 +163,15 @@ def test_usiigaci_phase_contrast_beats_the_baseline(shared_data):
         assert result.method == "phase"
         scores.append(evaluate(result.labels, truth)["centroid_f1"])
     assert np.mean(scores) >= 0.50
+
+
+def test_merge_ratio_joins_a_split_without_a_neck_but_keeps_a_real_contact():
+    px = 0.5
+    # A peanut: two discs of radius 8 µm, centres 6 µm apart (a shallow waist) -> one object.
+    peanut = np.array([[30.0, 30.0, 8.0, 8.0, 0.0], [36.0, 30.0, 8.0, 8.0, 0.0]])
+    # A contact: centres 14 µm apart (overlap 2 µm, a narrow neck) -> two objects.
+    contact = np.array([[30.0, 30.0, 8.0, 8.0, 0.0], [44.0, 30.0, 8.0, 8.0, 0.0]])
+    for cells, expected in ((peanut, 1), (contact, 2)):
+        image = nuclei_scene(shape=(120, 160), pixel_size_um=px, n_cells=0, cells=cells).image
+        merged = segment_nuclei(image, pixel_size_um=px, seed_separation_um=2.0, merge_ratio=0.8)
+        assert merged.max() == expected

@@ -126,13 +126,18 @@ def load_datasets(data_dir: Path) -> list[dict]:
     return items
 
 
-def _timed(function: Callable[[], np.ndarray], repeats: int) -> tuple[np.ndarray, float]:
-    times = []
+def _timed(function: Callable[[], np.ndarray], repeats: int) -> tuple[np.ndarray, float, float]:
+    """Labels, median wall time and median CPU time (all threads) over ``repeats`` runs.
+
+    The CPU time shows the cost on a loaded shared machine, where wall time also counts waiting.
+    """
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         labels = function()
-        times.append(time.perf_counter() - start)
-    return labels, float(np.median(times))
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return labels, float(np.median(wall)), float(np.median(cpu))
 
 
 def _scores(labels: np.ndarray, truth: np.ndarray) -> dict:
@@ -152,11 +157,11 @@ def measure_accuracy(items: list[dict], *, repeats: int, cross: bool = True) -> 
     rows = []
     for item, method, setting, value in tqdm(jobs, desc="bench segmentation: accuracy", file=sys.stderr):
         run = _segmenter(method, setting, value)
-        labels, seconds = _timed(lambda: run(item["data"], item["pixel_size_um"]), repeats)
+        labels, seconds, cpu = _timed(lambda: run(item["data"], item["pixel_size_um"]), repeats)
         rows.append(dict(dataset=item["dataset"], image=item["image"], method=method,
                          variant=variant_name(method, setting, value), setting=setting or "",
                          value=np.nan if value is None else value, pixel_size_um=item["pixel_size_um"],
-                         pixel_size_source=item["pixel_size_source"], time_s=seconds,
+                         pixel_size_source=item["pixel_size_source"], time_s=seconds, cpu_s=cpu,
                          **_scores(labels, item["truth"])))
     return pd.DataFrame(rows)
 
@@ -175,8 +180,8 @@ def leave_one_out(accuracy: pd.DataFrame, *, dataset: str = "bbbc039", method: s
 
 
 #: Degradation levels of the stability benchmark.
-NOISE_LEVELS = (0.0, 0.02, 0.05, 0.1, 0.2, 0.4)           # SD / (99th - 1st percentile)
-BLUR_LEVELS_UM = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0)           # Gaussian sigma
+NOISE_LEVELS = (0.0, 0.05, 0.1, 0.2, 0.4, 0.8)            # SD / (99th - 1st percentile)
+BLUR_LEVELS_UM = (0.0, 1.0, 2.0, 4.0, 8.0, 12.0)          # Gaussian sigma
 ILLUMINATION_LEVELS = (0.0, 0.2, 0.4, 0.6, 0.8, 0.95)     # ramp amplitude
 DENSITY_LEVELS_PER_MM2 = (250, 500, 1000, 1500, 2000, 3000)   # requested; the achieved is recorded
 
@@ -241,10 +246,10 @@ size, block = int(sys.argv[1]), 2048
 scene = nuclei_scene(shape=(block, block), pixel_size_um=0.645, n_cells=1500, seed=5)
 image = np.tile(scene.image.astype(np.uint16), (size // block, size // block))
 del scene
-start = time.perf_counter()
+start, start_cpu = time.perf_counter(), time.process_time()
 labels = segment_nuclei(image, pixel_size_um=0.645)
-seconds = time.perf_counter() - start
-print(json.dumps(dict(size_px=size, time_s=seconds, n_cells=int(labels.max()),
+seconds, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+print(json.dumps(dict(size_px=size, time_s=seconds, cpu_s=cpu, n_cells=int(labels.max()),
                       peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6)))
 """
 
@@ -257,8 +262,8 @@ def measure_speed(*, repeats: int, large: bool) -> pd.DataFrame:
     for method, scene in tqdm(scenes.items(), desc="bench segmentation: speed", file=sys.stderr):
         run = _segmenter(method, None, None)
         image = scene.image.astype(np.uint16)
-        labels, seconds = _timed(lambda: run(image, scene.pixel_size_um), repeats)
-        rows.append(dict(method=method, size_px=2048, time_s=seconds, repeats=repeats,
+        labels, seconds, cpu = _timed(lambda: run(image, scene.pixel_size_um), repeats)
+        rows.append(dict(method=method, size_px=2048, time_s=seconds, cpu_s=cpu, repeats=repeats,
                          n_cells=int(labels.max()), peak_rss_gb=np.nan, **_scores(labels, scene.labels)))
     if large:
         done = subprocess.run([sys.executable, "-c", _LARGE_SCRIPT, "16384"], capture_output=True,
@@ -283,22 +288,28 @@ def plot_speed_accuracy(accuracy: pd.DataFrame):
     import matplotlib.pyplot as plt
 
     datasets = [d for d in ("bbbc039", "usiigaci") if d in set(accuracy.dataset)]
-    fig, axes = plt.subplots(2, len(datasets), figsize=(6.2 * len(datasets), 8.5), squeeze=False)
+    fig, axes = plt.subplots(2, len(datasets), figsize=(6.4 * len(datasets), 12.5), squeeze=False,
+                             gridspec_kw={"bottom": 0.3, "top": 0.94, "hspace": 0.3})
     for col, dataset in enumerate(datasets):
         table = accuracy[accuracy.dataset == dataset]
         means = table.groupby(["variant", "method"], as_index=False)[["time_s", "ap50", "centroid_f1"]].mean()
+        means = means.sort_values(["method", "variant"]).reset_index(drop=True)
+        means["key"] = np.arange(1, len(means) + 1)
         for row, (metric, label) in enumerate((("ap50", "AP@0.5"), ("centroid_f1", "centroid F1"))):
             ax = axes[row, col]
+            # every image as a faint dot, the mean of each variant as a numbered marker
+            for method, sub in table.groupby("method"):
+                ax.scatter(sub.time_s, sub[metric], color=_COLOURS[method], s=8, alpha=0.18, lw=0)
             for _, point in means.iterrows():
                 is_default = point.variant.endswith("defaults")
                 ax.scatter(point.time_s, point[metric], color=_COLOURS[point.method],
-                           marker="*" if is_default else "o", s=160 if is_default else 36,
-                           edgecolor="black" if is_default else "none", zorder=3)
-                ax.annotate(point.variant.replace(f"{point.method} ", ""), (point.time_s, point[metric]),
-                            fontsize=6.5, xytext=(4, 2), textcoords="offset points")
+                           marker="*" if is_default else "o", s=170 if is_default else 40,
+                           edgecolor="black", lw=0.6, zorder=3)
+                ax.annotate(str(point.key), (point.time_s, point[metric]), fontsize=7,
+                            xytext=(3, 3), textcoords="offset points", zorder=4)
             ax.set_xscale("log")
-            ax.set_xlabel("median time per image (s, log scale)")
-            ax.set_ylabel(f"mean {label} over {table.image.nunique()} images")
+            ax.set_xlabel("time per image (s, median of repeats; log scale)")
+            ax.set_ylabel(f"{label} (dots: images; markers: mean of {table.image.nunique()})")
             ax.set_title(f"{dataset}: {label} against time")
             ax.set_ylim(0, 1)
             ax.grid(alpha=0.3)
@@ -306,11 +317,13 @@ def plot_speed_accuracy(accuracy: pd.DataFrame):
                     ("usiigaci", "centroid_f1"): 0.75}.get((dataset, metric))
             if goal is not None:
                 ax.axhline(goal, color="black", ls=":", lw=1)
-                ax.text(ax.get_xlim()[0], goal + 0.01, f" goal {goal:g}", fontsize=7)
+                ax.text(0.01, goal + 0.01, f"goal {goal:g}", fontsize=7, transform=ax.get_yaxis_transform())
+        key_text = "\n".join(f"{k}: {v}" for k, v in zip(means.key, means.variant))
+        axes[1, col].text(0.0, -0.16, key_text, transform=axes[1, col].transAxes, va="top", fontsize=6.5,
+                          family="monospace")
     handles = [plt.Line2D([], [], color=c, marker="o", ls="", label=m) for m, c in _COLOURS.items()]
     handles.append(plt.Line2D([], [], color="grey", marker="*", ls="", markersize=12, label="defaults"))
     fig.legend(handles=handles, loc="upper center", ncol=4, frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
     return fig
 
 
@@ -365,7 +378,8 @@ def _write_figure(fig, path: Path) -> None:
 def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) -> dict:
     """The figures quoted against the goals of the issue."""
     summary: dict = {}
-    means = accuracy.groupby(["dataset", "variant"])[["ap50", "dsb_mean", "centroid_f1", "time_s"]].mean()
+    means = accuracy.groupby(["dataset", "variant"])[["ap50", "dsb_mean", "centroid_f1", "time_s",
+                                                      "cpu_s"]].mean()
     worst = accuracy.groupby(["dataset", "variant"]).time_s.max()
     for (dataset, variant), row in means.iterrows():
         if variant.endswith("defaults"):
@@ -376,7 +390,7 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
                                                      "centroid_f1": round(float(loo.centroid_f1.mean()), 4)}
     for _, row in speed.iterrows():
         summary[f"speed {row.method} {int(row.size_px)} px"] = {
-            "time_s": round(float(row.time_s), 3),
+            "time_s": round(float(row.time_s), 3), "cpu_s": round(float(row.cpu_s), 3),
             "peak_rss_gb": None if pd.isna(row.peak_rss_gb) else round(float(row.peak_rss_gb), 2)}
     return summary
 
@@ -392,6 +406,7 @@ def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     items = load_datasets(data_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    load_at_start = round(os.getloadavg()[0], 2)
     accuracy = measure_accuracy(items, repeats=repeats)
     loo = leave_one_out(accuracy) if (accuracy.dataset == "bbbc039").any() else pd.DataFrame()
     speed = measure_speed(repeats=repeats, large=large)
@@ -406,5 +421,7 @@ def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int
         _write_figure(plot_stability(table), out_dir / "stability.png")
     summary = summarize(accuracy, loo, speed)
     summary["settings"] = {"nuclei": NUCLEI_DEFAULTS, "phase": PHASE_DEFAULTS}
+    # Timings on a shared machine: the load (runnable processes, 2 cores here) says how shared it was.
+    summary["load_average_1min"] = {"start": load_at_start, "end": round(os.getloadavg()[0], 2)}
     write_text_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
