@@ -43,7 +43,7 @@ _RIGHT_ANGLE_TOL = 1e-9
 _COLLINEAR_RTOL = 1e-10
 _KNN_FROM = 20_000
 _KNN_START, _KNN_MAX = 10, 160
-_KNN_CHUNK = 16_384
+_KNN_CHUNK = 4096
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,11 +273,12 @@ def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None) -> np.ndarray | N
     while pending.size:
         kk = min(k, n - 1)
         still = []
-        chunk = max(256, _KNN_CHUNK * _KNN_START**2 // kk**2)  # bounded (m, k, k) temporaries
+        chunk = max(64, _KNN_CHUNK * _KNN_START**2 // kk**2)  # (m, k, k) temporaries stay in cache
+        all_dist, all_idx = tree.query(pts[pending], k=kk + 1, workers=2)
         for start in range(0, pending.size, chunk):
             cells = pending[start:start + chunk]
-            dist, idx = tree.query(pts[cells], k=kk + 1, workers=2)
-            dist, idx = dist[:, 1:], idx[:, 1:]  # column 0 is the cell itself (positions are distinct)
+            # column 0 is the cell itself (positions are distinct)
+            dist, idx = all_dist[start:start + chunk, 1:], all_idx[start:start + chunk, 1:]
             q = pts[idx] - pts[cells, None, :]
             qx, qy = q[..., 0], q[..., 1]
             r2 = dist**2

@@ -150,3 +150,16 @@ def test_bench_psi_smallest_size_writes_csv_and_chart(tmp_path, capsys):
     assert {r["rule"] for r in rows} == {"product", "nearest", "critical"}
     assert all(float(r["wall_s_median"]) > 0 and float(r["peak_rss_mb"]) > 10 for r in rows)
     assert (tmp_path / "psi_bench.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_psi_critical_area_out_is_mirror_symmetric_and_at_the_threshold(files):
+    tmp, cells, pmap = files
+    crit = tmp / "crit.csv"
+    assert cli.main(["psi", str(cells), "--pair-map", str(pmap), "-o", str(tmp / "o.csv"), "--critical-area-out",
+                     str(crit), "--threshold", "0.9"]) == 0
+    rows = _read(crit)
+    alpha = np.array([float(r["alpha_deg"]) for r in rows])
+    d = np.array([float(r["d_crit_um"]) for r in rows])
+    assert alpha[0] == 0 and alpha[-1] < 360 and np.all(np.diff(alpha) > 0)
+    assert np.allclose(np.interp(360 - alpha, alpha, d, period=360), d, atol=1e-9)
+    assert np.allclose(_full_map()(d, alpha), 0.9, atol=1e-12)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 RULES = ("product", "nearest", "critical")
-SIZES = (1_000, 10_000, 100_000, 1_000_000)
+SIZES = (1_000, 10_000, 100_000, 300_000, 1_000_000)
 DENSITY_PER_MM2 = 2500.0
 JITTER_FRACTION = 0.25
 GOAL_SECONDS = 5.0
@@ -77,29 +77,39 @@ def fitted_exponent(n: np.ndarray, seconds: np.ndarray) -> float:
 
 
 def plot_benchmark(rows: list[dict]):
-    """Wall time against the number of cells per rule (log-log), with an n log n guide and the goal."""
+    """Time (wall: solid, CPU: dashed) and peak memory against the number of cells, log-log, with an
+    n log n guide and the goals."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.5, 4.5), layout="constrained")
-    ax = fig.subplots()
+    fig = Figure(figsize=(11, 4.5), layout="constrained")
+    ax, ax_mem = fig.subplots(1, 2)
     all_n = sorted({r["n_cells"] for r in rows})
-    for rule in RULES:
+    for k, rule in enumerate(RULES):
         sel = [r for r in rows if r["rule"] == rule]
-        if sel:
-            ax.plot([r["n_cells"] for r in sel], [r["wall_s_median"] for r in sel], marker="o", label=rule)
+        if not sel:
+            continue
+        n = [r["n_cells"] for r in sel]
+        ax.plot(n, [r["wall_s_median"] for r in sel], marker="o", color=f"C{k}", label=f"{rule}, wall")
+        ax.plot(n, [r["cpu_s_median"] for r in sel], marker=".", ls="--", color=f"C{k}", label=f"{rule}, CPU")
+        ax_mem.plot(n, [r["peak_rss_mb"] for r in sel], marker="o", color=f"C{k}", label=rule)
     if all_n:
         ref = [r for r in rows if r["rule"] == "product" and r["n_cells"] == all_n[-1]] or rows[-1:]
-        n_ref, t_ref = ref[0]["n_cells"], ref[0]["wall_s_median"]
+        n_ref, t_ref = ref[0]["n_cells"], ref[0]["cpu_s_median"]
         guide = np.array(all_n, dtype=float)
-        ax.plot(guide, t_ref * guide * np.log(guide) / (n_ref * np.log(n_ref)), "k--", lw=1,
+        ax.plot(guide, t_ref * guide * np.log(guide) / (n_ref * np.log(n_ref)), "k:", lw=1,
                 label="n log n guide")
-    ax.axhline(GOAL_SECONDS, color="grey", lw=1, ls=":", label=f"goal {GOAL_SECONDS:g} s at 1e6")
-    ax.set(xscale="log", yscale="log", xlabel="number of cells", ylabel="wall time, median (s)",
-           title="cellmap psi rules at 2500 cells/mm² (2-core machine)")
-    ax.legend()
+    ax.axhline(GOAL_SECONDS, color="grey", lw=1, ls="-.", label=f"goal {GOAL_SECONDS:g} s at 1e6")
+    load = max((r["load_avg_1min"] for r in rows), default=float("nan"))
+    ax.set(xscale="log", yscale="log", xlabel="number of cells", ylabel="median time per run (s)",
+           title=f"psi rules at 2500 cells/mm² (2 cores, load avg up to {load:.1f})")
+    ax.legend(fontsize=7, ncol=2)
+    ax_mem.axhline(GOAL_MEMORY_MB, color="grey", lw=1, ls="-.", label="goal 2 GB")
+    ax_mem.set(xscale="log", yscale="log", xlabel="number of cells", ylabel="peak resident memory (MB)",
+               title="memory (whole process, incl. ~90 MB of imports)")
+    ax_mem.legend(fontsize=8)
     return fig
 
 
@@ -129,14 +139,18 @@ def run_benchmark(*, out_dir: str | os.PathLike = "bench-out/psi", max_cells: in
               f"{r['peak_rss_mb']:8.0f}" for r in rows]
     fits = {}
     for rule in RULES:
-        sel = [r for r in rows if r["rule"] == rule and r["n_cells"] >= 10_000]
+        sel = [r for r in rows if r["rule"] == rule and r["n_cells"] >= 100_000]
         if len(sel) >= 2:
             n = np.array([r["n_cells"] for r in sel], dtype=float)
-            t = np.array([r["wall_s_median"] for r in sel])
-            ratio = (t[-1] / (n[-1] * np.log(n[-1]))) / (t[0] / (n[0] * np.log(n[0])))
-            fits[rule] = {"exponent": fitted_exponent(n, t), "nlogn_ratio": float(ratio)}
-            lines.append(f"{rule}: time ~ n^{fits[rule]['exponent']:.2f} for n >= 1e4; "
-                         f"(t / n log n) at {int(n[-1]):d} over {int(n[0]):d}: {ratio:.2f}")
+            fits[rule] = {}
+            for key in ("wall_s_median", "cpu_s_median"):
+                t = np.array([r[key] for r in sel])
+                ratio = (t[-1] / (n[-1] * np.log(n[-1]))) / (t[0] / (n[0] * np.log(n[0])))
+                fits[rule][key] = {"exponent": fitted_exponent(n, t), "nlogn_ratio": float(ratio)}
+            f = fits[rule]
+            lines.append(f"{rule}: for n >= 1e5 wall ~ n^{f['wall_s_median']['exponent']:.2f}, CPU ~ "
+                         f"n^{f['cpu_s_median']['exponent']:.2f}; CPU (t / n log n) at {int(n[-1]):d} over "
+                         f"{int(n[0]):d}: {f['cpu_s_median']['nlogn_ratio']:.2f} (1 = exactly n log n)")
     with atomic_path(out / "psi_bench.csv") as tmp:
         with open(tmp, "w", encoding="utf-8") as fh:
             fh.write(",".join(COLUMNS) + "\n")
