@@ -261,3 +261,22 @@ def test_nearest_neighbour_algorithm_finds_the_same_first_shell_as_delaunay(name
     assert np.array_equal(first_shell_edges(pts, algorithm="knn"), first_shell_edges(pts, algorithm="delaunay"))
     if name != "clusters and gaps":  # there the neighbour lists cannot prove completeness: Delaunay fallback
         assert _gabriel_knn(pts) is not None
+
+
+def test_stability_under_tiny_moves_product_continuous_neighbourhood_jumps_bounded():
+    """Where the rules are discontinuous: product is continuous in the positions; critical can only jump by
+    one factor in [threshold, 1] per neighbour crossing d_crit; nearest jumps when first-shell edges switch
+    (on a perfect grid, where diagonals sit exactly on the Gabriel circle)."""
+    m = full_map()
+    g = np.stack(np.meshgrid(np.arange(9), np.arange(9)), -1).reshape(-1, 2) * 20.0
+    base = influence(g, m, flow_angle_deg=0.0, neighbours_for=("nearest",))
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        moved = g + rng.uniform(-1e-6, 1e-6, g.shape)
+        res = influence(moved, m, flow_angle_deg=0.0, neighbours_for=("nearest",))
+        assert np.allclose(res.psi["product"], base.psi["product"], rtol=1e-6)
+        ratio = res.psi["critical"] / base.psi["critical"]
+        assert np.all((np.abs(ratio - 1) < 1e-6) | ((ratio >= 0.95**2) & (ratio <= 1 / 0.95**2)))
+        # the perfect grid keeps only lateral edges; tiny moves may add diagonals, never remove laterals
+        for r in range(len(g)):
+            assert set(base.neighbours["nearest"].of(r)) <= set(res.neighbours["nearest"].of(r))
