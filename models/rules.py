@@ -26,7 +26,7 @@ and reported in ``notes``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -38,6 +38,7 @@ from models.errors import LayoutError, ModelError
 from models.pair_map import PairMap
 
 RULES = ("product", "nearest", "critical")
+INFLUENCE_STAGES = 4
 _PAIR_CHUNK = 1 << 16
 _RIGHT_ANGLE_TOL = 1e-9
 _COLLINEAR_RTOL = 1e-10
@@ -358,7 +359,8 @@ def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_m
 
 def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
-              neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2) -> InfluenceResult:
+              neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
+              progress: Callable[[str], None] | None = None) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -381,6 +383,9 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         First-shell definition of the ``nearest`` rule.
     workers : int
         Threads evaluating pair factors.
+    progress : callable, optional
+        Called with the name of each stage as it starts (``"layout"``, ``"pairs"``, ``"first shell"``,
+        ``"output"``), e.g. to advance a progress bar; there are :data:`INFLUENCE_STAGES` stages.
 
     Examples
     --------
@@ -399,6 +404,8 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     if measurand not in pair_map.psi:
         raise ModelError(f"the pair map has no {measurand!r}; it holds {', '.join(pair_map.measurands)}")
     notes: list[str] = []
+    step = progress or (lambda stage: None)
+    step("layout")
     rep, tree = _merge_duplicates(pts_in)
     unique_rows = np.flatnonzero(rep == np.arange(rep.size))
     if unique_rows.size < rep.size:
@@ -415,6 +422,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     nb_u: dict[str, Neighbours] = {}
 
     # product rule and critical area share one pass over the pairs within reach
+    step("pairs")
     area = critical_area(pair_map, threshold=threshold, measurand=measurand)
     crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05)
     radius = pair_map.d_max_um if "product" in rules else crit_radius
@@ -448,6 +456,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     if "critical" in neighbours_for:
         nb_u["critical"] = _csr(obs_r, nb_r, m)
 
+    step("first shell")
     if "nearest" in rules or "nearest" in neighbours_for:
         edges = first_shell_edges(pts, method=first_shell, tree=tree)
         ei, ej = edges[:, 0], edges[:, 1]
@@ -463,6 +472,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         if "nearest" in neighbours_for:
             nb_u["nearest"] = _csr(obs_n, np.concatenate([ej, ei]), m)
 
+    step("output")
     # back to the input rows; neighbours are named by the representative row of their position
     neighbours = {}
     for rule, lists in nb_u.items():
