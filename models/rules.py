@@ -74,9 +74,9 @@ class InfluenceResult:
         Rows of the neighbours that counted, for the rules in ``neighbours_for``: for ``product`` the
         partners whose pair factor differs from 1, for ``nearest`` the first shell, for ``critical`` the
         neighbours inside the critical area.
-    n_relevant : ndarray (n,) of int
-        Number of neighbours inside the critical area at the threshold.
-    influenced : ndarray (n,) of bool
+    n_relevant : ndarray (n,) of int, or None
+        Number of neighbours inside the critical area at the threshold (None when ``state=False``).
+    influenced : ndarray (n,) of bool, or None
         True when ``n_relevant > 0`` (else the cell is isolated).
     notes : tuple of str
         What the caller must know (merged duplicates, unknown factors, ...).
@@ -276,6 +276,8 @@ def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None) -> np.ndarray | N
         still = []
         chunk = max(64, _KNN_CHUNK * _KNN_START**2 // kk**2)  # (m, k, k) temporaries stay in cache
         all_dist, all_idx = tree.query(pts[pending], k=kk + 1, workers=2)
+        ss, tt = np.tril_indices(kk, -1)  # candidate s, nearer cell t; grouped by s = 1 .. kk-1
+        group_starts = np.arange(1, kk) * np.arange(0, kk - 1) // 2
         for start in range(0, pending.size, chunk):
             cells = pending[start:start + chunk]
             # column 0 is the cell itself (positions are distinct)
@@ -285,10 +287,11 @@ def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None) -> np.ndarray | N
             r2 = dist**2
             # listed cell t blocks candidate s when its angle over i-s is >= 90°, i.e. when
             # |q_t|² - q_t.q_s <= 0 (with a relative tolerance, so cells on the circle block)
-            lhs = r2[:, :, None] - (qx[:, :, None] * qx[:, None, :] + qy[:, :, None] * qy[:, None, :])
-            blocked = lhs <= _RIGHT_ANGLE_TOL * (r2[:, :, None] + r2[:, None, :])
-            blocked[:, np.arange(kk), np.arange(kk)] = False
-            gabriel = ~blocked.any(axis=1)
+            # (lists are sorted by distance and only a nearer cell can block: pairs t < s only)
+            lhs = r2[:, tt] - (qx[:, tt] * qx[:, ss] + qy[:, tt] * qy[:, ss])
+            blocked = lhs <= _RIGHT_ANGLE_TOL * (r2[:, tt] + r2[:, ss])
+            gabriel = np.ones((cells.size, kk), dtype=bool)
+            gabriel[:, 1:] = ~np.logical_or.reduceat(blocked, group_starts, axis=1)
             rows, cols = np.nonzero(gabriel)
             found.append(np.column_stack([cells[rows], idx[rows, cols]]))
             if kk == n - 1:
@@ -360,7 +363,7 @@ def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_m
 def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
-              progress: Callable[[str], None] | None = None) -> InfluenceResult:
+              progress: Callable[[str], None] | None = None, state: bool = True) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -386,6 +389,10 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     progress : callable, optional
         Called with the name of each stage as it starts (``"layout"``, ``"pairs"``, ``"first shell"``,
         ``"output"``), e.g. to advance a progress bar; there are :data:`INFLUENCE_STAGES` stages.
+    state : bool
+        Also find every cell's neighbours inside its critical area (``n_relevant``, ``influenced``). Only
+        ``rules=("nearest",)`` can skip it (``state=False``: both fields are None), saving the pass over all
+        pairs within the critical radius.
 
     Examples
     --------
@@ -423,38 +430,43 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
 
     # product rule and critical area share one pass over the pairs within reach
     step("pairs")
-    area = critical_area(pair_map, threshold=threshold, measurand=measurand)
-    crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05)
-    radius = pair_map.d_max_um if "product" in rules else crit_radius
-    pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
-    i, j = pairs[:, 0], pairs[:, 1]
-    fwd, bwd = evaluate(i, j)
-    if "product" in rules:
-        # sum of logs per cell, from both sides of every pair (no concatenated copies of the pair list)
-        log_sum = np.bincount(i, weights=np.log(fwd), minlength=m) + np.bincount(j, weights=np.log(bwd), minlength=m)
-        psi_product = np.exp(log_sum)
-        if not pair_map.reaches_one_everywhere:
-            partners_within = np.bincount(i, minlength=m) + np.bincount(j, minlength=m)
-            unknown_cells = partners_within < m - 1
-            if np.any(unknown_cells):
-                psi_product[unknown_cells] = np.nan
-                notes.append(f"psi_product is unknown (NaN) for {int(unknown_cells.sum())} cell(s): the pair map has not "
-                             f"reached psi = 1 at its largest distance {pair_map.d_max_um:g} µm, so partners beyond it "
-                             "have unknown factors (use a map that reaches 1, or the neighbourhood rule)")
-        psi_u["product"] = psi_product
-        if "product" in neighbours_for:
-            df, db = fwd != 1.0, bwd != 1.0
-            nb_u["product"] = _csr(np.concatenate([i[df], j[db]]), np.concatenate([j[df], i[db]]), m)
-    rf, rb = fwd < threshold, bwd < threshold
-    obs_r = np.concatenate([i[rf], j[rb]])
-    nb_r = np.concatenate([j[rf], i[rb]])
-    val_r = np.concatenate([fwd[rf], bwd[rb]])
-    del fwd, bwd, rf, rb, pairs, i, j
-    n_relevant = np.bincount(obs_r, minlength=m)
-    if "critical" in rules:
-        psi_u["critical"] = _exact_products(obs_r, val_r, m)
-    if "critical" in neighbours_for:
-        nb_u["critical"] = _csr(obs_r, nb_r, m)
+    needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
+    n_relevant = None
+    if needs_pairs:
+        area = critical_area(pair_map, threshold=threshold, measurand=measurand)
+        crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05)
+        radius = pair_map.d_max_um if "product" in rules else crit_radius
+        pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
+        i, j = pairs[:, 0], pairs[:, 1]
+        fwd, bwd = evaluate(i, j)
+        if "product" in rules:
+            # sum of logs per cell, from both sides of every pair (no concatenated copies of the pair list)
+            log_sum = (np.bincount(i, weights=np.log(fwd), minlength=m)
+                       + np.bincount(j, weights=np.log(bwd), minlength=m))
+            psi_product = np.exp(log_sum)
+            if not pair_map.reaches_one_everywhere:
+                partners_within = np.bincount(i, minlength=m) + np.bincount(j, minlength=m)
+                unknown_cells = partners_within < m - 1
+                if np.any(unknown_cells):
+                    psi_product[unknown_cells] = np.nan
+                    notes.append(f"psi_product is unknown (NaN) for {int(unknown_cells.sum())} cell(s): the pair map "
+                                 f"has not reached psi = 1 at its largest distance {pair_map.d_max_um:g} µm, so "
+                                 "partners beyond it have unknown factors (use a map that reaches 1, or the "
+                                 "neighbourhood rule)")
+            psi_u["product"] = psi_product
+            if "product" in neighbours_for:
+                df, db = fwd != 1.0, bwd != 1.0
+                nb_u["product"] = _csr(np.concatenate([i[df], j[db]]), np.concatenate([j[df], i[db]]), m)
+        rf, rb = fwd < threshold, bwd < threshold
+        obs_r = np.concatenate([i[rf], j[rb]])
+        nb_r = np.concatenate([j[rf], i[rb]])
+        val_r = np.concatenate([fwd[rf], bwd[rb]])
+        del fwd, bwd, rf, rb, pairs, i, j
+        n_relevant = np.bincount(obs_r, minlength=m)
+        if "critical" in rules:
+            psi_u["critical"] = _exact_products(obs_r, val_r, m)
+        if "critical" in neighbours_for:
+            nb_u["critical"] = _csr(obs_r, nb_r, m)
 
     step("first shell")
     if "nearest" in rules or "nearest" in neighbours_for:
@@ -485,10 +497,11 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
             rows = np.concatenate([unique_rows[lists.of(u)] for u in to_unique]) if counts.sum() else \
                 np.empty(0, dtype=np.intp)
         neighbours[rule] = Neighbours(indptr=indptr, rows=rows)
-    n_rel = n_relevant[to_unique]
+    n_rel = n_relevant[to_unique] if n_relevant is not None else None
     return InfluenceResult(positions_um=pts_in, flow_angle_deg=float(flow_angle_deg), threshold=threshold,
                            measurand=measurand, psi={r: psi_u[r][to_unique] for r in RULES if r in rules},
-                           neighbours=neighbours, n_relevant=n_rel, influenced=n_rel > 0, notes=tuple(notes))
+                           neighbours=neighbours, n_relevant=n_rel, influenced=None if n_rel is None else n_rel > 0,
+                           notes=tuple(notes))
 
 
 __all__ = ["RULES", "InfluenceResult", "Neighbours", "first_shell_edges", "influence"]

@@ -147,7 +147,7 @@ def test_density_non_square_is_one_line_error(capsys):
 def test_bench_psi_smallest_size_writes_csv_and_chart(tmp_path, capsys):
     assert cli.main(["bench", "psi", "--out-dir", str(tmp_path), "--max-cells", "1000", "--repeats", "1"]) == 0
     rows = _read(tmp_path / "psi_bench.csv")
-    assert {r["rule"] for r in rows} == {"product", "nearest", "critical"}
+    assert {r["rule"] for r in rows} == {"product", "nearest", "critical", "all"}
     assert all(float(r["wall_s_median"]) > 0 and float(r["peak_rss_mb"]) > 10 for r in rows)
     assert (tmp_path / "psi_bench.png").read_bytes()[:4] == b"\x89PNG"
 

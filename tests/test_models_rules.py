@@ -280,3 +280,12 @@ def test_stability_under_tiny_moves_product_continuous_neighbourhood_jumps_bound
         # the perfect grid keeps only lateral edges; tiny moves may add diagonals, never remove laterals
         for r in range(len(g)):
             assert set(base.neighbours["nearest"].of(r)) <= set(res.neighbours["nearest"].of(r))
+
+
+def test_nearest_without_state_skips_only_the_state():
+    m = full_map()
+    pts = random_scene(40, seed=9)
+    full = influence(pts, m, rules=("nearest",))
+    lean = influence(pts, m, rules=("nearest",), state=False)
+    assert np.array_equal(full.psi["nearest"], lean.psi["nearest"])
+    assert lean.n_relevant is None and lean.influenced is None and full.influenced.any()

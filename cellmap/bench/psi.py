@@ -23,7 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-RULES = ("product", "nearest", "critical")
+RULES = ("product", "nearest", "critical", "all")
+"""Benchmarked runs: each rule alone (``nearest`` without the critical-area state, which it does not need;
+product and critical get the state from the same pass) and ``all``: the three rules, the state and the
+counted neighbours of the critical rule, i.e. what ``cellmap psi`` computes."""
 SIZES = (1_000, 10_000, 100_000, 300_000, 1_000_000)
 DENSITY_PER_MM2 = 2500.0
 JITTER_FRACTION = 0.25
@@ -61,14 +64,19 @@ def _child(n_cells: int, rule: str, repeats: int) -> dict:
     result = None
     for _ in range(repeats):
         t0, c0 = time.perf_counter(), time.process_time()
-        result = influence(positions, pair_map, rules=(rule,))
+        if rule == "all":
+            result = influence(positions, pair_map, neighbours_for=("critical",))
+        else:
+            result = influence(positions, pair_map, rules=(rule,), state=rule != "nearest")
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    psi = result.psi["nearest" if rule == "all" else rule]
     return {"n_cells": n_cells, "rule": rule, "repeats": repeats, "wall_s_median": float(np.median(walls)),
             "wall_s_min": float(np.min(walls)), "cpu_s_median": float(np.median(cpus)), "peak_rss_mb": peak,
-            "baseline_rss_mb": baseline, "n_influenced": int(result.influenced.sum()),
-            "mean_psi": float(np.nanmean(result.psi[rule])), "load_avg_1min": os.getloadavg()[0]}
+            "baseline_rss_mb": baseline,
+            "n_influenced": -1 if result.influenced is None else int(result.influenced.sum()),
+            "mean_psi": float(np.nanmean(psi)), "load_avg_1min": os.getloadavg()[0]}
 
 
 def fitted_exponent(n: np.ndarray, seconds: np.ndarray) -> float:
@@ -101,7 +109,7 @@ def plot_benchmark(rows: list[dict]):
         guide = np.array(all_n, dtype=float)
         ax.plot(guide, t_ref * guide * np.log(guide) / (n_ref * np.log(n_ref)), "k:", lw=1,
                 label="n log n guide")
-    ax.axhline(GOAL_SECONDS, color="grey", lw=1, ls="-.", label=f"goal {GOAL_SECONDS:g} s at 1e6")
+    ax.axhline(GOAL_SECONDS, color="grey", lw=1, ls="-.", label=f"goal {GOAL_SECONDS:g} s at 1e6 (per rule)")
     load = max((r["load_avg_1min"] for r in rows), default=float("nan"))
     ax.set(xscale="log", yscale="log", xlabel="number of cells", ylabel="median time per run (s)",
            title=f"psi rules at 2500 cells/mm² (2 cores, load avg up to {load:.1f})")
