@@ -27,6 +27,12 @@ from fsi.errors import MeshError
 from fsi.problem import Cell, Scene
 
 
+#: Thickness of the layer of uniformly fine elements on every cell surface (µm).
+REFINED_LAYER_UM = 2.0
+#: Distance from the cells over which the element size grows to the far-field size (µm).
+GRADING_DISTANCE_UM = 40.0
+
+
 class Tag(enum.IntEnum):
     """Physical group tags, named the same in gmsh (lower case).
 
@@ -186,8 +192,9 @@ def _size_fields(gmsh, scene: Scene, cells: tuple[Cell, ...], groups: dict[int, 
     field.setNumber(grow, "InField", dist)
     field.setNumber(grow, "SizeMin", h_cell)
     field.setNumber(grow, "SizeMax", h_far)
-    field.setNumber(grow, "DistMin", 2.0 * h_cell)  # a layer of uniformly fine elements on the cell
-    field.setNumber(grow, "DistMax", 4.0 * h_far)  # then grow gently (size ratio ~1.25 per element)
+    # fixed distances (µm), so that every mesh level is a uniform refinement of the same grading
+    field.setNumber(grow, "DistMin", REFINED_LAYER_UM)
+    field.setNumber(grow, "DistMax", GRADING_DISTANCE_UM)
     fields.append(grow)
 
     # narrow gaps: at least ~4 elements across the gap at its narrowest (the substrate)

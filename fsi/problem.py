@@ -381,10 +381,11 @@ class Fidelity:
 
 #: Mesh levels: element size at the cell surfaces and far away (µm), per dimension. Each level halves
 #: (2D) or shrinks by ~1.4 (3D) the sizes of the one before, so convergence studies see a steady ratio.
+#: 3D "fine" and beyond need more memory than a 2-core workstation has (MUMPS fill grows ~N^1.3).
 MESH_LEVELS: dict[int, dict[str, tuple[float, float]]] = {
-    2: {"coarse": (1.0, 10.0), "default": (0.5, 5.0), "fine": (0.25, 2.5), "finer": (0.125, 1.25),
+    2: {"coarsest": (2.0, 20.0), "coarse": (1.0, 10.0), "default": (0.5, 5.0), "fine": (0.25, 2.5), "finer": (0.125, 1.25),
         "finest": (0.0625, 0.625)},
-    3: {"coarse": (2.0, 20.0), "default": (1.4, 14.0), "fine": (1.0, 10.0), "finer": (0.7, 7.0),
+    3: {"coarsest": (2.8, 28.0), "coarse": (2.0, 20.0), "default": (1.4, 14.0), "fine": (1.0, 10.0), "finer": (0.7, 7.0),
         "finest": (0.5, 5.0)},
 }
 

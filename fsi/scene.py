@@ -91,7 +91,9 @@ def flow_options(scene: Scene, num_cells: int) -> dict[str, Any]:
     return dict(density_kg_m3=scene.fluid.density_kg_m3 * DENSITY_SCALE,  # scaled: Pa·s²/µm²
                 viscosity_pa_s=scene.fluid.viscosity_pa_s, inflow=_inflow_profile(scene),
                 inlet_tag=int(Tag.INLET), no_slip_tags=no_slip, free_slip_tags=free_slip,
-                outlet_tag=int(Tag.OUTLET), stokes=scene.fidelity.flow == "stokes")
+                outlet_tag=int(Tag.OUTLET), stokes=scene.fidelity.flow == "stokes",
+                # ψ is settled to ~1e-11 at this Newton tolerance; 1e-10 costs one more factorization
+                petsc_options={"snes_rtol": 1e-8})
 
 
 def solve_flow_around_cells(scene: Scene, cell_mesh: CellMesh):
