@@ -330,14 +330,10 @@ def _row_edges(centred: np.ndarray) -> np.ndarray:
 
 
 def _exact_products(obs: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """prod of ``values`` grouped by ``obs`` (1 where a cell has none), multiplied directly (no logs)."""
+    """prod of ``values`` grouped by ``obs`` (1 where a cell has none), multiplied directly in input order (no
+    logs: a cell with two factors gets exactly their product, as the row formula)."""
     out = np.ones(n)
-    if obs.size == 0:
-        return out
-    order = np.argsort(obs, kind="stable")
-    o = obs[order]
-    starts = np.flatnonzero(np.r_[True, o[1:] != o[:-1]])
-    out[o[starts]] = np.multiply.reduceat(values[order], starts)
+    np.multiply.at(out, obs, values)
     return out
 
 
@@ -458,15 +454,13 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
                 df, db = fwd != 1.0, bwd != 1.0
                 nb_u["product"] = _csr(np.concatenate([i[df], j[db]]), np.concatenate([j[df], i[db]]), m)
         rf, rb = fwd < threshold, bwd < threshold
-        obs_r = np.concatenate([i[rf], j[rb]])
-        nb_r = np.concatenate([j[rf], i[rb]])
-        val_r = np.concatenate([fwd[rf], bwd[rb]])
-        del fwd, bwd, rf, rb, pairs, i, j
-        n_relevant = np.bincount(obs_r, minlength=m)
+        i_r, j_r = i[rf], j[rb]
+        n_relevant = np.bincount(i_r, minlength=m) + np.bincount(j_r, minlength=m)
         if "critical" in rules:
-            psi_u["critical"] = _exact_products(obs_r, val_r, m)
+            psi_u["critical"] = _exact_products(np.concatenate([i_r, j_r]), np.concatenate([fwd[rf], bwd[rb]]), m)
         if "critical" in neighbours_for:
-            nb_u["critical"] = _csr(obs_r, nb_r, m)
+            nb_u["critical"] = _csr(np.concatenate([i_r, j_r]), np.concatenate([j[rf], i[rb]]), m)
+        del fwd, bwd, rf, rb, pairs, i, j
 
     step("first shell")
     if "nearest" in rules or "nearest" in neighbours_for:
