@@ -414,9 +414,16 @@ def segment_tiled(image: np.ndarray, tile_function, *, tile_px: int, overlap_px:
             write = (mapped > 0) & (view == 0)
             view[write] = mapped[write]
     # Renumber only if an object was fully covered by a neighbour's (a gap in the ids): saves a copy.
-    present = np.bincount(out.ravel(), minlength=next_id)
-    if (present[1:] == 0).any():
-        return _drop_small_labels(out, 1)
+    # By row blocks: np.bincount would otherwise make a full-size int64 copy.
+    present = np.zeros(next_id, bool)
+    for r0 in range(0, rows, 1024):
+        present |= np.bincount(out[r0:r0 + 1024].ravel(), minlength=next_id) > 0
+    if not present[1:].all():
+        present[0] = False
+        new_id = np.zeros(len(present), np.int32)
+        new_id[present] = np.arange(1, int(present.sum()) + 1, dtype=np.int32)
+        for r0 in range(0, rows, 1024):   # in place, by row blocks: no second full-size array
+            out[r0:r0 + 1024] = new_id[out[r0:r0 + 1024]]
     return out
 
 

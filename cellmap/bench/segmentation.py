@@ -5,8 +5,8 @@ Measures, on the real images of ``../shared/data`` (BBBC039 nuclei, Usiigaci pha
 * every method (``nuclei``, ``phase``, and the untuned classical ``baseline`` of the data README) with
   its defaults and one-at-a-time changes of its main settings: AP@0.5, DSB mean, centroid F1 and the
   median wall time per image -> ``accuracy.csv`` and ``speed_accuracy.png``;
-* a leave-one-out check of the nuclei defaults: for each BBBC039 image, the setting variant that scores
-  best on the other eight, evaluated on the held-out one -> ``leave_one_out.csv``;
+* a leave-one-out check of the defaults: for each image, the setting variant that scores best (AP@0.5)
+  on the other images of its set, evaluated on the held-out one -> ``leave_one_out.csv``;
 * stability: accuracy as noise, blur and uneven illumination are pushed on the real images, and as cell
   density is pushed on synthetic scenes, until each method fails -> ``stability.csv``,
   ``stability.png``;
@@ -166,15 +166,16 @@ def measure_accuracy(items: list[dict], *, repeats: int, cross: bool = True) -> 
     return pd.DataFrame(rows)
 
 
-def leave_one_out(accuracy: pd.DataFrame, *, dataset: str = "bbbc039", method: str = "nuclei") -> pd.DataFrame:
-    """For each image, the variant with the best mean AP@0.5 on the others, scored on that image."""
+def leave_one_out(accuracy: pd.DataFrame, *, dataset: str = "bbbc039", method: str = "nuclei",
+                  by: str = "ap50") -> pd.DataFrame:
+    """For each image, the variant with the best mean ``by`` on the others, scored on that image."""
     table = accuracy[(accuracy.dataset == dataset) & (accuracy.method == method)]
     rows = []
     for held_out in sorted(table.image.unique()):
-        training = table[table.image != held_out].groupby("variant").ap50.mean()
+        training = table[table.image != held_out].groupby("variant")[by].mean()
         best = training.idxmax()
         test = table[(table.image == held_out) & (table.variant == best)].iloc[0]
-        rows.append(dict(dataset=dataset, held_out_image=held_out, chosen_variant=best,
+        rows.append(dict(dataset=dataset, held_out_image=held_out, chosen_by=by, chosen_variant=best,
                          ap50=test.ap50, centroid_f1=test.centroid_f1, dsb_mean=test.dsb_mean))
     return pd.DataFrame(rows)
 
@@ -288,8 +289,8 @@ def plot_speed_accuracy(accuracy: pd.DataFrame):
     import matplotlib.pyplot as plt
 
     datasets = [d for d in ("bbbc039", "usiigaci") if d in set(accuracy.dataset)]
-    fig, axes = plt.subplots(2, len(datasets), figsize=(6.4 * len(datasets), 12.5), squeeze=False,
-                             gridspec_kw={"bottom": 0.3, "top": 0.94, "hspace": 0.3})
+    fig, axes = plt.subplots(2, len(datasets), figsize=(6.4 * len(datasets), 11.0), squeeze=False,
+                             gridspec_kw={"bottom": 0.24, "top": 0.93, "hspace": 0.3})
     for col, dataset in enumerate(datasets):
         table = accuracy[accuracy.dataset == dataset]
         means = table.groupby(["variant", "method"], as_index=False)[["time_s", "ap50", "centroid_f1"]].mean()
@@ -385,9 +386,11 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
         if variant.endswith("defaults"):
             summary[f"{dataset} / {variant}"] = {**{k: round(float(v), 4) for k, v in row.items()},
                                                  "time_s_max": round(float(worst[(dataset, variant)]), 4)}
-    if not loo.empty:
-        summary["bbbc039 / nuclei leave-one-out"] = {"ap50": round(float(loo.ap50.mean()), 4),
-                                                     "centroid_f1": round(float(loo.centroid_f1.mean()), 4)}
+    for dataset, method in (("bbbc039", "nuclei"), ("usiigaci", "phase")):
+        held = loo[loo.dataset == dataset] if not loo.empty else loo
+        if not held.empty:
+            summary[f"{dataset} / {method} leave-one-out"] = {
+                "ap50": round(float(held.ap50.mean()), 4), "centroid_f1": round(float(held.centroid_f1.mean()), 4)}
     for _, row in speed.iterrows():
         summary[f"speed {row.method} {int(row.size_px)} px"] = {
             "time_s": round(float(row.time_s), 3), "cpu_s": round(float(row.cpu_s), 3),
@@ -408,7 +411,11 @@ def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int
     out_dir.mkdir(parents=True, exist_ok=True)
     load_at_start = round(os.getloadavg()[0], 2)
     accuracy = measure_accuracy(items, repeats=repeats)
-    loo = leave_one_out(accuracy) if (accuracy.dataset == "bbbc039").any() else pd.DataFrame()
+    # Chosen by each set's goal metric: AP@0.5 for the nuclei, centroid F1 for phase contrast.
+    loo = pd.concat([leave_one_out(accuracy, dataset=dataset, method=method, by=by)
+                     for dataset, method, by in (("bbbc039", "nuclei", "ap50"),
+                                                 ("usiigaci", "phase", "centroid_f1"))
+                     if (accuracy.dataset == dataset).any()], ignore_index=True)
     speed = measure_speed(repeats=repeats, large=large)
     _write_csv(accuracy, out_dir / "accuracy.csv")
     if not loo.empty:
