@@ -51,3 +51,23 @@ def test_validate_command_prints_json():
 def test_validate_command_rejects_unknown_names():
     completed = subprocess.run([sys.executable, "-m", "cli", "validate", "dfg-9"], capture_output=True, text=True)
     assert completed.returncode == 2 and "invalid choice" in completed.stderr
+
+
+def test_two_mpi_ranks_reproduce_the_serial_benchmark():
+    """The core runs distributed: dfg-2d1 on two ranks gives the serial figures to solver precision."""
+    import shutil
+    from pathlib import Path
+
+    mpiexec = Path(sys.executable).with_name("mpiexec")
+    if not mpiexec.exists() and shutil.which("mpiexec") is None:
+        pytest.skip("mpiexec not available")
+    script = ("import dolfinx_solver, json\nfrom mpi4py import MPI\nfrom fsi.validation import run_benchmark\n"
+              "r = run_benchmark('dfg-2d1', 'coarse')\n"
+              "print(json.dumps(r.to_dict()) if MPI.COMM_WORLD.rank == 0 else '', end='')\n")
+    command = [str(mpiexec if mpiexec.exists() else shutil.which("mpiexec")), "-n", "2", sys.executable, "-c", script]
+    completed = subprocess.run(command, capture_output=True, text=True, check=True, timeout=600)
+    parallel = json.loads(completed.stdout.strip().splitlines()[-1])
+    serial = run_benchmark("dfg-2d1", mesh="coarse").to_dict()
+    assert parallel["num_dofs"] == serial["num_dofs"]
+    for p, s in zip(parallel["quantities"], serial["quantities"]):
+        assert p["value"] == pytest.approx(s["value"], rel=1e-7)

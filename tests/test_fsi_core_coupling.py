@@ -79,3 +79,13 @@ def test_mesh_pushed_through_the_wall_raises_inverted_element_error(meshes):
     small.interpolate(lambda x: np.vstack([0 * x[0], 1e-3 * (x[0] - 0.24) / 0.36]))
     coupled.move_fluid_mesh(small)  # a 1 mm tip deflection is fine
     coupled.reset_mesh()
+
+
+def test_coupling_out_of_iterations_raises_named_error(meshes):
+    from fsi.errors import SolverDivergedError
+
+    coupled = _coupled(meshes)
+    with pytest.raises(SolverDivergedError, match="coupling did not reach rtol") as caught:
+        coupled.solve(rtol=1e-5, max_iterations=2)
+    assert caught.value.iteration == 2 and caught.value.reason == 0
+    coupled.reset_mesh()

@@ -163,3 +163,49 @@ def test_material_validation():
 def test_unconstrained_solid_is_rejected(annulus):
     with pytest.raises(ValueError, match="bonded boundary"):
         SolidProblem(annulus.mesh, annulus.facet_tags, SolidMaterial("linear", 1e3, 0.3))
+
+
+def _unit_box_with_tags(dim):
+    from dolfinx import mesh as dmesh
+    from mpi4py import MPI
+
+    if dim == 2:
+        msh = dmesh.create_unit_square(MPI.COMM_WORLD, 2, 2)
+    else:
+        msh = dmesh.create_unit_cube(MPI.COMM_WORLD, 2, 2, 2)
+    fdim = dim - 1
+    facets, values = [], []
+    for axis in range(dim):
+        for tag, where in ((1 + axis, 0.0), (11 + axis, 1.0)):
+            found = dmesh.locate_entities_boundary(msh, fdim, lambda x, a=axis, w=where: np.isclose(x[a], w))
+            facets.append(found)
+            values.append(np.full(len(found), tag, dtype=np.int32))
+    facets, values = np.concatenate(facets), np.concatenate(values)
+    order = np.argsort(facets)
+    return msh, dmesh.meshtags(msh, fdim, facets[order], values[order])
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_incompressible_neo_hookean_uniaxial_stretch_is_exact(dim):
+    """Homogeneous stretch along the last axis under a dead nominal traction P (exact for any mesh).
+
+    3D (free lateral faces): P = mu (l - l^-2); 2D plane strain: P = mu (l - l^-3).
+    """
+    mu, nominal_pa = 1e3, 600.0
+    msh, tags = _unit_box_with_tags(dim)
+    material = SolidMaterial("neo-hookean", young_pa=3 * mu, poisson_ratio=0.5)
+    top = 10 + dim
+    traction = np.zeros(dim)
+    traction[-1] = nominal_pa
+    solution = solve_solid(msh, tags, material, symmetry_tags=list(range(1, dim + 1)), traction={top: traction},
+                           load_steps=3)
+    power = 2 if dim == 3 else 3
+    stretch = optimize.brentq(lambda s: mu * (s - s ** (-power)) - nominal_pa, 1.0, 3.0, xtol=1e-14)
+    corner = evaluate_at_points(solution.u, np.ones((1, 3)) if dim == 3 else np.array([[1.0, 1.0, 0.0]]))[0]
+    assert corner[-1] == pytest.approx(stretch - 1, rel=1e-8)
+    lateral = 1 / np.sqrt(stretch) - 1 if dim == 3 else 1 / stretch - 1
+    np.testing.assert_allclose(corner[:-1], lateral, rtol=1e-8)
+    assert abs(volume_change(solution)) < 1e-10
+    centre = np.array([[0.5, 0.5, 0.5 if dim == 3 else 0.0]])
+    sigma = evaluate_at_points(stress_function(solution, "cauchy"), centre)[0].reshape(3, 3)
+    assert sigma[dim - 1, dim - 1] == pytest.approx(nominal_pa * stretch, rel=1e-8)  # Cauchy = P * l
