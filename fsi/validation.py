@@ -114,13 +114,15 @@ def _sizes(name: str, mesh: str) -> dict[str, float]:
     return MESH_LEVELS[name][mesh]
 
 
-def _dfg_2d1(mesh: str) -> ValidationResult:
+def _dfg_2d1(mesh: str, progress) -> ValidationResult:
     from fsi.fluid import evaluate_at_points, solve_flow, surface_force
     from fsi.validation_geometry import DfgTag, dfg_2d_mesh
 
     start = time.perf_counter()
     sizes = _sizes("dfg-2d1", mesh)
+    progress("meshing")
     domain = dfg_2d_mesh(sizes["size_body_m"], sizes["size_far_m"], geometry_order=2)
+    progress("solving Navier-Stokes")
     height, u_max, u_mean, diameter, rho, nu = 0.41, 0.3, 0.2, 0.1, 1.0, 1e-3
     flow = solve_flow(domain.mesh, domain.facet_tags, density_kg_m3=rho, viscosity_pa_s=rho * nu,
                       inflow=lambda x: np.vstack([4 * u_max * x[1] * (height - x[1]) / height**2, 0 * x[0]]),
@@ -138,13 +140,15 @@ def _dfg_2d1(mesh: str) -> ValidationResult:
                             {"newton_iterations": flow.newton_iterations, **sizes})
 
 
-def _dfg_3d1z(mesh: str) -> ValidationResult:
+def _dfg_3d1z(mesh: str, progress) -> ValidationResult:
     from fsi.fluid import solve_flow, surface_force
     from fsi.validation_geometry import DfgTag, dfg_3d_mesh
 
     start = time.perf_counter()
     sizes = _sizes("dfg-3d1z", mesh)
+    progress("meshing")
     domain = dfg_3d_mesh(sizes["size_body_m"], sizes["size_far_m"], geometry_order=2)
+    progress("solving Navier-Stokes")
     h, u_max, u_mean, diameter, rho, nu = 0.41, 0.45, 0.2, 0.1, 1.0, 1e-3
 
     def inflow(x):
@@ -184,15 +188,17 @@ def _turek_hron_flow_options(tag_enum) -> dict:
     }
 
 
-def _turek_hron_csm1(mesh: str) -> ValidationResult:
+def _turek_hron_csm1(mesh: str, progress) -> ValidationResult:
     from fsi.fluid import evaluate_at_points
     from fsi.solid import solve_solid
     from fsi.validation_geometry import TUREK_HRON_POINT_A, TurekHronTag, turek_hron_meshes
 
     start = time.perf_counter()
     sizes = _sizes("turek-hron-csm1", mesh)
+    progress("meshing")
     _, flag = turek_hron_meshes(sizes["size_body_m"], sizes["size_far_m"], size_solid_m=sizes["size_body_m"],
                                 fluid=False)
+    progress("solving the solid")
     solution = solve_solid(flag.mesh, flag.facet_tags, _turek_hron_material(), clamped_tags=[TurekHronTag.CLAMP],
                            gravity_m_s2=[0.0, -2.0], load_steps=4)
     u_a = evaluate_at_points(solution.u, np.array([[*TUREK_HRON_POINT_A, 0.0]]))[0]
@@ -205,13 +211,15 @@ def _turek_hron_csm1(mesh: str) -> ValidationResult:
                              "size_solid_m": sizes["size_body_m"]})
 
 
-def _turek_hron_cfd1(mesh: str) -> ValidationResult:
+def _turek_hron_cfd1(mesh: str, progress) -> ValidationResult:
     from fsi.fluid import solve_flow, surface_force
     from fsi.validation_geometry import TurekHronTag, turek_hron_meshes
 
     start = time.perf_counter()
     sizes = _sizes("turek-hron-cfd1", mesh)
+    progress("meshing")
     fluid, _ = turek_hron_meshes(sizes["size_body_m"], sizes["size_far_m"], solid=False)
+    progress("solving Navier-Stokes")
     flow = solve_flow(fluid.mesh, fluid.facet_tags, **_turek_hron_flow_options(TurekHronTag))
     force = surface_force(flow, fluid.facet_tags, [TurekHronTag.CYLINDER, TurekHronTag.INTERFACE])
     quantities = (
@@ -222,19 +230,22 @@ def _turek_hron_cfd1(mesh: str) -> ValidationResult:
                             {"newton_iterations": flow.newton_iterations, **sizes})
 
 
-def _turek_hron_fsi1(mesh: str) -> ValidationResult:
+def _turek_hron_fsi1(mesh: str, progress) -> ValidationResult:
     from fsi.coupling import SteadyFsi
     from fsi.fluid import evaluate_at_points, surface_force
     from fsi.validation_geometry import TUREK_HRON_POINT_A, TurekHronTag, turek_hron_meshes
 
     start = time.perf_counter()
     sizes = _sizes("turek-hron-fsi1", mesh)
+    progress("meshing")
     fluid, flag = turek_hron_meshes(sizes["size_body_m"], sizes["size_far_m"], size_solid_m=sizes["size_body_m"])
+    progress("coupling")
     coupled = SteadyFsi(fluid.mesh, fluid.facet_tags, flag.mesh, flag.facet_tags,
                         flow_options=_turek_hron_flow_options(TurekHronTag), material=_turek_hron_material(),
                         clamped_tags=[TurekHronTag.CLAMP], fluid_interface_tags=[TurekHronTag.INTERFACE],
                         solid_interface_tags=[TurekHronTag.INTERFACE])
-    solution = coupled.solve(rtol=1e-5)
+    solution = coupled.solve(rtol=1e-5, progress=lambda i, change: progress(
+        f"coupling iteration {i} done, relative change {change:.2e}"))
     force = surface_force(solution.flow, fluid.facet_tags, [TurekHronTag.CYLINDER, TurekHronTag.INTERFACE])
     u_a = evaluate_at_points(solution.solid.u, np.array([[*TUREK_HRON_POINT_A, 0.0]]))[0]
     quantities = (
@@ -253,7 +264,7 @@ _RUNNERS = {"dfg-2d1": _dfg_2d1, "dfg-3d1z": _dfg_3d1z, "turek-hron-csm1": _ture
             "turek-hron-cfd1": _turek_hron_cfd1, "turek-hron-fsi1": _turek_hron_fsi1}
 
 
-def run_benchmark(name: str, mesh: str = "default") -> ValidationResult:
+def run_benchmark(name: str, mesh: str = "default", progress=None) -> ValidationResult:
     """Run one benchmark at a mesh level and compare with its reference values.
 
     Parameters
@@ -261,6 +272,8 @@ def run_benchmark(name: str, mesh: str = "default") -> ValidationResult:
     name : str
         One of :data:`BENCHMARKS`.
     mesh : {"coarse", "default", "fine"}
+    progress : callable, optional
+        Called with a short description of each stage as it starts (meshing, solving, coupling steps).
 
     Returns
     -------
@@ -269,7 +282,7 @@ def run_benchmark(name: str, mesh: str = "default") -> ValidationResult:
     """
     if name not in _RUNNERS:
         raise ValueError(f"unknown benchmark {name!r}; expected one of {', '.join(BENCHMARKS)}")
-    result = _RUNNERS[name](mesh)
+    result = _RUNNERS[name](mesh, progress or (lambda stage: None))
     if not all(math.isfinite(q.value) for q in result.quantities):
         raise RuntimeError(f"{name}: a computed quantity is not finite: {result.quantities}")
     return result
