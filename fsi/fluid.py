@@ -367,7 +367,12 @@ def surface_force(flow: FlowSolution, facet_tags: dmesh.MeshTags, tags: int | Se
     method : {"volume", "surface"}
         ``"volume"``: minus the momentum residual tested with a function equal to the unit vector on the
         body and zero on every other boundary (Babuška–Miller; superconvergent on no-slip bodies).
-        ``"surface"``: ``-∫ σ n ds`` with n the outward normal of the fluid.
+        Dofs shared with another wall (a body standing on the substrate, the DFG 3D cylinder touching
+        the channel walls) count as the body's, an O(h) share of the wall's shear near the contact line:
+        on DFG 3D-1Z's default mesh it is +0.15 % of c_D (excluding them instead gives −0.48 %). Not for
+        bodies touching the do-nothing outlet.
+        ``"surface"``: ``-∫ σ n ds`` with n the outward normal of the fluid (first order in h for the
+        viscous part; exact for polynomial fields such as Poiseuille flow).
 
     Returns
     -------
