@@ -372,7 +372,7 @@ def surface_force(flow: FlowSolution, facet_tags: dmesh.MeshTags, tags: int | Se
         on DFG 3D-1Z's default mesh it is +0.15 % of c_D (excluding them instead gives −0.48 %). Not for
         bodies touching the do-nothing outlet.
         ``"surface"``: ``-∫ σ n ds`` with n the outward normal of the fluid (converges more slowly than
-        the volume integral: DFG 2D-1 c_D −0.12 % against −0.002 % on the same mesh; exact for polynomial
+        the volume integral: DFG 2D-1, body size 0.01 m, c_D −0.12 % against +0.02 %; exact for polynomial
         fields such as Poiseuille flow).
 
     Returns
