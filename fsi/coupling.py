@@ -150,7 +150,8 @@ class InterfaceLoad:
         mu, rho = flow_problem.viscosity_pa_s, flow_problem.density_kg_m3
         phi = ufl.TestFunction(V)
         sigma = mu * (ufl.grad(u) + ufl.grad(u).T) - p * ufl.Identity(gdim)
-        self._reaction_form = fem.form((rho * ufl.inner(ufl.grad(u) * u, phi)
+        inertia = flow_problem.convection_factor * rho  # zero for Stokes: the residual that was solved
+        self._reaction_form = fem.form((inertia * ufl.inner(ufl.grad(u) * u, phi)
                                         + ufl.inner(sigma, ufl.grad(phi))) * ufl.dx)
         fluid_facets = np.concatenate([fluid_facet_tags.find(t) for t in _as_tags(fluid_interface_tags)])
         dofs = fem.locate_dofs_topological(V, fdim, fluid_facets)

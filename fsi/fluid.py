@@ -102,6 +102,11 @@ class FlowSolution:
         Wall time of the solve (s).
     density_kg_m3, viscosity_pa_s : float
         The fluid properties solved with.
+    stokes : bool
+        Whether the convective term was dropped (forces then use the Stokes residual too).
+    reynolds_steps : int
+        Converged continuation steps with inertia (0 for Stokes; 1 when Newton went straight from the
+        Stokes solution to the full Reynolds number; more when steps had to be halved).
     """
 
     u: fem.Function
@@ -111,6 +116,8 @@ class FlowSolution:
     wall_time_s: float
     density_kg_m3: float
     viscosity_pa_s: float
+    reynolds_steps: int = 0
+    stokes: bool = False
 
 
 def check_converged(solver, what: str, step: int | None = None) -> int:
@@ -279,6 +286,7 @@ class FlowProblem:
         """
         start = time.perf_counter()
         total = 0
+        self._steps = 0
         if self.stokes:
             self.convection_factor.value = 0.0
             total += self._newton(step=0)
@@ -293,6 +301,7 @@ class FlowProblem:
                     saved = self.w.x.array.copy()
                     try:
                         total += self._newton(step=1)
+                        self._steps = 1
                         return self._finish(total, start)
                     except SolverDivergedError:
                         self.w.x.array[:] = saved
@@ -315,6 +324,7 @@ class FlowProblem:
                     increment /= 2
                     continue
                 factor = trial
+                self._steps += 1
         return self._finish(total, start)
 
     def _finish(self, iterations: int, start: float) -> FlowSolution:
@@ -324,7 +334,8 @@ class FlowProblem:
         u.name, p.name = "velocity_m_s", "pressure_pa"
         return FlowSolution(u=u, p=p, newton_iterations=iterations, num_dofs=self.num_dofs,
                             wall_time_s=time.perf_counter() - start, density_kg_m3=self.density_kg_m3,
-                            viscosity_pa_s=self.viscosity_pa_s)
+                            viscosity_pa_s=self.viscosity_pa_s, reynolds_steps=self._steps,
+                            stokes=self.stokes)
 
 
 def solve_flow(mesh: dmesh.Mesh, facet_tags: dmesh.MeshTags, **kwargs) -> FlowSolution:
@@ -401,7 +412,7 @@ def surface_force(flow: FlowSolution, facet_tags: dmesh.MeshTags, tags: int | Se
         raise ValueError(f"method must be 'volume' or 'surface', got {method!r}")
     scalar_space = fem.functionspace(msh, ("Lagrange", flow.u.function_space.ufl_element().embedded_superdegree))
     indicator = _indicator(scalar_space, facet_tags, tags)
-    rho = flow.density_kg_m3
+    rho = 0.0 if flow.stokes else flow.density_kg_m3  # the residual that was solved
     u = flow.u
     for i in range(gdim):
         w = indicator * ufl.unit_vector(i, gdim)

@@ -113,3 +113,41 @@ def test_bad_fluid_properties_rejected():
     msh, tags = channel(2, 2)
     with pytest.raises(ValueError, match="viscosity"):
         FlowProblem(msh, tags, density_kg_m3=1.0, viscosity_pa_s=0.0, inflow=developed_profile, inlet_tag=INLET)
+
+
+def test_reynolds_continuation_halves_steps_and_reaches_the_same_flow():
+    """Re = 100 past the DFG cylinder: with 4 Newton iterations allowed per step, the jump from Stokes
+    fails and is halved; the continued solution is the one a patient Newton finds directly."""
+    from fsi.validation_geometry import DfgTag, dfg_2d_mesh
+
+    domain = dfg_2d_mesh(0.01, 0.05)
+
+    def problem(max_it):
+        return FlowProblem(domain.mesh, domain.facet_tags, density_kg_m3=1.0, viscosity_pa_s=1e-3,
+                           inflow=lambda x: np.vstack([6.0 * x[1] * (0.41 - x[1]) / 0.41**2, 0 * x[0]]),
+                           inlet_tag=DfgTag.INLET, no_slip_tags=[DfgTag.WALLS, DfgTag.CYLINDER],
+                           outlet_tag=DfgTag.OUTLET, petsc_options={"snes_max_it": max_it})
+
+    direct = problem(30).solve()
+    continued = problem(4).solve()
+    assert direct.reynolds_steps == 1
+    assert continued.reynolds_steps > 1
+    np.testing.assert_allclose(surface_force(continued, domain.facet_tags, DfgTag.CYLINDER),
+                               surface_force(direct, domain.facet_tags, DfgTag.CYLINDER), rtol=1e-8)
+
+
+def test_stokes_force_is_linear_in_the_inflow_and_navier_stokes_is_not():
+    from fsi.validation_geometry import DfgTag, dfg_2d_mesh
+
+    domain = dfg_2d_mesh(0.01, 0.05)
+
+    def drag(scale, stokes):
+        flow = solve_flow(domain.mesh, domain.facet_tags, density_kg_m3=1.0, viscosity_pa_s=1e-3,
+                          inflow=lambda x: np.vstack([scale * 1.2 * x[1] * (0.41 - x[1]) / 0.41**2, 0 * x[0]]),
+                          inlet_tag=DfgTag.INLET, no_slip_tags=[DfgTag.WALLS, DfgTag.CYLINDER],
+                          outlet_tag=DfgTag.OUTLET, stokes=stokes)
+        assert flow.reynolds_steps == (0 if stokes else 1)
+        return surface_force(flow, domain.facet_tags, DfgTag.CYLINDER)[0]
+
+    assert drag(2.0, True) == pytest.approx(2 * drag(1.0, True), rel=1e-9)
+    assert drag(2.0, False) > 2.05 * drag(1.0, False)
