@@ -1,0 +1,648 @@
+"""Pair-map calibration: sweep ψ_pair(d, α) with the embedded solver, point by point through the cache.
+
+One *point* is one pair simulation (:func:`fsi.scene.simulate`) of an observed cell at the scene's origin and
+a neighbour at distance ``d`` and direction ``α_sim`` (0° ≤ α_sim ≤ 90°), plus the single-cell references.
+The neighbour of that same run sees the observed cell at α_sim + 180°, which folds to 180° − α_sim by the
+mirror symmetry ψ(α) = ψ(360° − α): one run gives the map at two angles (α = 0° gives the anterior and the
+posterior factor of an aligned pair at once; α = 90° gives 90° twice, a check of the symmetry).
+
+The sweep is adaptive (:func:`calibrate`):
+
+- in d, it walks outwards from the closest distance the mesher allows and stops once ψ_Mis lies within the
+  tolerance of 1 at every angle at two consecutive distances (or at the end of the given list, or where the
+  pair no longer fits the flow box);
+- in α (3D only), it starts from 0°, 90° and 180° and bisects every interval while the map built from the
+  coarser angles mispredicts the new midpoints by more than the tolerance (that misprediction is the map's
+  own interpolation-error estimate in α; leave-one-out in d gives the one in d).
+
+Every point goes through :class:`cellmap.cache.ResultCache` under a key of its canonical parameters, the mesh
+settings and :data:`PHYSICS_SCHEMA_VERSION`. A point is stored the moment it is done, so a calibration that
+is killed loses nothing and its restart computes only what is missing; two calibrations over the same points
+at once only ever write whole, equal entries. Where ψ provably does not depend on the load or on E, those
+parameters are normalised out of the key (see :func:`load_invariance`) and the entry says so.
+
+Points run in a local process pool by default, or on a Dask distributed cluster (``scheduler=ADDRESS``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import socket
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cellmap.atomicio import write_text_atomic
+from cellmap.cache import ResultCache
+
+#: Version of the physics behind a cached pair point: bump it when the solver's forms, measurands or the
+#: meaning of a result field change (not when unrelated code does).
+PHYSICS_SCHEMA_VERSION = "pair-point-1"
+#: Load at which a load-invariant point (Stokes, linear elastic, one-way) is solved (m/s mean inlet velocity).
+REFERENCE_VELOCITY_MEAN_M_S = 0.01
+#: Young's modulus at which an E-invariant point (linear elastic, one-way) is solved (Pa).
+REFERENCE_YOUNG_PA = 10e3
+#: Gap between the footprints of the closest pair the sweep starts from (µm).
+CLOSEST_GAP_UM = 1.0
+#: Offsets (µm) from the closest distance that the default sweep visits in turn until ψ has reached 1.
+DEFAULT_OFFSETS_UM = (0.0, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0, 55.0, 70.0, 90.0, 110.0, 130.0, 150.0)
+#: Smallest angle step the α refinement goes down to (degrees).
+MIN_ALPHA_STEP_DEG = 22.5
+#: Solver rungs from the cheapest to the top (SPEC §7).
+RUNG_ORDER = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way",
+              "navier-stokes/neo-hookean/two-way")
+MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp")
+
+
+class CalibrationError(ValueError):
+    """A calibration request that cannot be carried out as asked."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# what is calibrated
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationSpec:
+    """Everything a pair map depends on except (d, α): dimension, shape, stiffness, flow, rung, mesh.
+
+    Parameters
+    ----------
+    dim : {2, 3}
+    shape : str
+        A shape preset of :func:`fsi.problem.shape_preset`.
+    young_pa : float
+    inflow_given : {"mean", "at-height", "wall-shear-stress"}
+    inflow_value : float
+        m/s for the velocities, Pa for the wall shear stress.
+    inflow_height_um : float or None
+        Only for ``"at-height"``.
+    fidelity : str
+        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`fsi.problem.Fidelity`).
+    mesh : str
+        A mesh level name of :data:`fsi.problem.MESH_LEVELS`.
+    poisson_ratio : float
+    """
+
+    dim: int
+    shape: str = "hemisphere"
+    young_pa: float = 10e3
+    inflow_given: str = "at-height"
+    inflow_value: float = 0.2
+    inflow_height_um: float | None = 10.0
+    fidelity: str = "navier-stokes/linear/one-way"
+    mesh: str = "default"
+    poisson_ratio: float = 0.49
+
+    def __post_init__(self) -> None:
+        from fsi.problem import Fidelity, Inflow, MeshLevel, shape_preset  # fsi.problem is pure Python
+
+        if self.dim not in (2, 3):
+            raise CalibrationError(f"dim must be 2 or 3, got {self.dim!r}")
+        object.__setattr__(self, "fidelity", Fidelity.parse(self.fidelity).name)
+        object.__setattr__(self, "shape", shape_preset(self.shape).name)
+        Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
+        MeshLevel.named(self.mesh, self.dim)
+        if not (math.isfinite(self.young_pa) and self.young_pa > 0):
+            raise CalibrationError(f"young_pa must be > 0, got {self.young_pa!r}")
+
+    # the physical problem -----------------------------------------------------------------------
+
+    def cell_shape(self):
+        from fsi.problem import shape_preset
+
+        return shape_preset(self.shape)
+
+    def inflow(self):
+        from fsi.problem import Inflow
+
+        return Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
+
+    def velocity_mean_m_s(self) -> float:
+        from fsi.problem import FlowBox, Fluid
+
+        return self.inflow().mean_velocity_m_s(FlowBox(), Fluid())
+
+    def flow_record(self) -> dict[str, Any]:
+        """The flow as given and converted (SI, units in the keys)."""
+        from fsi.problem import FlowBox, Fluid
+
+        inflow, box, fluid = self.inflow(), FlowBox(), Fluid()
+        h = self.cell_shape().height_um
+        u_top = inflow.velocity_at_height_m_s(h, box, fluid)
+        return {"given": self.inflow_given, "value": self.inflow_value, "height_um": self.inflow_height_um,
+                "velocity_mean_m_s": inflow.mean_velocity_m_s(box, fluid),
+                "velocity_at_10um_m_s": inflow.velocity_at_height_m_s(10.0, box, fluid),
+                "velocity_at_cell_top_m_s": u_top,
+                "wall_shear_stress_pa": inflow.wall_shear_stress_pa(box, fluid),
+                "reynolds_cell": fluid.density_kg_m3 * u_top * h * 1e-6 / fluid.viscosity_pa_s}
+
+    def min_distance_um(self) -> float:
+        """Closest centre distance of the sweep: footprints :data:`CLOSEST_GAP_UM` apart."""
+        return 2.0 * self.cell_shape().max_radius_um + CLOSEST_GAP_UM
+
+    def max_distance_um(self, alpha_sim_deg: float = 0.0) -> float:
+        """Largest centre distance at which the pair still fits the flow box with a 5 µm margin per wall."""
+        from fsi.problem import FlowBox
+
+        box, r = FlowBox(), self.cell_shape().max_radius_um
+        a = math.radians(alpha_sim_deg)
+        limits = []
+        if abs(math.cos(a)) > 1e-12:
+            limits.append((box.length_um - 2 * (r + 5.0)) / abs(math.cos(a)))
+        if self.dim == 3 and abs(math.sin(a)) > 1e-12:
+            limits.append((box.width_um - 2 * (r + 5.0)) / abs(math.sin(a)))
+        return min(limits)
+
+    def scene(self, d_um: float, alpha_sim_deg: float, *, load_scale: float = 1.0):
+        """The pair scene: observed cell at (0, 0), neighbour at d along α_sim (box-centred)."""
+        from fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene
+
+        shape = self.cell_shape()
+        a = math.radians(alpha_sim_deg)
+        nx = d_um * math.cos(a)
+        ny = 0.0 if self.dim == 2 or alpha_sim_deg in (0.0, 180.0) else d_um * math.sin(a)
+        cells = (Cell(0.0, 0.0, shape), Cell(nx, ny, shape)) if d_um > 0 else (Cell(0.0, 0.0, shape),)
+        invariance = load_invariance(self.fidelity)
+        inflow = self.inflow()
+        if invariance["velocity"]:
+            inflow = Inflow("mean", REFERENCE_VELOCITY_MEAN_M_S)
+        young = REFERENCE_YOUNG_PA if invariance["young"] else self.young_pa
+        return Scene(cells=cells, dim=self.dim, inflow=inflow, material=Material(young, self.poisson_ratio),
+                     fidelity=Fidelity.parse(self.fidelity), mesh=MeshLevel.named(self.mesh, self.dim))
+
+    def point_parameters(self, d_um: float, alpha_sim_deg: float) -> dict[str, Any]:
+        """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised."""
+        from fsi.problem import MeshLevel
+
+        invariance = load_invariance(self.fidelity)
+        mesh = MeshLevel.named(self.mesh, self.dim)
+        shape = self.cell_shape()
+        params: dict[str, Any] = {
+            "kind": "pair-point" if d_um > 0 else "isolated-cell",
+            "dim": self.dim, "d_um": float(d_um), "alpha_sim_deg": float(alpha_sim_deg),
+            "shape": dataclasses.asdict(shape), "fidelity": self.fidelity, "poisson_ratio": self.poisson_ratio,
+            "mesh": {"name": mesh.name, "cell_size_um": mesh.cell_size_um, "far_size_um": mesh.far_size_um},
+            "box_um": [200.0, 200.0, 75.0], "fluid": {"density_kg_m3": 993.3, "viscosity_pa_s": 0.6913e-3},
+        }
+        if invariance["velocity"]:
+            params["inflow"] = f"normalised: solved at {REFERENCE_VELOCITY_MEAN_M_S} m/s mean; {invariance['why']}"
+        else:
+            params["inflow"] = {"velocity_mean_m_s": self.velocity_mean_m_s()}
+        if invariance["young"]:
+            params["young_pa"] = f"normalised: solved at {REFERENCE_YOUNG_PA} Pa; {invariance['why']}"
+        else:
+            params["young_pa"] = self.young_pa
+        return params
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def load_invariance(fidelity: str) -> dict[str, Any]:
+    """Which parameters ψ provably does not depend on at a rung, and why.
+
+    One-way coupling with a linear elastic cell: the stress field of a linear elastic body loaded by given
+    tractions and clamped on its footprint does not depend on E (only on ν), so neither does ψ. With Stokes
+    flow in addition, the traction is linear in the inflow, the stress linear in the traction, and ψ, a ratio
+    of two such stresses, is independent of the load as well. Navier–Stokes (inertia), Neo-Hookean or
+    two-way coupling break this (SPEC §7).
+    """
+    flow, solid, coupling = fidelity.split("/")
+    young = solid == "linear" and coupling == "one-way"
+    velocity = young and flow == "stokes"
+    why = []
+    if velocity:
+        why.append("psi is independent of the load (Stokes flow: tractions linear in the inflow)")
+    if young:
+        why.append("psi is independent of E (linear elastic, one-way: the stress does not depend on E)")
+    return {"velocity": velocity, "young": young, "why": "; ".join(why)}
+
+
+# ----------------------------------------------------------------------------------------------------
+# one point
+# ----------------------------------------------------------------------------------------------------
+
+
+def wetted_measure_um(shape, dim: int) -> float:
+    """Area (3D, µm²) or section length (2D, µm) of a cell's fluid-wetted surface.
+
+    Divides the von Mises surface integral into the mean von Mises stress on the surface (Pa).
+    """
+    if shape.kind == "truncated-sphere":
+        r, zc = shape.sphere_radius_um, shape.sphere_centre_height_um
+        polar_max = math.acos(-zc / r)  # polar angle from the top down to the substrate
+        return 2.0 * r * polar_max if dim == 2 else 2.0 * math.pi * r * shape.height_um
+    a, h = shape.footprint_radius_um, shape.height_um
+    t = np.linspace(0.0, math.pi / 2, 2001)
+    speed = np.sqrt((a * np.sin(t)) ** 2 + (h * np.cos(t)) ** 2)
+    integrand = speed * 2.0 if dim == 2 else 2.0 * math.pi * a * np.cos(t) * speed
+    return float(np.sum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(t)))
+
+
+def _measurands_of(row: Mapping[str, Any], suffix: str, dim: int) -> dict[str, float]:
+    key = "mises_surface_integral_pa_m2" if dim == 3 else "mises_surface_integral_pa_m"
+    return {"mises_surface_integral": float(row[key + suffix]),
+            "sigma_zz_ap_pa": float(row["sigma_zz_ap_pa" + suffix]),
+            "sigma_zz_bp_pa": float(row["sigma_zz_bp_pa" + suffix]),
+            "wall_shear_stress_mean_pa": float(row["wall_shear_stress_mean_pa" + suffix]),
+            "displacement_max_m": float(row["displacement_max_m" + suffix])}
+
+
+def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dict[str, Any]:
+    """Run the solver for one point (no cache): ψ of the observed cell and of the neighbour, the lone values.
+
+    ``d_um = 0`` solves the isolated cell at the box centre (the reference for effective stresses).
+    """
+    import dolfinx_solver  # noqa: F401  (must precede dolfinx: it finds the MPI library)
+
+    from fsi.scene import simulate
+
+    scene = spec.scene(d_um, alpha_sim_deg)
+    started = time.perf_counter()
+    result = simulate(scene, progress=False)
+    cells = result["cells"]
+    out: dict[str, Any] = {
+        "wall_time_s": time.perf_counter() - started,
+        "solver_run": {k: v for k, v in result["run"].items() if isinstance(v, (int, float, str))},
+        "isolated": _measurands_of(cells[0], "_alone", spec.dim),
+        "load": {"velocity_mean_m_s": scene.inflow.mean_velocity_m_s(scene.box, scene.fluid),
+                 "young_pa": scene.material.young_pa},
+        "computed_by": {"host": socket.gethostname(), "pid": os.getpid(), "finished_unix_s": time.time()},
+    }
+    if d_um > 0:
+        out["psi_observed"] = {m: float(cells[0][m]) for m in MEASURANDS}  # at alpha_sim
+        out["psi_neighbour"] = {m: float(cells[1][m]) for m in MEASURANDS}  # at 180 - alpha_sim (folded)
+    return out
+
+
+def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: float,
+                  cache_root: str | None) -> dict[str, Any]:
+    """The cached result of one point, solving it only when no calibration has stored it yet.
+
+    Runs in a worker process (pool or Dask); returns ``{"result", "key", "computed"}``.
+    """
+    spec = CalibrationSpec(**spec_dict)
+    cache = ResultCache(cache_root)
+    params = spec.point_parameters(d_um, alpha_sim_deg)
+    entry = cache.get(params, schema_version=PHYSICS_SCHEMA_VERSION)
+    if entry is not None:
+        return {"result": entry.result, "key": entry.key, "computed": False}
+    result = solve_point(spec, d_um, alpha_sim_deg)
+    entry = cache.put(params, result, schema_version=PHYSICS_SCHEMA_VERSION)
+    return {"result": entry.result, "key": entry.key, "computed": True}
+
+
+# ----------------------------------------------------------------------------------------------------
+# running many points
+# ----------------------------------------------------------------------------------------------------
+
+
+class PointRunner:
+    """Computes points through the cache: cached ones at once, the rest in processes or on Dask.
+
+    Parameters
+    ----------
+    spec : CalibrationSpec
+    cache : ResultCache
+    workers : int
+        Local processes (1: in this process).
+    scheduler : str, optional
+        Address of a Dask distributed scheduler (``tcp://host:8786``); overrides ``workers``.
+    progress : tqdm bar or None
+    """
+
+    def __init__(self, spec: CalibrationSpec, cache: ResultCache, *, workers: int = 1,
+                 scheduler: str | None = None, progress=None):
+        self.spec, self.cache, self.workers, self.scheduler = spec, cache, max(1, int(workers)), scheduler
+        self.progress = progress
+        self.computed: list[str] = []
+        self.from_cache: list[str] = []
+        self.wall_times_s: list[float] = []
+        self.keys: dict[tuple[float, float], str] = {}
+        self._pool = None
+        self._client = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._client is not None:
+            self._client.close()
+
+    def run(self, points: Sequence[tuple[float, float]]) -> dict[tuple[float, float], dict]:
+        """Results of ``points`` (pairs of d_um, alpha_sim_deg), computing the missing ones."""
+        results: dict[tuple[float, float], dict] = {}
+        missing = []
+        for d, a in points:
+            params = self.spec.point_parameters(d, a)
+            entry = self.cache.get(params, schema_version=PHYSICS_SCHEMA_VERSION)
+            if entry is None:
+                missing.append((d, a))
+            else:
+                results[(d, a)] = entry.result
+                self.keys[(d, a)] = entry.key
+                self.from_cache.append(entry.key)
+                self._tick()
+        for (d, a), answer in self._compute(missing):
+            results[(d, a)] = answer["result"]
+            self.keys[(d, a)] = answer["key"]
+            (self.computed if answer["computed"] else self.from_cache).append(answer["key"])
+            if answer["computed"]:
+                self.wall_times_s.append(float(answer["result"]["wall_time_s"]))
+            self._tick()
+        return results
+
+    def _tick(self) -> None:
+        if self.progress is not None:
+            self.progress.update(1)
+
+    def _compute(self, missing: list[tuple[float, float]]) -> Iterable[tuple[tuple[float, float], dict]]:
+        if not missing:
+            return
+        spec_dict, root = self.spec.to_dict(), str(self.cache.root)
+        if self.scheduler:
+            if self._client is None:
+                from distributed import Client
+
+                self._client = Client(self.scheduler)
+            from distributed import as_completed
+
+            futures = {self._client.submit(compute_point, spec_dict, d, a, root, pure=False): (d, a)
+                       for d, a in missing}
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+        elif self.workers == 1 or len(missing) == 1:
+            for d, a in missing:
+                yield (d, a), compute_point(spec_dict, d, a, root)
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            if self._pool is None:  # spawn: a forked MPI/PETSc process is not safe
+                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+            futures = {self._pool.submit(compute_point, spec_dict, d, a, root): (d, a) for d, a in missing}
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+
+
+# ----------------------------------------------------------------------------------------------------
+# the adaptive sweep
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Calibration:
+    """A finished sweep: the pair map, the isolated-cell values and the record of how it was made."""
+
+    pair_map: Any
+    isolated: dict[str, float]
+    record: dict[str, Any]
+
+    def save(self, path: str | os.PathLike, *, command: str | None = None) -> list[Path]:
+        """Write ``MAP.csv`` + ``MAP.json`` (models format) and ``MAP.calibration.json`` beside them."""
+        csv_path, json_path = self.pair_map.save(path)
+        record = dict(self.record)
+        if command is not None:
+            record["command"] = command
+        record["isolated"] = self.isolated
+        side = calibration_record_path(csv_path)
+        write_text_atomic(side, json.dumps(record, indent=1, sort_keys=True) + "\n")
+        return [csv_path, json_path, side]
+
+
+def calibration_record_path(csv_path: str | os.PathLike) -> Path:
+    """``MAP.csv`` -> ``MAP.calibration.json`` (how the map was made, the isolated-cell values)."""
+    p = Path(csv_path)
+    return p.with_name(p.stem + ".calibration.json")
+
+
+def default_distances_um(spec: CalibrationSpec) -> list[float]:
+    d0 = spec.min_distance_um()
+    d_max = spec.max_distance_um(0.0)
+    return [d0 + o for o in DEFAULT_OFFSETS_UM if d0 + o <= d_max]
+
+
+def _psi_grid(points: Mapping[tuple[float, float], dict], distances: Sequence[float],
+              sim_angles: Sequence[float]) -> tuple[np.ndarray, dict[str, np.ndarray], float]:
+    """Map angles (0..180) and ψ grids per measurand from the points; also the worst mirror mismatch."""
+    angles = sorted({a for s in sim_angles for a in (s, 180.0 - s)})
+    grids = {m: np.full((len(distances), len(angles)), np.nan) for m in MEASURANDS}
+    mirror = 0.0
+    for i, d in enumerate(distances):
+        for s in sim_angles:
+            res = points[(d, s)]
+            for m in MEASURANDS:
+                obs, nb = res["psi_observed"][m], res["psi_neighbour"][m]
+                if s == 90.0:  # both cells see the other at 90° (mirror): the same value twice
+                    if m == "psi_mis":
+                        mirror = max(mirror, abs(obs - nb))
+                    grids[m][i, angles.index(90.0)] = 0.5 * (obs + nb)
+                else:
+                    grids[m][i, angles.index(s)] = obs
+                    grids[m][i, angles.index(180.0 - s)] = nb
+    return np.array(angles), grids, mirror
+
+
+def _leave_one_out_error_d(distances: np.ndarray, psi: np.ndarray) -> float:
+    """Largest change of ψ at an interior distance node when it is left out of the PCHIP in d."""
+    from scipy.interpolate import PchipInterpolator
+
+    worst = 0.0
+    for i in range(1, len(distances) - 1):
+        keep = np.arange(len(distances)) != i
+        if keep.sum() < 2:
+            continue
+        pred = PchipInterpolator(distances[keep], psi[keep], axis=0)(distances[i])
+        worst = max(worst, float(np.max(np.abs(pred - psi[i]))))
+    return worst
+
+
+def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = None,
+              angles_deg: Sequence[float] | None = None, tolerance: float = 0.01, workers: int | None = None,
+              scheduler: str | None = None, cache: ResultCache | None = None, progress: bool = True,
+              log: Callable[[str], None] | None = None) -> Calibration:
+    """Sweep (d, α) adaptively and return the pair map with its isolated-cell values and record.
+
+    Parameters
+    ----------
+    spec : CalibrationSpec
+    distances_um : sequence of float, optional
+        Distances to visit in order (default: from touching + 1 µm outwards, see
+        :data:`DEFAULT_OFFSETS_UM`); the sweep stops early once ψ has reached 1.
+    angles_deg : sequence of float, optional
+        Fixed map angles in [0, 180] (3D; no α refinement then). 2D maps have 0° and 180° only.
+    tolerance : float
+        Allowed |ψ − 1| for "reached 1" and allowed α-midpoint misprediction before refining.
+    workers : int, optional
+        Local processes (default: the number of CPUs).
+    scheduler : str, optional
+        Dask scheduler address.
+    cache : ResultCache, optional
+    progress : bool
+        tqdm bar on stderr with the time left.
+    log : callable, optional
+        Receives one line per stage.
+    """
+    from tqdm import tqdm
+
+    from models.pair_map import PairMap
+
+    if not 0 < tolerance < 0.5:
+        raise CalibrationError(f"tolerance must lie in (0, 0.5), got {tolerance}")
+    say = log or (lambda line: None)
+    cache = cache or ResultCache()
+    workers = workers or (os.cpu_count() or 1)
+    d_min = spec.min_distance_um()
+    if distances_um is None:
+        distances = default_distances_um(spec)
+        stop_early = True
+    else:
+        distances = sorted(float(d) for d in distances_um)
+        stop_early = True
+        if distances[0] < d_min - 1e-9:
+            raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
+                                   f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
+    if spec.dim == 2:
+        if angles_deg is not None and sorted(set(float(a) for a in angles_deg)) != [0.0, 180.0]:
+            raise CalibrationError("a 2D calibration is the x–z section: its angles are 0° and 180° only")
+        sim_angles, refine = [0.0], False
+    elif angles_deg is not None:
+        wanted = sorted(set(float(a) for a in angles_deg))
+        if wanted[0] != 0.0 or wanted[-1] != 180.0 or any(not 0 <= a <= 180 for a in wanted):
+            raise CalibrationError(f"3D map angles must lie in [0, 180] and include 0 and 180, got {wanted}")
+        sim_angles, refine = sorted({min(a, 180.0 - a) for a in wanted}), False
+    else:
+        sim_angles, refine = [0.0, 90.0], True
+    fits = [d for d in distances if all(d <= spec.max_distance_um(a) + 1e-9 for a in sim_angles)]
+    if len(fits) < 2:
+        raise CalibrationError(f"fewer than two of the distances fit the 200 µm flow box for {spec.shape} cells "
+                               f"(largest {spec.max_distance_um(0):g} µm)")
+    distances = fits
+    started = time.perf_counter()
+    bar = tqdm(total=1, desc=f"calibrate {spec.dim}D {spec.shape}", unit="point", disable=not progress,
+               file=sys.stderr, dynamic_ncols=True)
+    points: dict[tuple[float, float], dict] = {}
+    used: list[float] = []
+    alpha_history: list[dict[str, Any]] = []
+    try:
+        with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=bar) as runner:
+            isolated_point = runner.run([(0.0, 0.0)])[(0.0, 0.0)]
+            # sweep d outwards, a batch of `workers` distances at a time, at the current angles
+            k = 0
+            reached_streak = 0
+            batch = max(1, workers if not scheduler else 4)
+            while k < len(distances):
+                chunk = distances[k:k + batch]
+                bar.total += len(chunk) * len(sim_angles)
+                bar.refresh()
+                points.update(runner.run([(d, a) for d in chunk for a in sim_angles]))
+                for d in chunk:
+                    used.append(d)
+                    _, grids, _ = _psi_grid(points, [d], sim_angles)
+                    reached = bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance))
+                    reached_streak = reached_streak + 1 if reached else 0
+                    if stop_early and reached_streak >= 2 and len(used) >= 3:
+                        break
+                k += len(chunk)
+                if stop_early and reached_streak >= 2 and len(used) >= 3:
+                    break
+            say(f"distances {used[0]:g}..{used[-1]:g} µm ({len(used)} nodes)"
+                f"{'; psi reached 1' if reached_streak >= 2 else ''}")
+            # refine alpha by bisection while the coarser map mispredicts the midpoints
+            while refine:
+                angles, grids, _ = _psi_grid(points, used, sim_angles)
+                step = float(np.min(np.diff(angles)))
+                if step / 2 < MIN_ALPHA_STEP_DEG - 1e-9:
+                    break
+                coarse = PairMap(d_um=np.array(used), alpha_deg=angles, psi={"psi_mis": grids["psi_mis"]},
+                                 produced_by="refinement", psi_reaches_one=False)
+                new_sim = sorted({a + step / 2 for a in sim_angles if a + step / 2 <= 90.0 + 1e-9})
+                new_sim = [a for a in new_sim if a not in sim_angles]
+                bar.total += len(used) * len(new_sim)
+                bar.refresh()
+                points.update(runner.run([(d, a) for d in used for a in new_sim]))
+                sim_angles = sorted(sim_angles + new_sim)
+                angles_new, grids_new, _ = _psi_grid(points, used, sim_angles)
+                mids = [a for a in angles_new if a not in angles]
+                cols = [list(angles_new).index(a) for a in mids]
+                pred = coarse(np.repeat(used, len(mids)), np.tile(mids, len(used)))
+                err = float(np.max(np.abs(pred.reshape(len(used), len(mids)) - grids_new["psi_mis"][:, cols])))
+                alpha_history.append({"step_deg": step, "new_angles_deg": mids, "max_midpoint_error": err})
+                say(f"alpha step {step:g}° -> {step / 2:g}°: midpoints mispredicted by up to {err:.3g}")
+                if err <= tolerance:
+                    break
+            stats = {"computed": len(runner.computed), "from_cache": len(runner.from_cache),
+                     "computed_keys": list(runner.computed),
+                     "solver_wall_time_s_per_point": (float(np.median(runner.wall_times_s))
+                                                      if runner.wall_times_s else None),
+                     "point_keys": {f"{d:g},{a:g}": key for (d, a), key in sorted(runner.keys.items())}}
+    finally:
+        bar.close()
+    angles, grids, mirror = _psi_grid(points, used, sim_angles)
+    reach = [bool(abs(grids["psi_mis"][-1, j] - 1.0) <= min(tolerance, 0.02)
+                  and all(abs(grids[m][-1, j] - 1.0) <= 0.02 or not grids[m][-1, j] > 0 for m in MEASURANDS))
+             for j in range(len(angles))]
+    loo = _leave_one_out_error_d(np.array(used), grids["psi_mis"]) if len(used) >= 3 else None
+    alpha_err = alpha_history[-1]["max_midpoint_error"] if alpha_history else None
+    flow = spec.flow_record()
+    invariance = load_invariance(spec.fidelity)
+    shape = spec.cell_shape()
+    isolated = dict(isolated_point["isolated"])
+    scale_v = flow["velocity_mean_m_s"] / isolated_point["load"]["velocity_mean_m_s"]
+    if invariance["velocity"]:  # stresses linear in the load: scale the reference run to this flow
+        for key in ("mises_surface_integral", "sigma_zz_ap_pa", "sigma_zz_bp_pa", "wall_shear_stress_mean_pa",
+                    "displacement_max_m"):
+            isolated[key] *= scale_v
+    if invariance["young"]:
+        isolated["displacement_max_m"] *= isolated_point["load"]["young_pa"] / spec.young_pa
+    measure = wetted_measure_um(shape, spec.dim)
+    isolated["mises_mean_pa"] = isolated["mises_surface_integral"] / (measure * 1e-6 ** (spec.dim - 1))
+    isolated["wetted_measure_um" + ("2" if spec.dim == 3 else "")] = measure
+    notes = (f"cellmap calibrate: {len(used)} distances x {len(angles)} angles; interpolation error estimate: "
+             f"leave-one-out in d {loo if loo is None else round(loo, 4)}, alpha midpoints "
+             f"{alpha_err if alpha_err is None else round(alpha_err, 4)}; tolerance {tolerance}")
+    if invariance["why"]:
+        notes += "; " + invariance["why"]
+    dropped = [m for m in MEASURANDS if m != "psi_mis" and not np.all(np.isfinite(grids[m]) & (grids[m] > 0))]
+    for m in dropped:  # a stress that changes sign between the runs has no meaningful ratio
+        del grids[m]
+    if dropped:
+        notes += f"; left out {', '.join(dropped)} (not positive everywhere)"
+    pair_map = PairMap(
+        d_um=np.array(used), alpha_deg=angles, psi=grids, psi_reaches_one=tuple(reach),
+        alpha_coverage="nodes" if spec.dim == 2 else "interval",
+        produced_by=f"cellmap calibrate ({spec.dim}D, {spec.fidelity}, mesh {spec.mesh}, physics "
+                    f"{PHYSICS_SCHEMA_VERSION})",
+        shape=spec.shape, flow={k: v for k, v in flow.items() if v is not None}, stiffness_pa=spec.young_pa,
+        footprint_radius_um=shape.footprint_radius_um, notes=notes)
+    record = {
+        "spec": spec.to_dict(), "flow": flow, "tolerance": tolerance, "physics_schema_version": PHYSICS_SCHEMA_VERSION,
+        "distances_um": used, "angles_deg": angles.tolist(), "sim_angles_deg": sim_angles,
+        "interpolation_error": {"leave_one_out_d": loo, "alpha_midpoints": alpha_err, "alpha_history": alpha_history},
+        "mirror_mismatch_90deg": mirror if 90.0 in sim_angles else None,
+        "psi_reaches_one": reach, "load_invariance": invariance, "isolated_key": runner.keys.get((0.0, 0.0)),
+        "wall_time_s": time.perf_counter() - started, "scheduler": scheduler, "workers": workers, **stats,
+    }
+    return Calibration(pair_map, isolated, record)
+
+
+def estimate_points(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = None,
+                    cache: ResultCache | None = None) -> dict[str, Any]:
+    """How many points of the first d sweep are missing from the cache (a lower bound on the work)."""
+    cache = cache or ResultCache()
+    distances = list(distances_um) if distances_um is not None else default_distances_um(spec)
+    sims = [0.0] if spec.dim == 2 else [0.0, 90.0]
+    wanted = [(0.0, 0.0)] + [(d, a) for d in distances for a in sims]
+    missing = [p for p in wanted if cache.get(spec.point_parameters(*p), schema_version=PHYSICS_SCHEMA_VERSION) is None]
+    return {"points_at_most": len(wanted), "missing_at_most": len(missing)}

@@ -1,0 +1,161 @@
+"""Calibration: cache keys and load invariance, resumability after a kill, concurrency, Dask, embedded maps."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cellmap.cache import ResultCache
+from cellmap.calibration import (PHYSICS_SCHEMA_VERSION, CalibrationError, CalibrationSpec, calibrate,
+                                 load_invariance, solve_point, wetted_measure_um)
+from models.pair_map import PairMap
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "cellmap" / "data"
+
+
+def _spec(**kw):
+    base = dict(dim=2, shape="hemisphere", young_pa=10e3, inflow_given="mean", inflow_value=0.05,
+                inflow_height_um=None, fidelity="navier-stokes/linear/one-way", mesh="coarsest")
+    return CalibrationSpec(**(base | kw))
+
+
+def test_load_invariance_follows_the_physics_of_each_rung():
+    assert load_invariance("stokes/linear/one-way") | {"why": ""} == {"velocity": True, "young": True, "why": ""}
+    assert load_invariance("navier-stokes/linear/one-way")["velocity"] is False
+    assert load_invariance("navier-stokes/linear/one-way")["young"] is True
+    assert load_invariance("navier-stokes/neo-hookean/one-way") | {"why": ""} == {"velocity": False, "young": False,
+                                                                              "why": ""}
+    assert load_invariance("stokes/linear/two-way")["young"] is False
+
+
+def test_cache_key_drops_only_what_psi_does_not_depend_on():
+    stokes_a = _spec(fidelity="stokes/linear/one-way", inflow_value=0.01, young_pa=1e3)
+    stokes_b = _spec(fidelity="stokes/linear/one-way", inflow_value=0.2, young_pa=40e3)
+    assert stokes_a.point_parameters(25.0, 0.0) == stokes_b.point_parameters(25.0, 0.0)
+    assert "normalised" in stokes_a.point_parameters(25.0, 0.0)["inflow"]
+    ns_a, ns_b = _spec(inflow_value=0.01), _spec(inflow_value=0.2)
+    assert ns_a.point_parameters(25.0, 0.0) != ns_b.point_parameters(25.0, 0.0)
+    assert _spec(young_pa=1e3).point_parameters(25.0, 0.0) == _spec(young_pa=40e3).point_parameters(25.0, 0.0)
+    nh_a = _spec(fidelity="ns/nh/one-way", young_pa=1e3)
+    nh_b = _spec(fidelity="ns/nh/one-way", young_pa=40e3)
+    assert nh_a.point_parameters(25.0, 0.0) != nh_b.point_parameters(25.0, 0.0)
+    # the mesh settings are part of the key
+    assert _spec(mesh="coarse").point_parameters(25.0, 0.0) != _spec().point_parameters(25.0, 0.0)
+
+
+def test_wetted_measure_of_the_hemisphere_is_exact():
+    from fsi.problem import shape_preset
+
+    hemi = shape_preset("hemisphere")
+    assert wetted_measure_um(hemi, 3) == pytest.approx(2 * np.pi * 100.0, rel=1e-6)
+    assert wetted_measure_um(hemi, 2) == pytest.approx(np.pi * 10.0, rel=1e-6)
+
+
+def test_bad_requests_are_one_clear_error(tmp_path):
+    with pytest.raises(CalibrationError, match="closer than the sweep allows"):
+        calibrate(_spec(), distances_um=[5.0, 30.0], cache=ResultCache(tmp_path), progress=False)
+    with pytest.raises(CalibrationError, match="0° and 180° only"):
+        calibrate(_spec(), angles_deg=[0, 90, 180], cache=ResultCache(tmp_path), progress=False)
+
+
+@pytest.mark.slow
+def test_stokes_linear_psi_is_independent_of_load_and_stiffness():
+    """The physics behind normalising velocity and E out of the key (SPEC §7)."""
+    from fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene
+    from fsi.scene import simulate
+
+    def psi(velocity, young):
+        scene = Scene(cells=(Cell(0, 0), Cell(25, 0)), dim=2, inflow=Inflow("mean", velocity),
+                      material=Material(young), fidelity=Fidelity.parse("stokes/linear/one-way"),
+                      mesh=MeshLevel.named("coarsest", 2))
+        return [c["psi_mis"] for c in simulate(scene, progress=False)["cells"]]
+
+    # 100x the load, 40x the stiffness: equal to the solver's convergence tolerances (measured 1e-4), far
+    # inside the calibration tolerance (0.01) that one normalised calibration must meet
+    a, b = psi(0.001, 1e3), psi(0.1, 40e3)
+    np.testing.assert_allclose(a, b, atol=1e-3)
+
+
+def _entries(root: Path) -> dict[str, str]:
+    return {p.name: p.read_text() for p in root.glob("??/*.json")}
+
+
+def _calibrate_cmd(cache: Path, out: Path, distances: str) -> list[str]:
+    return [sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--mesh", "coarsest", "--fidelity",
+            "ns/linear/one-way", "--velocity-mean-m-s", "0.05", "--distances-um", distances, "--workers", "1",
+            "--cache-dir", str(cache), "--no-progress", "--json", "-o", str(out)]
+
+
+@pytest.mark.slow
+def test_a_killed_calibration_resumes_without_recomputing_a_finished_point(tmp_path):
+    cache = tmp_path / "cache"
+    distances = "21,24,28,34,42,55"
+    first = subprocess.Popen(_calibrate_cmd(cache, tmp_path / "a.csv", distances), cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while len(_entries(cache)) < 3 and time.monotonic() < deadline and first.poll() is None:
+        time.sleep(0.2)
+    first.send_signal(signal.SIGKILL)
+    first.wait()
+    before = _entries(cache)
+    assert 3 <= len(before) < 7, f"the kill came too late or too early: {len(before)} points stored"
+    assert not (tmp_path / "a.csv").exists()
+    done = subprocess.run(_calibrate_cmd(cache, tmp_path / "a.csv", distances), cwd=ROOT, capture_output=True,
+                          text=True, check=True)
+    summary = json.loads(done.stdout)
+    after = _entries(cache)
+    total = len(after)
+    assert summary["computed"] == total - len(before)
+    assert summary["from_cache"] == len(before)
+    for name, text in before.items():  # no finished point was computed (or written) again
+        assert after[name] == text
+    pmap = PairMap.load(tmp_path / "a.csv")
+    assert pmap.alpha_deg.tolist() == [0.0, 180.0]
+    assert (pmap.psi["psi_mis"][:, 1] < pmap.psi["psi_mis"][:, 0]).all()  # the posterior cell is shielded more
+
+
+@pytest.mark.slow
+def test_two_calibrations_at_once_over_the_same_points_corrupt_nothing(tmp_path):
+    cache = tmp_path / "cache"
+    procs = [subprocess.Popen(_calibrate_cmd(cache, tmp_path / f"{n}.csv", "21,30"), cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) for n in ("a", "b")]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0]
+    a, b = PairMap.load(tmp_path / "a.csv"), PairMap.load(tmp_path / "b.csv")
+    np.testing.assert_array_equal(a.psi["psi_mis"], b.psi["psi_mis"])
+    entries = list(ResultCache(cache).entries())  # every entry reads back whole
+    assert len(entries) == 3 and all(e.schema_version == PHYSICS_SCHEMA_VERSION for e in entries)
+    assert sum(json.loads(o)["computed"] + json.loads(o)["from_cache"] for o in outs) == 6
+
+
+@pytest.mark.slow
+def test_calibration_on_a_dask_local_cluster(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        result = calibrate(_spec(), distances_um=[21.0, 30.0], tolerance=0.01, scheduler=cluster.scheduler_address,
+                           cache=ResultCache(tmp_path), progress=False)
+    assert result.record["computed"] == 3 and result.record["scheduler"] == cluster.scheduler_address
+    local = calibrate(_spec(), distances_um=[21.0, 30.0], workers=1, cache=ResultCache(tmp_path), progress=False)
+    assert local.record["computed"] == 0
+    np.testing.assert_array_equal(local.pair_map.psi["psi_mis"], result.pair_map.psi["psi_mis"])
+
+
+@pytest.mark.slow
+def test_the_embedded_2d_map_is_reproduced_by_the_solver():
+    csv = DATA / "pair_map_2d_hemisphere_aligned.csv"
+    record = json.loads((DATA / "pair_map_2d_hemisphere_aligned.calibration.json").read_text())
+    assert record["command"].startswith("cellmap calibrate --dim 2")
+    pmap = PairMap.load(csv)
+    spec = CalibrationSpec(**record["spec"])
+    tolerance = record["tolerance"]
+    for d in (pmap.d_um[0], pmap.d_um[3]):
+        point = solve_point(spec, float(d), 0.0)
+        assert point["psi_observed"]["psi_mis"] == pytest.approx(float(pmap(d, 0.0)), abs=tolerance)
+        assert point["psi_neighbour"]["psi_mis"] == pytest.approx(float(pmap(d, 180.0)), abs=tolerance)
