@@ -390,7 +390,8 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
         held = loo[loo.dataset == dataset] if not loo.empty else loo
         if not held.empty:
             summary[f"{dataset} / {method} leave-one-out"] = {
-                "ap50": round(float(held.ap50.mean()), 4), "centroid_f1": round(float(held.centroid_f1.mean()), 4)}
+                "ap50": round(float(held.ap50.mean()), 4),
+                "centroid_f1": round(float(held.centroid_f1.mean()), 4)}
     for _, row in speed.iterrows():
         summary[f"speed {row.method} {int(row.size_px)} px"] = {
             "time_s": round(float(row.time_s), 3), "cpu_s": round(float(row.cpu_s), 3),
