@@ -42,9 +42,16 @@ import numpy as np
 from cellmap.atomicio import write_text_atomic
 from cellmap.cache import ResultCache
 
-#: Version of the physics behind a cached pair point: bump it when the solver's forms, measurands or the
-#: meaning of a result field change (not when unrelated code does).
-PHYSICS_SCHEMA_VERSION = "pair-point-1"
+#: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
+#: measurands or the meaning of a result field change (not when unrelated code does). Stokes 2: forces and
+#: interface reactions of Stokes flows without the inertia term (fsi commit 0585529).
+PHYSICS_SCHEMA_VERSIONS = {"navier-stokes": "pair-point-1", "stokes": "pair-point-2"}
+PHYSICS_SCHEMA_VERSION = PHYSICS_SCHEMA_VERSIONS["navier-stokes"]
+
+
+def physics_schema_version(fidelity: str) -> str:
+    """The cache schema version of points solved at rung ``fidelity``."""
+    return PHYSICS_SCHEMA_VERSIONS[fidelity.split("/")[0]]
 #: Load at which a load-invariant point (Stokes, linear elastic, one-way) is solved (m/s mean inlet velocity).
 REFERENCE_VELOCITY_MEAN_M_S = 0.01
 #: Young's modulus at which an E-invariant point (linear elastic, one-way) is solved (Pa).
@@ -293,11 +300,11 @@ def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: floa
     spec = CalibrationSpec(**spec_dict)
     cache = ResultCache(cache_root)
     params = spec.point_parameters(d_um, alpha_sim_deg)
-    entry = cache.get(params, schema_version=PHYSICS_SCHEMA_VERSION)
+    entry = cache.get(params, schema_version=physics_schema_version(spec.fidelity))
     if entry is not None:
         return {"result": entry.result, "key": entry.key, "computed": False}
     result = solve_point(spec, d_um, alpha_sim_deg)
-    entry = cache.put(params, result, schema_version=PHYSICS_SCHEMA_VERSION)
+    entry = cache.put(params, result, schema_version=physics_schema_version(spec.fidelity))
     return {"result": entry.result, "key": entry.key, "computed": True}
 
 
@@ -346,7 +353,7 @@ class PointRunner:
         missing = []
         for d, a in points:
             params = self.spec.point_parameters(d, a)
-            entry = self.cache.get(params, schema_version=PHYSICS_SCHEMA_VERSION)
+            entry = self.cache.get(params, schema_version=physics_schema_version(spec.fidelity))
             if entry is None:
                 missing.append((d, a))
             else:
@@ -623,11 +630,11 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         d_um=np.array(used), alpha_deg=angles, psi=grids, psi_reaches_one=tuple(reach),
         alpha_coverage="nodes" if spec.dim == 2 else "interval",
         produced_by=f"cellmap calibrate ({spec.dim}D, {spec.fidelity}, mesh {spec.mesh}, physics "
-                    f"{PHYSICS_SCHEMA_VERSION})",
+                    f"{physics_schema_version(spec.fidelity)})",
         shape=spec.shape, flow={k: v for k, v in flow.items() if v is not None}, stiffness_pa=spec.young_pa,
         footprint_radius_um=shape.footprint_radius_um, notes=notes)
     record = {
-        "spec": spec.to_dict(), "flow": flow, "tolerance": tolerance, "physics_schema_version": PHYSICS_SCHEMA_VERSION,
+        "spec": spec.to_dict(), "flow": flow, "tolerance": tolerance, "physics_schema_version": physics_schema_version(spec.fidelity),
         "distances_um": used, "angles_deg": angles.tolist(), "sim_angles_deg": sim_angles,
         "interpolation_error": {"leave_one_out_d": loo, "alpha_midpoints": alpha_err, "alpha_history": alpha_history},
         "mirror_mismatch_90deg": mirror if 90.0 in sim_angles else None,
@@ -644,5 +651,5 @@ def estimate_points(spec: CalibrationSpec, *, distances_um: Sequence[float] | No
     distances = list(distances_um) if distances_um is not None else default_distances_um(spec)
     sims = [0.0] if spec.dim == 2 else [0.0, 90.0]
     wanted = [(0.0, 0.0)] + [(d, a) for d in distances for a in sims]
-    missing = [p for p in wanted if cache.get(spec.point_parameters(*p), schema_version=PHYSICS_SCHEMA_VERSION) is None]
+    missing = [p for p in wanted if cache.get(spec.point_parameters(*p), schema_version=physics_schema_version(spec.fidelity)) is None]
     return {"points_at_most": len(wanted), "missing_at_most": len(missing)}

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import csv
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -131,12 +130,9 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mes
                                    inflow_height_um=10.0, fidelity=rung, mesh=mesh)
             for gap in TABLE_GAPS_UM:
                 d = 2 * spec.cell_shape().max_radius_um + gap
-                started = time.perf_counter()
-                answer = compute_point(spec.to_dict(), d, 0.0, str(cache.root))
-                res = answer["result"]
+                res = compute_point(spec.to_dict(), d, 0.0, str(cache.root))["result"]
                 results[(v, e, rung, gap)] = res
-                times.setdefault((v, e, rung), []).append(res["wall_time_s"] if answer["computed"]
-                                                          else time.perf_counter() - started)
+                times.setdefault((v, e, rung), []).append(res["wall_time_s"])  # the solver's, even when cached
                 bar.update()
     finally:
         bar.close()

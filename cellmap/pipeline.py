@@ -21,6 +21,7 @@ import platform
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -240,6 +241,9 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
     from models import CoverageError, critical_area, influence
 
     say = say or (lambda line: print(line, file=sys.stderr))
+    # matplotlib takes about as long to import as the image takes to segment: import it alongside
+    prefetch = threading.Thread(target=_import_plotting, daemon=True)
+    prefetch.start()
     timings: dict[str, float] = {}
     started = clock = time.perf_counter()
 
@@ -375,6 +379,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the output folder is an ordinary one
         write_cells_csv(cells, tmp / "cells.csv")
         lap("table")
+        prefetch.join()
         _write_overlay(image.data, seg.labels, cells, px, flow_angle_deg, rule, tmp)
         lap("overlay")
         run["timings"] = timings | {"total_s": round(time.perf_counter() - started, 4)}
@@ -387,6 +392,15 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
     summary["written"] = [str(out_dir / n) for n in ("cells.csv", "cells.csv.json", "overlay.png", "overlay.svg",
                                                    "run.json")]
     return summary
+
+
+def _import_plotting() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+    import cellmap.overlay  # noqa: F401
 
 
 def _write_overlay(image, labels, cells, px, flow_angle_deg, rule, folder: Path) -> None:

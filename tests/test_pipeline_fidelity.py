@@ -1,0 +1,42 @@
+"""The rung choice rests on the measured error table (cellmap/data/fidelity_errors.csv)."""
+
+import pytest
+
+from cellmap.calibration import CalibrationSpec
+from cellmap.fidelity import TOP_RUNG, choose_rung, read_error_table
+
+
+def _spec(v, e, dim=2):
+    return CalibrationSpec(dim=dim, young_pa=e, inflow_given="at-height", inflow_value=v, inflow_height_um=10.0)
+
+
+def test_the_measured_table_shows_the_physics_of_the_ladder():
+    rows = read_error_table()
+    assert {r["rung"] for r in rows} >= {TOP_RUNG, "stokes/linear/one-way"}
+    assert all(r["psi_mis_error_max"] == 0.0 for r in rows if r["rung"] == TOP_RUNG)
+    stokes = sorted((r["reynolds_cell"], r["psi_mis_error_max"]) for r in rows
+                    if r["rung"] == "stokes/linear/one-way" and r["young_pa"] == 10e3)
+    errors = [e for _, e in stokes]
+    assert errors == sorted(errors) and errors[-1] > 10 * errors[0]  # inertia matters more at higher Re
+    ns = {r["young_pa"]: r["psi_mis_error_max"] for r in rows
+          if r["rung"] == "navier-stokes/linear/one-way" and r["velocity_at_10um_m_s"] == 0.2}
+    assert ns[1e3] > ns[10e3]  # soft cells at high load need the deformation
+
+
+def test_the_lowest_rung_within_the_tolerance_answers():
+    assert choose_rung(_spec(0.001, 10e3), tolerance=0.01)["rung"] == "stokes/linear/one-way"
+    headline = choose_rung(_spec(0.2, 10e3), tolerance=0.01)
+    assert headline["rung"] == "navier-stokes/linear/one-way"
+    assert "measured" in headline["why"] and headline["estimated_error"] <= 0.01
+    assert choose_rung(_spec(0.2, 1e3), tolerance=0.01)["rung"] == TOP_RUNG
+    assert choose_rung(_spec(0.2, 1e3), tolerance=0.05)["rung"] == "navier-stokes/linear/one-way"
+    # a load beyond everything measured gets the top rung, and says why
+    beyond = choose_rung(_spec(1.0, 10e3), tolerance=0.01)
+    assert beyond["rung"] == TOP_RUNG and "no lower rung" in beyond["why"]
+
+
+def test_an_asked_for_rung_is_used_and_recorded():
+    choice = choose_rung(_spec(0.2, 10e3), requested="stokes/linear/one-way")
+    assert choice["rung"] == "stokes/linear/one-way" and "asked for" in choice["why"]
+    with pytest.raises(ValueError, match="fidelity"):
+        choose_rung(_spec(0.2, 10e3), requested="fast")
