@@ -353,7 +353,7 @@ class PointRunner:
         missing = []
         for d, a in points:
             params = self.spec.point_parameters(d, a)
-            entry = self.cache.get(params, schema_version=physics_schema_version(spec.fidelity))
+            entry = self.cache.get(params, schema_version=physics_schema_version(self.spec.fidelity))
             if entry is None:
                 missing.append((d, a))
             else:
