@@ -77,10 +77,9 @@ def test_stokes_linear_psi_is_independent_of_load_and_stiffness():
                       mesh=MeshLevel.named("coarsest", 2))
         return [c["psi_mis"] for c in simulate(scene, progress=False)["cells"]]
 
-    # 100x the load, 40x the stiffness: equal to the solver's convergence tolerances (measured 1e-4), far
-    # inside the calibration tolerance (0.01) that one normalised calibration must meet
+    # 100x the load, 40x the stiffness: the same psi to rounding (measured 1e-14)
     a, b = psi(0.001, 1e3), psi(0.1, 40e3)
-    np.testing.assert_allclose(a, b, atol=1e-3)
+    np.testing.assert_allclose(a, b, rtol=1e-9)
 
 
 def _entries(root: Path) -> dict[str, str]:
