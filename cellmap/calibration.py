@@ -176,6 +176,7 @@ class CalibrationSpec:
         shape = self.cell_shape()
         a = math.radians(alpha_sim_deg)
         nx = d_um * math.cos(a)
+        nx = 0.0 if abs(nx) < 1e-9 * d_um else nx  # cos(90°) is 6e-17, not 0: keep the cells exactly abreast
         ny = 0.0 if self.dim == 2 or alpha_sim_deg in (0.0, 180.0) else d_um * math.sin(a)
         cells = (Cell(0.0, 0.0, shape), Cell(nx, ny, shape)) if d_um > 0 else (Cell(0.0, 0.0, shape),)
         invariance = load_invariance(self.fidelity)
@@ -275,7 +276,16 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
 
     scene = spec.scene(d_um, alpha_sim_deg)
     started = time.perf_counter()
-    result = simulate(scene, progress=False)
+    shift_um = 0.0
+    try:
+        result = simulate(scene, progress=False)
+    except IndexError:
+        # gmsh's OCC intersection of a cell body with its bounding box fails at a few exact positions
+        # (e.g. a 3D cell centred at y = 87 µm): the same pair 0.01 µm aside meshes, and ψ cannot tell
+        shift_um = 0.01
+        placed = scene.placed_cells()
+        scene = dataclasses.replace(scene, origin_um=(placed[0].x_um + shift_um, placed[0].y_um + shift_um))
+        result = simulate(scene, progress=False)
     cells = result["cells"]
     out: dict[str, Any] = {
         "wall_time_s": time.perf_counter() - started,
@@ -284,6 +294,7 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
         "load": {"velocity_mean_m_s": scene.inflow.mean_velocity_m_s(scene.box, scene.fluid),
                  "young_pa": scene.material.young_pa},
         "computed_by": {"host": socket.gethostname(), "pid": os.getpid(), "finished_unix_s": time.time()},
+        "origin_shift_um": shift_um,
     }
     if d_um > 0:
         out["psi_observed"] = {m: float(cells[0][m]) for m in MEASURANDS}  # at alpha_sim

@@ -282,7 +282,8 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
     warnings = []
     if data["mismatch"]:
         warnings.append("pair data not made for this scene (" + "; ".join(data["mismatch"].values()) + "): ψ is the "
-                        "nearest calibrated data, not this scene's")
+                        "nearest calibrated data, not this scene's, and the effective stress uses that map's "
+                        "isolated-cell value at its own flow; run without --no-simulate to calibrate this scene")
         say("warning: " + warnings[-1])
     lap("pair_data")
 
