@@ -72,8 +72,43 @@ def main() -> int:
     from cellmap.atomicio import write_bytes_atomic
 
     write_bytes_atomic(HERE / "calibrate_point_times.png", buf.getvalue())
+    speed_accuracy_chart(plt)
     print("\n".join(lines))
     return 0
+
+
+def speed_accuracy_chart(plt) -> None:
+    """Error against the top rung vs time per point, per rung and load (cellmap/data/fidelity_errors.csv)."""
+    from io import BytesIO
+
+    from cellmap.atomicio import write_bytes_atomic
+    from cellmap.fidelity import read_error_table
+
+    rows = read_error_table()
+    fig, ax = plt.subplots(figsize=(9.5, 4.2))
+    markers = dict(zip(RUNG_ORDER, "os^D"))
+    loads = sorted({(r["velocity_at_10um_m_s"], r["young_pa"]) for r in rows})
+    colours = {load: f"C{i}" for i, load in enumerate(loads)}
+    for r in rows:
+        err = max(r["psi_mis_error_max"], 1e-6)  # the top rung is its own reference: drawn at the floor
+        ax.scatter(r["wall_time_s_per_point"], err, marker=markers[r["rung"]],
+                   color=colours[(r["velocity_at_10um_m_s"], r["young_pa"])], s=36)
+    for rung, m in markers.items():
+        ax.scatter([], [], marker=m, color="0.3", label=rung)
+    for load, c in colours.items():
+        ax.scatter([], [], marker="s", color=c, label=f"{load[0]:g} m/s at 10 µm, E {load[1]:g} Pa")
+    ax.axhline(0.01, color="C3", lw=0.8, ls="--")
+    ax.text(ax.get_xlim()[0], 0.011, " default tolerance 0.01", color="C3", fontsize=7)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("wall time per point (s), 2D coarse mesh, pair + references")
+    ax.set_ylabel("max |psi_Mis - psi_Mis(top rung)|")
+    ax.set_title("rungs of the fidelity ladder: speed against accuracy (1e-6: the top rung itself)", fontsize=9)
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    buf = BytesIO()
+    fig.savefig(buf, format="png", dpi=150)
+    write_bytes_atomic(HERE / "calibrate_rungs_speed_accuracy.png", buf.getvalue())
 
 
 if __name__ == "__main__":

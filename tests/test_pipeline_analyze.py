@@ -1,0 +1,128 @@
+"""`cellmap analyze` end to end on the example image and on BBBC039, with the embedded default map."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cellmap.pipeline import AnalyzeError, analyze, embedded_maps, load_calibrated_map, too_close_pairs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def example_image(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("example")
+    subprocess.run([sys.executable, str(ROOT / "examples" / "make_example_image.py"), str(folder / "example.tif")],
+                   check=True, capture_output=True)
+    return folder / "example.tif"
+
+
+def _run(args, **kw):
+    return subprocess.run([sys.executable, "-m", "cli", *args], cwd=ROOT, capture_output=True, text=True, **kw)
+
+
+def test_an_embedded_full_circle_map_with_its_record_ships():
+    full = [p for p in embedded_maps() if load_calibrated_map(p)[0].covers_full_circle]
+    assert full, "the package must ship a 3D map that covers every angle"
+    pmap, record = load_calibrated_map(full[0])
+    assert record["command"].startswith("cellmap calibrate --dim 3")
+    assert record["isolated"]["mises_mean_pa"] > 0
+
+
+def test_too_close_pairs_are_those_inside_the_footprints_or_the_pair_data():
+    xy = np.array([[0.0, 0.0], [15.0, 0.0], [60.0, 0.0], [81.0, 0.0]])
+    radii = np.array([10.0, 10.0, 10.0, 10.0])
+    assert too_close_pairs(xy, radii, 21.0).tolist() == [[0, 1]]
+    assert too_close_pairs(xy, radii, 22.0).tolist() == [[0, 1], [2, 3]]
+    assert too_close_pairs(xy, np.array([5.0, 5.0, 12.0, 12.0]), 10.0).tolist() == [[2, 3]]
+
+
+def test_analyze_writes_table_overlays_and_run_record(example_image, tmp_path):
+    out = tmp_path / "out"
+    done = _run(["analyze", str(example_image), "--no-simulate", "--json", "-o", str(out)], check=True)
+    summary = json.loads(done.stdout)
+    assert sorted(p.name for p in out.iterdir()) == ["cells.csv", "cells.csv.json", "overlay.png", "overlay.svg",
+                                                     "run.json"]
+    cells = pd.read_csv(out / "cells.csv")
+    run = json.loads((out / "run.json").read_text())
+    assert len(cells) == summary["n_cells"] > 20
+    assert run["inputs"]["pixel_size_source"] == "imagej" and run["inputs"]["pixel_size_um"] == pytest.approx(0.65)
+    assert len(run["inputs"]["image_sha256"]) == 64
+    assert run["pair_data"]["source"].startswith("embedded: pair_map_3d")
+    assert run["pair_data"]["rung"] and run["pair_data"]["rung_why"]
+    assert run["pair_data"]["calibration_keys"] and run["pair_data"]["calibration_command"]
+    assert set(run["timings"]) >= {"read_s", "segment_measure_s", "psi_s", "overlay_s", "total_s"}
+    ok = cells["psi"].notna()
+    assert ok.any()
+    assert (cells.loc[ok, "psi"] > 0).all() and (cells.loc[ok, "psi"] <= 1.05).all()
+    iso = run["summary"]["isolated_stress_pa"]
+    np.testing.assert_allclose(cells.loc[ok, "effective_stress_pa"], cells.loc[ok, "psi"] * iso, rtol=1e-6)
+    # cells too close for any pair data: flagged, counted, never given a psi
+    assert (cells["outside_pair_data"] == cells["psi"].isna()).all()
+    assert summary["n_outside_pair_data"] == int(cells["outside_pair_data"].sum())
+    assert summary["footprint_source"] == "shape preset hemisphere"
+    # the aligned rows of the example are shielded: some cell is clearly influenced
+    assert (cells.loc[ok, "psi"] < 0.95).any()
+
+
+def test_the_warm_path_never_imports_dolfinx(example_image, tmp_path):
+    code = ("import sys; from cli import main; "
+            f"rc = main(['analyze', {str(example_image)!r}, '--no-simulate', '-o', {str(tmp_path / 'o')!r}]); "
+            "assert rc == 0, rc; bad = [m for m in ('dolfinx', 'gmsh', 'petsc4py') if m in sys.modules]; "
+            "assert not bad, bad; print('clean')")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0 and "clean" in done.stdout, done.stderr
+
+
+def test_a_scene_the_map_was_not_made_for_warns_how_far_off(example_image, tmp_path):
+    out = tmp_path / "o"
+    done = _run(["analyze", str(example_image), "--no-simulate", "--velocity-mean-m-s", "0.05", "-o", str(out)],
+                check=True)
+    assert "warning: pair data not made for this scene" in done.stderr and "m/s" in done.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert "velocity_mean_m_s" in run["pair_data"]["mismatch"]
+    assert run["summary"]["warnings"]
+
+
+def test_footprints_from_the_user_flag_more_cells_as_outside_the_pair_data(example_image, tmp_path):
+    small = analyze(example_image, tmp_path / "a", no_simulate=True, say=lambda s: None)
+    big = analyze(example_image, tmp_path / "b", no_simulate=True, cell_radius_um=25.0, say=lambda s: None)
+    assert big["footprint_source"] == "user (--cell-radius-um)"
+    assert big["n_outside_pair_data"] > small["n_outside_pair_data"]
+    auto = analyze(example_image, tmp_path / "c", no_simulate=True, shape="auto", say=lambda s: None)
+    assert "nuclei" in auto["footprint_source"] and "positions, not footprints" in auto["footprint_source"]
+
+
+def test_a_failure_leaves_the_output_folder_as_it_was(tmp_path, example_image):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("earlier run")
+    bad = tmp_path / "bad.tif"
+    bad.write_bytes(b"not an image at all")
+    done = _run(["analyze", str(bad), "--no-simulate", "-o", str(out)])
+    assert done.returncode == 1 and done.stderr.startswith("cellmap analyze: error:")
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    # a failure after segmentation (an unknown pair map) leaves no temporary folder either
+    with pytest.raises(Exception):
+        analyze(example_image, out, pair_map_path=str(tmp_path / "missing.csv"), say=lambda s: None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.tif", "out"]
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+
+
+def test_unknown_rule_is_a_clear_error(example_image, tmp_path):
+    with pytest.raises(AnalyzeError, match="unknown rule"):
+        analyze(example_image, tmp_path / "x", rule="sum", no_simulate=True)
+
+
+@pytest.mark.data
+def test_analyze_a_bbbc039_image(shared_data, tmp_path):
+    image = shared_data / "bbbc039" / "images" / "A02_s1.tif"
+    summary = analyze(image, tmp_path / "o", no_simulate=True, say=lambda s: None)
+    assert summary["pixel_size_um"] == pytest.approx(0.645) and summary["pixel_size_source"] == "metamorph"
+    assert 69 <= summary["n_cells"] <= 231 * 1.3
+    assert summary["n_influenced"] + summary["n_isolated"] + summary["n_outside_pair_data"] == summary["n_cells"]
