@@ -126,3 +126,22 @@ def test_analyze_a_bbbc039_image(shared_data, tmp_path):
     assert summary["pixel_size_um"] == pytest.approx(0.645) and summary["pixel_size_source"] == "metamorph"
     assert 69 <= summary["n_cells"] <= 231 * 1.3
     assert summary["n_influenced"] + summary["n_isolated"] + summary["n_outside_pair_data"] == summary["n_cells"]
+
+
+def test_a_cold_scene_says_what_it_must_compute_and_how_long_before_it_starts(example_image, tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "cli", "analyze", str(example_image), "--velocity-at-height-m-s",
+                             "0.1", "--cache-dir", str(tmp_path / "cache"), "--workers", "1", "-o",
+                             str(tmp_path / "o")], cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            text=True)
+    try:
+        line = ""
+        for line in proc.stderr:
+            if "calibrating" in line:
+                break
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stderr.close()
+    assert "no pair data for this scene" in line
+    assert "points to compute" in line and " min at " in line and "s per point" in line
+    assert not (tmp_path / "o").exists()  # nothing written before the work is done

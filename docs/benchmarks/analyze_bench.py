@@ -60,6 +60,7 @@ def cold_run(image: Path) -> dict:
         said = time.perf_counter() - t0
         proc.kill()
         proc.wait()
+        proc.stderr.close()
     minutes = re.search(r"about (\d+) min", line)
     points = re.search(r"at least (\d+) of (\d+) points", line)
     return {"case": "cold", "image": image.name, "repeat": 0, "wall_s": said, "cpu_s": float("nan"),
