@@ -173,10 +173,12 @@ def plot_convergence(rows: list[dict[str, Any]], summary: list[dict[str, Any]]):
                 title="pair at d = 25 µm, 0.2 m/s at the cell top")
     axes[1].set(xlabel="element size at the cells (µm)", ylabel="|ψ − ψ_Richardson| / ψ_Richardson",
                 title="distance to the extrapolated value (goals dashed)")
+    sizes = sorted({r["cell_size_um"] for r in rows})
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
         _plain_ticks(ax)
+        ax.set_xticks(sizes, [f"{h:g}" for h in sizes])  # the levels themselves
     return fig
 
 
@@ -233,9 +235,9 @@ def _figure_bytes(fig) -> bytes:
 # ----------------------------------------------------------------------------------------------------
 
 
-def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarsest", "coarse", "default", "fine",
-                  "finer"), levels_3d=("coarsest", "coarse", "default"), distance_um: float = 25.0,
-                  rung_levels_2d=("coarsest", "coarse", "default", "fine"), rung_levels_3d=("coarse",),
+def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse", "default", "fine", "finer",
+                  "finest"), levels_3d=("coarsest", "coarse", "default"), distance_um: float = 25.0,
+                  rung_levels_2d=("coarse", "default", "fine", "finer"), rung_levels_3d=("coarse",),
                   run_mpi: bool = True):
     """Run the benchmark, write CSVs and charts into ``out_dir``; yields one progress line per run."""
     from fsi.problem import MeshLevel

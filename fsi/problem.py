@@ -381,10 +381,11 @@ class Fidelity:
 
 #: Mesh levels: element size at the cell surfaces and far away (µm), per dimension. Each level halves
 #: (2D) or shrinks by ~1.4 (3D) the sizes of the one before, so convergence studies see a steady ratio.
-#: 3D "fine" and beyond need more memory than a 2-core workstation has (MUMPS fill grows ~N^1.3).
+#: The 2D default (1 µm at the cells) is the coarsest level within 0.5 % of the extrapolated ψ_Mis
+#: (``cellmap bench fsi``); 3D "fine" and beyond need more memory and time than a 2-core workstation has.
 MESH_LEVELS: dict[int, dict[str, tuple[float, float]]] = {
-    2: {"coarsest": (2.0, 20.0), "coarse": (1.0, 10.0), "default": (0.5, 5.0), "fine": (0.25, 2.5), "finer": (0.125, 1.25),
-        "finest": (0.0625, 0.625)},
+    2: {"coarsest": (4.0, 40.0), "coarse": (2.0, 20.0), "default": (1.0, 10.0), "fine": (0.5, 5.0),
+        "finer": (0.25, 2.5), "finest": (0.125, 1.25)},
     3: {"coarsest": (2.8, 28.0), "coarse": (2.0, 20.0), "default": (1.4, 14.0), "fine": (1.0, 10.0), "finer": (0.7, 7.0),
         "finest": (0.5, 5.0)},
 }
@@ -395,8 +396,8 @@ class MeshLevel:
     """A named mesh level with its element sizes (µm) at the cells and far from them."""
 
     name: str = "default"
-    cell_size_um: float = 0.5
-    far_size_um: float = 5.0
+    cell_size_um: float = 1.0
+    far_size_um: float = 10.0
 
     def __post_init__(self) -> None:
         _require_positive("MeshLevel", cell_size_um=self.cell_size_um, far_size_um=self.far_size_um)

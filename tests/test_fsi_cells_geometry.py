@@ -83,7 +83,7 @@ def test_2d_mesh_has_named_groups_and_the_cell_areas():
     from fsi.geometry import Tag, build_cell_mesh
 
     scene = Scene(cells=(Cell(0, 0), Cell(30, 0, shape_preset("sphere"))), dim=2,
-                  mesh=MeshLevel.named("coarse", 2))
+                  mesh=MeshLevel.named("default", 2))
     cm = build_cell_mesh(scene)
     facet_values = set(np.unique(cm.facet_tags.values).tolist())
     expected = {Tag.INLET, Tag.OUTLET, Tag.TOP, Tag.SUBSTRATE, Tag.INTERFACE, Tag.INTERFACE + 1,

@@ -13,7 +13,7 @@ STOKES = Fidelity("stokes", "linear", "one-way")
 NAVIER_STOKES = Fidelity("navier-stokes", "linear", "one-way")
 
 
-def pair(d_um=25.0, *, dim=2, fidelity=STOKES, inflow=Inflow("mean", 0.01), level="coarse", **kwargs):
+def pair(d_um=25.0, *, dim=2, fidelity=STOKES, inflow=Inflow("mean", 0.01), level="default", **kwargs):
     return Scene(cells=(Cell(0.0, 0.0), Cell(d_um, 0.0)), dim=dim, fidelity=fidelity, inflow=inflow,
                  mesh=MeshLevel.named(level, dim), **kwargs)
 
