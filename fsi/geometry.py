@@ -124,14 +124,15 @@ def _cell_entity(occ, cell: Cell, dim: int) -> int:
         keep = occ.addRectangle(cell.x_um - margin, 0.0, 0.0, 2 * margin, s.height_um + 1.0)
         out, _ = occ.intersect([(2, body)], [(2, keep)])
         return out[0][1]
+    # 3D: the part of the sphere above the substrate straight from its polar-angle limits, no boolean (an
+    # OCC intersection with a box failed at some exact positions)
     if s.kind == "cap":
-        body = occ.addSphere(cell.x_um, cell.y_um, 0.0, 1.0)
+        body = occ.addSphere(cell.x_um, cell.y_um, 0.0, 1.0, angle1=0.0, angle2=math.pi / 2)
         occ.dilate([(3, body)], cell.x_um, cell.y_um, 0.0, s.footprint_radius_um, s.footprint_radius_um, s.height_um)
-    else:
-        body = occ.addSphere(cell.x_um, cell.y_um, s.sphere_centre_height_um, s.sphere_radius_um)
-    keep = occ.addBox(cell.x_um - margin, cell.y_um - margin, 0.0, 2 * margin, 2 * margin, s.height_um + 1.0)
-    out, _ = occ.intersect([(3, body)], [(3, keep)])
-    return out[0][1]
+        return body
+    zc = s.sphere_centre_height_um
+    return occ.addSphere(cell.x_um, cell.y_um, zc, s.sphere_radius_um, angle1=-math.asin(zc / s.sphere_radius_um),
+                         angle2=math.pi / 2)
 
 
 def _classify_boundary(gmsh, scene: Scene, cells: tuple[Cell, ...], cell_children: list[list[int]],

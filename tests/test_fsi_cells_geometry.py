@@ -116,3 +116,13 @@ def test_3d_mesh_has_named_groups_and_the_cell_volumes():
         assert _assemble(1.0, dx(Tag.CELL + i)) == pytest.approx(CELL_VOLUME_UM3, rel=2e-2)
     fluid = cm.fluid_submesh()
     assert set(np.unique(fluid.facet_tags.values).tolist()) >= {int(Tag.INTERFACE), int(Tag.INTERFACE) + 1}
+
+
+def test_3d_cells_abreast_at_a_position_where_an_occ_box_intersection_failed():
+    # cells at box y = 87 and 113 µm: building each cap as sphere ∩ box lost the cell in OCC
+    from fsi.geometry import Tag, build_cell_mesh
+
+    scene = Scene(cells=(Cell(0, 0), Cell(0, 26)), dim=3, mesh=MeshLevel.named("coarse", 3))
+    cm = build_cell_mesh(scene)
+    assert [(c.x_um, c.y_um) for c in cm.cells] == [(100.0, 87.0), (100.0, 113.0)]
+    assert {int(Tag.CELL), int(Tag.CELL) + 1} <= set(np.unique(cm.cell_tags.values).tolist())
