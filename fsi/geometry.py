@@ -123,6 +123,9 @@ def _cell_entity(occ, cell: Cell, dim: int) -> int:
             body = occ.addDisk(cell.x_um, s.sphere_centre_height_um, 0.0, s.sphere_radius_um, s.sphere_radius_um)
         keep = occ.addRectangle(cell.x_um - margin, 0.0, 0.0, 2 * margin, s.height_um + 1.0)
         out, _ = occ.intersect([(2, body)], [(2, keep)])
+        if len(out) != 1:
+            raise MeshError(f"gmsh could not cut the cell at x = {cell.x_um:g} µm at the substrate "
+                            f"({len(out)} pieces); move it by a fraction of a µm")
         return out[0][1]
     # 3D: the part of the sphere above the substrate straight from its polar-angle limits, no boolean (an
     # OCC intersection with a box failed at some exact positions)
