@@ -158,3 +158,15 @@ def test_the_embedded_2d_map_is_reproduced_by_the_solver():
         point = solve_point(spec, float(d), 0.0)
         assert point["psi_observed"]["psi_mis"] == pytest.approx(float(pmap(d, 0.0)), abs=tolerance)
         assert point["psi_neighbour"]["psi_mis"] == pytest.approx(float(pmap(d, 180.0)), abs=tolerance)
+
+
+def test_calibrate_command_rejects_bad_output_before_any_work(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--cache-dir", str(tmp_path),
+                           "-o", str(tmp_path / "map.txt")], cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines()[-1] == "cellmap calibrate: error: the pair map is written as MAP.csv, got map.txt"
+    assert not list(tmp_path.iterdir())
+    done = subprocess.run([sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--height-um", "5",
+                           "--cache-dir", str(tmp_path), "-o", str(tmp_path / "m.csv")], cwd=ROOT, capture_output=True,
+                          text=True)
+    assert done.returncode == 1 and "--height-um goes with --velocity-at-height-m-s" in done.stderr
