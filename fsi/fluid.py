@@ -164,8 +164,9 @@ def wall_normal_axis(msh: dmesh.Mesh, facets: np.ndarray, *, tag: int | str = "?
     vertices = dmesh.entities_to_geometry(msh, fdim, facets)
     coords = msh.geometry.x[vertices.reshape(-1), :gdim] if len(facets) else np.zeros((0, gdim))
     comm = msh.comm
-    lo = comm.allreduce(coords.min(axis=0) if len(coords) else np.full(gdim, np.inf), op=MPI.MIN)
-    hi = comm.allreduce(coords.max(axis=0) if len(coords) else np.full(gdim, -np.inf), op=MPI.MAX)
+    # allgather, not allreduce(MIN): mpi4py's object MIN compares whole arrays and fails on several ranks
+    lo = np.min(comm.allgather(coords.min(axis=0) if len(coords) else np.full(gdim, np.inf)), axis=0)
+    hi = np.max(comm.allgather(coords.max(axis=0) if len(coords) else np.full(gdim, -np.inf)), axis=0)
     extent = hi - lo
     scale = max(float(extent.max()), 1e-300)
     flat = np.flatnonzero(extent <= 1e-9 * scale)
