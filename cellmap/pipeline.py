@@ -399,9 +399,19 @@ def _import_plotting() -> None:
     import matplotlib
 
     matplotlib.use("Agg")
+    import matplotlib.backends.backend_svg  # noqa: F401
     import matplotlib.pyplot  # noqa: F401
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     import cellmap.overlay  # noqa: F401
+
+    # the first text drawn loads the fonts and builds the glyph caches: do it here, off the main thread's
+    # path (a private figure, no pyplot state)
+    fig = Figure(figsize=(1, 1))
+    FigureCanvasAgg(fig)
+    fig.text(0.5, 0.5, "ψ_Mis 50 µm 0.5 1.0 flow")
+    fig.canvas.draw()
 
 
 def _write_overlay(image, labels, cells, px, flow_angle_deg, rule, folder: Path) -> None:
@@ -416,8 +426,32 @@ def _write_overlay(image, labels, cells, px, flow_angle_deg, rule, folder: Path)
                        vmin=min(0.5, float(np.nanmin(cells["psi"]))) if np.isfinite(cells["psi"]).any() else 0.5,
                        vmax=1.0, colorbar_label=f"ψ_Mis ({rule} rule)",
                        title=f"ψ per cell ({rule} rule); grey: outside the pair data")
-    save_figure(fig, folder / "overlay.png", formats=("png", "svg"))
+    _save_png_and_svg(fig, folder / "overlay.png", save_figure)
     plt.close(fig)
+
+
+def _save_png_and_svg(fig, path: Path, save_figure) -> None:
+    """PNG and SVG of one figure, the SVG in a forked copy of this process where there is fork.
+
+    The two renderings are independent and each takes about half a second: on two cores, side by side.
+    """
+    if not hasattr(os, "fork") or threading.active_count() > 1:
+        save_figure(fig, path, formats=("png", "svg"))
+        return
+    pid = os.fork()
+    if pid == 0:  # the child writes the SVG and leaves without running any cleanup of the parent's
+        code = 1
+        try:
+            save_figure(fig, path, formats=("svg",))
+            code = 0
+        finally:
+            os._exit(code)
+    try:
+        save_figure(fig, path, formats=("png",))
+    finally:
+        _, status = os.waitpid(pid, 0)
+    if os.waitstatus_to_exitcode(status) != 0:
+        raise AnalyzeError(f"writing {path.with_suffix('.svg').name} failed")
 
 
 def _replace_dir(new: Path, target: Path) -> None:
