@@ -95,7 +95,7 @@ def _calibrate_cmd(cache: Path, out: Path, distances: str) -> list[str]:
 @pytest.mark.slow
 def test_a_killed_calibration_resumes_without_recomputing_a_finished_point(tmp_path):
     cache = tmp_path / "cache"
-    distances = "21,24,28,34,42,55"
+    distances = "21,24,28,34,42,55,70,90,110,130"
     first = subprocess.Popen(_calibrate_cmd(cache, tmp_path / "a.csv", distances), cwd=ROOT,
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 300
@@ -104,14 +104,14 @@ def test_a_killed_calibration_resumes_without_recomputing_a_finished_point(tmp_p
     first.send_signal(signal.SIGKILL)
     first.wait()
     before = _entries(cache)
-    assert 3 <= len(before) < 7, f"the kill came too late or too early: {len(before)} points stored"
+    assert len(before) >= 3, f"the kill came too early: {len(before)} points stored"
     assert not (tmp_path / "a.csv").exists()
     done = subprocess.run(_calibrate_cmd(cache, tmp_path / "a.csv", distances), cwd=ROOT, capture_output=True,
                           text=True, check=True)
     summary = json.loads(done.stdout)
     after = _entries(cache)
     total = len(after)
-    assert summary["computed"] == total - len(before)
+    assert summary["computed"] == total - len(before) > 0  # the kill came midway
     assert summary["from_cache"] == len(before)
     for name, text in before.items():  # no finished point was computed (or written) again
         assert after[name] == text
