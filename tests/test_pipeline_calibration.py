@@ -170,3 +170,14 @@ def test_calibrate_command_rejects_bad_output_before_any_work(tmp_path):
                            "--cache-dir", str(tmp_path), "-o", str(tmp_path / "m.csv")], cwd=ROOT, capture_output=True,
                           text=True)
     assert done.returncode == 1 and "--height-um goes with --velocity-at-height-m-s" in done.stderr
+
+
+@pytest.mark.slow
+def test_a_point_of_the_embedded_3d_map_is_reproduced_by_the_current_solver():
+    """One 3D coarse pair (about 30 s): the headline map still agrees with the solver as it is now."""
+    stem = DATA / "pair_map_3d_hemisphere_coarse"
+    record = json.loads(stem.with_suffix(".calibration.json").read_text())
+    pmap = PairMap.load(stem.with_suffix(".csv"))
+    point = solve_point(CalibrationSpec(**record["spec"]), 26.0, 0.0)
+    assert point["psi_observed"]["psi_mis"] == pytest.approx(float(pmap(26.0, 0.0)), abs=record["tolerance"])
+    assert point["psi_neighbour"]["psi_mis"] == pytest.approx(float(pmap(26.0, 180.0)), abs=record["tolerance"])
