@@ -1,8 +1,11 @@
 """Synthesise the example image: fluorescent nuclei of a sparse adherent layer, with ground truth.
 
 Nuclei of 4–6.5 µm equivalent radius (slightly elliptical, randomly oriented, with chromatin-like texture)
-lie scattered over a noisy, unevenly lit background; a few pairs nearly touch, and three short rows are
-aligned with the flow (along +x, the image's rightward axis). The pixel size (0.65 µm, as a 10x/20x
+mark the cells of a sparse layer on a noisy, unevenly lit background. The layout is what a flow-chamber study
+sees: cell centres at least 21 µm apart (hemispherical cells of 10 µm footprint radius do not overlap), three
+short rows aligned with the flow (along +x, the image's rightward axis) with 22–32 µm spacing, a few shielding
+pairs 21–27 µm apart, and two pairs of nearly touching nuclei whose cells would overlap (outside every pair
+model, so `cellmap analyze` flags them). The pixel size (0.65 µm, as a 10x/20x
 widefield camera gives) is written as ImageJ calibration, so `cellmap segment` reads it without flags.
 
 Run ``python examples/make_example_image.py OUT.tif`` to write ``OUT.tif`` and ``OUT_labels.tif``.
@@ -18,6 +21,9 @@ import numpy as np
 
 PIXEL_SIZE_UM = 0.65
 SHAPE = (480, 640)  # rows, columns: 312 x 416 µm
+N_CELLS = 60
+# Centres closer than this would make hemispherical cells of 10 µm footprint radius overlap.
+MIN_CENTRE_DISTANCE_UM = 21.0
 
 
 def make_example_image(path, *, seed: int = 0) -> tuple[Path, Path]:
@@ -90,31 +96,53 @@ def synthesise_nuclei(*, seed: int = 0, shape: tuple[int, int] = SHAPE,
         return float(rng.uniform(4.0, 6.5)), float(rng.uniform(1.0, 1.6)), float(rng.uniform(-90, 90))
 
     width_um, height_um = n_cols * px, n_rows * px
-    # Rows aligned with the flow (+x): 4–5 nuclei, centre spacing 2.4–3.2 radii.
-    for _ in range(3):
-        radius, aspect, _angle = random_nucleus()
-        x = float(rng.uniform(0.1, 0.4) * width_um)
+    centres: list[tuple[float, float]] = []
+
+    def place_cell(x_um: float, y_um: float, *, min_distance_um: float = MIN_CENTRE_DISTANCE_UM) -> bool:
+        """Place a random nucleus at (x, y) if no other cell centre is closer than ``min_distance_um``."""
+        if any(np.hypot(x_um - cx, y_um - cy) < min_distance_um for cx, cy in centres):
+            return False
+        radius, aspect, angle = random_nucleus()
+        if place(x_um, y_um, radius, aspect, angle):
+            centres.append((x_um, y_um))
+            return True
+        return False
+
+    # Rows aligned with the flow (+x): 4-5 cells, centre spacing 22-32 µm (hemispherical cells of 10 µm
+    # footprint radius just clear each other), the case the row formula of SPEC §4 describes.
+    rows_placed = 0
+    while rows_placed < 3:
+        x = float(rng.uniform(0.05, 0.35) * width_um)
         y = float(rng.uniform(0.1, 0.9) * height_um)
-        for _k in range(int(rng.integers(4, 6))):
-            place(x, y, radius, aspect, float(rng.normal(0, 10)))
-            x += radius * float(rng.uniform(2.4, 3.2))
-    # Close pairs: a gap of 0–1.5 µm between the footprints, in random directions.
+        n_row = int(rng.integers(4, 6))
+        row = [(x + k_spacing, y + float(rng.normal(0, 0.5)))
+               for k_spacing in np.cumsum([0.0, *rng.uniform(22.0, 32.0, n_row - 1)])]
+        if all(min((np.hypot(px_ - cx, py_ - cy) for cx, cy in centres), default=np.inf) >= 30.0
+               for px_, py_ in row):
+            for px_, py_ in row:
+                place_cell(px_, py_)
+            rows_placed += 1
+    # Shielding pairs: centre distance 21-27 µm in random directions.
     for _ in range(8):
-        radius, aspect, angle = random_nucleus()
         x, y = rng.uniform(0.05, 0.95) * width_um, rng.uniform(0.05, 0.95) * height_um
-        if place(x, y, radius, aspect, angle):
-            direction = rng.uniform(0, 2 * np.pi)
-            partner, p_aspect, p_angle = random_nucleus()
-            for gap in (0.0, 0.5, 1.0, 1.5, 2.5):
-                d = radius * np.sqrt(aspect) + partner * np.sqrt(p_aspect) + gap
-                if place(x + d * np.cos(direction), y + d * np.sin(direction), partner, p_aspect, p_angle):
-                    break
-    # The sparse layer: about 200 nuclei/mm² scattered at random (border-cut ones included).
+        if place_cell(x, y, min_distance_um=40.0):
+            direction, d = rng.uniform(0, 2 * np.pi), rng.uniform(21.0, 27.0)
+            place_cell(x + d * np.cos(direction), y + d * np.sin(direction))
+    # Two pairs of nearly touching nuclei: their cells would overlap, outside every pair model (flagged).
+    for _ in range(2):
+        for _attempt in range(200):
+            x, y = rng.uniform(0.1, 0.9) * width_um, rng.uniform(0.1, 0.9) * height_um
+            if place_cell(x, y, min_distance_um=45.0):
+                direction = rng.uniform(0, 2 * np.pi)
+                for gap in (12.0, 13.0, 14.0, 15.0):
+                    if place_cell(x + gap * np.cos(direction), y + gap * np.sin(direction), min_distance_um=gap - 0.5):
+                        break
+                break
+    # The rest of the sparse layer, scattered at random (border-cut ones included).
     for _ in range(4000):
-        if len(brightness) >= 70:
+        if len(brightness) >= N_CELLS:
             break
-        radius, aspect, angle = random_nucleus()
-        place(rng.uniform(-3, width_um + 3), rng.uniform(-3, height_um + 3), radius, aspect, angle)
+        place_cell(rng.uniform(-3, width_um + 3), rng.uniform(-3, height_um + 3))
 
     # Fluorescence: textured nuclei, optical blur, uneven illumination, photon and read noise.
     level = np.zeros(len(brightness) + 1)

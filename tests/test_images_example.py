@@ -41,7 +41,7 @@ def test_example_is_calibrated_and_its_labels_fit(example):
     assert inside.mean() > outside.mean() + 5 * outside.std()  # nuclei stand out of the noise
 
 
-def test_example_layout_has_sizes_close_pairs_and_flow_aligned_rows(example):
+def test_example_layout_is_a_sparse_layer_with_pairs_rows_and_two_overlapping_pairs(example):
     image_path, labels_path = example
     cells = measure_cells(import_labels(labels_path), pixel_size_um=0.65)
     inner = cells[~cells["touches_border"]]
@@ -49,12 +49,13 @@ def test_example_layout_has_sizes_close_pairs_and_flow_aligned_rows(example):
     assert inner["radius_um"].between(3.5, 7.0).all()
     xy = cells[["x_um", "y_um"]].to_numpy()
     tree = cKDTree(xy)
-    pairs = np.array(sorted(tree.query_pairs(r=20.0)))
-    radii = cells["radius_um"].to_numpy()
-    gap = np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=1) - radii[pairs[:, 0]] - radii[pairs[:, 1]]
-    assert (gap < 2.0).sum() >= 5  # close pairs
-    # rows along the flow (+x): chains of >= 4 nuclei, neighbours within 2 µm in y and 20 µm in x
-    along = [(i, j) for i, j in pairs if abs(xy[i, 1] - xy[j, 1]) < 2.0 and abs(xy[i, 0] - xy[j, 0]) < 20.0]
+    distance = np.linalg.norm(xy[:, None] - xy[None], axis=-1)[np.triu_indices(len(xy), 1)]
+    # two pairs of nearly touching nuclei (their 10 µm cells would overlap); every other pair clears 20 µm
+    assert (distance < 20.0).sum() == 2
+    assert ((distance >= 20.0) & (distance < 27.5)).sum() >= 8  # shielding pairs and row neighbours
+    # rows along the flow (+x): chains of >= 4 cells, neighbours within 2 µm in y and 22-32 µm in x
+    pairs = np.array(sorted(tree.query_pairs(r=33.0)))
+    along = [(i, j) for i, j in pairs if abs(xy[i, 1] - xy[j, 1]) < 2.0 and 21.0 < abs(xy[i, 0] - xy[j, 0]) < 33.0]
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
