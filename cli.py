@@ -68,6 +68,268 @@ def add_command(sub, name: str, help_text: str, handler, **kwargs) -> argparse.A
 
 def _add_models_commands(sub, bench_sub) -> None:
     """Register the commands backed by :mod:`models` (issue 2)."""
+    p = add_command(sub, "psi", "per-cell influence factor psi of a cell layout from a pair map (product and "
+                    "neighbourhood rules)", _run_psi)
+    p.add_argument("cells", metavar="CELLS.csv", help="cell table with x_um,y_um (optional id,radius_um)")
+    p.add_argument("--pair-map", required=True, metavar="MAP.csv",
+                   help="pair map d_um,alpha_deg,psi_mis[,psi_sz_ap,psi_sz_bp] with MAP.json beside it")
+    p.add_argument("--rule", choices=("product", "nearest", "critical"), default="critical",
+                   help="rule whose counted neighbours fill n_relevant/relevant_ids (all three psi columns are "
+                   "always written; default: critical)")
+    p.add_argument("--threshold", type=_positive_float, default=0.95,
+                   help="psi threshold of the critical area (default 0.95)")
+    p.add_argument("--flow-angle-deg", type=float, default=0.0,
+                   help="flow direction, counterclockwise from the +x axis, degrees (default 0)")
+    p.add_argument("--measurand", choices=("psi_mis", "psi_sz_ap", "psi_sz_bp"), default="psi_mis",
+                   help="which measurand of the map (default psi_mis)")
+    p.add_argument("--first-shell", choices=("gabriel", "delaunay"), default="gabriel",
+                   help="first shell of the nearest rule: Delaunay edges with no cell on their diametral circle "
+                   "(gabriel, default) or every Delaunay edge")
+    p.add_argument("-o", "--output", metavar="OUT.csv", help="write the table here (and OUT.json with the "
+                   "parameters); default: CSV on stdout")
+    p.add_argument("--json", action="store_true", help="print the rows as a JSON list on stdout")
+    p.add_argument("--critical-area-out", metavar="CRIT.csv", help="also write d_crit(alpha) of the map at the "
+                   "threshold as alpha_deg,d_crit_um over 0..360 deg (for cellmap overlay --critical-areas)")
+
+    d = add_command(sub, "density", "square-grid density model: spacings, pair counts, mean distance and psi "
+                    "per density", _run_density)
+    d.add_argument("--densities-per-mm2", type=_float_list, default=[100, 400, 900, 1600, 2500, 3600, 4900, 6400,
+                                                                        8100, 10000],
+                   help="comma-separated square numbers of cells per mm² (default 100,400,...,10000)")
+    d.add_argument("--diag-count", choices=("paper", "exact"), default="paper",
+                   help="diagonal pair count: the source study's formula (paper, default) or 2(k-1)^2 (exact)")
+    d.add_argument("--pair-map", metavar="MAP.csv", help="add psi at d_mean (alpha 0, 90, 180 deg) and the "
+                   "arbitrary-cell psi from this pair map")
+    d.add_argument("--threshold", type=_positive_float, default=0.95,
+                   help="psi threshold of the critical area for the arbitrary cell (default 0.95)")
+    d.add_argument("--flow-angle-deg", type=float, default=0.0,
+                   help="flow direction against the grid's x axis, degrees (default 0)")
+    d.add_argument("-o", "--output", metavar="OUT.csv", help="write the table here; default: CSV on stdout")
+    d.add_argument("--json", action="store_true", help="print the rows as a JSON list on stdout")
+    d.add_argument("--plot", metavar="OUT.png", help="write a chart of the table")
+
+    b = add_command(bench_sub, "psi", "speed and memory of the psi rules for 1e3..1e6 cells at confluent density",
+                    _run_bench_psi)
+    b.add_argument("--out-dir", default="bench-out/psi", help="output folder (default bench-out/psi)")
+    b.add_argument("--max-cells", type=float, default=1e6, help="largest layout (default 1e6)")
+    b.add_argument("--repeats", type=int, default=3, help="repeats per size and rule; the median is kept")
+
+
+def _models_check_output(*paths) -> None:
+    from pathlib import Path
+
+    for path in paths:
+        if path and not Path(path).resolve().parent.is_dir():
+            raise FileNotFoundError(f"output folder does not exist: {Path(path).resolve().parent}")
+
+
+def _models_read_cells(path):
+    """CELLS.csv -> (ids, positions (n, 2) in µm), checked; one clear error line otherwise."""
+    import numpy as np
+    import pandas as pd
+
+    try:
+        table = pd.read_csv(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"cell table not found: {path}") from None
+    except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
+        raise ValueError(f"cannot read cell table {path}: {str(exc).splitlines()[0]}") from None
+    missing = [c for c in ("x_um", "y_um") if c not in table.columns]
+    if missing:
+        raise ValueError(f"cell table {path} lacks column(s) {','.join(missing)}; expected x_um,y_um "
+                         f"(optional id,radius_um), got {','.join(map(str, table.columns))}")
+    if len(table) == 0:
+        raise ValueError(f"cell table {path} has no rows")
+    coords = table[["x_um", "y_um"]].apply(pd.to_numeric, errors="coerce").to_numpy(float)
+    bad = ~np.isfinite(coords).all(axis=1)
+    if bad.any():
+        raise ValueError(f"cell table {path}: x_um/y_um is empty, NaN or not a number in data row "
+                         f"{int(np.flatnonzero(bad)[0]) + 1}")
+    if "radius_um" in table.columns:
+        radius = pd.to_numeric(table["radius_um"], errors="coerce").to_numpy(float)
+        if not (np.isfinite(radius) & (radius > 0)).all():
+            raise ValueError(f"cell table {path}: radius_um must be a number > 0 in every row")
+    if "id" in table.columns:
+        ids = table["id"]
+        if ids.isna().any():
+            raise ValueError(f"cell table {path}: id is empty in some row")
+        if ids.duplicated().any():
+            raise ValueError(f"cell table {path}: id {ids[ids.duplicated()].iloc[0]} appears twice (ids must be unique)")
+        ids = ids.tolist()
+    else:
+        ids = list(range(1, len(table) + 1))
+    return ids, coords
+
+
+def _run_psi(args) -> int:
+    import json
+    from pathlib import Path
+
+    import numpy as np
+    import pandas as pd
+
+    from tqdm import tqdm
+
+    from cellmap.atomicio import write_text_atomic
+    from models import PairMap, influence
+    from models.rules import INFLUENCE_STAGES
+
+    _models_check_output(args.output, args.critical_area_out)
+    if not args.threshold <= 1:
+        raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
+    ids, positions = _models_read_cells(args.cells)
+    pair_map = PairMap.load(args.pair_map)
+    crit_text = _models_critical_area_csv(pair_map, args.threshold, args.measurand) if args.critical_area_out else None
+    # a progress bar for layouts that take seconds; silent for small ones
+    with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
+              disable=len(ids) < 50_000) as bar:
+        result = influence(positions, pair_map, flow_angle_deg=args.flow_angle_deg, threshold=args.threshold,
+                           measurand=args.measurand, neighbours_for=(args.rule,), first_shell=args.first_shell,
+                           progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
+    counted = result.neighbours[args.rule]
+    id_text = np.array([str(v) for v in ids], dtype=object)
+    neighbour_text = id_text[counted.rows]
+    bounds = counted.indptr
+    table = pd.DataFrame({
+        "id": ids, "x_um": positions[:, 0], "y_um": positions[:, 1],
+        **{f"psi_{rule}": result.psi[rule] for rule in ("product", "nearest", "critical")},
+        "n_relevant": np.diff(bounds),
+        "relevant_ids": [" ".join(neighbour_text[bounds[r]:bounds[r + 1]]) for r in range(len(ids))],
+        "state": result.state,
+    })
+    for note in result.notes:
+        print(f"cellmap psi: note: {note}", file=sys.stderr)
+    if args.output or not args.json:
+        text = table.to_csv(index=False, lineterminator="\n")  # floats round-trip exactly; NaN -> empty
+        if args.output:
+            out = Path(args.output)
+            params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
+                      "pair_map_metadata": pair_map.metadata(), "rule": args.rule, "threshold": args.threshold,
+                      "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
+                      "first_shell": args.first_shell, "notes": list(result.notes)}
+            write_text_atomic(out.with_suffix(".json") if out.suffix != ".json" else out.with_name(out.name + ".params.json"),
+                              json.dumps(params, indent=2) + "\n")
+            write_text_atomic(out, text)
+        else:
+            sys.stdout.write(text)
+    if crit_text is not None:
+        write_text_atomic(Path(args.critical_area_out), crit_text)
+    if args.json:
+        records = table.astype(object).where(table.notna(), None).to_dict("records")
+        print(json.dumps(records, default=lambda v: v.item() if hasattr(v, "item") else str(v)))
+    return 0
+
+
+def _models_critical_area_csv(pair_map, threshold: float, measurand: str) -> str:
+    """d_crit(alpha) over the full circle (mirrored from 0..180 deg) as CSV text alpha_deg,d_crit_um."""
+    import numpy as np
+
+    from models import critical_area
+
+    area = critical_area(pair_map, threshold=threshold, measurand=measurand)
+    alpha = np.concatenate([area.alpha_deg, 360.0 - area.alpha_deg[::-1][1:-1]]) if area.alpha_deg[-1] == 180 \
+        and area.alpha_deg[0] == 0 else area.alpha_deg
+    d_crit = np.concatenate([area.d_crit_um, area.d_crit_um[::-1][1:-1]]) if alpha.size > area.alpha_deg.size \
+        else area.d_crit_um
+    return "alpha_deg,d_crit_um\n" + "".join(f"{a!r},{d!r}\n" for a, d in zip(alpha.tolist(), d_crit.tolist()))
+
+
+def _run_density(args) -> int:
+    import csv
+    import io
+    import json
+    from pathlib import Path
+
+    from cellmap.atomicio import atomic_path, write_text_atomic
+    from models import CoverageError, PairMap, arbitrary_cell, density_table
+
+    _models_check_output(args.output, args.plot)
+    if not args.threshold <= 1:
+        raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
+    if not args.densities_per_mm2:
+        raise ValueError("--densities-per-mm2 is empty")
+    table = density_table(args.densities_per_mm2, diag_count=args.diag_count)
+    pair_map = PairMap.load(args.pair_map) if args.pair_map else None
+    rows, notes = [], []
+    for g in table:
+        row = {"n_per_mm2": g.n_per_mm2, "d_grid_um": g.d_grid_um, "d_diag_um": g.d_diag_um, "n_grid": g.n_grid,
+               "n_diag": g.n_diag, "d_mean_um": g.d_mean_um}
+        if pair_map is not None:
+            for alpha in (0, 90, 180):
+                try:
+                    row[f"psi_alpha{alpha}_at_d_mean"] = float(pair_map(g.d_mean_um, alpha))
+                except CoverageError as exc:
+                    row[f"psi_alpha{alpha}_at_d_mean"] = None
+                    notes.append(f"{g.n_per_mm2:g}/mm², alpha {alpha}°: {exc}")
+            try:
+                cell = arbitrary_cell(g.n_per_mm2, pair_map, threshold=args.threshold,
+                                      flow_angle_deg=args.flow_angle_deg)
+                row.update(psi_arbitrary_cell=cell.psi, n_counted_arbitrary_cell=int(cell.counted.sum()),
+                           counted_offsets=" ".join(f"{dx}:{dy}" for dx, dy in cell.counted_offsets))
+            except CoverageError as exc:
+                row.update(psi_arbitrary_cell=None, n_counted_arbitrary_cell=None, counted_offsets="")
+                notes.append(str(exc))
+        rows.append(row)
+    for note in notes:
+        print(f"cellmap density: note: {note}", file=sys.stderr)
+    if args.plot:
+        fig = _density_figure(rows, diag_count=args.diag_count)
+        with atomic_path(args.plot) as tmp:
+            fig.savefig(tmp, dpi=120)
+    if args.output or not args.json:
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if v is None else v) for k, v in row.items()})
+        if args.output:
+            write_text_atomic(Path(args.output), buffer.getvalue())
+        else:
+            sys.stdout.write(buffer.getvalue())
+    if args.json:
+        print(json.dumps(rows))
+    return 0
+
+
+def _density_figure(rows, *, diag_count: str):
+    """Chart of the density table: distances against density and, with a map, psi against density."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    with_psi = "psi_arbitrary_cell" in rows[0]
+    fig = Figure(figsize=(10 if with_psi else 5.5, 4), layout="constrained")
+    axes = fig.subplots(1, 2 if with_psi else 1, squeeze=False)[0]
+    n = [r["n_per_mm2"] for r in rows]
+    for key, label in (("d_grid_um", "d_grid"), ("d_diag_um", "d_diag"), ("d_mean_um", f"d_mean ({diag_count})")):
+        axes[0].plot(n, [r[key] for r in rows], marker="o", label=label)
+    axes[0].set(xscale="log", yscale="log", xlabel="cells per mm²", ylabel="distance (µm)",
+                title="square-grid distances")
+    axes[0].legend()
+    if with_psi:
+        nan = float("nan")
+        for key, label in (("psi_alpha0_at_d_mean", "pair, α = 0° at d_mean"),
+                           ("psi_alpha90_at_d_mean", "pair, α = 90° at d_mean"),
+                           ("psi_alpha180_at_d_mean", "pair, α = 180° at d_mean"),
+                           ("psi_arbitrary_cell", "arbitrary cell (NR, critical area)")):
+            axes[1].plot(n, [nan if r[key] is None else r[key] for r in rows], marker="o", label=label)
+        axes[1].set(xscale="log", xlabel="cells per mm²", ylabel="ψ", title="influence factor")
+        axes[1].legend()
+    return fig
+
+
+def _run_bench_psi(args) -> int:
+    from cellmap.bench.psi import run_benchmark
+
+    if args.max_cells < 1e3:
+        raise ValueError(f"--max-cells must be at least 1000, got {args.max_cells:g}")
+    if args.repeats < 1:
+        raise ValueError(f"--repeats must be at least 1, got {args.repeats}")
+    summary = run_benchmark(out_dir=args.out_dir, max_cells=int(args.max_cells), repeats=args.repeats)
+    for line in summary:
+        print(line)
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -77,6 +339,293 @@ def _add_models_commands(sub, bench_sub) -> None:
 
 def _add_image_commands(sub, bench_sub) -> None:
     """Register the commands backed by :mod:`cellmap` images, measurements and overlays (issue 3)."""
+    seg = add_command(sub, "segment", "find the cells of a microscopy image and measure them in µm",
+                      _run_segment)
+    seg.add_argument("image", metavar="IMAGE", help="TIFF (ImageJ, OME, MetaMorph), PNG or JPEG")
+    seg.add_argument("--method", choices=["auto", "nuclei", "phase", "labels", "points"], default="auto",
+                     help="auto picks nuclei or phase and says why; labels/points import --import FILE "
+                     "(default auto)")
+    seg.add_argument("--import", dest="import_path", metavar="FILE",
+                     help="for --method labels: an instance label image (Cellpose, StarDist, Fiji, napari); "
+                     "for --method points: a CSV with x_um,y_um or x_px,y_px [,id, radius_um|radius_px]")
+    _add_plane_arguments(seg)
+    seg.add_argument("-o", "--output", metavar="CELLS.csv",
+                     help="cell table to write (and CELLS.csv.json with its metadata)")
+    seg.add_argument("--labels-out", metavar="LABELS.tif",
+                     help="write the instance labels as a uint16/uint32 TIFF of the image's shape")
+    seg.add_argument("--evaluate", metavar="GT_LABELS",
+                     help="ground-truth instance labels: report AP@0.5, the DSB mean AP and the centroid F1")
+    seg.add_argument("--critical-radius-um", type=_positive_float, metavar="D",
+                     help="flag cells within D µm of the border as uncertain (column 'uncertain')")
+    seg.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    ov = add_command(sub, "overlay", "draw cells coloured by a column over the image (PNG 300 dpi, SVG, PDF)",
+                     _run_overlay)
+    ov.add_argument("cells", metavar="CELLS.csv", help="cell table (from segment or analyze)")
+    ov.add_argument("image", metavar="IMAGE", help="the image the cells were found in")
+    ov.add_argument("--column", required=True, help="the column that colours the cells, e.g. psi_critical")
+    ov.add_argument("-o", "--output", required=True, metavar="FIG.png",
+                    help="figure path; FIG.png, FIG.svg and FIG.pdf are written")
+    ov.add_argument("--labels", metavar="LABELS.tif",
+                    help="instance labels (segment --labels-out) for true outlines; default: fitted ellipses")
+    _add_plane_arguments(ov)
+    ov.add_argument("--flow-angle-deg", type=float, default=None,
+                    help="flow direction, counterclockwise from the image's rightward axis as displayed "
+                    "(default: the table's, else 0)")
+    ov.add_argument("--style", choices=["fill", "outline"], default="fill", help="cell fills or outlines")
+    ov.add_argument("--cmap", default="viridis", help="matplotlib colour map (default viridis)")
+    ov.add_argument("--vmin", type=float, help="lower end of the colour scale")
+    ov.add_argument("--vmax", type=float, help="upper end of the colour scale")
+    ov.add_argument("--colorbar-label", help="colour bar label (default: the column with its unit)")
+    ov.add_argument("--title", help="figure title")
+    ov.add_argument("--scale-bar-um", type=_positive_float, help="scale bar length (default: a round fifth)")
+    ov.add_argument("--links", metavar="PAIRS.csv", help="neighbour pairs to draw: CSV with id_a,id_b")
+    ov.add_argument("--critical-areas", metavar="DCRIT.csv",
+                    help="critical areas to draw: CSV with alpha_deg,d_crit_um (one shape for all cells) "
+                    "or id,alpha_deg,d_crit_um")
+    ov.add_argument("--json", action="store_true", help="print the files written as JSON")
+    _add_segmentation_bench(bench_sub)
+
+
+def _add_segmentation_bench(bench_sub) -> None:
+    """Register ``cellmap bench segmentation`` (speed against accuracy, stability)."""
+    bench = add_command(bench_sub, "segmentation",
+                        "accuracy against time of every segmentation method and setting on the real images, "
+                        "and stability under noise, blur, uneven illumination and density",
+                        _run_segmentation_bench)
+    bench.add_argument("--data-dir", default="../shared/data", metavar="DIR",
+                       help="folder with bbbc039/ and usiigaci/ (default ../shared/data)")
+    bench.add_argument("--out-dir", default="bench-out/segmentation", metavar="DIR",
+                       help="where the CSVs, charts and summary.json go (default bench-out/segmentation)")
+    bench.add_argument("--repeats", type=int, default=3, metavar="N",
+                       help="timing repeats per image; the median is reported (default 3)")
+    bench.add_argument("--large", action="store_true",
+                       help="also segment a 16384 x 16384 image in tiles and record its peak memory")
+    bench.add_argument("--no-stability", dest="stability", action="store_false",
+                       help="skip the stability sweeps")
+    bench.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _run_segmentation_bench(args) -> int:
+    import json
+
+    from cellmap.bench.segmentation import run
+
+    summary = run(args.data_dir, args.out_dir, repeats=args.repeats, large=args.large,
+                  stability=args.stability)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        for key, values in summary.items():
+            if key == "settings":
+                continue
+            if isinstance(values, dict):
+                print(f"{key}: " + ", ".join(f"{k}={v}" for k, v in values.items()))
+            else:
+                print(f"{key}: {values}")
+        print(f"written to {args.out_dir}")
+    return 0
+
+
+def _add_plane_arguments(parser) -> None:
+    parser.add_argument("--channel", type=int, metavar="C", help="channel (or RGB sample) index, from 0")
+    parser.add_argument("--z", type=int, metavar="Z", help="z-slice index, from 0")
+    parser.add_argument("--frame", type=int, metavar="T", help="time point (or page) index, from 0")
+    parser.add_argument("--pixel-size-um", type=float, metavar="U",
+                        help="pixel size in µm; overrides the file's calibration")
+
+
+def _run_segment(args) -> int:
+    import json
+    import time
+    from pathlib import Path
+
+    from cellmap.imageio import read_image
+    from cellmap.measure import flag_uncertain, measure_cells, write_cells_csv
+
+    started = time.perf_counter()
+    _check_output_folders(args.output, args.labels_out)
+    image = read_image(args.image, channel=args.channel, z=args.z, frame=args.frame,
+                       pixel_size_um=args.pixel_size_um)
+    px, shape = image.pixel_size_um, image.data.shape
+    if args.method in ("labels", "points") and not args.import_path:
+        raise ValueError(f"--method {args.method} needs --import FILE (the {args.method} made elsewhere)")
+    if args.import_path and args.method not in ("labels", "points"):
+        raise ValueError("--import is for --method labels or points")
+    labels, settings = None, {}
+    if args.method == "labels":
+        from cellmap.importers import import_labels
+
+        labels = import_labels(args.import_path, shape=shape)
+        method, reason = "labels", f"instance labels imported from {Path(args.import_path).name}"
+    elif args.method == "points":
+        from cellmap.importers import import_points, points_to_labels
+
+        cells = import_points(args.import_path, pixel_size_um=px, image_shape=shape)
+        method, reason = "points", f"centroids imported from {Path(args.import_path).name}"
+        if cells["radius_um"].notna().any():
+            labels = points_to_labels(cells, image_shape=shape, pixel_size_um=px)
+    else:
+        from cellmap.segmentation import segment
+
+        result = segment(image.data, method=args.method, pixel_size_um=px)
+        labels, method, reason, settings = result.labels, result.method, result.reason, dict(result.settings)
+    if args.method != "points":
+        cells = measure_cells(labels, pixel_size_um=px)
+    seconds = time.perf_counter() - started
+    if args.critical_radius_um is not None:
+        cells = flag_uncertain(cells, image_shape=shape, pixel_size_um=px,
+                               critical_radius_um=args.critical_radius_um)
+    cells.attrs.update(image.metadata())
+    cells.attrs.update({"method": method, "reason": reason, "settings": settings,
+                        "segment_seconds": round(seconds, 4)})
+    evaluation = None
+    if args.evaluate:
+        if labels is None:
+            raise ValueError("--evaluate needs instance labels; the points have no radius to draw them")
+        from cellmap.metrics import evaluate, read_ground_truth
+
+        truth = read_ground_truth(args.evaluate)
+        if truth.shape != shape:
+            raise ValueError(f"ground truth {Path(args.evaluate).name} has shape {truth.shape}, "
+                             f"the image {shape}")
+        evaluation = evaluate(labels, truth)
+    written = []
+    if args.labels_out:
+        if labels is None:
+            raise ValueError("--labels-out needs instance labels; the points have no radius to draw them")
+        _write_labels_tiff(args.labels_out, labels, px)
+        written.append(args.labels_out)
+    if args.output:
+        sidecar = write_cells_csv(cells, args.output)
+        written += [args.output, str(sidecar)]
+    summary = {
+        "image": str(args.image), "n_cells": int(len(cells)),
+        "n_touching_border": int(cells["touches_border"].sum()),
+        "method": method, "reason": reason, "pixel_size_um": px,
+        "pixel_size_source": image.pixel_size_source, "seconds": round(seconds, 4), "written": written,
+    }
+    if "uncertain" in cells:
+        summary["n_uncertain"] = int(cells["uncertain"].sum())
+    if evaluation is not None:
+        summary["evaluation"] = evaluation
+    if args.json:
+        print(json.dumps(summary, default=float))
+    else:
+        print(f"{summary['n_cells']} cells ({summary['n_touching_border']} touching the border) by "
+              f"{method}: {reason}")
+        print(f"pixel size {px:g} µm ({image.pixel_size_source}); {seconds:.2f} s")
+        for key, value in (evaluation or {}).items():
+            if isinstance(value, dict):
+                value = ", ".join(f"{k}: {v:.3g}" for k, v in value.items())
+            print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")
+        for path in written:
+            print(f"wrote {path}")
+    return 0
+
+
+def _check_output_folders(*paths) -> None:
+    from pathlib import Path
+
+    for path in paths:
+        if path and not Path(path).resolve().parent.is_dir():
+            raise FileNotFoundError(f"output folder does not exist: {Path(path).parent}")
+
+
+def _write_labels_tiff(path, labels, pixel_size_um: float) -> None:
+    """Labels as uint16 (or uint32 past 65535 cells) with the pixel size in the resolution tags (cm)."""
+    import numpy as np
+    import tifffile
+
+    from cellmap.atomicio import atomic_path
+
+    dtype = np.uint16 if int(labels.max(initial=0)) <= np.iinfo(np.uint16).max else np.uint32
+    per_cm = 1e4 / pixel_size_um
+    with atomic_path(path, suffix=".tif") as tmp:
+        # Deflate at level 1: label images shrink ~50x and every TIFF reader (Fiji too) opens it.
+        tifffile.imwrite(tmp, labels.astype(dtype), resolution=(per_cm, per_cm), resolutionunit="CENTIMETER",
+                         compression="zlib", compressionargs={"level": 1}, tile=(512, 512))
+
+
+def _run_overlay(args) -> int:
+    import json
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+    import pandas as pd
+
+    from cellmap.imageio import PixelSizeError, read_image
+    from cellmap.measure import read_cells_csv
+    from cellmap.overlay import plot_overlay, save_figure
+
+    _check_output_folders(args.output)
+    cells = read_cells_csv(args.cells)
+    table_px = cells.attrs.get("pixel_size_um")
+    plane = {"channel": args.channel, "z": args.z, "frame": args.frame}
+    try:
+        image = read_image(args.image, pixel_size_um=args.pixel_size_um, **plane)
+    except PixelSizeError:
+        if table_px is None:
+            raise
+        image = read_image(args.image, pixel_size_um=table_px, **plane)
+    px = image.pixel_size_um
+    if table_px is not None and not np.isclose(table_px, px, rtol=1e-6):
+        raise ValueError(f"the table was measured at {table_px:g} µm/px, the image reads {px:g} µm/px "
+                         f"({image.pixel_size_source}); pass the matching image or --pixel-size-um")
+    table_shape = cells.attrs.get("image_shape")
+    if table_shape is not None and tuple(table_shape) != image.data.shape:
+        raise ValueError(f"the table was measured on a {tuple(table_shape)} image, {Path(args.image).name} "
+                         f"is {image.data.shape}")
+    if cells.attrs.get("image_sha256") not in (None, image.sha256):
+        print(f"cellmap overlay: warning: {Path(args.image).name} is not the file the table was measured on",
+              file=sys.stderr)
+    labels = None
+    if args.labels:
+        from cellmap.importers import import_labels
+
+        labels = import_labels(args.labels, shape=image.data.shape)
+    links = None
+    if args.links:
+        pairs = pd.read_csv(args.links)
+        if not {"id_a", "id_b"} <= set(pairs.columns):
+            raise ValueError(f"{Path(args.links).name} needs columns id_a,id_b")
+        links = list(zip(pairs["id_a"].astype(int), pairs["id_b"].astype(int)))
+    radii = angles = None
+    if args.critical_areas:
+        radii, angles = _read_critical_areas(args.critical_areas, cells)
+    flow = args.flow_angle_deg if args.flow_angle_deg is not None else float(cells.attrs.get("flow_angle_deg", 0.0))
+    fig = plot_overlay(image.data, labels, cells, column=args.column, pixel_size_um=px, flow_angle_deg=flow,
+                       critical_radii_um=radii, critical_angles_deg=angles, links=links, style=args.style,
+                       cmap=args.cmap, vmin=args.vmin, vmax=args.vmax, colorbar_label=args.colorbar_label,
+                       title=args.title, scale_bar_um=args.scale_bar_um)
+    written = [str(p) for p in save_figure(fig, args.output)]
+    if args.json:
+        print(json.dumps({"written": written, "column": args.column, "flow_angle_deg": flow}))
+    else:
+        for path in written:
+            print(f"wrote {path}")
+    return 0
+
+
+def _read_critical_areas(path, cells):
+    """d_crit(α) from CSV: one shape for all cells, or per cell id (same angles for each)."""
+    from pathlib import Path
+
+    import numpy as np
+    import pandas as pd
+
+    table = pd.read_csv(path)
+    if not {"alpha_deg", "d_crit_um"} <= set(table.columns):
+        raise ValueError(f"{Path(path).name} needs columns alpha_deg,d_crit_um (and optionally id)")
+    if "id" not in table.columns:
+        table = table.sort_values("alpha_deg")
+        return table["d_crit_um"].to_numpy(float), table["alpha_deg"].to_numpy(float)
+    wide = table.pivot(index="id", columns="alpha_deg", values="d_crit_um")
+    missing = set(cells["id"]) - set(wide.index)
+    if missing or wide.isna().any().any():
+        raise ValueError(f"{Path(path).name} must give d_crit at the same angles for every cell id")
+    return wide.loc[cells["id"]].to_numpy(float), np.asarray(wide.columns, dtype=float)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -86,6 +635,134 @@ def _add_image_commands(sub, bench_sub) -> None:
 
 def _add_solver_commands(sub, bench_sub) -> None:
     """Register the commands backed by :mod:`fsi` (issue 4)."""
+    _add_validate_command(sub)
+    _add_cell_solver_commands(sub, bench_sub)
+
+
+def _add_validate_command(sub) -> None:
+    """Register ``validate``: the public benchmarks of SPEC 8 against their reference values (issue 4 A)."""
+    from fsi.validation import BENCHMARKS, MESH_LEVEL_NAMES  # no dolfinx import: names only
+
+    parser = add_command(sub, "validate", "run a public FSI benchmark and compare with its reference values",
+                         _run_validate)
+    parser.add_argument("name", choices=BENCHMARKS, metavar="NAME", help=f"one of {', '.join(BENCHMARKS)}")
+    parser.add_argument("--mesh", choices=MESH_LEVEL_NAMES, default="default",
+                        help="mesh level (default: the mesh that meets every goal; coarse: the CI tests)")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def _run_validate(args) -> int:
+    import json
+
+    import dolfinx_solver  # noqa: F401  (locates the MPI library before mpi4py loads it)
+    from mpi4py import MPI
+    from tqdm import tqdm
+
+    from fsi.validation import run_benchmark
+
+    with tqdm(desc=f"validate {args.name}", bar_format="{desc}: {elapsed} {postfix}", file=sys.stderr,
+              disable=MPI.COMM_WORLD.rank != 0, leave=False) as bar:
+        result = run_benchmark(args.name, mesh=args.mesh, progress=lambda stage: bar.set_postfix_str(stage))
+    if MPI.COMM_WORLD.rank != 0:
+        return 0
+    print(json.dumps(result.to_dict(), indent=2) if args.json else result.to_text())
+    return 0
+
+
+def _add_cell_solver_commands(sub, bench_sub) -> None:
+    """Register ``simulate`` (cells in the flow box: measurands and psi) and ``bench fsi`` (issue 4 B)."""
+    shapes = ["sphere", "hemisphere", "high-ellipsoid", "flat-ellipsoid", "custom"]
+    sim = add_command(sub, "simulate", "solve cells in the flow box: every measurand and psi per cell "
+                      "(positions in um, flow along +x)", _run_simulate)
+    sim.add_argument("--dim", type=int, choices=[2, 3], default=2, help="2: the x-z section; 3: the box")
+    sim.add_argument("--shape", choices=shapes, default="hemisphere", help="cell shape preset (SPEC 6)")
+    sim.add_argument("--cell-footprint-radius-um", type=_positive_float,
+                     help="footprint radius of a --shape custom cap (um)")
+    sim.add_argument("--cell-height-um", type=_positive_float, help="height of a --shape custom cap (um)")
+    sim.add_argument("--cells", type=_xy_pair, nargs="+", required=True, metavar="X,Y",
+                     help="cell centres in um (relative: the scene is centred in the box)")
+    sim.add_argument("--origin-um", type=_xy_pair, metavar="X,Y",
+                     help="box position (um from the inlet corner) of the scene's (0, 0)")
+    load = sim.add_mutually_exclusive_group()
+    load.add_argument("--velocity-mean-m-s", type=_positive_float, help="mean inlet velocity (m/s)")
+    load.add_argument("--velocity-at-height-m-s", type=_positive_float,
+                      help="inlet velocity at --height-um (m/s; default 0.2 at 10 um, the cell top)")
+    load.add_argument("--wall-shear-stress-pa", type=_positive_float, help="undisturbed wall shear stress (Pa)")
+    sim.add_argument("--height-um", type=_positive_float, help="height of --velocity-at-height-m-s (um)")
+    sim.add_argument("--young-pa", type=_positive_float, default=10e3, help="cell Young's modulus (Pa)")
+    sim.add_argument("--poisson-ratio", type=float, default=0.49, help="cell Poisson ratio")
+    sim.add_argument("--fidelity", default="navier-stokes/linear/one-way", metavar="FLOW/SOLID/COUPLING",
+                     help="rung: FLOW stokes|ns, SOLID linear|nh, COUPLING one-way|two-way "
+                     "(default navier-stokes/linear/one-way)")
+    sim.add_argument("--mesh", choices=["coarsest", "coarse", "default", "fine", "finer", "finest"],
+                     default="default",
+                     help="mesh level")
+    sim.add_argument("--json", action="store_true", help="print the result as JSON")
+    sim.add_argument("--vtk", metavar="DIR", help="write the fields for ParaView (XDMF) into DIR")
+    sim.add_argument("--render", metavar="PNG", help="draw sigma_zz on the cells and a velocity slice")
+
+    bench = add_command(bench_sub, "fsi", "pair problem: mesh convergence of psi_Mis, wall time and memory "
+                        "per rung and mesh, speed against accuracy", _run_bench_fsi)
+    bench.add_argument("--out", default="bench-out/fsi", help="output folder (default bench-out/fsi)")
+    bench.add_argument("--dims", type=_float_list, default=[2.0, 3.0], help="dimensions to run, e.g. 2,3")
+    bench.add_argument("--levels-2d", default="coarse,default,fine,finer,finest",
+                       help="2D mesh levels (comma-separated, coarse to fine)")
+    bench.add_argument("--levels-3d", default="coarsest,coarse,default",
+                       help="3D mesh levels (comma-separated, coarse to fine)")
+    bench.add_argument("--distance-um", type=_positive_float, default=25.0, help="pair distance d (um)")
+    bench.add_argument("--skip-mpi", action="store_true", help="skip the mpiexec -n 2 speed-up run")
+
+
+def _run_simulate(args) -> int:
+    import json
+    from pathlib import Path
+
+    from fsi.problem import Cell, CellShape, Fidelity, Inflow, Material, MeshLevel, Scene, shape_preset
+    from fsi.scene import simulate, summary_table, write_outputs
+
+    if args.shape == "custom":
+        if args.cell_footprint_radius_um is None or args.cell_height_um is None:
+            raise ValueError("--shape custom needs --cell-footprint-radius-um and --cell-height-um")
+        shape = CellShape(args.cell_footprint_radius_um, args.cell_height_um)
+    elif args.cell_footprint_radius_um is not None or args.cell_height_um is not None:
+        raise ValueError("--cell-footprint-radius-um and --cell-height-um apply only to --shape custom")
+    else:
+        shape = shape_preset(args.shape)
+    if args.height_um is not None and args.velocity_at_height_m_s is None:
+        raise ValueError("--height-um applies only to --velocity-at-height-m-s")
+    if args.velocity_mean_m_s is not None:
+        inflow = Inflow("mean", args.velocity_mean_m_s)
+    elif args.wall_shear_stress_pa is not None:
+        inflow = Inflow("wall-shear-stress", args.wall_shear_stress_pa)
+    else:
+        velocity = 0.2 if args.velocity_at_height_m_s is None else args.velocity_at_height_m_s
+        inflow = Inflow("at-height", velocity, 10.0 if args.height_um is None else args.height_um)
+    scene = Scene(cells=tuple(Cell(x, y, shape) for x, y in args.cells), dim=args.dim, inflow=inflow,
+                  material=Material(args.young_pa, args.poisson_ratio), fidelity=Fidelity.parse(args.fidelity),
+                  mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um)
+    if args.render and not Path(args.render).resolve().parent.is_dir():
+        raise FileNotFoundError(f"--render folder does not exist: {Path(args.render).resolve().parent}")
+    result = simulate(scene, keep_fields=bool(args.vtk or args.render))
+    write_outputs(result, vtk_dir=args.vtk, render_path=args.render)
+    from mpi4py import MPI
+
+    if MPI.COMM_WORLD.rank == 0:
+        result.pop("_solution", None)
+        print(json.dumps(result, indent=2) if args.json else summary_table(result))
+    return 0
+
+
+def _run_bench_fsi(args) -> int:
+    from fsi.bench import run_fsi_bench
+
+    dims = [int(d) for d in args.dims]
+    if not set(dims) <= {2, 3}:
+        raise ValueError(f"--dims must be 2 and/or 3, got {args.dims}")
+    for line in run_fsi_bench(args.out, dims=dims, levels_2d=args.levels_2d.split(","),
+                              levels_3d=args.levels_3d.split(","), distance_um=args.distance_um,
+                              run_mpi=not args.skip_mpi):
+        print(line)
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -95,6 +772,193 @@ def _add_solver_commands(sub, bench_sub) -> None:
 
 def _add_pipeline_commands(sub, bench_sub) -> None:
     """Register the commands that join the three parts (issue 5)."""
+    cache = add_command(sub, "cache", "list, show, clear or locate the cache of simulation results",
+                        _run_cache)
+    cache.add_argument("action", choices=["list", "show", "clear", "path"], help="what to do")
+    cache.add_argument("key", nargs="?", help="the entry to show (64 hex digits)")
+    cache.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
+    cache.add_argument("--json", action="store_true", help="print JSON")
+    _add_calibrate_command(sub)
+    _add_analyze_command(sub)
+
+
+def _add_flow_arguments(parser) -> None:
+    """The load, in one of three ways (default: the source study's headline 0.2 m/s at 10 µm)."""
+    flow = parser.add_mutually_exclusive_group()
+    flow.add_argument("--velocity-mean-m-s", type=_positive_float, metavar="V", help="mean inlet velocity (m/s)")
+    flow.add_argument("--velocity-at-height-m-s", type=_positive_float, metavar="V",
+                      help="inlet velocity at --height-um (m/s; default 0.2 at 10 µm)")
+    flow.add_argument("--wall-shear-stress-pa", type=_positive_float, metavar="T",
+                      help="wall shear stress of the undisturbed flow (Pa)")
+    parser.add_argument("--height-um", type=_positive_float, metavar="H",
+                        help="height of --velocity-at-height-m-s (µm; default 10)")
+
+
+def _flow_from_args(args) -> dict:
+    """``inflow_given``, ``inflow_value``, ``inflow_height_um`` of a CalibrationSpec from the flow flags."""
+    if args.height_um is not None and args.velocity_at_height_m_s is None:
+        raise ValueError("--height-um goes with --velocity-at-height-m-s")
+    if args.velocity_mean_m_s is not None:
+        return {"inflow_given": "mean", "inflow_value": args.velocity_mean_m_s, "inflow_height_um": None}
+    if args.wall_shear_stress_pa is not None:
+        return {"inflow_given": "wall-shear-stress", "inflow_value": args.wall_shear_stress_pa,
+                "inflow_height_um": None}
+    return {"inflow_given": "at-height", "inflow_value": args.velocity_at_height_m_s or 0.2,
+            "inflow_height_um": args.height_um or 10.0}
+
+
+def _add_calibrate_command(sub) -> None:
+    cal = add_command(sub, "calibrate", "sweep the pair map psi(d, alpha) with the embedded solver (cached, "
+                      "resumable)", _run_calibrate)
+    cal.add_argument("--dim", type=int, choices=[2, 3], required=True, help="2D x-z section or 3D")
+    cal.add_argument("--shape", default="hemisphere",
+                     help="sphere, hemisphere, high-ellipsoid or flat-ellipsoid (default hemisphere)")
+    cal.add_argument("--young-pa", type=_positive_float, default=10e3, metavar="E",
+                     help="Young's modulus of the cells (Pa, default 10000)")
+    _add_flow_arguments(cal)
+    cal.add_argument("--fidelity", default="auto",
+                     help="auto (lowest rung within the tolerance, from measured errors) or FLOW/SOLID/COUPLING")
+    cal.add_argument("--mesh", default="default", help="mesh level (coarsest, coarse, default, fine, ...)")
+    cal.add_argument("--distances-um", type=_float_list, metavar="D1,D2,...",
+                     help="distances to visit (default: from touching + 1 µm outwards until psi reaches 1)")
+    cal.add_argument("--angles-deg", type=_float_list, metavar="A1,A2,...",
+                     help="fixed map angles in [0, 180] (3D; default: adaptive from 0, 90, 180)")
+    cal.add_argument("--tolerance", type=_positive_float, default=0.01,
+                     help="allowed psi error (reach of 1, angle refinement, rung choice; default 0.01)")
+    cal.add_argument("--workers", type=int, metavar="N", help="local processes (default: the number of CPUs)")
+    cal.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler, e.g. tcp://host:8786")
+    cal.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
+    cal.add_argument("-o", "--output", required=True, metavar="MAP.csv",
+                     help="pair map (MAP.json and MAP.calibration.json are written beside it)")
+    cal.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    cal.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _run_calibrate(args) -> int:
+    import json
+    import shlex
+    from pathlib import Path
+
+    from cellmap.cache import ResultCache
+    from cellmap.calibration import CalibrationSpec, calibrate
+    from cellmap.fidelity import choose_rung
+
+    _check_output_folders(args.output)
+    if not str(args.output).lower().endswith(".csv"):
+        raise ValueError(f"the pair map is written as MAP.csv, got {Path(args.output).name}")
+    flow = _flow_from_args(args)
+    probe = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh, **flow)
+    choice = choose_rung(probe, tolerance=args.tolerance, requested=args.fidelity)
+    spec = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh,
+                           fidelity=choice["rung"], **flow)
+    print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)
+    result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg, tolerance=args.tolerance,
+                       workers=args.workers, scheduler=args.scheduler, cache=ResultCache(args.cache_dir),
+                       progress=args.progress, log=lambda line: print(line, file=sys.stderr))
+    result.record["rung_choice"] = choice
+    command = "cellmap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    written = [str(p) for p in result.save(args.output, command=command)]
+    summary = {"written": written, "rung": choice["rung"], "why": choice["why"],
+               "computed": result.record["computed"], "from_cache": result.record["from_cache"],
+               "distances_um": result.record["distances_um"], "angles_deg": result.record["angles_deg"],
+               "interpolation_error": {k: v for k, v in result.record["interpolation_error"].items()
+                                       if k != "alpha_history"},
+               "psi_reaches_one": result.record["psi_reaches_one"],
+               "wall_time_s": round(result.record["wall_time_s"], 3)}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['computed']} points computed, {summary['from_cache']} from the cache, "
+              f"{summary['wall_time_s']:.1f} s; map {result.pair_map.describe_coverage()}")
+        for path in written:
+            print(f"wrote {path}")
+    return 0
+
+
+def _add_analyze_command(sub) -> None:
+    an = add_command(sub, "analyze", "image -> cells -> psi per cell and effective stress: cells.csv, overlay.png, "
+                     "overlay.svg, run.json", _run_analyze)
+    an.add_argument("image", metavar="IMAGE", help="TIFF (ImageJ, OME, MetaMorph), PNG or JPEG")
+    _add_plane_arguments(an)
+    an.add_argument("--flow-angle-deg", type=float, default=0.0,
+                    help="flow direction, counterclockwise from the image's rightward axis (default 0)")
+    _add_flow_arguments(an)
+    an.add_argument("--shape", default="hemisphere",
+                    help="cell shape preset of the pair data, or auto (footprints from the segmented outlines)")
+    an.add_argument("--cell-radius-um", type=_positive_float, metavar="R",
+                    help="footprint radius of every cell (µm) for the dense-layer check")
+    an.add_argument("--young-pa", type=_positive_float, default=10e3, metavar="E", help="Young's modulus (Pa)")
+    an.add_argument("--method", choices=["auto", "nuclei", "phase"], default="auto", help="segmentation method")
+    an.add_argument("--rule", choices=["critical", "nearest", "product"], default="critical",
+                    help="how pairs combine (default critical: the neighbourhood rule over the critical area)")
+    an.add_argument("--threshold", type=float, default=0.95, help="psi threshold of the critical area")
+    an.add_argument("--no-simulate", action="store_true",
+                    help="never run the solver: the nearest calibrated data, with a warning how far off")
+    an.add_argument("--pair-map", metavar="MAP.csv", help="a map from `cellmap calibrate` instead of the embedded")
+    an.add_argument("--fidelity", default="auto", help="rung for on-demand calibration (default auto)")
+    an.add_argument("--mesh", help="mesh level for on-demand calibration (default coarse)")
+    an.add_argument("--tolerance", type=_positive_float, default=0.01, help="allowed psi error (default 0.01)")
+    an.add_argument("--workers", type=int, metavar="N", help="local processes for on-demand calibration")
+    an.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
+    an.add_argument("-o", "--output", default="cellmap-out", metavar="OUTDIR",
+                    help="output folder (default cellmap-out; replaced as a whole)")
+    an.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _run_analyze(args) -> int:
+    import json
+
+    from cellmap.pipeline import analyze
+
+    summary = analyze(args.image, args.output, pixel_size_um=args.pixel_size_um, flow_angle_deg=args.flow_angle_deg,
+                      flow=_flow_from_args(args), shape=args.shape, cell_radius_um=args.cell_radius_um,
+                      young_pa=args.young_pa, method=args.method, rule=args.rule, threshold=args.threshold,
+                      no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance,
+                      fidelity=args.fidelity, mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers,
+                      channel=args.channel, z=args.z, frame=args.frame, argv=sys.argv)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"{summary['n_cells']} cells by {summary['method']}; pixel size {summary['pixel_size_um']:g} µm "
+              f"({summary['pixel_size_source']}); footprints: {summary['footprint_source']}")
+        med = summary["psi_median"]
+        stress = summary["effective_stress_median_pa"]
+        print(f"psi ({summary['rule']} rule): median {'n/a' if med is None else f'{med:.3f}'}; "
+              f"{summary['n_influenced']} influenced, "
+              f"{summary['n_isolated']} isolated, {summary['n_outside_pair_data']} outside the pair data "
+              f"(closer than any calibrated pair), {summary['n_uncertain_border']} uncertain at the border")
+        print(f"effective stress median {'n/a' if stress is None else f'{stress:.4g}'} Pa "
+              f"(isolated cell {summary['isolated_stress_pa']:.4g} Pa); {summary['timings']['total_s']:.2f} s")
+        for path in summary["written"]:
+            print(f"wrote {path}")
+    return 0
+
+
+def _run_cache(args) -> int:
+    import json
+
+    from cellmap.cache import ResultCache
+
+    cache = ResultCache(args.cache_dir)
+    if args.action == "path":
+        print(cache.root)
+    elif args.action == "clear":
+        print(f"deleted {cache.clear()} entries from {cache.root}")
+    elif args.action == "show":
+        if not args.key:
+            raise ValueError("cache show needs a KEY (see `cellmap cache list`)")
+        entry = cache.show(args.key)
+        print(json.dumps({"key": entry.key, "schema_version": entry.schema_version,
+                          "parameters": entry.parameters, "result": entry.result}, indent=1))
+    else:
+        rows = [{"key": e.key, "schema_version": e.schema_version, "parameters": e.parameters}
+                for e in cache.entries()]
+        if args.json:
+            print(json.dumps(rows))
+        else:
+            for row in rows:
+                print(row["key"], json.dumps(row["parameters"], sort_keys=True))
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -118,7 +982,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_image_commands(sub, bench_sub)
     _add_solver_commands(sub, bench_sub)
     _add_pipeline_commands(sub, bench_sub)
+    # List the commands in the order a user meets them (argparse keeps registration order otherwise).
+    sub._choices_actions.sort(key=lambda a: HELP_ORDER.index(a.dest) if a.dest in HELP_ORDER else len(HELP_ORDER))
     return parser
+
+
+HELP_ORDER = ["analyze", "segment", "overlay", "psi", "density", "calibrate", "simulate", "validate", "cache",
+              "bench"]
 
 
 def _version() -> str:
