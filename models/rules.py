@@ -142,6 +142,35 @@ class _PairEvaluator:
         # seen from j, the neighbour i lies at alpha + 180°, whose folded angle is 180° - folded
         return self.map.evaluate_both_directions(d, folded, self.measurand, beyond=beyond)
 
+    def stream(self, i: np.ndarray, j: np.ndarray, consume: Callable, beyond: str = "raise") -> None:
+        """Evaluate the pairs chunk by chunk and hand each chunk to ``consume(sl, fwd, bwd)`` in pair order.
+
+        Only a few chunks are in flight at once, so no arrays the size of the whole pair list are made (fresh
+        memory is slow to fault in); ``consume`` runs in the calling thread, in order, so accumulations made
+        there are exactly those of one pass over the whole list.
+        """
+        starts = range(0, i.size, _PAIR_CHUNK)
+
+        def run(start):
+            sl = slice(start, start + _PAIR_CHUNK)
+            return sl, self._chunk(i[sl], j[sl], beyond)
+
+        if self.workers == 1 or i.size <= _PAIR_CHUNK:
+            for s in starts:
+                sl, (fwd, bwd) = run(s)
+                consume(sl, fwd, bwd)
+            return
+        window = 2 * self.workers
+        with ThreadPoolExecutor(self.workers) as pool:
+            pending = [pool.submit(run, s) for s in starts[:window]]
+            nxt = window
+            while pending:
+                sl, (fwd, bwd) = pending.pop(0).result()
+                if nxt < len(starts):
+                    pending.append(pool.submit(run, starts[nxt]))
+                    nxt += 1
+                consume(sl, fwd, bwd)
+
     def __call__(self, i: np.ndarray, j: np.ndarray, beyond: str = "raise"):
         fwd = np.empty(i.size)
         bwd = np.empty(i.size)
@@ -434,12 +463,48 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         radius = pair_map.d_max_um if "product" in rules else crit_radius
         pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
         i, j = pairs[:, 0], pairs[:, 1]
-        fwd, bwd = evaluate(i, j)
-        if "product" in rules:
+        want_product = "product" in rules
+        want_product_nb = want_product and "product" in neighbours_for
+        want_critical = "critical" in rules or "critical" in neighbours_for
+        # one streamed pass; the accumulations below run in pair order, so they equal (bit for bit) the
+        # whole-list forms: log_sum = bincount(i, log fwd) + bincount(j, log bwd), n_relevant = bincount(i_r)
+        # + bincount(j_r), and the lists of the critical / product neighbours in pair order
+        log_i, log_j = np.zeros(m), np.zeros(m)
+        rel_i, rel_j = np.zeros(m, dtype=np.intp), np.zeros(m, dtype=np.intp)
+        crit = {"i_r": [], "j_r": [], "f_r": [], "b_r": [], "j_f": [], "i_b": []}
+        prod_nb = {"i_d": [], "j_d": [], "j_f": [], "i_b": []}
+
+        def consume(sl, fwd, bwd):
+            ii, jj = i[sl], j[sl]
+            if want_product:
+                np.add.at(log_i, ii, np.log(fwd))
+                np.add.at(log_j, jj, np.log(bwd))
+                if want_product_nb:
+                    df, db = fwd != 1.0, bwd != 1.0
+                    prod_nb["i_d"].append(ii[df])
+                    prod_nb["j_d"].append(jj[db])
+                    prod_nb["j_f"].append(jj[df])
+                    prod_nb["i_b"].append(ii[db])
+            rf, rb = fwd < threshold, bwd < threshold
+            ir, jr = ii[rf], jj[rb]
+            np.add.at(rel_i, ir, 1)
+            np.add.at(rel_j, jr, 1)
+            if want_critical:
+                crit["i_r"].append(ir)
+                crit["j_r"].append(jr)
+                crit["f_r"].append(fwd[rf])
+                crit["b_r"].append(bwd[rb])
+                crit["j_f"].append(jj[rf])
+                crit["i_b"].append(ii[rb])
+
+        evaluate.stream(i, j, consume)
+
+        def cat(parts, dtype):
+            return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
+
+        if want_product:
             # sum of logs per cell, from both sides of every pair (no concatenated copies of the pair list)
-            log_sum = (np.bincount(i, weights=np.log(fwd), minlength=m)
-                       + np.bincount(j, weights=np.log(bwd), minlength=m))
-            psi_product = np.exp(log_sum)
+            psi_product = np.exp(log_i + log_j)
             if not pair_map.reaches_one_everywhere:
                 partners_within = np.bincount(i, minlength=m) + np.bincount(j, minlength=m)
                 unknown_cells = partners_within < m - 1
@@ -450,17 +515,21 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
                                  "partners beyond it have unknown factors (use a map that reaches 1, or the "
                                  "neighbourhood rule)")
             psi_u["product"] = psi_product
-            if "product" in neighbours_for:
-                df, db = fwd != 1.0, bwd != 1.0
-                nb_u["product"] = _csr(np.concatenate([i[df], j[db]]), np.concatenate([j[df], i[db]]), m)
-        rf, rb = fwd < threshold, bwd < threshold
-        i_r, j_r = i[rf], j[rb]
-        n_relevant = np.bincount(i_r, minlength=m) + np.bincount(j_r, minlength=m)
-        if "critical" in rules:
-            psi_u["critical"] = _exact_products(np.concatenate([i_r, j_r]), np.concatenate([fwd[rf], bwd[rb]]), m)
-        if "critical" in neighbours_for:
-            nb_u["critical"] = _csr(np.concatenate([i_r, j_r]), np.concatenate([j[rf], i[rb]]), m)
-        del fwd, bwd, rf, rb, pairs, i, j
+            if want_product_nb:
+                nb_u["product"] = _csr(np.concatenate([cat(prod_nb["i_d"], i.dtype), cat(prod_nb["j_d"], j.dtype)]),
+                                       np.concatenate([cat(prod_nb["j_f"], j.dtype), cat(prod_nb["i_b"], i.dtype)]),
+                                       m)
+        n_relevant = rel_i + rel_j
+        if want_critical:
+            i_r, j_r = cat(crit["i_r"], i.dtype), cat(crit["j_r"], j.dtype)
+            if "critical" in rules:
+                psi_u["critical"] = _exact_products(np.concatenate([i_r, j_r]),
+                                                    np.concatenate([cat(crit["f_r"], float), cat(crit["b_r"], float)]),
+                                                    m)
+            if "critical" in neighbours_for:
+                nb_u["critical"] = _csr(np.concatenate([i_r, j_r]),
+                                        np.concatenate([cat(crit["j_f"], j.dtype), cat(crit["i_b"], i.dtype)]), m)
+        del crit, prod_nb, pairs, i, j
 
     step("first shell")
     if "nearest" in rules or "nearest" in neighbours_for:
