@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cellmap.jsonable import to_jsonable
 from cellmap.atomicio import atomic_path, write_text_atomic
 
 CELL_COLUMNS = (
@@ -261,7 +262,7 @@ def write_cells_csv(cells: pd.DataFrame, path: str | os.PathLike) -> Path:
     sidecar = path.with_name(path.name + ".json")
     with atomic_path(path) as tmp:
         cells.to_csv(tmp, index=False, float_format="%.8g")
-    write_text_atomic(sidecar, json.dumps(_jsonable(cells.attrs), indent=1, sort_keys=True) + "\n")
+    write_text_atomic(sidecar, json.dumps(to_jsonable(cells.attrs), indent=1, sort_keys=True) + "\n")
     return sidecar
 
 
@@ -285,18 +286,6 @@ def read_cells_csv(path: str | os.PathLike) -> pd.DataFrame:
     if sidecar.is_file():
         cells.attrs.update(json.loads(sidecar.read_text(encoding="utf-8")))
     return cells
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return value
 
 
 def _check_positive(value, name: str) -> None:

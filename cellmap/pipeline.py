@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from cellmap.jsonable import to_jsonable
+
 DATA_DIR = Path(__file__).with_name("data")
 RULE_NAMES = {"critical": "critical", "nearest": "nearest", "product": "product"}
 #: Relative difference of two loads or stiffnesses below which a map counts as made for the scene.
@@ -368,7 +370,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
                       "physics_schema_version": record.get("physics_schema_version"),
                       "interpolation_error": record.get("interpolation_error"),
                       "computed_points_now": data["computed_points"]},
-        "segmentation": {"method": seg.method, "reason": seg.reason, "settings": _jsonable(seg.settings)},
+        "segmentation": {"method": seg.method, "reason": seg.reason, "settings": to_jsonable(seg.settings)},
         "summary": summary,
         "versions": _versions(),
     }
@@ -384,7 +386,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
         _write_overlay(image.data, seg.labels, cells, px, flow_angle_deg, rule, tmp)
         lap("overlay")
         run["timings"] = timings | {"total_s": round(time.perf_counter() - started, 4)}
-        (tmp / "run.json").write_text(json.dumps(_jsonable(run), indent=1, sort_keys=True) + "\n", encoding="utf-8")
+        (tmp / "run.json").write_text(json.dumps(to_jsonable(run), indent=1, sort_keys=True) + "\n", encoding="utf-8")
         _replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -493,20 +495,3 @@ def _versions() -> dict[str, str]:
         except md.PackageNotFoundError:
             pass
     return out
-
-
-def _jsonable(value):
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.floating, float)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    return value

@@ -87,3 +87,13 @@ def test_cache_command(tmp_path, capsys):
     assert err.startswith("cellmap cache: error: no cache entry") and len(err.splitlines()) == 1
     assert cli.main(["cache", "clear", "--cache-dir", str(tmp_path)]) == 0
     assert "deleted 1 entries" in capsys.readouterr().out
+
+
+def test_records_are_strict_json():
+    import numpy as np
+
+    from cellmap.jsonable import to_jsonable
+
+    assert doctest.testmod(__import__("cellmap.jsonable", fromlist=["x"])).failed == 0
+    text = json.dumps(to_jsonable({"a": np.array([1.0, np.inf]), "b": (np.int32(2),)}), allow_nan=False)
+    assert json.loads(text) == {"a": [1.0, None], "b": [2]}
