@@ -38,10 +38,17 @@ Boundary roles
 
 Newton
 ------
-PETSc SNES (Newton with line search), MUMPS LU by default. Continuation in the Reynolds number: a Stokes
-solve first, then the convective term is switched on with a factor ramped to 1; a failed step is halved
-(down to 1/64) before :class:`~fsi.errors.SolverDivergedError` is raised. Options are a dict with prefix
-``fsi_fluid_`` (keys without the prefix), merged over :data:`DEFAULT_PETSC_OPTIONS`.
+PETSc SNES (Newton with line search). Continuation in the Reynolds number: a Stokes solve first, then the
+convective term is switched on with a factor ramped to 1; a failed step is halved (down to 1/64) before
+:class:`~fsi.errors.SolverDivergedError` is raised. Options are a dict with prefix ``fsi_fluid_`` (keys
+without the prefix), merged over :data:`DEFAULT_PETSC_OPTIONS`.
+
+Linear solves: GMRES preconditioned by a MUMPS LU factorization that is *lagged*: it is computed at the
+first Newton iteration of each continuation step and reused by the later iterations and by warm-started
+solves on a moved mesh (two-way coupling). The factorization is most of the cost in 3D (~10 s at 115k dof
+against ~0.2 s for one triangular solve), and the Jacobian of a converging Newton iteration changes little,
+so GMRES needs ~5-10 iterations with the old factors; a linear solve that fails with stale factors is
+retried with fresh ones. ``ksp_type: preonly`` restores a fresh factorization at every Newton iteration.
 
 Examples
 --------
@@ -75,11 +82,18 @@ DEFAULT_PETSC_OPTIONS: dict[str, object] = {
     "snes_atol": 1e-10,
     "snes_stol": 0.0,
     "snes_max_it": 30,
-    "ksp_type": "preonly",
+    "ksp_type": "gmres",
+    "ksp_rtol": 1e-10,
+    "ksp_gmres_restart": 30,
+    "ksp_max_it": 30,
     "pc_type": "lu",
     "pc_factor_mat_solver_type": "mumps",
+    "snes_lag_preconditioner_persists": True,
 }
-"""SNES/KSP options of the fluid solve (prefix ``fsi_fluid_``)."""
+"""SNES/KSP options of the fluid solve (prefix ``fsi_fluid_``); the LU factors are lagged (module docstring)."""
+
+#: PETSc SNES converged reason of a failed linear solve (SNES_DIVERGED_LINEAR_SOLVE).
+_DIVERGED_LINEAR_SOLVE = -3
 
 _problem_counter = itertools.count()
 
@@ -133,6 +147,66 @@ def check_converged(solver, what: str, step: int | None = None) -> int:
     if reason <= 0:
         raise SolverDivergedError(f"{what} did not converge", reason=reason, iteration=iterations, step=step)
     return iterations
+
+
+def _set_lag_preconditioner(snes, lag: int) -> None:
+    """SNESSetLagPreconditioner through the options database (petsc4py does not wrap it)."""
+    from petsc4py import PETSc
+
+    options = PETSc.Options()
+    key = f"{snes.getOptionsPrefix()}snes_lag_preconditioner"
+    options[key] = lag
+    snes.setFromOptions()
+    del options[key]
+
+
+def solve_with_lagged_factors(problem: NonlinearProblem, state: fem.Function, *, fresh: bool, lagged: bool,
+                              max_refreshes: int = 4) -> tuple[int, int, float | None]:
+    """``problem.solve()`` with LU factors rebuilt at its first iteration only when ``fresh``.
+
+    Otherwise the factors of the last solve precondition GMRES. When a linear solve fails with old
+    factors (the Jacobian has moved too far from them: strong inertia, large strain), Newton goes on from
+    its last iterate with new factors, towards the residual the first attempt aimed at, within the same
+    total iteration budget. The caller checks the converged reason of the last attempt.
+
+    Returns
+    -------
+    (int, int, float or None)
+        Newton iterations of the attempts before the last one, LU factorizations computed, and the residual
+        norm at the start (None if unknown).
+    """
+    snes = problem.solver
+    snes.setConvergenceHistory(reset=True)
+    if not lagged:
+        problem.solve()
+        history = snes.getConvergenceHistory()[0]
+        return 0, 1, float(history[0]) if len(history) else None
+    rtol, atol, stol, max_it = snes.getTolerances()
+    spent = factorizations = 0
+    initial = None
+    try:
+        for _ in range(max_refreshes + 1):
+            if fresh:
+                _set_lag_preconditioner(snes, -2)  # rebuild at the first Jacobian, then keep (lag becomes -1)
+                factorizations += 1
+            start = state.x.array.copy()
+            problem.solve()
+            iterations = snes.getIterationNumber()
+            if initial is None:
+                history = snes.getConvergenceHistory()[0]
+                initial = float(history[0]) if len(history) else None
+            if snes.getConvergedReason() != _DIVERGED_LINEAR_SOLVE or (fresh and iterations == 0):
+                break  # converged, or failed for another reason, or failed with new factors: the caller says
+            if spent == 0 and initial is not None:  # aim where the first attempt aimed, not relative to a restart
+                snes.setTolerances(atol=max(atol, rtol * initial))
+            spent += iterations
+            if iterations == 0:
+                state.x.array[:] = start
+            snes.setTolerances(max_it=max(1, max_it - spent))
+            fresh = True
+    finally:
+        snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=max_it)
+    return spent, factorizations, initial
 
 
 def _as_tags(tags: int | Sequence[int] | None) -> list[int]:
@@ -262,19 +336,43 @@ class FlowProblem:
         self._prefix = f"fsi_fluid_{next(_problem_counter)}_"
         self.problem = NonlinearProblem(self._residual, self.w, bcs=bcs, petsc_options_prefix=self._prefix,
                                         petsc_options=options)
+        # lagged factors need a Krylov method around them; "preonly" means a fresh LU at every iteration
+        self._lagged = options.get("ksp_type") != "preonly"
         self._has_solution = False
+        #: LU factorizations computed so far (fresh preconditioners), for benchmarks.
+        self.factorizations = 0
+        self._warm_atol: float | None = None
 
     @property
     def num_dofs(self) -> int:
         index_map = self.W.dofmap.index_map
         return int(index_map.size_global * self.W.dofmap.index_map_bs)
 
-    def _newton(self, step: int | None) -> int:
-        self.problem.solve()
+    def _newton(self, step: int | None, *, warm: bool = False) -> int:
+        """One SNES solve.
+
+        ``warm``: a re-solve of a converged state on a moved mesh. It reuses the LU factors of the last solve
+        and stops at the absolute residual the cold solve reached (a relative tolerance would ask a
+        warm start, whose residual is already small, for far more digits than the cold solve has).
+        """
+        snes = self.problem.solver
+        rtol, atol, stol, max_it = snes.getTolerances()
+        if warm and self._warm_atol is not None:
+            snes.setTolerances(atol=max(atol, self._warm_atol))
+        try:
+            wasted, factorizations, initial = solve_with_lagged_factors(
+                self.problem, self.w, fresh=not warm or not self.factorizations, lagged=self._lagged)
+        finally:
+            snes.setTolerances(rtol=rtol, atol=atol, stol=stol, max_it=max_it)
+        self.factorizations += factorizations
         iterations = check_converged(self.problem.solver, "Navier-Stokes Newton solve", step=step)
         if not np.all(np.isfinite(self.w.x.array)):
             raise SolverDivergedError("Navier-Stokes solve produced non-finite values", reason=0,
                                       iteration=iterations, step=step)
+        iterations += wasted
+        final_stage = self.stokes or self.convection_factor.value == 1.0
+        if not warm and final_stage and initial is not None:
+            self._warm_atol = rtol * initial
         return iterations
 
     def solve(self, *, max_halvings: int = 6) -> FlowSolution:
@@ -288,9 +386,9 @@ class FlowProblem:
         start = time.perf_counter()
         total = 0
         self._steps = 0
-        if self.stokes:
+        if self.stokes:  # a re-solve (moved mesh) starts from the old factors
             self.convection_factor.value = 0.0
-            total += self._newton(step=0)
+            total += self._newton(step=0, warm=self._has_solution)
         else:
             if not self._has_solution:
                 self.convection_factor.value = 0.0
@@ -301,7 +399,7 @@ class FlowProblem:
                 if factor == 1.0:
                     saved = self.w.x.array.copy()
                     try:
-                        total += self._newton(step=1)
+                        total += self._newton(step=1, warm=True)
                         self._steps = 1
                         return self._finish(total, start)
                     except SolverDivergedError:

@@ -53,7 +53,7 @@ from dolfinx.fem.petsc import NonlinearProblem
 from mpi4py import MPI
 
 from fsi.errors import SolverDivergedError
-from fsi.fluid import _as_tags, _facets_of, check_converged, wall_normal_axis
+from fsi.fluid import _as_tags, _facets_of, check_converged, solve_with_lagged_factors, wall_normal_axis
 
 MODELS = ("linear", "svk", "neo-hookean")
 """Solid models, from the small-strain rung to the hyperelastic ones."""
@@ -65,11 +65,18 @@ DEFAULT_PETSC_OPTIONS: dict[str, object] = {
     "snes_atol": 1e-12,
     "snes_stol": 1e-12,
     "snes_max_it": 30,
-    "ksp_type": "preonly",
+    "ksp_type": "gmres",
+    "ksp_rtol": 1e-10,
+    "ksp_gmres_restart": 30,
+    "ksp_max_it": 30,
     "pc_type": "lu",
     "pc_factor_mat_solver_type": "mumps",
+    "snes_lag_preconditioner_persists": True,
 }
-"""SNES/KSP options of the solid solve (prefix ``fsi_solid_``)."""
+"""SNES/KSP options of the solid solve (prefix ``fsi_solid_``): GMRES around LU factors computed at the
+first Newton iteration and kept for later iterations, load steps and re-solves (new factors when GMRES
+fails with the old ones; see :func:`fsi.fluid.solve_with_lagged_factors`). ``ksp_type: preonly``: a fresh
+LU at every iteration."""
 
 _problem_counter = itertools.count()
 
@@ -359,6 +366,9 @@ class SolidProblem:
         self.problem = NonlinearProblem(residual, self.w, bcs=bcs,
                                         petsc_options_prefix=f"fsi_solid_{next(_problem_counter)}_",
                                         petsc_options=options)
+        self._lagged = options.get("ksp_type") != "preonly"
+        #: LU factorizations computed so far, for benchmarks.
+        self.factorizations = 0
 
     @property
     def num_dofs(self) -> int:
@@ -386,9 +396,11 @@ class SolidProblem:
             self.load_factor.value = trial
             step += 1
             try:
-                self.problem.solve()
+                wasted, factorizations, _ = solve_with_lagged_factors(
+                    self.problem, self.w, fresh=not self.factorizations, lagged=self._lagged)
+                self.factorizations += factorizations
                 iterations = check_converged(self.problem.solver, f"{self.material.model} solid Newton solve",
-                                             step=step)
+                                             step=step) + wasted
                 if not np.all(np.isfinite(self.w.x.array)):
                     raise SolverDivergedError("solid solve produced non-finite values", iteration=iterations,
                                               step=step)
