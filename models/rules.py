@@ -45,6 +45,9 @@ _COLLINEAR_RTOL = 1e-10
 _KNN_FROM = 20_000
 _KNN_START, _KNN_MAX = 10, 160
 _KNN_CHUNK = 4096
+_KNN_SAMPLE = 2048
+_SECTORS = 32
+_SECTOR_MARGIN = 1e-9  # radians taken off every arc by the sector test (so that it never claims too much)
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,14 +113,24 @@ def _validate_positions(positions_um) -> np.ndarray:
     return pts
 
 
-def _merge_duplicates(pts: np.ndarray):
-    """Representative row of each position (the first row with exactly that position), and the KD-tree."""
+def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2):
+    """Representative row of each position (the first row with exactly that position), the KD-tree, and
+    the first-shell neighbour lists of :func:`_knn_lists` when ``with_knn`` and no two positions are equal
+    (else None).
+
+    Nearest-neighbour lists show duplicates as well (a position's copy is listed at distance 0), so when
+    they are wanted anyway (the first shell) the pair search for duplicates is skipped.
+    """
     tree = cKDTree(pts)
+    if with_knn and pts.shape[0] > _KNN_START + 1:
+        knn = _knn_lists(tree, pts, workers)
+        if knn[0][:, 1].min() > 0.0:
+            return np.arange(pts.shape[0]), tree, knn
     dup = tree.query_pairs(0.0, output_type="ndarray")
     rep = np.arange(pts.shape[0])
     if dup.size:
         np.minimum.at(rep, dup[:, 1], dup[:, 0])
-    return rep, tree
+    return rep, tree, None
 
 
 class _PairEvaluator:
@@ -190,7 +203,7 @@ class _PairEvaluator:
 
 
 def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "auto",
-                      tree: cKDTree | None = None) -> np.ndarray:
+                      tree: cKDTree | None = None, knn: tuple | None = None, workers: int = 2) -> np.ndarray:
     """Undirected first-shell edges (k, 2) with ``i < j``, sorted, of distinct positions.
 
     Parameters
@@ -206,6 +219,10 @@ def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "a
         Gabriel neighbour (see :func:`_gabriel_knn`). ``auto`` uses knn from 20 000 cells on.
     tree : cKDTree, optional
         A KD-tree of ``points_um`` already built (saves building it again).
+    knn : tuple, optional
+        The first neighbour lists of the knn algorithm, if already made (``_knn_lists``).
+    workers : int
+        Threads of the knn algorithm (the edges do not depend on it).
 
     Examples
     --------
@@ -221,13 +238,17 @@ def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "a
     if n == 2:
         return np.array([[0, 1]], dtype=np.intp)
     centred = pts - pts.mean(axis=0)
-    s = np.linalg.svd(centred, compute_uv=False)
-    if s[1] <= _COLLINEAR_RTOL * s[0]:  # a row: neighbours are the adjacent cells along it
-        return _row_edges(centred)
+    # a row: neighbours are the adjacent cells along it. Singular values s1 <= _COLLINEAR_RTOL s0; the
+    # eigenvalues of the 2x2 Gram matrix (cheap; rounding below n eps s0^2) settle the clear cases first
+    gram = np.linalg.eigvalsh(centred.T @ centred)
+    if not gram[0] > 1e-6 * gram[1]:
+        s = np.linalg.svd(centred, compute_uv=False)
+        if s[1] <= _COLLINEAR_RTOL * s[0]:
+            return _row_edges(centred)
     if algorithm not in ("auto", "delaunay", "knn"):
         raise ModelError(f"first-shell algorithm must be 'auto', 'delaunay' or 'knn', got {algorithm!r}")
     if method == "gabriel" and (algorithm == "knn" or (algorithm == "auto" and n >= _KNN_FROM)):
-        edges = _gabriel_knn(pts, tree)
+        edges = _gabriel_knn(pts, tree, knn=knn, workers=workers)
         if edges is not None:
             return edges
     try:
@@ -270,16 +291,83 @@ def _arcs_cover_circle(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
     return np.isfinite(goal[:, 0]) & (ends[np.arange(ends.shape[0]), first_gap] >= goal[:, 0])
 
 
-def _neighbour_arcs_overlap(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """Quick sufficient test of :func:`_arcs_cover_circle`: arcs sorted by centre overlap their successor."""
-    order = np.argsort(centre, axis=1)
-    c = np.take_along_axis(centre, order, axis=1)
-    h = np.take_along_axis(half, order, axis=1)
-    gaps = np.diff(np.concatenate([c, c[:, :1] + 2 * np.pi], axis=1), axis=1)
-    return np.all(gaps < h + np.roll(h, -1, axis=1), axis=1)
+def _sector_table() -> np.ndarray:
+    """Bit masks of ``count`` consecutive sectors from sector ``first`` on, wrapped round the circle, at
+    ``first * (_SECTORS + 1) + count``."""
+    first, count = np.divmod(np.arange(_SECTORS * (_SECTORS + 1), dtype=np.uint64), np.uint64(_SECTORS + 1))
+    bits = ((np.uint64(1) << count) - np.uint64(1)) << first
+    return ((bits | (bits >> np.uint64(_SECTORS))) & np.uint64((1 << _SECTORS) - 1)).astype(np.uint32)
 
 
-def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None) -> np.ndarray | None:
+def _sectors_covered(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Quick sufficient test of :func:`_arcs_cover_circle` for arcs given as rows ``(k, m)``, without sorting:
+    each of :data:`_SECTORS` equal closed sectors of the circle lies inside one arc shrunk by
+    :data:`_SECTOR_MARGIN` (so that the open arcs overlap at every sector boundary and cover the circle)."""
+    scale = _SECTORS / (2 * np.pi)
+    # sectors [j w, (j+1) w] inside the arc (c - h, c + h): j = floor((c - h)/w) + 1 .. ceil((c + h)/w) - 2
+    lo = np.floor((centre - half + _SECTOR_MARGIN) * scale)
+    count = np.ceil((centre + half - _SECTOR_MARGIN) * scale)
+    count -= lo
+    count -= 2
+    np.clip(count, 0, _SECTORS, out=count)  # empty or degenerate arcs: no sector
+    first = lo.astype(np.int32)
+    first += 1
+    first &= _SECTORS - 1  # modulo the number of sectors (a power of 2), also for negative numbers
+    first *= _SECTORS + 1
+    first += count.astype(np.int32)
+    bits = np.bitwise_or.reduce(np.take(_SECTOR_BITS, first), axis=0)
+    return bits == _SECTOR_BITS[_SECTORS]
+
+
+_SECTOR_BITS = _sector_table()  # _SECTOR_BITS[_SECTORS]: every sector
+
+
+def _gabriel_flags(qx: np.ndarray, qy: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    """Gabriel flags ``(kk, m)`` of the listed neighbours of m cells, from their offsets ``(kk, m)`` (rows
+    sorted by distance, ``r2`` the squared distances).
+
+    Listed cell t blocks candidate s when its angle over i-s is >= 90°, i.e. when |q_t|² - q_t.q_s <= 0, with
+    a relative tolerance so that cells on the circle block: ``r2_t - (qx_t qx_s + qy_t qy_s) <= tol (r2_t +
+    r2_s)``, evaluated in exactly this order. Only a nearer cell can block (t < s), so row t is tested against
+    the farther rows at once: contiguous rows, no index temporaries.
+    """
+    kk, m = qx.shape
+    blocked = np.zeros((kk, m), dtype=bool)
+    buf = np.empty((3, kk - 1, m))
+    hit = np.empty((kk - 1, m), dtype=bool)
+    for t in range(kk - 1):
+        n_s = kk - 1 - t
+        lhs, rhs, tmp, h = buf[0, :n_s], buf[1, :n_s], buf[2, :n_s], hit[:n_s]
+        np.multiply(qx[t], qx[t + 1:], out=lhs)
+        np.multiply(qy[t], qy[t + 1:], out=tmp)
+        np.add(lhs, tmp, out=lhs)
+        np.subtract(r2[t], lhs, out=lhs)
+        np.add(r2[t], r2[t + 1:], out=rhs)
+        np.multiply(_RIGHT_ANGLE_TOL, rhs, out=rhs)
+        np.less_equal(lhs, rhs, out=h)
+        blocked[t + 1:] |= h
+    return ~blocked
+
+
+def _knn_lists(tree: cKDTree, pts: np.ndarray, workers: int = 2) -> tuple:
+    """``tree.query(pts, k=_KNN_START + 1)`` searched only within a bound: (distances, indices, bound).
+
+    A bound just above almost every cell's k-th neighbour distance (1.1 times its 99th percentile over an
+    even sample of the cells) lets the KD-tree skip far branches early (about a third faster). The rows of
+    cells with fewer than k neighbours inside the bound end in inf (index n); every complete row is the
+    cell's k nearest neighbours, and column 1 is its nearest neighbour distance, or inf (none nearer than
+    the bound).
+    """
+    n = pts.shape[0]
+    k = _KNN_START + 1
+    far = tree.query(pts[:: max(1, n // _KNN_SAMPLE)], k=k)[0][:, -1]
+    bound = 1.1 * float(np.quantile(far, 0.99))
+    dist, idx = tree.query(pts, k=k, workers=workers, distance_upper_bound=bound)
+    return dist, idx, bound
+
+
+def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None, knn: tuple | None = None,
+                 workers: int = 2) -> np.ndarray | None:
     """The Gabriel graph from nearest-neighbour lists, exact, or None when a fallback is needed.
 
     For cell i with its k nearest neighbours (the farthest at distance R), a listed neighbour j is a
@@ -287,67 +375,94 @@ def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None) -> np.ndarray | N
     nearer to i than j, so it is listed). A cell beyond R in direction u is hidden by a listed cell q when
     cos(u, q) > |q|/R, and cannot exist where the circle of radius R around i leaves the convex hull
     (cos(u, n_f) > h_f/R for a hull side f at distance h_f). When those arcs cover every direction the
-    list is complete; otherwise k is doubled for that cell.
+    list is complete; otherwise k is doubled for that cell. An edge counts when either of its cells finds
+    it. The first lists are searched only within a bound (see :func:`_knn_lists`); a cell with fewer than k
+    neighbours inside it goes straight on to the doubled k. ``knn``: the result of :func:`_knn_lists` if
+    already computed. Chunks of cells run on ``workers`` threads (numpy releases the GIL); the result does
+    not depend on their number.
     """
     from scipy.spatial import ConvexHull
 
     n = pts.shape[0]
     tree = cKDTree(pts) if tree is None else tree
-    hull = ConvexHull(pts)
-    normals, offsets = hull.equations[:, :2], hull.equations[:, 2]
-    normal_angle = np.arctan2(normals[:, 1], normals[:, 0])
+    px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    hull = None
     pending = np.arange(n)
     k = _KNN_START
     found = []
     first_round = True
+    workers = max(1, int(workers))
     while pending.size:
         kk = min(k, n - 1)
-        still = []
-        chunk = max(64, _KNN_CHUNK * _KNN_START**2 // kk**2)  # (m, k, k) temporaries stay in cache
-        all_dist, all_idx = tree.query(pts[pending], k=kk + 1, workers=2)
-        ss, tt = np.tril_indices(kk, -1)  # candidate s, nearer cell t; grouped by s = 1 .. kk-1
-        group_starts = np.arange(1, kk) * np.arange(0, kk - 1) // 2
-        for start in range(0, pending.size, chunk):
+        chunk = max(64, _KNN_CHUNK * _KNN_START**2 // kk**2)  # (k, m) temporaries stay in cache
+        if first_round and kk == _KNN_START:
+            if knn is None or knn[1].shape != (n, kk + 1):
+                knn = _knn_lists(tree, pts, workers)
+            all_dist, all_idx = knn[0], knn[1]
+        else:
+            all_dist, all_idx = tree.query(pts[pending], k=kk + 1, workers=workers)
+        if not first_round and hull is None:
+            hull = ConvexHull(pts)
+            normals, offsets = hull.equations[:, :2], hull.equations[:, 2]
+            normal_angle = np.arctan2(normals[:, 1], normals[:, 0])
+        last = kk == n - 1
+
+        def run(start, all_dist=all_dist, all_idx=all_idx, pending=pending, first_round=first_round,
+                last=last):
             cells = pending[start:start + chunk]
-            # column 0 is the cell itself (positions are distinct)
-            dist, idx = all_dist[start:start + chunk, 1:], all_idx[start:start + chunk, 1:]
-            q = pts[idx] - pts[cells, None, :]
-            qx, qy = q[..., 0], q[..., 1]
-            r2 = dist**2
-            # listed cell t blocks candidate s when its angle over i-s is >= 90°, i.e. when
-            # |q_t|² - q_t.q_s <= 0 (with a relative tolerance, so cells on the circle block)
-            # (lists are sorted by distance and only a nearer cell can block: pairs t < s only)
-            lhs = r2[:, tt] - (qx[:, tt] * qx[:, ss] + qy[:, tt] * qy[:, ss])
-            blocked = lhs <= _RIGHT_ANGLE_TOL * (r2[:, tt] + r2[:, ss])
-            gabriel = np.ones((cells.size, kk), dtype=bool)
-            gabriel[:, 1:] = ~np.logical_or.reduceat(blocked, group_starts, axis=1)
-            rows, cols = np.nonzero(gabriel)
-            found.append(np.column_stack([cells[rows], idx[rows, cols]]))
-            if kk == n - 1:
-                continue  # every cell was listed: complete
-            radius = dist[:, -1:]
-            centre = np.arctan2(q[..., 1], q[..., 0])
+            # column 0 is the cell itself (positions are distinct); rows below are neighbours by distance
+            dist = all_dist[start:start + chunk, 1:].T
+            idx = all_idx[start:start + chunk, 1:].T
+            deferred = cells[:0]
+            if first_round:  # lists cut short by the search bound (missing entries are inf): next round
+                full = np.isfinite(dist[-1])
+                if not full.all():
+                    deferred, cells, dist, idx = cells[~full], cells[full], dist[:, full], idx[:, full]
+            qx = px[idx] - px[cells]
+            qy = py[idx] - py[cells]
+            gabriel = _gabriel_flags(qx, qy, dist**2)
+            s, c = np.nonzero(gabriel)
+            a, b = cells[c], idx[s, c]
+            keys = np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b)
+            if last:
+                return keys, deferred  # every cell was listed: complete
+            radius = dist[-1]
+            centre = np.arctan2(qy, qx)
             half = np.arccos(np.clip(dist / radius, -1.0, 1.0))
-            if not first_round:  # hull sides within reach (interior cells are settled in round one)
+            if first_round:  # interior cells: the listed cells' arcs alone usually cover the circle
+                covered = _sectors_covered(centre, half)
+                if not covered.all():
+                    rest = ~covered
+                    covered[rest] = _arcs_cover_circle(centre[:, rest].T, half[:, rest].T)
+            else:  # hull sides within reach
                 h = -(pts[cells] @ normals.T + offsets)  # distance to each hull side, >= 0 inside
-                near = h < radius
-                centre = np.concatenate([centre, np.broadcast_to(normal_angle, h.shape)], axis=1)
-                half = np.concatenate([half, np.where(near, np.arccos(np.clip(h / radius, 0.0, 1.0)), 0.0)],
-                                      axis=1)
-            covered = _neighbour_arcs_overlap(centre, half) if first_round else np.zeros(cells.size, dtype=bool)
-            if not covered.all():
-                covered[~covered] = _arcs_cover_circle(centre[~covered], half[~covered])
-            still.append(cells[~covered])
+                near = h < radius[:, None]
+                centre = np.concatenate([centre.T, np.broadcast_to(normal_angle, h.shape)], axis=1)
+                half = np.concatenate([half.T, np.where(near, np.arccos(np.clip(h / radius[:, None], 0.0, 1.0)),
+                                                        0.0)], axis=1)
+                covered = _arcs_cover_circle(centre, half)
+            return keys, np.concatenate([deferred, cells[~covered]])
+
+        starts = range(0, pending.size, chunk)
+        if workers == 1 or len(starts) == 1:
+            results = [run(s) for s in starts]
+        else:
+            with ThreadPoolExecutor(workers) as pool:
+                results = list(pool.map(run, starts))
+        found.extend(r[0] for r in results)
+        still = [r[1] for r in results]
         pending = np.concatenate(still) if still else np.empty(0, dtype=np.intp)
         first_round = False
         if pending.size and k >= _KNN_MAX:
             return None
         k *= 2
-    edges = np.concatenate(found)
-    edges.sort(axis=1)
-    key = np.sort(edges[:, 0].astype(np.int64) * n + edges[:, 1])
+    key = np.concatenate(found)
+    key.sort()  # in place: no second array of this size to fault in
     key = key[np.r_[True, key[1:] != key[:-1]]]
-    return np.column_stack([key // n, key % n]).astype(np.intp)
+    edges = np.empty((key.size, 2), dtype=np.intp)
+    np.floor_divide(key, n, out=edges[:, 0])
+    np.remainder(key, n, out=edges[:, 1])
+    return edges
 
 
 def _row_edges(centred: np.ndarray) -> np.ndarray:
@@ -373,7 +488,14 @@ def _csr(obs: np.ndarray, nb: np.ndarray, n: int) -> Neighbours:
     return Neighbours(indptr=indptr, rows=nb[order])
 
 
-def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_map: PairMap) -> None:
+def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_map: PairMap,
+                        nearest_um: np.ndarray | None = None, searched_um: float = np.inf) -> None:
+    """LayoutError when two cells are closer than the map's smallest distance. ``nearest_um``: every cell's
+    nearest-neighbour distance if known (inf: none within ``searched_um``); when all are clearly above that
+    distance, no pair search is needed."""
+    clear = pair_map.d_min_um * (1 - 1e-9) * (1 + 1e-9)
+    if nearest_um is not None and searched_um > clear and nearest_um.min() > clear:
+        return
     close = tree.query_pairs(pair_map.d_min_um * (1 - 1e-9), output_type="ndarray")
     close = close[np.hypot(*(pts[close[:, 1]] - pts[close[:, 0]]).T) < pair_map.d_min_um * (1 - 1e-9)] \
         if close.size else close
@@ -438,17 +560,22 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     notes: list[str] = []
     step = progress or (lambda stage: None)
     step("layout")
-    rep, tree = _merge_duplicates(pts_in)
+    want_nearest = "nearest" in rules or "nearest" in neighbours_for
+    # the first shell starts from nearest-neighbour lists: made at once, they also show duplicates and
+    # the smallest distance
+    with_knn = want_nearest and first_shell == "gabriel" and pts_in.shape[0] >= _KNN_FROM
+    rep, tree, knn = _merge_duplicates(pts_in, with_knn, workers)
     unique_rows = np.flatnonzero(rep == np.arange(rep.size))
     if unique_rows.size < rep.size:
         notes.append(f"{rep.size - unique_rows.size} cell(s) share the exact position of another cell and were merged "
                      f"with it (same result for every copy), e.g. row {int(np.flatnonzero(rep != np.arange(rep.size))[0])}")
-    to_unique = np.searchsorted(unique_rows, rep)
+    to_unique = np.searchsorted(unique_rows, rep) if unique_rows.size < rep.size else unique_rows
     pts = pts_in[unique_rows]
     m = pts.shape[0]
     if m < rep.size:
         tree = cKDTree(pts)
-    _check_min_distance(tree, pts, unique_rows, pair_map)
+    _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
+                        np.inf if knn is None else knn[2])
     evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers)
     psi_u: dict[str, np.ndarray] = {}
     nb_u: dict[str, Neighbours] = {}
@@ -532,8 +659,9 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         del crit, prod_nb, pairs, i, j
 
     step("first shell")
-    if "nearest" in rules or "nearest" in neighbours_for:
-        edges = first_shell_edges(pts, method=first_shell, tree=tree)
+    if want_nearest:
+        edges = first_shell_edges(pts, method=first_shell, tree=tree, knn=knn, workers=workers)
+        del knn
         ei, ej = edges[:, 0], edges[:, 1]
         fwd, bwd = evaluate(ei, ej, beyond="nan")
         obs_n = np.concatenate([ei, ej])
