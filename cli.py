@@ -1012,8 +1012,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # one clear line for every failure, the traceback only on request
         if getattr(args, "debug", False):
             raise
+        from fsi.parallel import abort_all_ranks, rank_label
+
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"cellmap {args.command}: error: {message}", file=sys.stderr)
+        print(f"cellmap {args.command}: error: {message}{rank_label()}", file=sys.stderr)
+        abort_all_ranks(EXIT_ERROR)  # under mpiexec the other ranks would wait for this one for ever
         return EXIT_ERROR
 
 

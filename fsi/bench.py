@@ -343,7 +343,14 @@ def replot(out_dir: str | os.PathLike) -> list[Path]:
 
 
 if __name__ == "__main__":
-    result = run_one(json.loads(sys.argv[1]))
+    from fsi.parallel import abort_all_ranks, rank_label
+
+    try:
+        result = run_one(json.loads(sys.argv[1]))
+    except Exception as exc:
+        print(f"fsi.bench: error: {exc}{rank_label()}", file=sys.stderr)
+        abort_all_ranks(1)
+        raise
     from mpi4py import MPI
 
     if MPI.COMM_WORLD.rank == 0:
