@@ -579,10 +579,15 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers)
     psi_u: dict[str, np.ndarray] = {}
     nb_u: dict[str, Neighbours] = {}
+    needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
+    edges = None
+    if knn is not None and needs_pairs:
+        # the first shell at once, so that its neighbour lists (11 per cell) do not outlive the pair pass
+        edges = first_shell_edges(pts, method=first_shell, tree=tree, knn=knn, workers=workers)
+        knn = None
 
     # product rule and critical area share one pass over the pairs within reach
     step("pairs")
-    needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
     n_relevant = None
     if needs_pairs:
         area = critical_area(pair_map, threshold=threshold, measurand=measurand)
@@ -660,8 +665,9 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
 
     step("first shell")
     if want_nearest:
-        edges = first_shell_edges(pts, method=first_shell, tree=tree, knn=knn, workers=workers)
-        del knn
+        if edges is None:
+            edges = first_shell_edges(pts, method=first_shell, tree=tree, knn=knn, workers=workers)
+            knn = None
         ei, ej = edges[:, 0], edges[:, 1]
         fwd, bwd = evaluate(ei, ej, beyond="nan")
         obs_n = np.concatenate([ei, ej])
