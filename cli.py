@@ -707,7 +707,7 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
     bench.add_argument("--dims", type=_float_list, default=[2.0, 3.0], help="dimensions to run, e.g. 2,3")
     bench.add_argument("--levels-2d", default="coarse,default,fine,finer,finest",
                        help="2D mesh levels (comma-separated, coarse to fine)")
-    bench.add_argument("--levels-3d", default="coarsest,coarse,default",
+    bench.add_argument("--levels-3d", default="coarsest,coarse,default,fine",
                        help="3D mesh levels (comma-separated, coarse to fine)")
     bench.add_argument("--distance-um", type=_positive_float, default=25.0, help="pair distance d (um)")
     bench.add_argument("--skip-mpi", action="store_true", help="skip the mpiexec -n 2 speed-up run")

@@ -61,7 +61,7 @@ CLOSEST_GAP_UM = 1.0
 #: Offsets (µm) from the closest distance that the default sweep visits in turn until ψ has reached 1.
 DEFAULT_OFFSETS_UM = (0.0, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0, 55.0, 70.0, 90.0, 110.0, 130.0, 150.0)
 #: Smallest angle step the α refinement goes down to (degrees).
-MIN_ALPHA_STEP_DEG = 22.5
+MIN_ALPHA_STEP_DEG = 11.25
 #: Solver rungs from the cheapest to the top (SPEC §7).
 RUNG_ORDER = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way",
               "navier-stokes/neo-hookean/two-way")

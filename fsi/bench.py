@@ -9,7 +9,7 @@ Measures, then writes (no assertions; the tests assert behaviour):
   finest levels, the error of the default level against the extrapolated value and the goal;
 - ``fsi_rungs.csv``: wall time, peak memory and ψ_Mis per fidelity rung and mesh (2D; 3D where run), the
   error of each against the top rung (Neo-Hookean two-way at the finest mesh of that dimension);
-- ``fsi_mpi.csv``: one 3D pair solve in one and in two MPI processes;
+- ``fsi_mpi.csv``: 3D pair solves (:data:`MPI_CASES`) in one and in two MPI processes, with the speed-up;
 - ``fsi_convergence.png`` and ``fsi_speed_accuracy.png``.
 
 Every run is a fresh subprocess (``python -m fsi.bench RUN-JSON``) so that wall time and peak memory
@@ -37,6 +37,9 @@ from cellmap.atomicio import write_bytes_atomic, write_text_atomic
 PAIR_FIDELITY = "navier-stokes/linear/one-way"
 RUNGS = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way",
          "navier-stokes/neo-hookean/two-way")
+#: 3D cases timed on one process and under ``mpiexec -n 2``: (mesh level, rung).
+MPI_CASES = (("coarse", "stokes/linear/one-way"), ("default", PAIR_FIDELITY))
+
 GOALS = {
     "default_error_2d": 0.005, "default_error_3d": 0.01, "pair_2d_s": 1.0, "pair_3d_one_way_s": 60.0,
     "pair_3d_memory_mb": 4096.0, "two_way_over_one_way": 3.0, "mpi_speedup": 1.5,
@@ -236,7 +239,7 @@ def _figure_bytes(fig) -> bytes:
 
 
 def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse", "default", "fine", "finer",
-                  "finest"), levels_3d=("coarsest", "coarse", "default"), distance_um: float = 25.0,
+                  "finest"), levels_3d=("coarsest", "coarse", "default", "fine"), distance_um: float = 25.0,
                   rung_levels_2d=("coarse", "default", "fine", "finer"), rung_levels_3d=("coarse",),
                   run_mpi: bool = True):
     """Run the benchmark, write CSVs and charts into ``out_dir``; yields one progress line per run."""
@@ -298,12 +301,16 @@ def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse
                 r["time_over_nh_one_way"] = r["pair_wall_time_s"] / one_way["pair_wall_time_s"]
         write_text_atomic(out / "fsi_rungs.csv", _csv_text(rung_rows))
     if run_mpi and 3 in dims:
-        for processes in (1, 2):
-            r = _spawn(base | {"dim": 3, "level": "coarse", "fidelity": "stokes/linear/one-way", "psi": False},
-                       processes=processes)
-            mpi_rows.append(r)
-            yield f"3D coarse Stokes pair on {processes} process(es): {r['pair_wall_time_s']:.2f} s"
-        mpi_rows[1]["speedup"] = mpi_rows[0]["pair_wall_time_s"] / mpi_rows[1]["pair_wall_time_s"]
+        for level, fidelity in MPI_CASES:
+            serial = None
+            for processes in (1, 2):
+                r = _spawn(base | {"dim": 3, "level": level, "fidelity": fidelity, "psi": False},
+                           processes=processes)
+                serial = serial or r
+                r["speedup"] = serial["pair_wall_time_s"] / r["pair_wall_time_s"]
+                mpi_rows.append(r)
+                yield (f"3D {level} {fidelity} pair on {processes} process(es): {r['pair_wall_time_s']:.2f} s "
+                       f"(speed-up {r['speedup']:.2f})")
         write_text_atomic(out / "fsi_mpi.csv", _csv_text(mpi_rows))
     if summary:
         write_bytes_atomic(out / "fsi_convergence.png", _figure_bytes(plot_convergence(rows, summary)))

@@ -382,7 +382,8 @@ class Fidelity:
 #: Mesh levels: element size at the cell surfaces and far away (µm), per dimension. Each level halves
 #: (2D) or shrinks by ~1.4 (3D) the sizes of the one before, so convergence studies see a steady ratio.
 #: The 2D default (1 µm at the cells) is the coarsest level within 0.5 % of the extrapolated ψ_Mis
-#: (``cellmap bench fsi``); 3D "fine" and beyond need more memory and time than a 2-core workstation has.
+#: (``cellmap bench fsi``). 3D "fine" (~270k fluid dof) needs ~8 GB and ~5 min for a ψ run on 2 cores;
+#: "finer" and beyond need more memory than a 24 GB workstation has.
 MESH_LEVELS: dict[int, dict[str, tuple[float, float]]] = {
     2: {"coarsest": (4.0, 40.0), "coarse": (2.0, 20.0), "default": (1.0, 10.0), "fine": (0.5, 5.0),
         "finer": (0.25, 2.5), "finest": (0.125, 1.25)},
