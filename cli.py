@@ -51,6 +51,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
 def add_command(sub, name: str, help_text: str, handler, **kwargs) -> argparse.ArgumentParser:
     """Add subcommand ``name`` running ``handler(args)``; it also accepts ``--debug`` after its name."""
     common = argparse.ArgumentParser(add_help=False)
@@ -827,6 +837,8 @@ def _add_calibrate_command(sub) -> None:
                      help="allowed psi error (reach of 1, angle refinement, rung choice; default 0.01)")
     cal.add_argument("--workers", type=int, metavar="N", help="local processes (default: the number of CPUs)")
     cal.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler, e.g. tcp://host:8786")
+    cal.add_argument("--mpi-processes", type=_positive_int, default=1, metavar="N",
+                     help="MPI ranks per point: each point is solved under mpiexec -n N (large 3D cases)")
     cal.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
     cal.add_argument("-o", "--output", required=True, metavar="MAP.csv",
                      help="pair map (MAP.json and MAP.calibration.json are written beside it)")
@@ -854,7 +866,8 @@ def _run_calibrate(args) -> int:
     print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)
     result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg, tolerance=args.tolerance,
                        workers=args.workers, scheduler=args.scheduler, cache=ResultCache(args.cache_dir),
-                       progress=args.progress, log=lambda line: print(line, file=sys.stderr))
+                       progress=args.progress, log=lambda line: print(line, file=sys.stderr),
+                       mpi_processes=args.mpi_processes)
     result.record["rung_choice"] = choice
     command = "cellmap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     written = [str(p) for p in result.save(args.output, command=command)]
@@ -1010,9 +1023,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("cellmap: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # one clear line for every failure, the traceback only on request
+        from fsi.parallel import abort_all_ranks, rank_label, world_size
+
         if getattr(args, "debug", False):
+            if world_size() > 1:
+                import traceback
+
+                traceback.print_exc()
+                abort_all_ranks(EXIT_ERROR)
             raise
-        from fsi.parallel import abort_all_ranks, rank_label
 
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"cellmap {args.command}: error: {message}{rank_label()}", file=sys.stderr)

@@ -303,20 +303,78 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
 
 
 def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: float,
-                  cache_root: str | None) -> dict[str, Any]:
+                  cache_root: str | None, mpi_processes: int = 1) -> dict[str, Any]:
     """The cached result of one point, solving it only when no calibration has stored it yet.
 
-    Runs in a worker process (pool or Dask); returns ``{"result", "key", "computed"}``.
+    Runs in a worker process (pool or Dask); returns ``{"result", "key", "computed"}``. With
+    ``mpi_processes > 1`` the solve runs under ``mpiexec -n mpi_processes`` (:func:`solve_point_under_mpiexec`).
     """
     spec = CalibrationSpec(**spec_dict)
     cache = ResultCache(cache_root)
     params = spec.point_parameters(d_um, alpha_sim_deg)
-    entry = cache.get(params, schema_version=physics_schema_version(spec.fidelity))
+    schema = physics_schema_version(spec.fidelity)
+    entry = cache.get(params, schema_version=schema)
     if entry is not None:
         return {"result": entry.result, "key": entry.key, "computed": False}
+    if mpi_processes > 1:
+        solve_point_under_mpiexec(spec, d_um, alpha_sim_deg, cache, processes=mpi_processes)
+        entry = cache.get(params, schema_version=schema)
+        if entry is None:
+            raise CalibrationError(f"the mpiexec run of point d = {d_um:g} µm, alpha = {alpha_sim_deg:g} deg "
+                                   "stored no result")
+        return {"result": entry.result, "key": entry.key, "computed": True}
     result = solve_point(spec, d_um, alpha_sim_deg)
-    entry = cache.put(params, result, schema_version=physics_schema_version(spec.fidelity))
+    entry = cache.put(params, result, schema_version=schema)
     return {"result": entry.result, "key": entry.key, "computed": True}
+
+
+def solve_point_under_mpiexec(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float, cache: ResultCache, *,
+                              processes: int, timeout_s: float = 24 * 3600.0) -> None:
+    """Solve one point on ``processes`` MPI ranks (a large 3D case); rank 0 stores it in ``cache``.
+
+    Raises
+    ------
+    CalibrationError
+        When mpiexec is missing or the run fails (its last line of stderr is in the message).
+    """
+    import shutil
+    import subprocess
+
+    mpiexec = shutil.which("mpiexec", path=str(Path(sys.executable).parent)) or shutil.which("mpiexec")
+    if mpiexec is None:
+        raise CalibrationError("mpiexec not found next to the Python executable nor on PATH")
+    command = [mpiexec, "-n", str(int(processes)), sys.executable, "-m", "cellmap.calibration",
+               json.dumps(spec.to_dict()), repr(float(d_um)), repr(float(alpha_sim_deg)), str(cache.root)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s, env=env)
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines() or ["no output"]
+        last = next((line for line in reversed(lines) if "error:" in line), lines[-1])  # ours, not MPI's
+        raise CalibrationError(f"mpiexec -n {processes} run of point d = {d_um:g} µm, alpha = "
+                               f"{alpha_sim_deg:g} deg failed: {last}")
+
+
+def _mpi_point_main(argv: Sequence[str]) -> int:
+    """Entry of one MPI rank of :func:`solve_point_under_mpiexec`: every rank solves, rank 0 stores."""
+    from fsi.parallel import abort_all_ranks, rank_label
+
+    spec_json, d_text, alpha_text, root = argv
+    try:
+        from mpi4py import MPI
+
+        spec = CalibrationSpec(**json.loads(spec_json))
+        d_um, alpha_sim_deg = float(d_text), float(alpha_text)
+        result = solve_point(spec, d_um, alpha_sim_deg)
+        result["mpi_processes"] = MPI.COMM_WORLD.size
+        if MPI.COMM_WORLD.rank == 0:
+            ResultCache(root).put(spec.point_parameters(d_um, alpha_sim_deg), result,
+                                  schema_version=physics_schema_version(spec.fidelity))
+        MPI.COMM_WORLD.barrier()
+    except Exception as exc:
+        print(f"cellmap calibrate point: error: {exc}{rank_label()}", file=sys.stderr)
+        abort_all_ranks(1)
+        return 1
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -336,11 +394,14 @@ class PointRunner:
     scheduler : str, optional
         Address of a Dask distributed scheduler (``tcp://host:8786``); overrides ``workers``.
     progress : tqdm bar or None
+    mpi_processes : int
+        MPI ranks per point (> 1: every point is solved under ``mpiexec -n``).
     """
 
     def __init__(self, spec: CalibrationSpec, cache: ResultCache, *, workers: int = 1,
-                 scheduler: str | None = None, progress=None):
+                 scheduler: str | None = None, progress=None, mpi_processes: int = 1):
         self.spec, self.cache, self.workers, self.scheduler = spec, cache, max(1, int(workers)), scheduler
+        self.mpi_processes = max(1, int(mpi_processes))
         self.progress = progress
         self.computed: list[str] = []
         self.from_cache: list[str] = []
@@ -388,7 +449,7 @@ class PointRunner:
     def _compute(self, missing: list[tuple[float, float]]) -> Iterable[tuple[tuple[float, float], dict]]:
         if not missing:
             return
-        spec_dict, root = self.spec.to_dict(), str(self.cache.root)
+        spec_dict, root, ranks = self.spec.to_dict(), str(self.cache.root), self.mpi_processes
         if self.scheduler:
             if self._client is None:
                 from distributed import Client
@@ -396,20 +457,20 @@ class PointRunner:
                 self._client = Client(self.scheduler)
             from distributed import as_completed
 
-            futures = {self._client.submit(compute_point, spec_dict, d, a, root, pure=False): (d, a)
+            futures = {self._client.submit(compute_point, spec_dict, d, a, root, ranks, pure=False): (d, a)
                        for d, a in missing}
             for future in as_completed(futures):
                 yield futures[future], future.result()
         elif self.workers == 1 or len(missing) == 1:
             for d, a in missing:
-                yield (d, a), compute_point(spec_dict, d, a, root)
+                yield (d, a), compute_point(spec_dict, d, a, root, ranks)
         else:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
             if self._pool is None:  # spawn: a forked MPI/PETSc process is not safe
                 self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
-            futures = {self._pool.submit(compute_point, spec_dict, d, a, root): (d, a) for d, a in missing}
+            futures = {self._pool.submit(compute_point, spec_dict, d, a, root, ranks): (d, a) for d, a in missing}
             for future in as_completed(futures):
                 yield futures[future], future.result()
 
@@ -489,7 +550,7 @@ def _leave_one_out_error_d(distances: np.ndarray, psi: np.ndarray) -> float:
 def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = None,
               angles_deg: Sequence[float] | None = None, tolerance: float = 0.01, workers: int | None = None,
               scheduler: str | None = None, cache: ResultCache | None = None, progress: bool = True,
-              log: Callable[[str], None] | None = None) -> Calibration:
+              log: Callable[[str], None] | None = None, mpi_processes: int = 1) -> Calibration:
     """Sweep (d, α) adaptively and return the pair map with its isolated-cell values and record.
 
     Parameters
@@ -511,6 +572,8 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         tqdm bar on stderr with the time left.
     log : callable, optional
         Receives one line per stage.
+    mpi_processes : int
+        MPI ranks per point: each missing point runs under ``mpiexec -n mpi_processes`` (large 3D cases).
     """
     from tqdm import tqdm
 
@@ -554,7 +617,8 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     used: list[float] = []
     alpha_history: list[dict[str, Any]] = []
     try:
-        with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=bar) as runner:
+        with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=bar,
+                         mpi_processes=mpi_processes) as runner:
             isolated_point = runner.run([(0.0, 0.0)])[(0.0, 0.0)]
             # sweep d outwards, a batch of `workers` distances at a time, at the current angles
             k = 0
@@ -650,7 +714,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         "interpolation_error": {"leave_one_out_d": loo, "alpha_midpoints": alpha_err, "alpha_history": alpha_history},
         "mirror_mismatch_90deg": mirror if 90.0 in sim_angles else None,
         "psi_reaches_one": reach, "load_invariance": invariance, "isolated_key": runner.keys.get((0.0, 0.0)),
-        "wall_time_s": time.perf_counter() - started, "scheduler": scheduler, "workers": workers, **stats,
+        "wall_time_s": time.perf_counter() - started, "scheduler": scheduler, "workers": workers, "mpi_processes": mpi_processes, **stats,
     }
     return Calibration(pair_map, isolated, record)
 
@@ -664,3 +728,7 @@ def estimate_points(spec: CalibrationSpec, *, distances_um: Sequence[float] | No
     wanted = [(0.0, 0.0)] + [(d, a) for d in distances for a in sims]
     missing = [p for p in wanted if cache.get(spec.point_parameters(*p), schema_version=physics_schema_version(spec.fidelity)) is None]
     return {"points_at_most": len(wanted), "missing_at_most": len(missing)}
+
+
+if __name__ == "__main__":  # one rank of an mpiexec point run (solve_point_under_mpiexec)
+    sys.exit(_mpi_point_main(sys.argv[1:]))

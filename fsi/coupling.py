@@ -64,6 +64,15 @@ def _cells_on_facets(msh: dmesh.Mesh, facet_tags: dmesh.MeshTags, tags: Sequence
     return np.unique(dmesh.compute_incident_entities(msh.topology, facets.astype(np.int32), tdim - 1, tdim))
 
 
+def _global_extent(msh: dmesh.Mesh) -> float:
+    """Largest side of the bounding box of the whole mesh (a rank may own no part of a small submesh)."""
+    gdim = msh.geometry.dim
+    x = msh.geometry.x[:, :gdim]
+    bounds = np.concatenate([-x.min(axis=0), x.max(axis=0)]) if len(x) else np.full(2 * gdim, -np.inf)
+    msh.comm.Allreduce(MPI.IN_PLACE, bounds, op=MPI.MAX)
+    return float(np.max(bounds[gdim:] + bounds[:gdim]))
+
+
 def _jacobian_determinants(msh: dmesh.Mesh) -> np.ndarray:
     """det J of every local cell at its reference vertices and midpoint, shape (num_cells, num_points)."""
     cell = msh.topology.cell_type.name
@@ -165,7 +174,7 @@ class InterfaceLoad:
         solid_facets = np.concatenate([solid_facet_tags.find(t) for t in _as_tags(solid_interface_tags)])
         solid_dofs = fem.locate_dofs_topological(solid_space, fdim, solid_facets)
         solid_coords = solid_space.tabulate_dof_coordinates()[solid_dofs, :gdim]
-        scale = float(np.ptp(solid_space.mesh.geometry.x[:, :gdim], axis=0).max())
+        scale = _global_extent(solid_mesh)
         distance, index = cKDTree(all_coords).query(solid_coords) if len(all_coords) else (np.zeros(0), None)
         if len(solid_dofs) and float(np.max(distance)) > 1e-8 * scale:
             from fsi.errors import MeshError

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -144,6 +145,22 @@ def test_calibration_on_a_dask_local_cluster(tmp_path):
     local = calibrate(_spec(), distances_um=[21.0, 30.0], workers=1, cache=ResultCache(tmp_path), progress=False)
     assert local.record["computed"] == 0
     np.testing.assert_array_equal(local.pair_map.psi["psi_mis"], result.pair_map.psi["psi_mis"])
+
+
+MPIEXEC = shutil.which("mpiexec", path=str(Path(sys.executable).parent)) or shutil.which("mpiexec")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(MPIEXEC is None, reason="mpiexec not found next to the Python interpreter")
+def test_points_solved_under_mpiexec_give_the_serial_map(tmp_path):
+    parallel = calibrate(_spec(), distances_um=[21.0, 30.0], workers=1, mpi_processes=2,
+                         cache=ResultCache(tmp_path / "mpi"), progress=False)
+    assert parallel.record["computed"] == 3 and parallel.record["mpi_processes"] == 2
+    stored = [e for e in ResultCache(tmp_path / "mpi").entries()]
+    assert len(stored) == 3 and all(e.result["mpi_processes"] == 2 for e in stored)
+    serial = calibrate(_spec(), distances_um=[21.0, 30.0], workers=1, cache=ResultCache(tmp_path / "serial"),
+                       progress=False)
+    np.testing.assert_allclose(parallel.pair_map.psi["psi_mis"], serial.pair_map.psi["psi_mis"], rtol=1e-4)
 
 
 @pytest.mark.slow
