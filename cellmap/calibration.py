@@ -533,6 +533,28 @@ def _psi_grid(points: Mapping[tuple[float, float], dict], distances: Sequence[fl
     return np.array(angles), grids, mirror
 
 
+def _unresolved_point_measurands(grids: Mapping[str, np.ndarray], dim: int, tolerance: float) -> dict[str, float]:
+    """3D σ_zz measurands that have not settled at 1 where ψ_Mis has, with their largest deviation there.
+
+    σ_zz at AP/BP is read 1 nm above the contact line, where the stress is singular; on a 3D mesh its ratio
+    to the reference run swings by ±10 % even where the neighbour is 130 µm away and ψ_Mis is 1 to 0.004.
+    Such a measurand is not resolved by the mesh, and a map that kept it would claim a coverage it does not
+    have. (2D meshes resolve it; there a ψ_σz off 1 far away is physics and stays.)
+    """
+    if dim != 3:
+        return {}
+    far_mis = np.abs(grids["psi_mis"][-1] - 1.0)
+    settled = far_mis <= tolerance
+    out = {}
+    for m in grids:
+        if m == "psi_mis" or not np.any(settled):
+            continue
+        deviation = np.abs(grids[m][-1, settled] - 1.0)
+        if np.any(~np.isfinite(deviation)) or float(np.max(deviation)) > 0.02:
+            out[m] = float(np.nanmax(deviation)) if np.any(np.isfinite(deviation)) else math.inf
+    return out
+
+
 def _leave_one_out_error_d(distances: np.ndarray, psi: np.ndarray) -> float:
     """Largest change of ψ at an interior distance node when it is left out of the PCHIP in d."""
     from scipy.interpolate import PchipInterpolator
@@ -672,8 +694,11 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     finally:
         bar.close()
     angles, grids, mirror = _psi_grid(points, used, sim_angles)
+    unresolved = _unresolved_point_measurands(grids, spec.dim, tolerance)
+    for m in unresolved:
+        del grids[m]
     reach = [bool(abs(grids["psi_mis"][-1, j] - 1.0) <= min(tolerance, 0.02)
-                  and all(abs(grids[m][-1, j] - 1.0) <= 0.02 or not grids[m][-1, j] > 0 for m in MEASURANDS))
+                  and all(abs(grids[m][-1, j] - 1.0) <= 0.02 or not grids[m][-1, j] > 0 for m in grids))
              for j in range(len(angles))]
     loo = _leave_one_out_error_d(np.array(used), grids["psi_mis"]) if len(used) >= 3 else None
     alpha_err = alpha_history[-1]["max_midpoint_error"] if alpha_history else None
@@ -696,7 +721,12 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
              f"{alpha_err if alpha_err is None else round(alpha_err, 4)}; tolerance {tolerance}")
     if invariance["why"]:
         notes += "; " + invariance["why"]
-    dropped = [m for m in MEASURANDS if m != "psi_mis" and not np.all(np.isfinite(grids[m]) & (grids[m] > 0))]
+    if unresolved:
+        notes += (f"; left out {', '.join(unresolved)}: at the largest distance, where psi_Mis is within the "
+                  f"tolerance of 1, they still deviate from 1 by up to "
+                  f"{max(unresolved.values()):.3g} (sigma_zz 1 nm above the contact line is a singular point "
+                  "value: its ratio is mesh noise, not physics)")
+    dropped = [m for m in grids if m != "psi_mis" and not np.all(np.isfinite(grids[m]) & (grids[m] > 0))]
     for m in dropped:  # a stress that changes sign between the runs has no meaningful ratio
         del grids[m]
     if dropped:
@@ -709,6 +739,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         shape=spec.shape, flow={k: v for k, v in flow.items() if v is not None}, stiffness_pa=spec.young_pa,
         footprint_radius_um=shape.footprint_radius_um, notes=notes)
     record = {
+        "unresolved_measurands": unresolved,
         "spec": spec.to_dict(), "flow": flow, "tolerance": tolerance, "physics_schema_version": physics_schema_version(spec.fidelity),
         "distances_um": used, "angles_deg": angles.tolist(), "sim_angles_deg": sim_angles,
         "interpolation_error": {"leave_one_out_d": loo, "alpha_midpoints": alpha_err, "alpha_history": alpha_history},

@@ -38,7 +38,7 @@ PAIR_FIDELITY = "navier-stokes/linear/one-way"
 RUNGS = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way",
          "navier-stokes/neo-hookean/two-way")
 #: 3D cases timed on one process and under ``mpiexec -n 2``: (mesh level, rung).
-MPI_CASES = (("coarse", "stokes/linear/one-way"), ("default", PAIR_FIDELITY))
+MPI_CASES = (("coarse", "stokes/linear/one-way"), ("default", PAIR_FIDELITY), ("fine", PAIR_FIDELITY))
 
 GOALS = {
     "default_error_2d": 0.005, "default_error_3d": 0.01, "pair_2d_s": 1.0, "pair_3d_one_way_s": 60.0,
@@ -168,14 +168,14 @@ def plot_convergence(rows: list[dict[str, Any]], summary: list[dict[str, Any]]):
         axes[0].axhline(s["extrapolated"], color=line.get_color(), ls=":", lw=1)
         err = np.abs(v - s["extrapolated"]) / abs(s["extrapolated"])
         keep = err > 0
-        axes[1].loglog(h[keep], err[keep], "o-", color=line.get_color(),
-                       label=f"{label} (order {s['order']:.2f})")
+        how = f"order {s['order']:.2f}" if math.isfinite(s["order"]) else "not monotone: vs the finest level"
+        axes[1].loglog(h[keep], err[keep], "o-", color=line.get_color(), label=f"{label} ({how})")
     for goal, ls in ((GOALS["default_error_2d"], "--"), (GOALS["default_error_3d"], "-.")):
         axes[1].axhline(goal, color="grey", ls=ls, lw=1)
     axes[0].set(xscale="log", xlabel="element size at the cells (µm)", ylabel="ψ_Mis",
                 title="pair at d = 25 µm, 0.2 m/s at the cell top")
-    axes[1].set(xlabel="element size at the cells (µm)", ylabel="|ψ − ψ_Richardson| / ψ_Richardson",
-                title="distance to the extrapolated value (goals dashed)")
+    axes[1].set(xlabel="element size at the cells (µm)", ylabel="|ψ − ψ_est| / ψ_est",
+                title="distance to the estimate (goals dashed)")
     sizes = sorted({r["cell_size_um"] for r in rows})
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)

@@ -191,8 +191,8 @@ def test_calibrate_command_rejects_bad_output_before_any_work(tmp_path):
 
 @pytest.mark.slow
 def test_a_point_of_the_embedded_3d_map_is_reproduced_by_the_current_solver():
-    """One 3D coarse pair (about 30 s): the headline map still agrees with the solver as it is now."""
-    stem = DATA / "pair_map_3d_hemisphere_coarse"
+    """One 3D default-mesh point (pair + references, about 90 s): the headline map agrees with the solver now."""
+    stem = DATA / "pair_map_3d_hemisphere_default"
     record = json.loads(stem.with_suffix(".calibration.json").read_text())
     pmap = PairMap.load(stem.with_suffix(".csv"))
     point = solve_point(CalibrationSpec(**record["spec"]), 26.0, 0.0)

@@ -5,7 +5,8 @@ collects them per (dimension, mesh level, rung), writes ``calibrate_point_times.
 ``calibrate_point_times.png`` and the medians to ``cellmap/data/point_times.json`` (which ``cellmap analyze``
 uses to say how long a cold calibration will take before it starts).
 
-Run: ``CELLMAP_CACHE_DIR=/tmp/cm_cache_main .venv/bin/python docs/benchmarks/calibrate_bench.py``
+Run: ``CELLMAP_CACHE_DIR=/tmp/cm_cache_main:$HOME/.cache/cellmap .venv/bin/python docs/benchmarks/calibrate_bench.py``
+(one or more cache folders, separated by ``:``).
 """
 
 from __future__ import annotations
@@ -43,8 +44,12 @@ def main() -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cache = ResultCache(os.environ.get("CELLMAP_CACHE_DIR"))
-    times = collect(cache)
+    # several caches may be given, separated by os.pathsep (e.g. an older one and the user cache)
+    roots = [r for r in os.environ.get("CELLMAP_CACHE_DIR", "").split(os.pathsep) if r] or [None]
+    times: dict[tuple[int, str, str], list[float]] = defaultdict(list)
+    for root in roots:
+        for key, values in collect(ResultCache(root)).items():
+            times[key] += values
     order = sorted(times, key=lambda k: (k[0], k[1], RUNG_ORDER.index(k[2]) if k[2] in RUNG_ORDER else 9))
     lines = ["dim,mesh,rung,points,wall_time_s_median,wall_time_s_min,wall_time_s_max"]
     medians = {}
