@@ -5,8 +5,9 @@ collects them per (dimension, mesh level, rung), writes ``calibrate_point_times.
 ``calibrate_point_times.png`` and the medians to ``cellmap/data/point_times.json`` (which ``cellmap analyze``
 uses to say how long a cold calibration will take before it starts).
 
-Run: ``CELLMAP_CACHE_DIR=/tmp/cm_cache_main:$HOME/.cache/cellmap .venv/bin/python docs/benchmarks/calibrate_bench.py``
-(one or more cache folders, separated by ``:``).
+Run: ``CELLMAP_CACHE_DIR=$HOME/.cache/cellmap .venv/bin/python docs/benchmarks/calibrate_bench.py`` (one or
+more cache folders, separated by ``:``). A (dimension, mesh, rung) found in the caches replaces its row of
+the CSV; the others keep the row measured before.
 """
 
 from __future__ import annotations
@@ -50,25 +51,37 @@ def main() -> int:
     for root in roots:
         for key, values in collect(ResultCache(root)).items():
             times[key] += values
-    order = sorted(times, key=lambda k: (k[0], k[1], RUNG_ORDER.index(k[2]) if k[2] in RUNG_ORDER else 9))
+    # rows of (dim, mesh, rung) not in the given caches stay as measured before (solver changes make old
+    # points slower than new ones, so a rung measured again replaces its old row instead of mixing with it)
+    rows = {}
+    csv_path = HERE / "calibrate_point_times.csv"
+    if csv_path.exists():
+        for line in csv_path.read_text(encoding="utf-8").splitlines()[1:]:
+            d, m, r, *_ = line.split(",")
+            rows[(int(d), m, r)] = line
+    for key, values in times.items():
+        t = np.array(values)
+        rows[key] = f"{key[0]},{key[1]},{key[2]},{t.size},{np.median(t):.3f},{t.min():.3f},{t.max():.3f}"
+    order = sorted(rows, key=lambda k: (k[0], k[1], RUNG_ORDER.index(k[2]) if k[2] in RUNG_ORDER else 9))
     lines = ["dim,mesh,rung,points,wall_time_s_median,wall_time_s_min,wall_time_s_max"]
     medians = {}
     for key in order:
-        t = np.array(times[key])
-        lines.append(f"{key[0]},{key[1]},{key[2]},{t.size},{np.median(t):.3f},{t.min():.3f},{t.max():.3f}")
-        medians[f"{key[0]}d/{key[1]}/{key[2]}"] = round(float(np.median(t)), 3)
+        lines.append(rows[key])
+        medians[f"{key[0]}d/{key[1]}/{key[2]}"] = float(rows[key].split(",")[4])
     write_text_atomic(HERE / "calibrate_point_times.csv", "\n".join(lines) + "\n")
     write_text_atomic(ROOT / "cellmap" / "data" / "point_times.json", json.dumps(medians, indent=1) + "\n")
-    fig, ax = plt.subplots(figsize=(7, 0.45 * len(order) + 1.5))
+    fig, ax = plt.subplots(figsize=(8, 0.45 * len(order) + 1.8))
     labels = [f"{d}D {m} {r}" for d, m, r in order]
     y = np.arange(len(order))
     for i, key in enumerate(order):
-        ax.scatter(times[key], np.full(len(times[key]), i), s=12, color="0.5", zorder=2)
-        ax.scatter([np.median(times[key])], [i], marker="|", s=300, color="C3", zorder=3)
+        if key in times:
+            ax.scatter(times[key], np.full(len(times[key]), i), s=12, color="0.5", zorder=2)
+        ax.scatter([medians[f"{key[0]}d/{key[1]}/{key[2]}"]], [i], marker="|", s=300, color="C3", zorder=3)
     ax.set_yticks(y, labels, fontsize=8)
     ax.set_xscale("log")
-    ax.set_xlabel("wall time per point (s): pair + two single-cell references; red: median")
-    ax.set_title("cellmap calibrate: solver time per point per rung (loaded 2-core machine)")
+    ax.set_xlabel("wall time per point (s): pair + 2 references; red: median\n"
+                  "(grey: single points; rows without them kept from an earlier run)", fontsize=8)
+    ax.set_title("cellmap calibrate: solver time per point per rung", fontsize=10)
     fig.tight_layout()
     from io import BytesIO
 
