@@ -337,10 +337,11 @@ def solve_point_under_mpiexec(spec: CalibrationSpec, d_um: float, alpha_sim_deg:
     CalibrationError
         When mpiexec is missing or the run fails (its last line of stderr is in the message).
     """
-    import shutil
     import subprocess
 
-    mpiexec = shutil.which("mpiexec", path=str(Path(sys.executable).parent)) or shutil.which("mpiexec")
+    from fsi.parallel import find_mpiexec
+
+    mpiexec = find_mpiexec()
     if mpiexec is None:
         raise CalibrationError("mpiexec not found next to the Python executable nor on PATH")
     command = [mpiexec, "-n", str(int(processes)), sys.executable, "-m", "cellmap.calibration",
@@ -539,7 +540,8 @@ def _unresolved_point_measurands(grids: Mapping[str, np.ndarray], dim: int, tole
     σ_zz at AP/BP is read 1 nm above the contact line, where the stress is singular; on a 3D mesh its ratio
     to the reference run swings by ±10 % even where the neighbour is 130 µm away and ψ_Mis is 1 to 0.004.
     Such a measurand is not resolved by the mesh, and a map that kept it would claim a coverage it does not
-    have. (2D meshes resolve it; there a ψ_σz off 1 far away is physics and stays.)
+    have. The check is 3D only: in 2D the ratios settle smoothly with distance (ψ_σz,AP 0.97 at 151 µm in the
+    embedded 2D map, the slow decay of a 2D disturbance), and that is kept.
     """
     if dim != 3:
         return {}

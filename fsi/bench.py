@@ -23,7 +23,6 @@ import io
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from cellmap.atomicio import write_bytes_atomic, write_text_atomic
+from fsi.parallel import find_mpiexec
 
 PAIR_FIDELITY = "navier-stokes/linear/one-way"
 RUNGS = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way",
@@ -95,7 +95,7 @@ def _spawn(spec: dict[str, Any], *, processes: int = 1, timeout_s: float = 3600.
     """Run :func:`run_one` in a fresh process (under ``mpiexec -n`` when ``processes > 1``)."""
     command = [sys.executable, "-m", "fsi.bench", json.dumps(spec)]
     if processes > 1:
-        mpiexec = shutil.which("mpiexec", path=str(Path(sys.executable).parent)) or shutil.which("mpiexec")
+        mpiexec = find_mpiexec()
         if mpiexec is None:
             raise RuntimeError("mpiexec not found next to the Python executable nor on PATH")
         command = [mpiexec, "-n", str(processes)] + command

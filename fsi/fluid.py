@@ -177,10 +177,10 @@ def solve_with_lagged_factors(problem: NonlinearProblem, state: fem.Function, *,
     """
     snes = problem.solver
     snes.setConvergenceHistory(reset=True)
-    if not lagged:
+    if not lagged:  # a fresh LU at every Newton iteration
         problem.solve()
         history = snes.getConvergenceHistory()[0]
-        return 0, 1, float(history[0]) if len(history) else None
+        return 0, max(1, snes.getIterationNumber()), float(history[0]) if len(history) else None
     rtol, atol, stol, max_it = snes.getTolerances()
     spent = factorizations = 0
     initial = None

@@ -1,6 +1,6 @@
 """Failing cleanly under ``mpiexec``.
 
-A Python exception on one MPI rank ends that rank, while the others wait in the next collective call
+:func:`find_mpiexec` finds the launcher. A Python exception on one MPI rank ends that rank, while the others wait in the next collective call
 for ever. :func:`abort_all_ranks` ends every rank of ``MPI.COMM_WORLD`` instead, with an exit code. It
 imports nothing: when mpi4py was never loaded the run is serial and there is nothing to end.
 """
@@ -8,6 +8,14 @@ imports nothing: when mpi4py was never loaded the run is serial and there is not
 from __future__ import annotations
 
 import sys
+
+
+def find_mpiexec() -> str | None:
+    """The ``mpiexec`` next to the Python interpreter (the MPI the solver wheel ships), else on PATH."""
+    import shutil
+    from pathlib import Path
+
+    return shutil.which("mpiexec", path=str(Path(sys.executable).parent)) or shutil.which("mpiexec")
 
 
 def world_size() -> int:

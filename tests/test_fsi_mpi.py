@@ -1,14 +1,15 @@
 """A cell scene under `mpiexec -n 2` gives the serial answer (free-slip walls, point evaluation, output)."""
 
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-MPIEXEC = shutil.which("mpiexec", path=str(Path(sys.executable).parent)) or shutil.which("mpiexec")
+from fsi.parallel import find_mpiexec
+
+MPIEXEC = find_mpiexec()
 SCENE = ["-m", "cli", "simulate", "--dim", "2", "--mesh", "coarse", "--cells", "0,0", "25,0",
          "--velocity-at-height-m-s", "0.2", "--height-um", "10", "--json"]
 

@@ -2,7 +2,6 @@
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import pytest
 from cellmap.cache import ResultCache
 from cellmap.calibration import (PHYSICS_SCHEMA_VERSION, CalibrationError, CalibrationSpec, calibrate,
                                  load_invariance, solve_point, wetted_measure_um)
+from fsi.parallel import find_mpiexec
 from models.pair_map import PairMap
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -147,7 +147,7 @@ def test_calibration_on_a_dask_local_cluster(tmp_path):
     np.testing.assert_array_equal(local.pair_map.psi["psi_mis"], result.pair_map.psi["psi_mis"])
 
 
-MPIEXEC = shutil.which("mpiexec", path=str(Path(sys.executable).parent)) or shutil.which("mpiexec")
+MPIEXEC = find_mpiexec()
 
 
 @pytest.mark.slow
