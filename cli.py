@@ -693,6 +693,9 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
                      help="cell centres in um (relative: the scene is centred in the box)")
     sim.add_argument("--origin-um", type=_xy_pair, metavar="X,Y",
                      help="box position (um from the inlet corner) of the scene's (0, 0)")
+    sim.add_argument("--reference-mesh", choices=("shared", "own"), default="shared",
+                     help="mesh of the single-cell reference runs: the scene's own mesh with the other cells "
+                          "filled with fluid (default; its mesh scatter cancels in psi) or a mesh of their own")
     load = sim.add_mutually_exclusive_group()
     load.add_argument("--velocity-mean-m-s", type=_positive_float, help="mean inlet velocity (m/s)")
     load.add_argument("--velocity-at-height-m-s", type=_positive_float,
@@ -721,6 +724,8 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
                        help="3D mesh levels (comma-separated, coarse to fine)")
     bench.add_argument("--distance-um", type=_positive_float, default=25.0, help="pair distance d (um)")
     bench.add_argument("--skip-mpi", action="store_true", help="skip the mpiexec -n 2 speed-up run")
+    bench.add_argument("--mesh-samples", type=int, default=2,
+                       help="meshes per convergence level: the pair moved by less than an element (default 2)")
 
 
 def _run_simulate(args) -> int:
@@ -749,7 +754,8 @@ def _run_simulate(args) -> int:
         inflow = Inflow("at-height", velocity, 10.0 if args.height_um is None else args.height_um)
     scene = Scene(cells=tuple(Cell(x, y, shape) for x, y in args.cells), dim=args.dim, inflow=inflow,
                   material=Material(args.young_pa, args.poisson_ratio), fidelity=Fidelity.parse(args.fidelity),
-                  mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um)
+                  mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um,
+                  reference_mesh=args.reference_mesh)
     if args.render and not Path(args.render).resolve().parent.is_dir():
         raise FileNotFoundError(f"--render folder does not exist: {Path(args.render).resolve().parent}")
     result = simulate(scene, keep_fields=bool(args.vtk or args.render))
@@ -770,7 +776,7 @@ def _run_bench_fsi(args) -> int:
         raise ValueError(f"--dims must be 2 and/or 3, got {args.dims}")
     for line in run_fsi_bench(args.out, dims=dims, levels_2d=args.levels_2d.split(","),
                               levels_3d=args.levels_3d.split(","), distance_um=args.distance_um,
-                              run_mpi=not args.skip_mpi):
+                              run_mpi=not args.skip_mpi, mesh_samples=args.mesh_samples):
         print(line)
     return 0
 

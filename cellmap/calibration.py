@@ -44,14 +44,18 @@ from cellmap.cache import ResultCache
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
 #: measurands or the meaning of a result field change (not when unrelated code does). Stokes 2: forces and
-#: interface reactions of Stokes flows without the inertia term (fsi commit 0585529).
-PHYSICS_SCHEMA_VERSIONS = {"navier-stokes": "pair-point-1", "stokes": "pair-point-2"}
+#: interface reactions of Stokes flows without the inertia term (fsi commit 0585529). Navier–Stokes 2 and
+#: Stokes 3: reference runs on the pair's own mesh (``Scene.reference_mesh="shared"``) and gap refinement
+#: scaled with the mesh level (unchanged at the default level).
+PHYSICS_SCHEMA_VERSIONS = {"navier-stokes": "pair-point-2", "stokes": "pair-point-3"}
 PHYSICS_SCHEMA_VERSION = PHYSICS_SCHEMA_VERSIONS["navier-stokes"]
 
 
 def physics_schema_version(fidelity: str) -> str:
     """The cache schema version of points solved at rung ``fidelity``."""
     return PHYSICS_SCHEMA_VERSIONS[fidelity.split("/")[0]]
+#: Reference runs of a pair point on the pair's own mesh: its mesh scatter cancels in ψ (docs/benchmarks/fsi.md).
+REFERENCE_MESH = "shared"
 #: Load at which a load-invariant point (Stokes, linear elastic, one-way) is solved (m/s mean inlet velocity).
 REFERENCE_VELOCITY_MEAN_M_S = 0.01
 #: Young's modulus at which an E-invariant point (linear elastic, one-way) is solved (Pa).
@@ -185,7 +189,8 @@ class CalibrationSpec:
             inflow = Inflow("mean", REFERENCE_VELOCITY_MEAN_M_S)
         young = REFERENCE_YOUNG_PA if invariance["young"] else self.young_pa
         return Scene(cells=cells, dim=self.dim, inflow=inflow, material=Material(young, self.poisson_ratio),
-                     fidelity=Fidelity.parse(self.fidelity), mesh=MeshLevel.named(self.mesh, self.dim))
+                     fidelity=Fidelity.parse(self.fidelity), mesh=MeshLevel.named(self.mesh, self.dim),
+                     reference_mesh=REFERENCE_MESH)
 
     def point_parameters(self, d_um: float, alpha_sim_deg: float) -> dict[str, Any]:
         """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised."""
@@ -199,6 +204,7 @@ class CalibrationSpec:
             "dim": self.dim, "d_um": float(d_um), "alpha_sim_deg": float(alpha_sim_deg),
             "shape": dataclasses.asdict(shape), "fidelity": self.fidelity, "poisson_ratio": self.poisson_ratio,
             "mesh": {"name": mesh.name, "cell_size_um": mesh.cell_size_um, "far_size_um": mesh.far_size_um},
+            "reference_mesh": REFERENCE_MESH,
             "box_um": [200.0, 200.0, 75.0], "fluid": {"density_kg_m3": 993.3, "viscosity_pa_s": 0.6913e-3},
         }
         if invariance["velocity"]:

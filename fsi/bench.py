@@ -3,14 +3,19 @@
 Measures, then writes (no assertions; the tests assert behaviour):
 
 - ``fsi_convergence.csv``: ψ_Mis of the anterior and the posterior hemisphere of an aligned pair
-  (d = 25 µm, 0.2 m/s at the cell top, Navier–Stokes, linear elastic one-way) per dimension and mesh level,
-  with dof, wall time of the pair solve and of the whole ψ run (pair + two references), peak memory;
-- ``fsi_convergence_summary.csv``: observed order of convergence and Richardson extrapolation from the three
-  finest levels, the error of the default level against the extrapolated value and the goal;
+  (d = 25 µm, 0.2 m/s at the cell top, Navier–Stokes, linear elastic one-way) per dimension, mesh level and
+  mesh sample (the pair moved by less than an element), with dof, wall time of the pair solve and of the
+  whole ψ run (pair + two references), peak memory; ``fsi_convergence_levels.csv``: the means per level
+  with their standard errors;
+- ``fsi_convergence_summary.csv``: observed order of convergence and Richardson extrapolation of the level
+  means (three finest levels), a least-squares fit ψ∞ + C·hᵖ over all levels, the error of the default
+  level against the estimate (with a two-standard-error bound) and the goal;
+- ``fsi_mesh_scatter.csv``: the 3D pair at several sub-element placements, the reference runs on the
+  pair's own mesh and on meshes of their own;
 - ``fsi_rungs.csv``: wall time, peak memory and ψ_Mis per fidelity rung and mesh (2D; 3D where run), the
   error of each against the top rung (Neo-Hookean two-way at the finest mesh of that dimension);
 - ``fsi_mpi.csv``: 3D pair solves (:data:`MPI_CASES`) in one and in two MPI processes, with the speed-up;
-- ``fsi_convergence.png`` and ``fsi_speed_accuracy.png``.
+- ``fsi_convergence.png``, ``fsi_mesh_scatter.png`` and ``fsi_speed_accuracy.png``.
 
 Every run is a fresh subprocess (``python -m fsi.bench RUN-JSON``) so that wall time and peak memory
 (``ru_maxrss``, summed over MPI ranks) belong to that run alone; forms are JIT-compiled once beforehand.
@@ -52,11 +57,40 @@ GOALS = {
 
 
 def _scene(spec: dict[str, Any]):
+    """The benchmark pair; ``spec["offset_um"]`` moves it off the middle of the box (another mesh sample)."""
+    import dataclasses
+
     from fsi.problem import Cell, Fidelity, Inflow, MeshLevel, Scene
 
     d = spec["distance_um"]
-    return Scene(cells=(Cell(0.0, 0.0), Cell(d, 0.0)), dim=spec["dim"], inflow=Inflow("at-height", 0.2, 10.0),
-                 fidelity=Fidelity.parse(spec["fidelity"]), mesh=MeshLevel.named(spec["level"], spec["dim"]))
+    scene = Scene(cells=(Cell(0.0, 0.0), Cell(d, 0.0)), dim=spec["dim"], inflow=Inflow("at-height", 0.2, 10.0),
+                  fidelity=Fidelity.parse(spec["fidelity"]), mesh=MeshLevel.named(spec["level"], spec["dim"]),
+                  reference_mesh=spec.get("reference_mesh", "shared"))
+    dx, dy = spec.get("offset_um", (0.0, 0.0))
+    if dx or dy:
+        first = scene.placed_cells()[0]
+        scene = dataclasses.replace(scene, origin_um=(first.x_um + dx, first.y_um + dy))
+    return scene
+
+
+def mesh_sample_offsets(samples: int, cell_size_um: float, dim: int) -> list[tuple[float, float]]:
+    """Where to move the pair for each mesh sample (µm): sub-element shifts from a Halton sequence.
+
+    Sample 0 is the pair in the middle of the box (the placement users get). The others move it by less
+    than one element size, which changes the unstructured mesh around the cells but not the physics (the
+    walls are ~90 µm away), so their spread measures the mesh-to-mesh scatter of a level.
+    """
+    def halton(k: int, base: int) -> float:
+        value, scale = 0.0, 1.0
+        while k:
+            scale /= base
+            value += scale * (k % base)
+            k //= base
+        return value
+
+    return [(0.0, 0.0)] + [(round(cell_size_um * halton(k, 2), 4),
+                            round(cell_size_um * halton(k, 3), 4) if dim == 3 else 0.0)
+                           for k in range(1, samples)]
 
 
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
@@ -140,6 +174,106 @@ def richardson(h: list[float], values: list[float]) -> dict[str, float]:
     return {"order": p, "extrapolated": v3 + e32 * h3**p / (h2**p - h3**p)}
 
 
+def fit_power_law(h: list[float], values: list[float], sem: list[float] | None = None) -> dict[str, float]:
+    """Least squares ψ(h) = ψ∞ + C·hᵖ over all levels, weighted by the standard errors ``sem`` if given.
+
+    Returns the limit and the order with their standard errors (from the covariance; with measured
+    ``sem`` the weights are absolute), and the χ² of the fit with its degrees of freedom.
+    """
+    from scipy.optimize import curve_fit
+
+    h_arr, v_arr = np.asarray(h, float), np.asarray(values, float)
+    sigma = None if sem is None else np.asarray(sem, float)
+    if sigma is not None and not (np.all(np.isfinite(sigma)) and np.all(sigma > 0)):
+        sigma = None
+    nan = {"limit": math.nan, "limit_se": math.nan, "order": math.nan, "order_se": math.nan,
+           "chi2": math.nan, "dof": len(h_arr) - 3}
+    if len(h_arr) < 4:
+        return nan
+
+    def model(x, limit, c, p):
+        return limit + c * x**p
+
+    finest = int(np.argmin(h_arr))
+    coarsest = int(np.argmax(h_arr))
+    c0 = (v_arr[coarsest] - v_arr[finest]) / h_arr[coarsest] ** 1.5
+    try:
+        popt, pcov = curve_fit(model, h_arr, v_arr, p0=(v_arr[finest], c0, 1.5), sigma=sigma,
+                               absolute_sigma=sigma is not None, bounds=([-np.inf, -np.inf, 0.2], [np.inf, np.inf, 8.0]),
+                               maxfev=20000)
+    except (RuntimeError, ValueError):
+        return nan
+    residual = (v_arr - model(h_arr, *popt)) / (sigma if sigma is not None else 1.0)
+    se = np.sqrt(np.diag(pcov))
+    return {"limit": float(popt[0]), "limit_se": float(se[0]), "order": float(popt[2]), "order_se": float(se[2]),
+            "chi2": float(residual @ residual) if sigma is not None else math.nan, "dof": len(h_arr) - 3}
+
+
+CONVERGENCE_QUANTITIES = ("psi_mis_post", "psi_mis_ante")
+
+
+def level_means(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (dim, level), in the order met: mean, standard error and range of ψ over the mesh
+    samples, median dof and wall times, largest peak memory."""
+    groups: dict[tuple[int, str], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["dim"], r["level"]), []).append(r)
+    out = []
+    for (dim, level), runs in groups.items():
+        row: dict[str, Any] = {"dim": dim, "level": level, "cell_size_um": runs[0]["cell_size_um"],
+                               "mesh_samples": len(runs)}
+        for q in CONVERGENCE_QUANTITIES:
+            v = np.array([r[q] for r in runs], float)
+            row[q] = float(v.mean())
+            row[f"{q}_sem"] = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
+            row[f"{q}_min"], row[f"{q}_max"] = float(v.min()), float(v.max())
+            row[f"{q}_sample0"] = float(runs[0][q])
+        for key in ("fluid_dofs", "solid_dofs", "pair_wall_time_s", "total_wall_time_s"):
+            row[key] = float(np.median([r[key] for r in runs]))
+        row["peak_memory_mb"] = max(r["peak_memory_mb"] for r in runs)
+        out.append(row)
+    return out
+
+
+def convergence_summary(levels: list[dict[str, Any]], dim: int, quantity: str) -> dict[str, Any]:
+    """Observed order, extrapolated value and the default level's error for one dimension and cell.
+
+    The estimate is the Richardson extrapolation of the level means (three finest levels) when they
+    converge monotonically, else the least-squares fit over all levels. The error of the default level is
+    given for its mean over the mesh samples, for the sample users get (the pair in the middle of the box),
+    and as a bound: the mean's error plus two standard errors of the default mean and of the estimate.
+    """
+    pts = [r for r in levels if r["dim"] == dim]
+    h = [r["cell_size_um"] for r in pts]
+    v = [r[quantity] for r in pts]
+    sem = [r[f"{quantity}_sem"] for r in pts]
+    rich = richardson(h, v)
+    fit = fit_power_law(h, v, sem)
+    if math.isfinite(rich["order"]):
+        estimate, how, estimate_se = rich["extrapolated"], "richardson", fit["limit_se"]
+    elif math.isfinite(fit["limit"]):
+        estimate, how, estimate_se = fit["limit"], "least-squares fit", fit["limit_se"]
+    else:
+        estimate, how, estimate_se = v[-1], "finest level", math.nan
+    default = next((r for r in pts if r["level"] == "default"), None)
+    goal = GOALS["default_error_2d" if dim == 2 else "default_error_3d"]
+    row: dict[str, Any] = {"dim": dim, "quantity": quantity, "levels": len(pts),
+                           "mesh_samples": min(r["mesh_samples"] for r in pts),
+                           "order": rich["order"], "richardson": rich["extrapolated"],
+                           "fit_order": fit["order"], "fit_order_se": fit["order_se"], "fit_limit": fit["limit"],
+                           "fit_limit_se": fit["limit_se"], "fit_chi2": fit["chi2"], "fit_dof": fit["dof"],
+                           "extrapolated": estimate, "estimate_from": how, "goal_rel_error": goal}
+    if default is not None:
+        error = abs(default[quantity] - estimate) / abs(estimate)
+        spread = math.sqrt(np.nansum([default[f"{quantity}_sem"] ** 2, estimate_se**2]))
+        row.update({"default": default[quantity], "default_sem": default[f"{quantity}_sem"],
+                    "default_rel_error": error,
+                    "default_sample0_rel_error": abs(default[f"{quantity}_sample0"] - estimate) / abs(estimate),
+                    "default_rel_error_bound": error + 2.0 * spread / abs(estimate),
+                    "meets_goal": error <= goal})
+    return row
+
+
 def _csv_text(rows: list[dict[str, Any]]) -> str:
     keys: list[str] = []
     for row in rows:
@@ -152,36 +286,79 @@ def _csv_text(rows: list[dict[str, Any]]) -> str:
 
 
 def plot_convergence(rows: list[dict[str, Any]], summary: list[dict[str, Any]]):
-    """ψ_Mis against the cell element size, and its distance to the extrapolated value (log–log)."""
+    """ψ_Mis against the cell element size (every mesh sample, and the level means with their standard
+    errors), and the distance of the means to the estimate (log–log)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    levels = level_means(rows)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     for s in summary:
-        pts = [r for r in rows if r["dim"] == s["dim"]]
+        q = s["quantity"]
+        pts = [r for r in levels if r["dim"] == s["dim"]]
         h = np.array([r["cell_size_um"] for r in pts])
-        v = np.array([r[s["quantity"]] for r in pts])
-        label = f"{s['dim']}D {s['quantity'].replace('psi_mis_', '')}"
-        line, = axes[0].plot(h, v, "o-", label=label)
+        v = np.array([r[q] for r in pts])
+        sem = np.nan_to_num(np.array([r[f"{q}_sem"] for r in pts], float))
+        label = f"{s['dim']}D {q.replace('psi_mis_', '')}"
+        line = axes[0].errorbar(h, v, yerr=sem, fmt="o-", capsize=3, label=label).lines[0]
+        samples = [r for r in rows if r["dim"] == s["dim"]]
+        axes[0].plot([r["cell_size_um"] for r in samples], [r[q] for r in samples], ".", ms=4, alpha=0.5,
+                     color=line.get_color())
         axes[0].axhline(s["extrapolated"], color=line.get_color(), ls=":", lw=1)
         err = np.abs(v - s["extrapolated"]) / abs(s["extrapolated"])
         keep = err > 0
-        how = f"order {s['order']:.2f}" if math.isfinite(s["order"]) else "not monotone: vs the finest level"
-        axes[1].loglog(h[keep], err[keep], "o-", color=line.get_color(), label=f"{label} ({how})")
+        if math.isfinite(s["order"]):
+            how = f"order {s['order']:.2f}"
+        elif math.isfinite(s.get("fit_order", math.nan)):
+            how = f"fit order {s['fit_order']:.2f}"
+        else:
+            how = "not monotone: vs the finest level"
+        axes[1].errorbar(h[keep], err[keep], yerr=sem[keep] / abs(s["extrapolated"]), fmt="o-", capsize=3,
+                         color=line.get_color(), label=f"{label} ({how})")
+    axes[1].set(xscale="log", yscale="log")
     for goal, ls in ((GOALS["default_error_2d"], "--"), (GOALS["default_error_3d"], "-.")):
         axes[1].axhline(goal, color="grey", ls=ls, lw=1)
+    samples = max((r["mesh_samples"] for r in levels), default=1)
     axes[0].set(xscale="log", xlabel="element size at the cells (µm)", ylabel="ψ_Mis",
-                title="pair at d = 25 µm, 0.2 m/s at the cell top")
+                title=f"pair at d = 25 µm, 0.2 m/s at the cell top ({samples} meshes per level)")
     axes[1].set(xlabel="element size at the cells (µm)", ylabel="|ψ − ψ_est| / ψ_est",
-                title="distance to the estimate (goals dashed)")
+                title="level means: distance to the estimate (goals dashed)")
     sizes = sorted({r["cell_size_um"] for r in rows})
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
         _plain_ticks(ax)
         ax.set_xticks(sizes, [f"{h:g}" for h in sizes])  # the levels themselves
+    return fig
+
+
+def plot_mesh_scatter(rows: list[dict[str, Any]]):
+    """ψ_Mis of the same pair at several sub-element placements, reference runs on the pair's mesh or on
+    meshes of their own."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), constrained_layout=True)
+    modes = ["own", "shared"]
+    for ax, q in zip(axes, CONVERGENCE_QUANTITIES):
+        for k, mode in enumerate(modes):
+            v = np.array([r[q] for r in rows if r.get("reference_mesh", "shared") == mode], float)
+            if not len(v):
+                continue
+            ax.plot(np.full(len(v), k) + np.linspace(-0.12, 0.12, len(v)), v, "o", ms=5)
+            spread = 100 * (v.max() - v.min()) / v.mean()
+            ax.annotate(f"range {spread:.2f} %", (k, v.max()), xytext=(0, 6), textcoords="offset points",
+                        ha="center", fontsize=8)
+        ax.set_xticks(range(len(modes)), [f"reference on\n{m} mesh" for m in modes])
+        ax.set_xlim(-0.6, len(modes) - 0.4)
+        ax.set(ylabel=q.replace("psi_mis_", "ψ_Mis "), title=f"{q.replace('psi_mis_', '')}: same pair, moved < 1 element")
+        ax.grid(True, axis="y", alpha=0.3)
+    level = rows[0]["level"] if rows else "?"
+    fig.suptitle(f"3D {level} mesh: scatter of ψ over {len(rows) // 2} placements", fontsize=10)
     return fig
 
 
@@ -241,41 +418,67 @@ def _figure_bytes(fig) -> bytes:
 def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse", "default", "fine", "finer",
                   "finest"), levels_3d=("coarsest", "coarse", "default", "fine"), distance_um: float = 25.0,
                   rung_levels_2d=("coarse", "default", "fine", "finer"), rung_levels_3d=("coarse",),
-                  run_mpi: bool = True):
-    """Run the benchmark, write CSVs and charts into ``out_dir``; yields one progress line per run."""
+                  run_mpi: bool = True, mesh_samples: int = 2, scatter_level_3d: str = "coarse",
+                  scatter_samples: int = 5):
+    """Run the benchmark, write CSVs and charts into ``out_dir``; yields one progress line per run.
+
+    Each convergence level is solved ``mesh_samples`` times, the pair moved by less than an element
+    (:func:`mesh_sample_offsets`), and the order is observed on the means. ``scatter_samples`` placements
+    of the 3D pair at ``scatter_level_3d``, with the reference runs on the pair's mesh and on meshes of
+    their own, measure how much of that scatter the shared reference mesh removes.
+    """
     from fsi.problem import MeshLevel
 
+    if mesh_samples < 1:
+        raise ValueError(f"mesh_samples must be at least 1, got {mesh_samples}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     base = {"distance_um": distance_um}
     # compile every form once, so that no timed run pays the JIT
     for rung in RUNGS:
         _spawn(base | {"dim": 2, "level": "coarse", "fidelity": rung, "psi": False})
-    rows, rung_rows, summary, mpi_rows = [], [], [], []
+    rows, rung_rows, summary, mpi_rows, scatter_rows = [], [], [], [], []
     for dim in dims:
         levels = list(levels_2d if dim == 2 else levels_3d)
         for level in levels:
-            r = _spawn(base | {"dim": dim, "level": level, "fidelity": PAIR_FIDELITY, "psi": True,
-                               "warm": dim == 2})
-            r["cell_size_um"] = MeshLevel.named(level, dim).cell_size_um
-            rows.append(r)
-            yield (f"{dim}D {level:8s} psi_mis ante {r['psi_mis_ante']:.5f} post {r['psi_mis_post']:.5f} "
-                   f"dof {r['fluid_dofs'] + r['solid_dofs']} pair {r['pair_wall_time_s']:.2f} s "
-                   f"peak {r['peak_memory_mb']:.0f} MB")
-            write_text_atomic(out / "fsi_convergence.csv", _csv_text(rows))
-        pts = [r for r in rows if r["dim"] == dim]
-        if len(pts) >= 3:
-            for quantity in ("psi_mis_post", "psi_mis_ante"):
-                est = richardson([r["cell_size_um"] for r in pts], [r[quantity] for r in pts])
-                default = next((r[quantity] for r in pts if r["level"] == "default"), math.nan)
-                goal = GOALS["default_error_2d" if dim == 2 else "default_error_3d"]
-                error = abs(default - est["extrapolated"]) / abs(est["extrapolated"])
-                summary.append({"dim": dim, "quantity": quantity, "levels": len(pts), "order": est["order"],
-                                "extrapolated": est["extrapolated"], "default": default,
-                                "default_rel_error": error, "goal_rel_error": goal, "meets_goal": error <= goal})
-                yield (f"{dim}D {quantity}: order {est['order']:.2f}, Richardson {est['extrapolated']:.5f}, "
-                       f"default off by {100 * error:.3f} % (goal {100 * goal:.1f} %)")
+            cell_size_um = MeshLevel.named(level, dim).cell_size_um
+            for sample, offset in enumerate(mesh_sample_offsets(mesh_samples, cell_size_um, dim)):
+                r = _spawn(base | {"dim": dim, "level": level, "fidelity": PAIR_FIDELITY, "psi": True,
+                                   "warm": dim == 2, "offset_um": list(offset)})
+                r.update({"cell_size_um": cell_size_um, "mesh_sample": sample, "offset_x_um": offset[0],
+                          "offset_y_um": offset[1]})
+                r.pop("offset_um", None)
+                rows.append(r)
+                yield (f"{dim}D {level:8s} sample {sample} psi_mis ante {r['psi_mis_ante']:.5f} "
+                       f"post {r['psi_mis_post']:.5f} dof {r['fluid_dofs'] + r['solid_dofs']} "
+                       f"pair {r['pair_wall_time_s']:.2f} s peak {r['peak_memory_mb']:.0f} MB")
+                write_text_atomic(out / "fsi_convergence.csv", _csv_text(rows))
+        levels_table = level_means(rows)
+        write_text_atomic(out / "fsi_convergence_levels.csv", _csv_text(levels_table))
+        if sum(1 for r in levels_table if r["dim"] == dim) >= 3:
+            for quantity in CONVERGENCE_QUANTITIES:
+                row = convergence_summary(levels_table, dim, quantity)
+                summary.append(row)
+                yield (f"{dim}D {quantity}: order {row['order']:.2f} (fit {row['fit_order']:.2f}), estimate "
+                       f"{row['extrapolated']:.5f} ({row['estimate_from']}), default off by "
+                       f"{100 * row.get('default_rel_error', math.nan):.3f} % "
+                       f"(bound {100 * row.get('default_rel_error_bound', math.nan):.3f} %, "
+                       f"goal {100 * row['goal_rel_error']:.1f} %)")
             write_text_atomic(out / "fsi_convergence_summary.csv", _csv_text(summary))
+        if dim == 3 and scatter_samples > 1:
+            # the same level, the pair moved by less than an element: reference runs on the pair's mesh
+            # against meshes of their own
+            h = MeshLevel.named(scatter_level_3d, 3).cell_size_um
+            for reference_mesh in ("own", "shared"):
+                for sample, offset in enumerate(mesh_sample_offsets(scatter_samples, h, 3)):
+                    r = _spawn(base | {"dim": 3, "level": scatter_level_3d, "fidelity": PAIR_FIDELITY, "psi": True,
+                                       "offset_um": list(offset), "reference_mesh": reference_mesh})
+                    r.update({"mesh_sample": sample, "offset_x_um": offset[0], "offset_y_um": offset[1]})
+                    r.pop("offset_um", None)
+                    scatter_rows.append(r)
+                    yield (f"3D {scatter_level_3d} reference mesh {reference_mesh:6s} sample {sample} psi_mis ante "
+                           f"{r['psi_mis_ante']:.5f} post {r['psi_mis_post']:.5f}")
+            write_text_atomic(out / "fsi_mesh_scatter.csv", _csv_text(scatter_rows))
         # the rungs: at every level in 2D, at the coarse level(s) in 3D
         # (3D: timing of the pair solve only, the psi runs of every rung do not fit the machine's time)
         rung_levels = [lv for lv in levels if lv in rung_levels_2d] if dim == 2 else list(rung_levels_3d)
@@ -316,6 +519,8 @@ def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse
         write_bytes_atomic(out / "fsi_convergence.png", _figure_bytes(plot_convergence(rows, summary)))
     if rung_rows:
         write_bytes_atomic(out / "fsi_speed_accuracy.png", _figure_bytes(plot_speed_accuracy(rung_rows)))
+    if scatter_rows:
+        write_bytes_atomic(out / "fsi_mesh_scatter.png", _figure_bytes(plot_mesh_scatter(scatter_rows)))
     yield f"wrote {out}"
 
 
@@ -341,6 +546,10 @@ def replot(out_dir: str | os.PathLike) -> list[Path]:
         rows, summary = _read_csv(out / "fsi_convergence.csv"), _read_csv(out / "fsi_convergence_summary.csv")
         write_bytes_atomic(out / "fsi_convergence.png", _figure_bytes(plot_convergence(rows, summary)))
         written.append(out / "fsi_convergence.png")
+    if (out / "fsi_mesh_scatter.csv").exists():
+        write_bytes_atomic(out / "fsi_mesh_scatter.png",
+                           _figure_bytes(plot_mesh_scatter(_read_csv(out / "fsi_mesh_scatter.csv"))))
+        written.append(out / "fsi_mesh_scatter.png")
     if (out / "fsi_rungs.csv").exists():
         rows = _read_csv(out / "fsi_rungs.csv")
         if any(r.get("error_vs_top") is not None for r in rows):

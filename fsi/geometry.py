@@ -9,7 +9,7 @@ Physical groups are the members of :class:`Tag`; cell ``i`` gets ``Tag.CELL + i`
 
 Examples
 --------
->>> from fsi.problem import Cell, Scene
+>>> from fsi.problem import MESH_LEVELS, Cell, Scene
 >>> cm = build_cell_mesh(Scene(cells=(Cell(0.0, 0.0),), dim=2))   # doctest: +SKIP
 >>> cm.mesh.topology.dim                                             # doctest: +SKIP
 2
@@ -24,13 +24,15 @@ import math
 import numpy as np
 
 from fsi.errors import MeshError
-from fsi.problem import Cell, Scene
+from fsi.problem import MESH_LEVELS, Cell, Scene
 
 
 #: Thickness of the layer of uniformly fine elements on every cell surface (µm).
 REFINED_LAYER_UM = 2.0
 #: Distance from the cells over which the element size grows to the far-field size (µm).
 GRADING_DISTANCE_UM = 40.0
+#: Elements across the narrowest part of a gap between two cells at the default mesh level.
+GAP_ELEMENTS = 4.0
 
 
 class Tag(enum.IntEnum):
@@ -138,9 +140,26 @@ def _cell_entity(occ, cell: Cell, dim: int) -> int:
                          angle2=math.pi / 2)
 
 
-def _classify_boundary(gmsh, scene: Scene, cells: tuple[Cell, ...], cell_children: list[list[int]],
+def _body_surfaces(gmsh, dim: int, cell_children: list[list[int]], eps: float) -> list[tuple[list[int], list[int]]]:
+    """(wetted surface, footprint) boundary entities of every cell body, solid or fluid-filled."""
+    surfaces = []
+    for children in cell_children:
+        wetted, feet = [], []
+        for _, b in gmsh.model.getBoundary([(dim, t) for t in children], combined=True, oriented=False):
+            # OCC bounding boxes are loose; the centre of mass of a footprint lies on the substrate
+            centre_z = gmsh.model.occ.getCenterOfMass(dim - 1, abs(b))[dim - 1]
+            (feet if abs(centre_z) < eps else wetted).append(abs(b))
+        surfaces.append((wetted, feet))
+    return surfaces
+
+
+def _classify_boundary(gmsh, scene: Scene, body_surfaces: list[tuple[list[int], list[int]]],
                        fluid: list[int]) -> dict[int, list[int]]:
-    """Group the boundary entities of the fragments into :class:`Tag` physical groups."""
+    """Group the boundary entities of the fragments into :class:`Tag` physical groups.
+
+    Solid cells are numbered in the order of :attr:`Scene.solid_indices`; a fluid-filled cell's wetted
+    surface lies inside the fluid and its footprint is substrate.
+    """
     dim = scene.dim
     box = scene.box
     length, width, height = box.length_um, box.width_um, box.height_um
@@ -151,12 +170,13 @@ def _classify_boundary(gmsh, scene: Scene, cells: tuple[Cell, ...], cell_childre
         groups.setdefault(int(tag), []).append(entity)
 
     cell_surface: set[int] = set()
-    for i, children in enumerate(cell_children):
-        for _, b in gmsh.model.getBoundary([(dim, t) for t in children], combined=True, oriented=False):
-            cell_surface.add(abs(b))
-            # OCC bounding boxes are loose; the centre of mass of a footprint lies on the substrate
-            centre_z = gmsh.model.occ.getCenterOfMass(dim - 1, abs(b))[dim - 1]
-            add(Tag.FOOTPRINT + i if abs(centre_z) < eps else Tag.INTERFACE + i, abs(b))
+    for i, body in enumerate(scene.solid_indices):
+        wetted, feet = body_surfaces[body]
+        cell_surface.update(wetted + feet)
+        for b in wetted:
+            add(Tag.INTERFACE + i, b)
+        for b in feet:
+            add(Tag.FOOTPRINT + i, b)
     for _, b in gmsh.model.getBoundary([(dim, t) for t in fluid], combined=True, oriented=False):
         b = abs(b)
         if b in cell_surface:
@@ -181,12 +201,16 @@ def _classify_boundary(gmsh, scene: Scene, cells: tuple[Cell, ...], cell_childre
     return groups
 
 
-def _size_fields(gmsh, scene: Scene, cells: tuple[Cell, ...], groups: dict[int, list[int]]) -> None:
-    """Fine at the cells, finer in narrow gaps and at contact lines, coarse far away."""
+def _size_fields(gmsh, scene: Scene, cells: tuple[Cell, ...], body_surfaces: list[tuple[list[int], list[int]]]) -> None:
+    """Fine at the cells, finer in narrow gaps and at contact lines, coarse far away.
+
+    Every cell body counts, fluid-filled ones too: a reference run with the other cells filled with fluid
+    gets the very mesh of its scene.
+    """
     dim = scene.dim
     field = gmsh.model.mesh.field
     h_cell, h_far = scene.mesh.cell_size_um, scene.mesh.far_size_um
-    interfaces = [e for i in range(len(cells)) for e in groups[int(Tag.INTERFACE) + i]]
+    interfaces = [e for wetted, _ in body_surfaces for e in wetted]
     fields = []
 
     dist = field.add("Distance")
@@ -201,21 +225,25 @@ def _size_fields(gmsh, scene: Scene, cells: tuple[Cell, ...], groups: dict[int, 
     field.setNumber(grow, "DistMax", GRADING_DISTANCE_UM)
     fields.append(grow)
 
-    # narrow gaps: at least ~4 elements across the gap at its narrowest (the substrate)
+    # narrow gaps: GAP_ELEMENTS elements across the gap at its narrowest (the substrate) on the default
+    # level, and the same fraction of the cell size on every level, so that each level stays a uniform
+    # refinement of the others (a fixed gap size would leave the gap unrefined between coarse levels)
+    h_default = MESH_LEVELS[dim]["default"][0]
     for i in range(len(cells)):
         for j in range(i + 1, len(cells)):
             a, b = cells[i], cells[j]
             d = math.hypot(a.x_um - b.x_um, a.y_um - b.y_um)
             gap = d - a.shape.max_radius_um - b.shape.max_radius_um
-            if gap >= 4.0 * h_cell:
+            size_fraction = gap / (GAP_ELEMENTS * h_default)
+            if size_fraction >= 1.0:
                 continue
             t = (a.shape.max_radius_um + 0.5 * gap) / d
             ball = field.add("Ball")
             field.setNumber(ball, "XCenter", a.x_um + t * (b.x_um - a.x_um))
             field.setNumber(ball, "YCenter", 0.0 if dim == 2 else a.y_um + t * (b.y_um - a.y_um))
             field.setNumber(ball, "ZCenter", 0.0)
-            field.setNumber(ball, "Radius", max(2.0 * gap, 2.0 * h_cell))
-            field.setNumber(ball, "VIn", gap / 4.0)
+            field.setNumber(ball, "Radius", max(2.0 * gap, 2.0 * h_default))
+            field.setNumber(ball, "VIn", size_fraction * h_cell)
             field.setNumber(ball, "VOut", h_far)
             fields.append(ball)
 
@@ -223,7 +251,7 @@ def _size_fields(gmsh, scene: Scene, cells: tuple[Cell, ...], groups: dict[int, 
     for i, c in enumerate(cells):
         if c.shape.kind != "truncated-sphere":
             continue
-        feet = groups[int(Tag.FOOTPRINT) + i]
+        feet = body_surfaces[i][1]
         edges = {abs(e[1]) for e in gmsh.model.getBoundary([(dim - 1, f) for f in feet], combined=True,
                                                            oriented=False)}
         wedge = field.add("Distance")
@@ -293,10 +321,12 @@ def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
             fluid = [t for _, t in children[0] if t not in inside]
             if not fluid or any(not ch for ch in cell_children):
                 raise MeshError("gmsh fragments lost the fluid or a cell: check the cell positions")
-            groups = _classify_boundary(gmsh, scene, cells, cell_children, fluid)
+            fluid += [t for i in scene.fluid_cells for t in cell_children[i]]
+            body_surfaces = _body_surfaces(gmsh, dim, cell_children, 1e-6 * max(box.length_um, box.height_um))
+            groups = _classify_boundary(gmsh, scene, body_surfaces, fluid)
             gmsh.model.addPhysicalGroup(dim, fluid, int(Tag.FLUID), name="fluid")
-            for i, ch in enumerate(cell_children):
-                gmsh.model.addPhysicalGroup(dim, ch, int(Tag.CELL) + i, name=f"cell_{i}")
+            for i, body in enumerate(scene.solid_indices):
+                gmsh.model.addPhysicalGroup(dim, cell_children[body], int(Tag.CELL) + i, name=f"cell_{i}")
             for tag, entities in sorted(groups.items()):
                 if tag >= Tag.CELL:
                     base = Tag(tag - (tag - 100) % 100)
@@ -304,7 +334,7 @@ def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
                 else:
                     name = Tag(tag).name.lower()
                 gmsh.model.addPhysicalGroup(dim - 1, entities, tag, name=name)
-            _size_fields(gmsh, scene, cells, groups)
+            _size_fields(gmsh, scene, cells, body_surfaces)
             gmsh.option.setNumber("Mesh.Algorithm", 6)
             gmsh.option.setNumber("Mesh.Algorithm3D", 1)
             gmsh.model.mesh.generate(dim)
@@ -317,4 +347,5 @@ def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
         if initialized_here:
             gmsh.finalize()
     mesh_time = time.perf_counter() - started
-    return CellMesh(data.mesh, data.cell_tags, data.facet_tags, cells, dim, num_elements, mesh_time)
+    solid_cells = tuple(cells[i] for i in scene.solid_indices)
+    return CellMesh(data.mesh, data.cell_tags, data.facet_tags, solid_cells, dim, num_elements, mesh_time)

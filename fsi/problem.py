@@ -26,6 +26,8 @@ CELL_VOLUME_UM3 = 2.0 / 3.0 * math.pi * HEMISPHERE_RADIUS_UM**3
 #: Contact-patch radius of the "sphere" preset. A sphere touching the substrate in a point is a singular
 #: mesh; a patch of 3 µm leaves a fluid wedge of about 22° at the contact line, which meshes cleanly.
 SPHERE_CONTACT_RADIUS_UM = 3.0
+#: Ways to mesh the single-cell reference runs of ψ (:attr:`Scene.reference_mesh`).
+REFERENCE_MESHES = ("shared", "own")
 #: Smallest gap between two cells, or between a cell and a side wall, that the mesher is asked to resolve.
 MIN_GAP_UM = 0.5
 
@@ -438,6 +440,12 @@ class Scene:
     fidelity: Fidelity = Fidelity()
     mesh: MeshLevel | None = None
     origin_um: tuple[float, float] | None = None
+    #: How the single-cell reference runs of ψ are meshed: ``"shared"`` keeps the scene's own mesh with the
+    #: other cells filled with fluid (the mesh around the cell is the same in both runs, so its mesh-to-mesh
+    #: scatter cancels in the ratio); ``"own"`` meshes the lone cell afresh.
+    reference_mesh: str = "shared"
+    #: Indices of cells that are meshed but filled with fluid (set by :meth:`reference_scene`).
+    fluid_cells: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -460,7 +468,19 @@ class Scene:
         if self.dim == 2 and len({c.y_um for c in cells}) > 1:
             raise ProblemError("Scene: 2D is the x–z section, every cell needs the same y_um; "
                                f"got {sorted({c.y_um for c in cells})}")
+        if self.reference_mesh not in REFERENCE_MESHES:
+            raise ProblemError(f"Scene: reference_mesh must be one of {REFERENCE_MESHES}, got {self.reference_mesh!r}")
+        fluid_cells = tuple(sorted({int(i) for i in self.fluid_cells}))
+        if any(not 0 <= i < len(cells) for i in fluid_cells) or len(fluid_cells) >= len(cells):
+            raise ProblemError(f"Scene: fluid_cells {self.fluid_cells!r} must name some, not all, of the "
+                               f"{len(cells)} cells")
+        object.__setattr__(self, "fluid_cells", fluid_cells)
         self._check_placement()
+
+    @property
+    def solid_indices(self) -> tuple[int, ...]:
+        """Indices of the cells that are solid (all but :attr:`fluid_cells`), in the order of their tags."""
+        return tuple(i for i in range(len(self.cells)) if i not in self.fluid_cells)
 
     def placed_cells(self) -> tuple[Cell, ...]:
         """The cells in box coordinates (µm from the inlet-side corner of the substrate)."""
@@ -475,9 +495,15 @@ class Scene:
         return tuple(dataclasses.replace(c, x_um=c.x_um + ox, y_um=c.y_um + oy) for c in self.cells)
 
     def reference_scene(self, index: int) -> Scene:
-        """The same scene with only cell ``index``, at the same box position (for ψ)."""
+        """The same scene with only cell ``index`` solid, at the same box position (for ψ).
+
+        With ``reference_mesh="shared"`` the other cells stay in the mesh, filled with fluid; with
+        ``"own"`` they are left out and the lone cell gets a mesh of its own.
+        """
+        if self.reference_mesh == "shared":
+            return dataclasses.replace(self, fluid_cells=tuple(j for j in range(len(self.cells)) if j != index))
         placed = self.placed_cells()[index]
-        return dataclasses.replace(self, cells=(placed,), origin_um=(0.0, 0.0))
+        return dataclasses.replace(self, cells=(placed,), origin_um=(0.0, 0.0), fluid_cells=())
 
     def _check_placement(self) -> None:
         """Overlaps, gaps too thin to mesh and cells outside the box: one clear error, before gmsh."""

@@ -1,5 +1,6 @@
 """The pair problem as data and its gmsh geometry: presets, inflow conversions, placement errors, tags."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -55,10 +56,21 @@ def test_positions_are_relative_and_references_keep_them():
     scene = Scene(cells=(Cell(0, 0), Cell(25, 10)), dim=3)
     placed = scene.placed_cells()
     assert [(c.x_um, c.y_um) for c in placed] == [(87.5, 95.0), (112.5, 105.0)]
-    ref = scene.reference_scene(1)
-    assert [(c.x_um, c.y_um) for c in ref.placed_cells()] == [(112.5, 105.0)]
+    ref = scene.reference_scene(1)  # the shared mesh: the other cell stays, filled with fluid
+    assert ref.placed_cells() == placed and ref.fluid_cells == (0,) and ref.solid_indices == (1,)
+    own = dataclasses.replace(scene, reference_mesh="own").reference_scene(1)
+    assert [(c.x_um, c.y_um) for c in own.placed_cells()] == [(112.5, 105.0)] and own.fluid_cells == ()
     moved = Scene(cells=(Cell(0, 0),), dim=3, origin_um=(40, 60))
     assert (moved.placed_cells()[0].x_um, moved.placed_cells()[0].y_um) == (40, 60)
+
+
+def test_fluid_cells_and_reference_mesh_are_checked():
+    with pytest.raises(ProblemError, match="reference_mesh"):
+        Scene(cells=(Cell(0, 0), Cell(25, 0)), dim=2, reference_mesh="none")
+    with pytest.raises(ProblemError, match="some, not all"):
+        Scene(cells=(Cell(0, 0), Cell(25, 0)), dim=2, fluid_cells=(0, 1))
+    with pytest.raises(ProblemError, match="some, not all"):
+        Scene(cells=(Cell(0, 0), Cell(25, 0)), dim=2, fluid_cells=(2,))
 
 
 def test_overlap_and_thin_gap_name_the_two_cells():
@@ -126,3 +138,50 @@ def test_3d_cells_abreast_at_a_position_where_an_occ_box_intersection_failed():
     cm = build_cell_mesh(scene)
     assert [(c.x_um, c.y_um) for c in cm.cells] == [(100.0, 87.0), (100.0, 113.0)]
     assert {int(Tag.CELL), int(Tag.CELL) + 1} <= set(np.unique(cm.cell_tags.values).tolist())
+
+
+def test_a_shared_reference_mesh_is_the_scene_mesh_with_the_other_cell_filled_with_fluid():
+    import ufl
+
+    from fsi.geometry import Tag, build_cell_mesh
+
+    scene = Scene(cells=(Cell(0, 0), Cell(25, 0)), dim=2, mesh=MeshLevel.named("coarse", 2))
+    pair, ref = build_cell_mesh(scene), build_cell_mesh(scene.reference_scene(0))
+    # the very same elements and nodes (the mesh around the cell is what cancels in psi)
+    assert ref.num_cells_gmsh == pair.num_cells_gmsh
+    np.testing.assert_array_equal(np.sort(ref.mesh.geometry.x, axis=0), np.sort(pair.mesh.geometry.x, axis=0))
+    assert [c.x_um for c in ref.cells] == [pair.cells[0].x_um]  # one solid cell, tagged 0
+    assert set(np.unique(ref.facet_tags.values).tolist()) == {
+        int(t) for t in (Tag.INLET, Tag.OUTLET, Tag.TOP, Tag.SUBSTRATE, Tag.INTERFACE, Tag.FOOTPRINT)}
+    dx_pair = ufl.Measure("dx", domain=pair.mesh, subdomain_data=pair.cell_tags)
+    dx_ref = ufl.Measure("dx", domain=ref.mesh, subdomain_data=ref.cell_tags)
+    assert _assemble(1.0, dx_ref(Tag.FLUID)) == pytest.approx(
+        _assemble(1.0, dx_pair(Tag.FLUID)) + _assemble(1.0, dx_pair(Tag.CELL + 1)), rel=1e-12)
+    ds_pair = ufl.Measure("ds", domain=pair.mesh, subdomain_data=pair.facet_tags)
+    ds_ref = ufl.Measure("ds", domain=ref.mesh, subdomain_data=ref.facet_tags)
+    # the filled cell's footprint is substrate now
+    assert _assemble(1.0, ds_ref(Tag.SUBSTRATE)) == pytest.approx(
+        _assemble(1.0, ds_pair(Tag.SUBSTRATE)) + 2 * scene.cells[1].shape.footprint_radius_um, rel=1e-12)
+
+
+def _shortest_edge_um(cell_mesh) -> float:
+    msh = cell_mesh.mesh
+    x = msh.geometry.x
+    nodes = msh.geometry.dofmap[:, : msh.topology.dim + 1]  # the vertices of each simplex
+    ends = [(a, b) for a in range(nodes.shape[1]) for b in range(a + 1, nodes.shape[1])]
+    return float(min(np.linalg.norm(x[nodes[:, a]] - x[nodes[:, b]], axis=1).min() for a, b in ends))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_gap_refinement_scales_with_the_mesh_level(dim):
+    # d = 21 µm leaves a 1 µm gap, refined at every level: by the same fraction of the cell size, so that
+    # the levels stay refinements of one another (a fixed size would refine the gap equally at all levels)
+    from fsi.geometry import build_cell_mesh
+    from fsi.problem import MESH_LEVELS
+
+    shortest = {level: _shortest_edge_um(build_cell_mesh(
+        Scene(cells=(Cell(0, 0), Cell(21, 0)), dim=dim, mesh=MeshLevel.named(level, dim))))
+        for level in ("coarse", "default")}
+    ratio = MESH_LEVELS[dim]["coarse"][0] / MESH_LEVELS[dim]["default"][0]
+    assert shortest["coarse"] / shortest["default"] == pytest.approx(ratio, rel=0.3)
+    assert shortest["default"] < 1.0 / 2  # at least ~4 elements across the 1 µm gap at the default level

@@ -81,3 +81,14 @@ def test_mirror_symmetry_in_alpha_3d():
     a, b = psi(result)
     assert a < 1.0
     assert a == pytest.approx(b, abs=0.01)
+
+
+def test_psi_is_stable_when_the_pair_moves_by_less_than_an_element():
+    # an unstructured mesh changes from one placement of the pair to the next; with the reference runs on
+    # the pair's own mesh that scatter cancels in psi (3D coarsest, 5 placements: 0.03 % against 0.2-0.4 %
+    # with a mesh of their own; docs/benchmarks/fsi.md)
+    runs = [psi(simulate(pair(dim=3, level="coarsest", fidelity=NAVIER_STOKES, inflow=Inflow("at-height", 0.2, 10.0),
+                              origin_um=(87.5 + dx, 100.0 + dy)), progress=False))
+            for dx, dy in ((0.0, 0.0), (0.67, 0.41))]
+    assert runs[0] != runs[1]  # a different mesh
+    assert runs[0] == pytest.approx(runs[1], abs=1e-3)
