@@ -724,8 +724,8 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
                        help="3D mesh levels (comma-separated, coarse to fine)")
     bench.add_argument("--distance-um", type=_positive_float, default=25.0, help="pair distance d (um)")
     bench.add_argument("--skip-mpi", action="store_true", help="skip the mpiexec -n 2 speed-up run")
-    bench.add_argument("--mesh-samples", type=int, default=2,
-                       help="meshes per convergence level: the pair moved by less than an element (default 2)")
+    bench.add_argument("--mesh-samples", type=int, default=3,
+                       help="meshes per convergence level: the pair moved by less than an element (default 3)")
 
 
 def _run_simulate(args) -> int:

@@ -418,7 +418,7 @@ def _figure_bytes(fig) -> bytes:
 def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse", "default", "fine", "finer",
                   "finest"), levels_3d=("coarsest", "coarse", "default", "fine"), distance_um: float = 25.0,
                   rung_levels_2d=("coarse", "default", "fine", "finer"), rung_levels_3d=("coarse",),
-                  run_mpi: bool = True, mesh_samples: int = 2, scatter_level_3d: str = "coarse",
+                  run_mpi: bool = True, mesh_samples: int = 3, scatter_level_3d: str = "coarse",
                   scatter_samples: int = 5):
     """Run the benchmark, write CSVs and charts into ``out_dir``; yields one progress line per run.
 
