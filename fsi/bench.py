@@ -286,8 +286,8 @@ def _csv_text(rows: list[dict[str, Any]]) -> str:
 
 
 def plot_convergence(rows: list[dict[str, Any]], summary: list[dict[str, Any]]):
-    """ψ_Mis against the cell element size (every mesh sample, and the level means with their standard
-    errors), and the distance of the means to the estimate (log–log)."""
+    """ψ_Mis against the cell element size, relative to the estimate (every mesh sample, and the level
+    means with their standard errors), and the distance of the means to the estimate (log–log)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -302,11 +302,12 @@ def plot_convergence(rows: list[dict[str, Any]], summary: list[dict[str, Any]]):
         v = np.array([r[q] for r in pts])
         sem = np.nan_to_num(np.array([r[f"{q}_sem"] for r in pts], float))
         label = f"{s['dim']}D {q.replace('psi_mis_', '')}"
-        line = axes[0].errorbar(h, v, yerr=sem, fmt="o-", capsize=3, label=label).lines[0]
+        est = s["extrapolated"]
+        line = axes[0].errorbar(h, 100 * (v - est) / est, yerr=100 * sem / abs(est), fmt="o-", capsize=3,
+                                label=label).lines[0]
         samples = [r for r in rows if r["dim"] == s["dim"]]
-        axes[0].plot([r["cell_size_um"] for r in samples], [r[q] for r in samples], ".", ms=4, alpha=0.5,
-                     color=line.get_color())
-        axes[0].axhline(s["extrapolated"], color=line.get_color(), ls=":", lw=1)
+        axes[0].plot([r["cell_size_um"] for r in samples], [100 * (r[q] - est) / est for r in samples], ".", ms=4,
+                     alpha=0.5, color=line.get_color())
         err = np.abs(v - s["extrapolated"]) / abs(s["extrapolated"])
         keep = err > 0
         if math.isfinite(s["order"]):
@@ -321,7 +322,8 @@ def plot_convergence(rows: list[dict[str, Any]], summary: list[dict[str, Any]]):
     for goal, ls in ((GOALS["default_error_2d"], "--"), (GOALS["default_error_3d"], "-.")):
         axes[1].axhline(goal, color="grey", ls=ls, lw=1)
     samples = max((r["mesh_samples"] for r in levels), default=1)
-    axes[0].set(xscale="log", xlabel="element size at the cells (µm)", ylabel="ψ_Mis",
+    axes[0].axhline(0.0, color="grey", lw=1)
+    axes[0].set(xscale="log", xlabel="element size at the cells (µm)", ylabel="(ψ_Mis − ψ_est) / ψ_est (%)",
                 title=f"pair at d = 25 µm, 0.2 m/s at the cell top ({samples} meshes per level)")
     axes[1].set(xlabel="element size at the cells (µm)", ylabel="|ψ − ψ_est| / ψ_est",
                 title="level means: distance to the estimate (goals dashed)")
