@@ -367,6 +367,7 @@ def _parameters(scene: Scene) -> dict[str, Any]:
         "box_um": [box.length_um, box.width_um, box.height_um],
         "origin_um": list(scene.origin_um) if scene.origin_um is not None else None,
         "cells_box_um": [[c.x_um, c.y_um] for c in scene.placed_cells()],
+        "reference_mesh": scene.reference_mesh,
     }
 
 

@@ -38,6 +38,7 @@ def test_simulate_json_has_every_measurand_and_psi_per_cell(capsys):
     assert params["young_pa"] == 5000
     # the scene's centre sits in the middle of the 200 µm box
     assert params["cells_box_um"] == [[87.5, 100.0], [112.5, 100.0]]
+    assert params["reference_mesh"] == "shared"  # the default, recorded so that the run can be repeated
 
 
 def test_overlapping_cells_fail_in_one_line_before_meshing(capsys):

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from cellmap.atomicio import write_text_atomic  # noqa: E402
 from cellmap.cache import ResultCache  # noqa: E402
-from cellmap.calibration import RUNG_ORDER  # noqa: E402
+from cellmap.calibration import RUNG_ORDER, physics_schema_version  # noqa: E402
 
 
 def collect(cache: ResultCache) -> dict[tuple[int, str, str], list[float]]:
@@ -35,6 +35,8 @@ def collect(cache: ResultCache) -> dict[tuple[int, str, str], list[float]]:
         p = entry.parameters
         if p.get("kind") != "pair-point":
             continue
+        if entry.schema_version != physics_schema_version(p["fidelity"]):
+            continue  # solved by an earlier solver: its time is not what a calibration costs now
         times[(int(p["dim"]), p["mesh"]["name"], p["fidelity"])].append(float(entry.result["wall_time_s"]))
     return times
 
