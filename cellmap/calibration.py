@@ -54,6 +54,8 @@ PHYSICS_SCHEMA_VERSION = PHYSICS_SCHEMA_VERSIONS["navier-stokes"]
 def physics_schema_version(fidelity: str) -> str:
     """The cache schema version of points solved at rung ``fidelity``."""
     return PHYSICS_SCHEMA_VERSIONS[fidelity.split("/")[0]]
+
+
 #: Reference runs of a pair point on the pair's own mesh: its mesh scatter cancels in ψ (docs/benchmarks/fsi.md).
 REFERENCE_MESH = "shared"
 #: Load at which a load-invariant point (Stokes, linear elastic, one-way) is solved (m/s mean inlet velocity).
