@@ -545,9 +545,10 @@ def _psi_grid(points: Mapping[tuple[float, float], dict], distances: Sequence[fl
 def _unresolved_point_measurands(grids: Mapping[str, np.ndarray], dim: int, tolerance: float) -> dict[str, float]:
     """3D σ_zz measurands that have not settled at 1 where ψ_Mis has, with their largest deviation there.
 
-    σ_zz at AP/BP is read 1 nm above the contact line, where the stress is singular; on a 3D mesh its ratio
-    to the reference run swings by ±10 % even where the neighbour is 130 µm away and ψ_Mis is 1 to 0.004.
-    Such a measurand is not resolved by the mesh, and a map that kept it would claim a coverage it does not
+    σ_zz at AP/BP is read 1 nm above the contact line, where the stress is singular. With reference runs on
+    meshes of their own its 3D ratio swung by ±10 % even where the neighbour was 130 µm away and ψ_Mis was 1
+    to 0.004; on the shared reference mesh it settles (within 0.004 in the embedded 3D map). Where it does not,
+    the measurand is not resolved by the mesh, and a map that kept it would claim a coverage it does not
     have. The check is 3D only: in 2D the ratios settle smoothly with distance (ψ_σz,AP 0.97 at 151 µm in the
     embedded 2D map, the slow decay of a 2D disturbance), and that is kept.
     """

@@ -142,6 +142,13 @@ def _spawn(spec: dict[str, Any], *, processes: int = 1, timeout_s: float = 3600.
     return json.loads(lines[-1])
 
 
+def _spawn_sample(spec: dict[str, Any], sample: int, offset: tuple[float, float]) -> dict[str, Any]:
+    """:func:`_spawn` one mesh sample: the pair moved by ``offset`` (µm), recorded in the row."""
+    r = _spawn(spec | {"offset_um": list(offset)})
+    r.pop("offset_um", None)
+    return r | {"mesh_sample": sample, "offset_x_um": offset[0], "offset_y_um": offset[1]}
+
+
 # ----------------------------------------------------------------------------------------------------
 # analysis
 # ----------------------------------------------------------------------------------------------------
@@ -445,11 +452,9 @@ def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse
         for level in levels:
             cell_size_um = MeshLevel.named(level, dim).cell_size_um
             for sample, offset in enumerate(mesh_sample_offsets(mesh_samples, cell_size_um, dim)):
-                r = _spawn(base | {"dim": dim, "level": level, "fidelity": PAIR_FIDELITY, "psi": True,
-                                   "warm": dim == 2, "offset_um": list(offset)})
-                r.update({"cell_size_um": cell_size_um, "mesh_sample": sample, "offset_x_um": offset[0],
-                          "offset_y_um": offset[1]})
-                r.pop("offset_um", None)
+                r = _spawn_sample(base | {"dim": dim, "level": level, "fidelity": PAIR_FIDELITY, "psi": True,
+                                          "warm": dim == 2}, sample, offset)
+                r["cell_size_um"] = cell_size_um
                 rows.append(r)
                 yield (f"{dim}D {level:8s} sample {sample} psi_mis ante {r['psi_mis_ante']:.5f} "
                        f"post {r['psi_mis_post']:.5f} dof {r['fluid_dofs'] + r['solid_dofs']} "
@@ -473,10 +478,8 @@ def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse
             h = MeshLevel.named(scatter_level_3d, 3).cell_size_um
             for reference_mesh in ("own", "shared"):
                 for sample, offset in enumerate(mesh_sample_offsets(scatter_samples, h, 3)):
-                    r = _spawn(base | {"dim": 3, "level": scatter_level_3d, "fidelity": PAIR_FIDELITY, "psi": True,
-                                       "offset_um": list(offset), "reference_mesh": reference_mesh})
-                    r.update({"mesh_sample": sample, "offset_x_um": offset[0], "offset_y_um": offset[1]})
-                    r.pop("offset_um", None)
+                    r = _spawn_sample(base | {"dim": 3, "level": scatter_level_3d, "fidelity": PAIR_FIDELITY,
+                                              "psi": True, "reference_mesh": reference_mesh}, sample, offset)
                     scatter_rows.append(r)
                     yield (f"3D {scatter_level_3d} reference mesh {reference_mesh:6s} sample {sample} psi_mis ante "
                            f"{r['psi_mis_ante']:.5f} post {r['psi_mis_post']:.5f}")
@@ -492,15 +495,12 @@ def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse
                 post = f"post {r['psi_mis_post']:.5f} " if "psi_mis_post" in r else ""
                 yield (f"{dim}D {level:8s} {rung:36s} {post}pair {r['pair_wall_time_s']:.2f} s "
                        f"peak {r['peak_memory_mb']:.0f} MB")
-        top_level = rung_levels[-1]
-        top = next(r for r in rung_rows if r["dim"] == dim and r["level"] == top_level and r["fidelity"] == RUNGS[-1])
-        for r in rung_rows:
-            if r["dim"] == dim and "psi_mis_post" in top:
-                r["error_vs_top"] = abs(r["psi_mis_post"] - top["psi_mis_post"]) / abs(top["psi_mis_post"])
-                one_way = next(x for x in rung_rows if x["dim"] == dim and x["level"] == r["level"]
-                               and x["fidelity"] == RUNGS[2])
-                r["time_over_nh_one_way"] = r["pair_wall_time_s"] / one_way["pair_wall_time_s"]
-            elif r["dim"] == dim:
+        if rung_levels:
+            top = next(r for r in rung_rows if r["dim"] == dim and r["level"] == rung_levels[-1]
+                       and r["fidelity"] == RUNGS[-1])
+            for r in (r for r in rung_rows if r["dim"] == dim):
+                if "psi_mis_post" in top:
+                    r["error_vs_top"] = abs(r["psi_mis_post"] - top["psi_mis_post"]) / abs(top["psi_mis_post"])
                 one_way = next(x for x in rung_rows if x["dim"] == dim and x["level"] == r["level"]
                                and x["fidelity"] == RUNGS[2])
                 r["time_over_nh_one_way"] = r["pair_wall_time_s"] / one_way["pair_wall_time_s"]

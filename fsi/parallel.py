@@ -1,8 +1,9 @@
 """Failing cleanly under ``mpiexec``.
 
-:func:`find_mpiexec` finds the launcher. A Python exception on one MPI rank ends that rank, while the others wait in the next collective call
-for ever. :func:`abort_all_ranks` ends every rank of ``MPI.COMM_WORLD`` instead, with an exit code. It
-imports nothing: when mpi4py was never loaded the run is serial and there is nothing to end.
+:func:`find_mpiexec` finds the launcher. A Python exception on one MPI rank ends that rank, while the
+others wait in the next collective call for ever. :func:`abort_all_ranks` ends every rank of
+``MPI.COMM_WORLD`` instead, with an exit code. It imports nothing: when mpi4py was never loaded the run is
+serial and there is nothing to end.
 """
 
 from __future__ import annotations
