@@ -41,7 +41,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
 import basix
 import numpy as np
 import ufl

@@ -65,7 +65,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import dolfinx_solver  # noqa: F401  (must precede dolfinx: it locates the MPI library)
+import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
 import basix.ufl
 import numpy as np
 import ufl

@@ -290,7 +290,7 @@ def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
     """
     import time
 
-    import dolfinx_solver  # noqa: F401  (finds the MPI library before dolfinx is imported)
+    import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache)
     import gmsh
     from dolfinx.io import gmsh as gmshio
     from mpi4py import MPI

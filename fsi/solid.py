@@ -44,7 +44,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
 import basix.ufl
 import numpy as np
 import ufl

@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-import dolfinx_solver  # noqa: F401  (must precede dolfinx)
+import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
 import gmsh
 import numpy as np
 from dolfinx import mesh as dmesh
