@@ -135,10 +135,29 @@ def arbitrary_cell(n_per_mm2: float, pair_map: PairMap, *, threshold: float = DE
     has reached 1 there; otherwise they raise :class:`CoverageError`, as do neighbours below its smallest
     distance or at angles it does not cover.
     """
-    threshold = _check_threshold(threshold)
     k = cells_per_side(n_per_mm2)
-    spacing = 1000.0 / k
+    return grid_cell_at_spacing(1000.0 / k, pair_map, threshold=threshold, flow_angle_deg=flow_angle_deg,
+                                measurand=measurand)
+
+
+def grid_cell_at_spacing(spacing_um: float, pair_map: PairMap, *, threshold: float = DEFAULT_THRESHOLD,
+                         flow_angle_deg: float = 0.0, measurand: str = "psi_mis") -> ArbitraryCell:
+    """:func:`arbitrary_cell` of an infinite square grid of any spacing (µm), not only square numbers per mm².
+
+    Examples
+    --------
+    >>> from models.pair_map import synthetic_pair_map
+    >>> cell = grid_cell_at_spacing(20.0, synthetic_pair_map())
+    >>> cell.n_per_mm2, int(cell.counted.sum()) > 0
+    (2500.0, True)
+    """
+    threshold = _check_threshold(threshold)
+    spacing = float(spacing_um)
+    if not (math.isfinite(spacing) and spacing > 0):
+        raise ModelError(f"grid spacing must be a positive number of µm, got {spacing_um!r}")
     reach = int(math.floor(pair_map.d_max_um / spacing)) + 1
+    if reach > 2000:
+        raise ModelError(f"grid spacing {spacing:g} µm is too small for a map reaching {pair_map.d_max_um:g} µm")
     r = np.arange(-reach, reach + 1)
     ox, oy = np.meshgrid(r, r, indexing="ij")
     offsets = np.column_stack([ox.ravel(), oy.ravel()])
@@ -153,14 +172,104 @@ def arbitrary_cell(n_per_mm2: float, pair_map: PairMap, *, threshold: float = DE
     try:
         psi_pair = pair_map(d, alpha, measurand)
     except CoverageError as exc:
-        raise CoverageError(f"arbitrary cell at {n_per_mm2:g} cells/mm² (d_grid {spacing:.4g} µm): {exc}") from None
+        density = 1e6 / spacing**2
+        raise CoverageError(f"arbitrary cell at {density:.6g} cells/mm² (d_grid {spacing:.4g} µm): {exc}") from None
     counted = psi_pair < threshold
     order = np.lexsort((alpha, d))
-    return ArbitraryCell(n_per_mm2=float(k * k), threshold=threshold,
+    return ArbitraryCell(n_per_mm2=1e6 / spacing**2, threshold=threshold,
                          psi=float(np.prod(psi_pair[counted])) if counted.any() else 1.0,
                          offsets=offsets[order], d_um=d[order], alpha_deg=alpha[order], psi_pair=psi_pair[order],
                          counted=counted[order])
 
 
-__all__ = ["CONFLUENT_PER_MM2", "DIAG_COUNTS", "ArbitraryCell", "GridDensity", "arbitrary_cell", "cells_per_side",
-           "density_table", "diagonal_pairs", "grid_density"]
+@dataclass(frozen=True, eq=False)
+class LocalDensity:
+    """Each cell's local density from its Voronoi cell clipped by the field of view.
+
+    Attributes
+    ----------
+    density_per_mm2 : ndarray (n,)
+        1 / (area of the cell's Voronoi region inside the field), in cells per mm².
+    area_um2 : ndarray (n,)
+        That area (µm²).
+    at_border : ndarray (n,) of bool
+        The region was cut by the field's edge: the layer goes on beyond the image, so the area is too small
+        and the density too high for that cell.
+    """
+
+    density_per_mm2: np.ndarray
+    area_um2: np.ndarray
+    at_border: np.ndarray
+
+
+def local_density(positions_um, bounds_um) -> LocalDensity:
+    """Local density of every cell: the inverse area of its Voronoi region clipped by the field of view.
+
+    The Voronoi region of a cell is the part of the plane nearer to it than to any other cell; on a square
+    grid of spacing s it is the s × s square, so a perfect grid gives its density exactly. The regions are
+    clipped by the field's rectangle (the cells are mirrored across its four edges, which makes every region
+    finite and its edges the field's own), and regions cut by an edge are flagged.
+
+    Parameters
+    ----------
+    positions_um : array (n, 2)
+        Cell centres (µm), all inside ``bounds_um``; duplicates are an error.
+    bounds_um : (x_min, y_min, x_max, y_max)
+        The field of view (µm), e.g. the image's extent.
+
+    Examples
+    --------
+    >>> g = np.stack(np.meshgrid(np.arange(5) * 20.0 + 10, np.arange(5) * 20.0 + 10), -1).reshape(-1, 2)
+    >>> est = local_density(g, (0, 0, 100, 100))
+    >>> float(est.density_per_mm2[12]), bool(est.at_border[12]), bool(est.at_border[0])
+    (2500.0, False, True)
+    """
+    from scipy.spatial import Voronoi
+
+    pts = np.asarray(positions_um, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] == 0 or not np.all(np.isfinite(pts)):
+        raise ModelError(f"positions must be a non-empty (n, 2) array of finite µm, got shape {pts.shape}")
+    x0, y0, x1, y1 = (float(v) for v in bounds_um)
+    if not (x1 > x0 and y1 > y0):
+        raise ModelError(f"field bounds must be (x_min, y_min, x_max, y_max) with max > min, got {bounds_um!r}")
+    tol = 1e-9 * max(x1 - x0, y1 - y0)
+    if np.any(pts[:, 0] < x0 - tol) or np.any(pts[:, 0] > x1 + tol) or np.any(pts[:, 1] < y0 - tol) \
+            or np.any(pts[:, 1] > y1 + tol):
+        raise ModelError("every cell must lie inside the field bounds to estimate its local density")
+    n = pts.shape[0]
+    if n == 1:
+        area = np.array([(x1 - x0) * (y1 - y0)])
+        return LocalDensity(density_per_mm2=1e6 / area, area_um2=area, at_border=np.array([True]))
+    mirrored = [pts, np.column_stack([2 * x0 - pts[:, 0], pts[:, 1]]), np.column_stack([2 * x1 - pts[:, 0], pts[:, 1]]),
+                np.column_stack([pts[:, 0], 2 * y0 - pts[:, 1]]), np.column_stack([pts[:, 0], 2 * y1 - pts[:, 1]])]
+    try:
+        vor = Voronoi(np.concatenate(mirrored))
+    except Exception as exc:  # qhull: all cells on a line with its mirrors, or duplicates
+        raise ModelError(f"cannot build the Voronoi regions of the cells: {str(exc).splitlines()[0]}") from None
+    # each ridge between cells i and j with vertices a, b adds the triangles (i, a, b) and (j, a, b) to their
+    # regions; a region cut by the field's edge has a ridge with a mirror image of some cell
+    ridge_pts = vor.ridge_points
+    ridge_vs = np.asarray(vor.ridge_vertices)
+    mine = (ridge_pts < n).any(axis=1)
+    ridge_pts, ridge_vs = ridge_pts[mine], ridge_vs[mine]
+    if np.any(ridge_vs < 0):
+        raise ModelError("a cell has an unbounded Voronoi region (duplicate positions?)")
+    va, vb = vor.vertices[ridge_vs[:, 0]], vor.vertices[ridge_vs[:, 1]]
+    area = np.zeros(n)
+    for side in (0, 1):
+        owner = ridge_pts[:, side]
+        own = owner < n
+        q = vor.points[owner[own]]
+        tri = 0.5 * np.abs((va[own, 0] - q[:, 0]) * (vb[own, 1] - q[:, 1])
+                           - (vb[own, 0] - q[:, 0]) * (va[own, 1] - q[:, 1]))
+        area += np.bincount(owner[own], weights=tri, minlength=n)
+    at_border = np.zeros(n, dtype=bool)
+    cut = (ridge_pts >= n).any(axis=1)
+    at_border[ridge_pts[cut].min(axis=1)] = True
+    if np.any(area <= 0):
+        raise ModelError("two cells share one position: their Voronoi regions have no area (merge duplicates first)")
+    return LocalDensity(density_per_mm2=1e6 / area, area_um2=area, at_border=at_border)
+
+
+__all__ = ["CONFLUENT_PER_MM2", "DIAG_COUNTS", "ArbitraryCell", "GridDensity", "LocalDensity", "arbitrary_cell",
+           "cells_per_side", "density_table", "diagonal_pairs", "grid_cell_at_spacing", "grid_density", "local_density"]

@@ -3,8 +3,8 @@
 Each trial starts from an empty finite-element JIT folder and an empty result cache, as on a new machine: a 2D
 ``cellmap calibrate --mesh coarsest`` (3 points) is killed after a uniformly random delay with a random signal
 (SIGKILL, SIGTERM or SIGINT), then the same command runs again to the end. A trial passes when the rerun exits 0,
-its map equals the uninterrupted reference map, every cache entry reads back whole and no compile is left
-unfinished. The trial also records whether the kill came while a module was being compiled (the moment that
+its map equals the uninterrupted reference map, and a later run with an empty result cache (which needs every
+compiled module) exits 0 and leaves no compile unfinished. The trial also records whether the kill came while a module was being compiled (the moment that
 used to poison the cache) and whether the rerun had to redo a compile left by the dead process.
 
 Writes ``kill_bench.csv`` here. Run from the project root:
@@ -73,9 +73,14 @@ def run_trial(trial: int, delay_s: float, sig: signal.Signals, reference: PairMa
             row["error"] = rerun.stderr.strip().splitlines()[-1][:200] if rerun.stderr.strip() else ""
         entries = list(ResultCache(tmp / "cache").entries())
         row["cache_entries"] = len(entries)
+        # a rerun served from the cache may not need the module the kill left unfinished; a later run with
+        # an empty result cache needs every module, so any poisoned one would fail it
+        later = subprocess.run(calibrate_command(tmp / "cache-later", tmp / "later.csv"), cwd=ROOT, env=env,
+                               capture_output=True, text=True)
+        row["later_run_exit"] = later.returncode
         row["unfinished_after"] = len(unfinished_compiles(tmp / "jit"))
         row["passed"] = (rerun.returncode == 0 and row.get("max_psi_difference", 1.0) < 1e-9
-                         and row["unfinished_after"] == 0)
+                         and later.returncode == 0 and row["unfinished_after"] == 0)
         return row
 
 
@@ -87,6 +92,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=HERE / "kill_bench.csv")
     args = parser.parse_args()
     rng = random.Random(args.seed)
+    # a shell's background job starts with SIGINT ignored, and children inherit that; a handler is reset to
+    # the default on exec, so the runs under test take Ctrl-C as a user's terminal gives it
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     with tempfile.TemporaryDirectory() as tmp:
         env = os.environ | {"CELLMAP_JIT_DIR": str(Path(tmp) / "jit")}
         subprocess.run(calibrate_command(Path(tmp) / "cache", Path(tmp) / "ref.csv"), cwd=ROOT, env=env,
