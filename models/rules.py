@@ -137,9 +137,10 @@ class _PairEvaluator:
     """psi for both directions of undirected pairs (i, j), in chunks on a small thread pool."""
 
     def __init__(self, pts: np.ndarray, pair_map: PairMap, flow_angle_deg: float, measurand: str,
-                 workers: int) -> None:
+                 workers: int, radius_scale: np.ndarray | None = None) -> None:
         self.pts = pts
         self.map = pair_map
+        self.radius_scale = radius_scale  # each cell's footprint radius over the map's, or None
         self.flow_unit = (np.cos(np.radians(flow_angle_deg)), np.sin(np.radians(flow_angle_deg)))
         self.measurand = measurand
         self.workers = max(1, int(workers))
@@ -148,6 +149,8 @@ class _PairEvaluator:
         dx = self.pts[j, 0] - self.pts[i, 0]
         dy = self.pts[j, 1] - self.pts[i, 1]
         d = np.sqrt(dx * dx + dy * dy)
+        if self.radius_scale is not None:  # the map in units of the pair's mean footprint radius
+            d = d / (0.5 * (self.radius_scale[i] + self.radius_scale[j]))
         # direction from the observed cell i to its neighbour j against the flow, folded to 0..180° by
         # the mirror symmetry: atan2(|cross|, dot) is accurate at 0° and 180° (aligned rows)
         fx, fy = self.flow_unit
@@ -507,10 +510,44 @@ def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_m
                           "never extrapolates")
 
 
+def _radius_scale(radii_um, pair_map: PairMap, n: int) -> np.ndarray | None:
+    """Each cell's footprint radius over the map's, checked; None without radii."""
+    if radii_um is None:
+        return None
+    radii = np.asarray(radii_um, dtype=float)
+    if radii.shape != (n,):
+        raise ModelError(f"radii_um must hold one radius per cell ({n}), got shape {radii.shape}")
+    if not np.all(np.isfinite(radii)) or np.any(radii <= 0):
+        raise ModelError("radii_um must be positive and finite (µm)")
+    if pair_map.footprint_radius_um is None:
+        raise ModelError("cells of their own sizes need a pair map that records its footprint_radius_um")
+    return radii / float(pair_map.footprint_radius_um)
+
+
+def _check_min_scaled_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_map: PairMap,
+                               scale: np.ndarray) -> None:
+    """LayoutError when a pair, in units of its mean radius, is closer than the map's smallest distance."""
+    limit = pair_map.d_min_um * (1 - 1e-9)
+    close = tree.query_pairs(limit * float(scale.max()), output_type="ndarray")
+    if not close.size:
+        return
+    d = np.hypot(*(pts[close[:, 1]] - pts[close[:, 0]]).T)
+    r_pair = 0.5 * (scale[close[:, 0]] + scale[close[:, 1]])
+    bad = d / r_pair < limit
+    if np.any(bad):
+        a, b = close[bad][0]
+        r_um = float(pair_map.footprint_radius_um)
+        raise LayoutError(f"cells in rows {rows[a]} and {rows[b]} are {float(np.hypot(*(pts[b] - pts[a]))):.4g} µm apart "
+                          f"with footprint radii {scale[a] * r_um:.4g} and {scale[b] * r_um:.4g} µm: closer in units of "
+                          f"radius than the pair map's smallest distance ({pair_map.d_min_um:g} µm at {r_um:g} µm, "
+                          f"{int(bad.sum())} such pairs); the map never extrapolates")
+
+
 def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
-              progress: Callable[[str], None] | None = None, state: bool = True) -> InfluenceResult:
+              progress: Callable[[str], None] | None = None, state: bool = True,
+              radii_um=None) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -540,6 +577,13 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         Also find every cell's neighbours inside its critical area (``n_relevant``, ``influenced``). Only
         ``rules=("nearest",)`` can skip it (``state=False``: both fields are None), saving the pass over all
         pairs within the critical radius.
+    radii_um : array (n,), optional
+        Each cell's footprint radius (µm), for cells that differ from the map's (crowded cells with
+        footprints limited by their neighbours, or another cell size). A pair is then looked up at the same
+        distance in units of radius, d · r_map / r_pair, with r_pair the mean radius of its two cells and
+        r_map the map's ``footprint_radius_um``: the map read as the dimensionless ψ(d/r, α) of its shape.
+        That is exact when the flow has the map's Reynolds number at the cell's size (the caller's to
+        check); without ``radii_um`` every cell is the map's own.
 
     Examples
     --------
@@ -574,9 +618,17 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     m = pts.shape[0]
     if m < rep.size:
         tree = cKDTree(pts)
-    _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
-                        np.inf if knn is None else knn[2])
-    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers)
+    scale = _radius_scale(radii_um, pair_map, rep.size)
+    reach_factor = 1.0
+    if scale is None:
+        _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
+                            np.inf if knn is None else knn[2])
+    else:
+        scale = scale[unique_rows]
+        reach_factor = float(scale.max())
+        _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
+    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers, scale)
+    beyond_reach = "raise" if scale is None else "nan"  # scaled pairs found within reach may lie beyond the map
     psi_u: dict[str, np.ndarray] = {}
     nb_u: dict[str, Neighbours] = {}
     needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
@@ -591,8 +643,8 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     n_relevant = None
     if needs_pairs:
         area = critical_area(pair_map, threshold=threshold, measurand=measurand)
-        crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05)
-        radius = pair_map.d_max_um if "product" in rules else crit_radius
+        crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05) * reach_factor
+        radius = pair_map.d_max_um * reach_factor if "product" in rules else crit_radius
         pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
         i, j = pairs[:, 0], pairs[:, 1]
         want_product = "product" in rules
@@ -629,7 +681,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
                 crit["j_f"].append(jj[rf])
                 crit["i_b"].append(ii[rb])
 
-        evaluate.stream(i, j, consume)
+        evaluate.stream(i, j, consume, beyond=beyond_reach)
 
         def cat(parts, dtype):
             return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
