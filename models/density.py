@@ -23,7 +23,7 @@ import numpy as np
 
 from models.critical import DEFAULT_THRESHOLD, _check_threshold
 from models.errors import CoverageError, ModelError
-from models.pair_map import PairMap
+from models.pair_map import PairMap, fold_alpha_deg
 
 DIAG_COUNTS = ("paper", "exact")
 CONFLUENT_PER_MM2 = 2500.0
@@ -182,6 +182,47 @@ def grid_cell_at_spacing(spacing_um: float, pair_map: PairMap, *, threshold: flo
                          counted=counted[order])
 
 
+def grid_psi_at_spacings(spacings_um, pair_map: PairMap, *, threshold: float = DEFAULT_THRESHOLD,
+                         flow_angle_deg: float = 0.0, measurand: str = "psi_mis") -> np.ndarray:
+    """:func:`grid_cell_at_spacing`'s ψ for many spacings at once (the same neighbours, the same products).
+
+    One set of grid offsets serves every spacing (their angles do not depend on it), so the pair factors of
+    all spacings come from one vectorised map evaluation. NaN where a counted neighbour has no known factor.
+
+    >>> from models.pair_map import synthetic_pair_map
+    >>> m = synthetic_pair_map()
+    >>> bool(np.isclose(grid_psi_at_spacings([20.0], m)[0], grid_cell_at_spacing(20.0, m).psi))
+    True
+    """
+    threshold = _check_threshold(threshold)
+    s = np.asarray(spacings_um, dtype=float).ravel()
+    if not np.all(np.isfinite(s)) or np.any(s <= 0):
+        raise ModelError("grid spacings must be positive and finite (µm)")
+    if s.size == 0:
+        return np.empty(0)
+    d_max = pair_map.d_max_um
+    reach = int(math.floor(d_max / s.min())) + 1
+    if reach > 2000:
+        raise ModelError(f"grid spacing {s.min():g} µm is too small for a map reaching {d_max:g} µm")
+    r = np.arange(-reach, reach + 1)
+    ox, oy = np.meshgrid(r, r, indexing="ij")
+    offsets = np.column_stack([ox.ravel(), oy.ravel()])
+    offsets = offsets[np.any(offsets != 0, axis=1)]
+    norm = np.hypot(offsets[:, 0], offsets[:, 1])
+    alpha = np.mod(np.degrees(np.arctan2(offsets[:, 1].astype(float), offsets[:, 0].astype(float)))
+                   - flow_angle_deg, 360.0)
+    d = s[:, None] * norm[None, :]
+    keep = d <= d_max * (1 + 1e-12)
+    lone = ~keep.any(axis=1)  # sparse grid: even the lateral neighbours lie beyond the map
+    keep[lone] = (norm == 1)[None, :]
+    rows, cols = np.nonzero(keep)
+    psi_pair = pair_map.evaluate_folded(d[rows, cols], fold_alpha_deg(alpha[cols]), measurand, beyond="nan")
+    factor = np.where(np.isnan(psi_pair) | (psi_pair < threshold), psi_pair, 1.0)
+    with np.errstate(divide="ignore"):
+        log_sum = np.bincount(rows, weights=np.log(factor), minlength=s.size)
+    return np.exp(log_sum)
+
+
 @dataclass(frozen=True, eq=False)
 class LocalDensity:
     """Each cell's local density from its Voronoi cell clipped by the field of view.
@@ -272,4 +313,5 @@ def local_density(positions_um, bounds_um) -> LocalDensity:
 
 
 __all__ = ["CONFLUENT_PER_MM2", "DIAG_COUNTS", "ArbitraryCell", "GridDensity", "LocalDensity", "arbitrary_cell",
-           "cells_per_side", "density_table", "diagonal_pairs", "grid_cell_at_spacing", "grid_density", "local_density"]
+           "cells_per_side", "density_table", "diagonal_pairs", "grid_cell_at_spacing", "grid_density", "grid_psi_at_spacings",
+           "local_density"]

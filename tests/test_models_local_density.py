@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from models.density import arbitrary_cell, grid_cell_at_spacing, local_density
-from models.errors import ModelError
+from models.errors import CoverageError, ModelError
 from models.pair_map import synthetic_pair_map
 
 
@@ -69,3 +69,14 @@ def test_the_grid_model_is_continuous_in_spacing_and_shields_more_when_denser():
     assert np.all(np.diff(psi) >= -1e-12)  # sparser: never more shielded
     with pytest.raises(ModelError, match="positive"):
         grid_cell_at_spacing(0.0, m)
+
+
+def test_the_vectorised_grid_model_equals_the_one_cell_version():
+    from models.density import grid_psi_at_spacings
+
+    m = synthetic_pair_map(d_min_um=10.0, d_max_um=60.0)
+    spacings = np.concatenate([np.linspace(10.0, 70.0, 121), [61.0, 90.0]])
+    one = [grid_cell_at_spacing(s, m, flow_angle_deg=20.0).psi for s in spacings]
+    np.testing.assert_allclose(grid_psi_at_spacings(spacings, m, flow_angle_deg=20.0), one, rtol=1e-12)
+    with pytest.raises(CoverageError):  # closer than the map reaches: an error in both, never a number
+        grid_psi_at_spacings([5.5], m)

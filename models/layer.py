@@ -1,0 +1,226 @@
+"""Every cell of a layer answered: ψ by the pair rules, the crowded model or the density model, and why.
+
+One step from positions and preset footprints to per-cell ψ (numpy and scipy only):
+
+1. footprints limited by the neighbours (:func:`models.crowding.crowded_footprints`); overlapping cells
+   (nuclei closer than two smallest footprints) are left out and say so;
+2. ψ of every other cell by the chosen pair rule (:func:`models.rules.influence`), each pair read from the
+   map in units of its mean footprint radius, so crowded cells are answered at the closest distance the pair
+   data reach in units of radius instead of being blanks;
+3. each cell's local density (Voronoi region in the field, :func:`models.density.local_density`) and the
+   square-grid model's ψ of an arbitrary cell at that density (SPEC §5), with the footprints of a grid that
+   dense limited by the same crowding rule.
+
+``psi_model`` says which model answered each cell:
+
+``pair-rules``
+    The cell and every neighbour that counted have the map's own footprint: the pair data as calibrated.
+``crowded``
+    The cell's footprint or a counted neighbour's was limited by its neighbours.
+``scaled``
+    Nothing was clipped, but the footprints differ from the map's (another cell size): the map read in units
+    of radius.
+``density``
+    The main ψ is the density model's (``rule="density"``).
+``none: <reason>``
+    No ψ, and why (an overlap, a partner beyond pair data that have not reached 1, ...).
+
+Reading the map in units of radius is exact where the flow around the cell has the map's Reynolds number;
+``reynolds_ratio`` is (r / r_map)², the factor between a cell's Re and the map's at the same wall shear
+rate, so the caller can say how far the scene is from the data.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.critical import DEFAULT_THRESHOLD
+from models.crowding import MIN_FOOTPRINT_RADIUS_UM, contact_ratio_of, crowded_footprints
+from models.density import grid_psi_at_spacings, local_density
+from models.errors import CoverageError, ModelError
+from models.pair_map import PairMap
+from models.rules import RULES, influence
+
+LAYER_RULES = (*RULES, "density")
+DENSITY_TABLE_RTOL = 5e-4
+"""Relative step of the spacing table behind the per-cell density model (ψ exact at its nodes)."""
+
+
+@dataclass(frozen=True, eq=False)
+class LayerPsi:
+    """Per-cell result of :func:`layer_psi` (arrays in the order of the input positions).
+
+    Attributes
+    ----------
+    psi : ndarray (n,)
+        ψ by the chosen rule (NaN where ``psi_model`` starts with ``none``).
+    psi_model : ndarray (n,) of str
+        Which model answered (see the module docstring).
+    footprint_radius_um, preset_radius_um, nearest_um : ndarray (n,)
+        Modelled and preset footprint radii and the nearest-neighbour distance (µm).
+    clipped, overlapping : ndarray (n,) of bool
+        Footprint limited by a neighbour; overlap with a neighbour (no ψ).
+    n_relevant : ndarray (n,) of int
+        Neighbours inside the critical area (the pair rules; 0 where no ψ).
+    influenced : ndarray (n,) of bool
+    density_per_mm2, psi_density : ndarray (n,)
+        Local density (cells/mm²) and the square-grid model's ψ at it.
+    density_at_border : ndarray (n,) of bool
+        The cell's Voronoi region was cut by the field edge (density overestimated).
+    reynolds_ratio : ndarray (n,)
+        (footprint radius / map's footprint radius)²: the cell's Re over the map's at the same shear rate.
+    notes : tuple of str
+    """
+
+    psi: np.ndarray
+    psi_model: np.ndarray
+    footprint_radius_um: np.ndarray
+    preset_radius_um: np.ndarray
+    nearest_um: np.ndarray
+    clipped: np.ndarray
+    overlapping: np.ndarray
+    n_relevant: np.ndarray
+    influenced: np.ndarray
+    density_per_mm2: np.ndarray
+    psi_density: np.ndarray
+    density_at_border: np.ndarray
+    reynolds_ratio: np.ndarray
+    rule: str
+    contact_ratio: float
+    notes: tuple[str, ...]
+
+    def counts(self) -> dict[str, int]:
+        """How many cells each model answered (``none: ...`` reasons counted apart)."""
+        values, n = np.unique(self.psi_model, return_counts=True)
+        return {str(v): int(c) for v, c in zip(values, n)}
+
+
+def density_psi(density_per_mm2, pair_map: PairMap, *, preset_radius_um: float, threshold: float = DEFAULT_THRESHOLD,
+                flow_angle_deg: float = 0.0, measurand: str = "psi_mis") -> np.ndarray:
+    """The square-grid model's ψ of an arbitrary cell at each density (cells/mm²), crowding included.
+
+    A grid of spacing s = 1000/√n µm has footprints min(r_preset, s / c) (the crowding rule), and its pairs
+    are read from the map in units of that radius. Densities are looked up in a table of spacings
+    :data:`DENSITY_TABLE_RTOL` apart (nearest node), so a million cells cost a few hundred grid evaluations.
+
+    >>> from models.pair_map import synthetic_pair_map
+    >>> m = synthetic_pair_map(d_min_um=21.0, d_max_um=80.0)
+    >>> psi = density_psi([100.0, 2500.0, 10000.0], m, preset_radius_um=10.0)
+    >>> bool(psi[0] > psi[1] > psi[2] - 1e-12), bool(np.isfinite(psi).all())
+    (True, True)
+    """
+    n = np.asarray(density_per_mm2, dtype=float)
+    if not np.all(np.isfinite(n)) or np.any(n <= 0):
+        raise ModelError("densities must be positive and finite (cells/mm²)")
+    if pair_map.footprint_radius_um is None:
+        raise ModelError("the density model on crowded grids needs a pair map with its footprint_radius_um")
+    r_map = float(pair_map.footprint_radius_um)
+    c = contact_ratio_of(pair_map.d_min_um, r_map)
+    spacing = 1000.0 / np.sqrt(n)
+    step = math.log1p(DENSITY_TABLE_RTOL)
+    index = np.rint(np.log(spacing) / step).astype(np.int64)
+    nodes, inverse = np.unique(index, return_inverse=True)
+    s = np.exp(nodes * step)
+    r = np.minimum(float(preset_radius_um), s / c)
+    possible = r >= MIN_FOOTPRINT_RADIUS_UM  # denser than that: no cells of that size fit
+    values = np.full(nodes.size, np.nan)
+    values[possible] = grid_psi_at_spacings(s[possible] * r_map / r[possible], pair_map, threshold=threshold,
+                                            flow_angle_deg=flow_angle_deg, measurand=measurand)
+    return values[inverse.ravel()]
+
+
+def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, rule: str = "critical",
+              flow_angle_deg: float = 0.0, threshold: float = DEFAULT_THRESHOLD, measurand: str = "psi_mis",
+              min_radius_um: float = MIN_FOOTPRINT_RADIUS_UM, workers: int = 2) -> LayerPsi:
+    """ψ of every cell of a layer (see the module docstring).
+
+    Parameters
+    ----------
+    positions_um : array (n, 2)
+        Cell centres (µm).
+    preset_radius_um : float or array (n,)
+        Footprint of each cell alone (µm).
+    pair_map : PairMap
+        Pair data with their ``footprint_radius_um``.
+    bounds_um : (x_min, y_min, x_max, y_max)
+        The field of view (µm), for the local densities.
+    rule : {"critical", "nearest", "product", "density"}
+        The rule of the main ``psi``.
+
+    Examples
+    --------
+    >>> from models.pair_map import synthetic_pair_map
+    >>> m = synthetic_pair_map(d_min_um=21.0, d_max_um=80.0)
+    >>> r = layer_psi([[20, 50], [35, 50], [150, 50], [151, 50]], 10.0, m, bounds_um=(0, 0, 200, 100))
+    >>> r.psi_model.tolist()
+    ['crowded', 'crowded', 'none: overlaps a cell 1 µm away', 'none: overlaps a cell 1 µm away']
+    """
+    if rule not in LAYER_RULES:
+        raise ModelError(f"unknown rule {rule!r}; expected one of {', '.join(LAYER_RULES)}")
+    pts = np.asarray(positions_um, dtype=float)
+    if pair_map.footprint_radius_um is None:
+        raise ModelError("the pair map does not record its footprint_radius_um, so cells of other sizes or crowded "
+                         "cells cannot be read from it")
+    r_map = float(pair_map.footprint_radius_um)
+    c = contact_ratio_of(pair_map.d_min_um, r_map)
+    feet = crowded_footprints(pts, preset_radius_um, contact_ratio=c, min_radius_um=min_radius_um)
+    n = pts.shape[0]
+    notes: list[str] = []
+    psi_rule = np.full(n, np.nan)
+    n_relevant = np.zeros(n, dtype=int)
+    influenced = np.zeros(n, dtype=bool)
+    model = np.empty(n, dtype=object)
+    for i in np.flatnonzero(feet.overlapping):
+        model[i] = f"none: overlaps a cell {feet.nearest_um[i]:.3g} µm away"
+    keep = np.flatnonzero(~feet.overlapping)
+    own_size = np.isclose(feet.radius_um, r_map, rtol=1e-9, atol=0.0)
+    if keep.size:
+        pair_rule = "critical" if rule == "density" else rule
+        try:
+            result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold,
+                               rules=(pair_rule,), measurand=measurand, neighbours_for=(pair_rule,),
+                               radii_um=feet.radius_um[keep], workers=workers)
+        except CoverageError as exc:
+            raise ModelError(f"the pair data do not cover this layout: {exc}") from None
+        psi_rule[keep] = result.psi[pair_rule]
+        n_relevant[keep] = result.n_relevant
+        influenced[keep] = result.influenced
+        notes += list(result.notes)
+        lists = result.neighbours[pair_rule]
+        for k, i in enumerate(keep):
+            if not np.isfinite(psi_rule[i]):
+                model[i] = "none: a partner lies beyond the pair data, which have not reached psi = 1"
+                continue
+            counted = keep[lists.of(k)]
+            cells = np.concatenate([[i], counted])
+            if feet.clipped[cells].any():
+                model[i] = "crowded"
+            elif own_size[cells].all():
+                model[i] = "pair-rules"
+            else:
+                model[i] = "scaled"
+        if feet.overlapping.any():
+            notes.append(f"{int(feet.overlapping.sum())} cell(s) overlap a neighbour (nearest closer than "
+                         f"{2 * min_radius_um:g} µm): no ψ, and their neighbours' ψ leaves them out")
+    dens = local_density(pts, bounds_um)
+    preset_for_grid = float(np.median(feet.preset_radius_um))
+    psi_density = density_psi(dens.density_per_mm2, pair_map, preset_radius_um=preset_for_grid, threshold=threshold,
+                              flow_angle_deg=flow_angle_deg, measurand=measurand)
+    if rule == "density":
+        main = np.where(feet.overlapping, np.nan, psi_density)
+        for i in keep:
+            model[i] = "density" if np.isfinite(main[i]) else "none: denser than cells can be"
+    else:
+        main = psi_rule
+    return LayerPsi(psi=main, psi_model=model.astype(str), footprint_radius_um=feet.radius_um,
+                    preset_radius_um=feet.preset_radius_um, nearest_um=feet.nearest_um, clipped=feet.clipped,
+                    overlapping=feet.overlapping, n_relevant=n_relevant, influenced=influenced,
+                    density_per_mm2=dens.density_per_mm2, psi_density=psi_density,
+                    density_at_border=dens.at_border, reynolds_ratio=(feet.radius_um / r_map) ** 2, rule=rule,
+                    contact_ratio=c, notes=tuple(notes))
+
+
+__all__ = ["DENSITY_TABLE_RTOL", "LAYER_RULES", "LayerPsi", "density_psi", "layer_psi"]
