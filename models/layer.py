@@ -41,6 +41,7 @@ from models.critical import DEFAULT_THRESHOLD
 from models.crowding import MIN_FOOTPRINT_RADIUS_UM, contact_ratio_of, crowded_footprints
 from models.density import grid_psi_at_spacings, local_density
 from models.errors import CoverageError, ModelError
+from models.family import PairMapFamily
 from models.pair_map import PairMap
 from models.rules import RULES, influence
 
@@ -99,7 +100,7 @@ class LayerPsi:
 
 
 def density_psi(density_per_mm2, pair_map: PairMap, *, preset_radius_um: float, threshold: float = DEFAULT_THRESHOLD,
-                flow_angle_deg: float = 0.0, measurand: str = "psi_mis") -> np.ndarray:
+                flow_angle_deg: float = 0.0, measurand: str = "psi_mis", reynolds: float | None = None) -> np.ndarray:
     """The square-grid model's ψ of an arbitrary cell at each density (cells/mm²), crowding included.
 
     A grid of spacing s = 1000/√n µm has footprints min(r_preset, s / c) (the crowding rule), and its pairs
@@ -127,14 +128,25 @@ def density_psi(density_per_mm2, pair_map: PairMap, *, preset_radius_um: float, 
     r = np.minimum(float(preset_radius_um), s / c)
     possible = r >= MIN_FOOTPRINT_RADIUS_UM  # denser than that: no cells of that size fit
     values = np.full(nodes.size, np.nan)
-    values[possible] = grid_psi_at_spacings(s[possible] * r_map / r[possible], pair_map, threshold=threshold,
-                                            flow_angle_deg=flow_angle_deg, measurand=measurand)
+    scaled = s[possible] * r_map / r[possible]
+    if isinstance(pair_map, PairMapFamily):  # each grid at its own Re, linear between the members around it
+        if reynolds is None:
+            raise ModelError("a family of pair maps needs the scene's reynolds number")
+        k, t = pair_map._bracket(reynolds * (r[possible] / r_map) ** 2)
+        by_member = np.array([grid_psi_at_spacings(scaled, m, threshold=threshold, flow_angle_deg=flow_angle_deg,
+                                                   measurand=measurand) for m in pair_map.members])
+        cols = np.arange(scaled.size)
+        values[possible] = (1 - t) * by_member[k, cols] + t * by_member[k + 1, cols]
+    else:
+        values[possible] = grid_psi_at_spacings(scaled, pair_map, threshold=threshold, flow_angle_deg=flow_angle_deg,
+                                                measurand=measurand)
     return values[inverse.ravel()]
 
 
 def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, rule: str = "critical",
               flow_angle_deg: float = 0.0, threshold: float = DEFAULT_THRESHOLD, measurand: str = "psi_mis",
-              min_radius_um: float = MIN_FOOTPRINT_RADIUS_UM, workers: int = 2) -> LayerPsi:
+              min_radius_um: float = MIN_FOOTPRINT_RADIUS_UM, workers: int = 2,
+              reynolds: float | None = None) -> LayerPsi:
     """ψ of every cell of a layer (see the module docstring).
 
     Parameters
@@ -143,12 +155,14 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
         Cell centres (µm).
     preset_radius_um : float or array (n,)
         Footprint of each cell alone (µm).
-    pair_map : PairMap
-        Pair data with their ``footprint_radius_um``.
+    pair_map : PairMap or PairMapFamily
+        Pair data with their ``footprint_radius_um``; a family is read at each pair's own Re.
     bounds_um : (x_min, y_min, x_max, y_max)
         The field of view (µm), for the local densities.
     rule : {"critical", "nearest", "product", "density"}
         The rule of the main ``psi``.
+    reynolds : float, optional
+        With a family: the scene's cell Reynolds number at the family's footprint radius.
 
     Examples
     --------
@@ -182,7 +196,7 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
         try:
             result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold,
                                rules=(pair_rule,), measurand=measurand, neighbours_for=(pair_rule,),
-                               radii_um=feet.radius_um[keep], workers=workers)
+                               radii_um=feet.radius_um[keep], workers=workers, reynolds=reynolds)
         except CoverageError as exc:
             raise ModelError(f"the pair data do not cover this layout: {exc}") from None
         psi_rule[keep] = result.psi[pair_rule]
@@ -208,7 +222,7 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
     dens = local_density(pts, bounds_um)
     preset_for_grid = float(np.median(feet.preset_radius_um))
     psi_density = density_psi(dens.density_per_mm2, pair_map, preset_radius_um=preset_for_grid, threshold=threshold,
-                              flow_angle_deg=flow_angle_deg, measurand=measurand)
+                              flow_angle_deg=flow_angle_deg, measurand=measurand, reynolds=reynolds)
     if rule == "density":
         main = np.where(feet.overlapping, np.nan, psi_density)
         for i in keep:

@@ -137,10 +137,13 @@ class _PairEvaluator:
     """psi for both directions of undirected pairs (i, j), in chunks on a small thread pool."""
 
     def __init__(self, pts: np.ndarray, pair_map: PairMap, flow_angle_deg: float, measurand: str,
-                 workers: int, radius_scale: np.ndarray | None = None) -> None:
+                 workers: int, radius_scale: np.ndarray | None = None, family=None,
+                 reynolds: float | None = None) -> None:
         self.pts = pts
         self.map = pair_map
         self.radius_scale = radius_scale  # each cell's footprint radius over the map's, or None
+        self.family = family  # a PairMapFamily read at each pair's own Re, or None
+        self.reynolds = reynolds  # the scene's Re at the map's footprint radius
         self.flow_unit = (np.cos(np.radians(flow_angle_deg)), np.sin(np.radians(flow_angle_deg)))
         self.measurand = measurand
         self.workers = max(1, int(workers))
@@ -149,13 +152,18 @@ class _PairEvaluator:
         dx = self.pts[j, 0] - self.pts[i, 0]
         dy = self.pts[j, 1] - self.pts[i, 1]
         d = np.sqrt(dx * dx + dy * dy)
+        r_pair = None
         if self.radius_scale is not None:  # the map in units of the pair's mean footprint radius
-            d = d / (0.5 * (self.radius_scale[i] + self.radius_scale[j]))
+            r_pair = 0.5 * (self.radius_scale[i] + self.radius_scale[j])
+            d = d / r_pair
         # direction from the observed cell i to its neighbour j against the flow, folded to 0..180° by
         # the mirror symmetry: atan2(|cross|, dot) is accurate at 0° and 180° (aligned rows)
         fx, fy = self.flow_unit
         folded = np.degrees(np.arctan2(np.abs(fx * dy - fy * dx), fx * dx + fy * dy))
         # seen from j, the neighbour i lies at alpha + 180°, whose folded angle is 180° - folded
+        if self.family is not None and r_pair is not None:  # Re ∝ r² at the scene's shear rate
+            return self.family.evaluate_both_directions(d, folded, self.reynolds * r_pair * r_pair, self.measurand,
+                                                        beyond=beyond)
         return self.map.evaluate_both_directions(d, folded, self.measurand, beyond=beyond)
 
     def stream(self, i: np.ndarray, j: np.ndarray, consume: Callable, beyond: str = "raise") -> None:
@@ -547,7 +555,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
               progress: Callable[[str], None] | None = None, state: bool = True,
-              radii_um=None) -> InfluenceResult:
+              radii_um=None, reynolds: float | None = None) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -584,6 +592,10 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         r_map the map's ``footprint_radius_um``: the map read as the dimensionless ψ(d/r, α) of its shape.
         That is exact when the flow has the map's Reynolds number at the cell's size (the caller's to
         check); without ``radii_um`` every cell is the map's own.
+    reynolds : float, optional
+        With a :class:`~models.family.PairMapFamily` as ``pair_map``: the scene's cell Reynolds number at the
+        family's footprint radius. Each pair is then read at its own Re, reynolds · (r_pair / r_map)², so
+        crowded (smaller) cells are read at their lower Re.
 
     Examples
     --------
@@ -592,6 +604,13 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     >>> r.psi["nearest"].round(4).tolist()   # psi_ante(20), psi_post(20) psi_ante(20), psi_post(20)
     [0.925, 0.6475, 0.7]
     """
+    from models.family import PairMapFamily
+
+    family = None
+    if isinstance(pair_map, PairMapFamily):
+        if reynolds is None:
+            raise ModelError("a family of pair maps needs the scene's reynolds number")
+        family, pair_map = pair_map, pair_map.at(reynolds)
     pts_in = _validate_positions(positions_um)
     threshold = _check_threshold(threshold)
     if not np.isfinite(flow_angle_deg):
@@ -627,7 +646,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         scale = scale[unique_rows]
         reach_factor = float(scale.max())
         _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
-    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers, scale)
+    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers, scale, family, reynolds)
     beyond_reach = "raise" if scale is None else "nan"  # scaled pairs found within reach may lie beyond the map
     psi_u: dict[str, np.ndarray] = {}
     nb_u: dict[str, Neighbours] = {}
@@ -643,7 +662,9 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     n_relevant = None
     if needs_pairs:
         area = critical_area(pair_map, threshold=threshold, measurand=measurand)
-        crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05) * reach_factor
+        # pairs at their own Re may reach further than the scene's critical area: visit all within the map
+        crit_radius = (pair_map.d_max_um if family is not None and scale is not None
+                       else min(pair_map.d_max_um, area.d_crit_max_um * 1.05)) * reach_factor
         radius = pair_map.d_max_um * reach_factor if "product" in rules else crit_radius
         pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
         i, j = pairs[:, 0], pairs[:, 1]

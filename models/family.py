@@ -1,0 +1,149 @@
+"""A family of pair maps over the cell Reynolds number: pair data for any cell size and any flow.
+
+For one shape ratio h/r, one-way coupling and a linear elastic cell, ψ depends on d/r, α and the cell Reynolds
+number Re = ρ·γ̇·r²/μ only (γ̇ the wall shear rate of the undisturbed flow; tests/test_fsi_scaling.py shows it on
+the solver). So maps of one shape at a few Re serve every footprint size and every flow: a 30 µm cell at 1 Pa and
+a 10 µm cell at 15 Pa are points of one family, and at Re → 0 the family has a Stokes limit that depends on no Re.
+
+:class:`PairMapFamily` holds members on one node grid (same distances, angles and measurands, in units of the
+members' common footprint radius) and interpolates ψ linearly in Re between them, per pair; outside its range of
+Re it refuses (:class:`~models.errors.CoverageError`), it never extrapolates. :func:`reynolds_shear` gives Re.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.errors import CoverageError, ModelError
+from models.pair_map import PairMap
+
+
+def reynolds_shear(wall_shear_stress_pa, radius_um, *, density_kg_m3: float, viscosity_pa_s: float):
+    """Cell Reynolds number ρ·γ̇·r²/μ with γ̇ = τ/μ (τ the wall shear stress).
+
+    >>> round(float(reynolds_shear(14.81357, 10.0, density_kg_m3=993.3, viscosity_pa_s=0.6913e-3)), 3)
+    3.079
+    """
+    tau = np.asarray(wall_shear_stress_pa, dtype=float)
+    r = np.asarray(radius_um, dtype=float) * 1e-6
+    return density_kg_m3 * tau * r * r / (viscosity_pa_s * viscosity_pa_s)
+
+
+@dataclass(frozen=True, eq=False)
+class PairMapFamily:
+    """Pair maps of one shape at several cell Reynolds numbers (``0`` for the Stokes limit).
+
+    Parameters
+    ----------
+    members : sequence of PairMap
+        Maps on one node grid with one ``footprint_radius_um``.
+    reynolds : sequence of float
+        The Re of each member (strictly increasing after sorting; 0 allowed once, for Stokes).
+    """
+
+    members: tuple[PairMap, ...]
+    reynolds: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.members) != len(self.reynolds) or len(self.members) < 2:
+            raise ModelError("a family needs at least two maps, each with its Reynolds number")
+        order = np.argsort(self.reynolds)
+        re = np.asarray(self.reynolds, dtype=float)[order]
+        if not np.all(np.isfinite(re)) or re[0] < 0 or np.any(np.diff(re) <= 0):
+            raise ModelError(f"family Reynolds numbers must be distinct, finite and >= 0, got {list(self.reynolds)}")
+        members = tuple(self.members[i] for i in order)
+        first = members[0]
+        for m in members[1:]:
+            if not (np.array_equal(m.d_um, first.d_um) and np.array_equal(m.alpha_deg, first.alpha_deg)
+                    and set(m.psi) == set(first.psi) and m.footprint_radius_um == first.footprint_radius_um
+                    and m.alpha_coverage == first.alpha_coverage):
+                raise ModelError("the maps of a family must share distances, angles, measurands, coverage and "
+                                 "footprint radius")
+        object.__setattr__(self, "members", members)
+        object.__setattr__(self, "reynolds", tuple(float(v) for v in re))
+
+    @property
+    def d_min_um(self) -> float:
+        return self.members[0].d_min_um
+
+    @property
+    def d_max_um(self) -> float:
+        return self.members[0].d_max_um
+
+    @property
+    def footprint_radius_um(self) -> float | None:
+        return self.members[0].footprint_radius_um
+
+    @property
+    def reaches_one_everywhere(self) -> bool:
+        return all(m.reaches_one_everywhere for m in self.members)
+
+    def at(self, reynolds: float) -> PairMap:
+        """The map at one Re: node values interpolated linearly in Re between the two members around it."""
+        k, t = self._bracket(np.array([float(reynolds)]))
+        a, b = self.members[int(k[0])], self.members[int(k[0]) + 1]
+        w = float(t[0])
+        psi = {name: (1 - w) * a.psi[name] + w * b.psi[name] for name in a.psi}
+        reach = [bool(x and y) for x, y in zip(a.psi_reaches_one, b.psi_reaches_one)]
+        return PairMap(d_um=a.d_um, alpha_deg=a.alpha_deg, psi=psi, psi_reaches_one=reach,
+                       alpha_coverage=a.alpha_coverage, shape=a.shape, footprint_radius_um=a.footprint_radius_um,
+                       stiffness_pa=a.stiffness_pa,
+                       produced_by=f"interpolated in Re at {reynolds:.4g} between family members at "
+                                   f"{self.reynolds[int(k[0])]:.4g} and {self.reynolds[int(k[0]) + 1]:.4g}",
+                       notes=a.notes)
+
+    def _bracket(self, reynolds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        re = np.asarray(self.reynolds)
+        x = np.asarray(reynolds, dtype=float)
+        lo, hi = re[0], re[-1]
+        if x.size and (x.min() < lo * (1 - 1e-9) or x.max() > hi * (1 + 1e-9)):
+            bad = x.min() if x.min() < lo * (1 - 1e-9) else x.max()
+            raise CoverageError(f"cell Reynolds number {bad:.4g} is outside the family's {lo:.4g}..{hi:.4g} "
+                                "(the family never extrapolates in Re)")
+        k = np.clip(np.searchsorted(re, x, side="right") - 1, 0, re.size - 2)
+        t = np.clip((x - re[k]) / (re[k + 1] - re[k]), 0.0, 1.0)
+        return k, t
+
+    def evaluate_both_directions(self, d_um: np.ndarray, alpha_folded_deg: np.ndarray, reynolds: np.ndarray,
+                                 measurand: str = "psi_mis", *, beyond: str = "raise") -> tuple[np.ndarray, np.ndarray]:
+        """ψ of both cells of each pair, each pair at its own Re (linear between the members around it)."""
+        d = np.asarray(d_um, dtype=float)
+        re = np.broadcast_to(np.asarray(reynolds, dtype=float), d.shape)
+        k, t = self._bracket(re)
+        fwd, bwd = np.empty(d.size), np.empty(d.size)
+        for j in np.unique(k):
+            sel = k == j
+            fa, ba = self.members[j].evaluate_both_directions(d[sel], alpha_folded_deg[sel], measurand, beyond=beyond)
+            fb, bb = self.members[j + 1].evaluate_both_directions(d[sel], alpha_folded_deg[sel], measurand,
+                                                                  beyond=beyond)
+            w = t[sel]
+            fwd[sel] = (1 - w) * fa + w * fb
+            bwd[sel] = (1 - w) * ba + w * bb
+        return fwd, bwd
+
+
+def leave_one_out_errors(family: PairMapFamily, measurand: str = "psi_mis") -> list[dict]:
+    """Each inner member predicted from the family without it: the largest |Δψ| over its nodes.
+
+    This is the family's own interpolation-error estimate in Re (leaving a member out doubles the spacing
+    there, so it overstates the full family's error).
+    """
+    out = []
+    for i in range(1, len(family.members) - 1):
+        rest = PairMapFamily(members=family.members[:i] + family.members[i + 1:],
+                             reynolds=family.reynolds[:i] + family.reynolds[i + 1:])
+        predicted = rest.at(family.reynolds[i]).psi[measurand]
+        out.append({"reynolds": family.reynolds[i],
+                    "max_abs_error": float(np.max(np.abs(predicted - family.members[i].psi[measurand])))})
+    return out
+
+
+def family_from(maps: Sequence[PairMap], reynolds: Sequence[float]) -> PairMapFamily:
+    """:class:`PairMapFamily` from maps and their Re in any order."""
+    return PairMapFamily(members=tuple(maps), reynolds=tuple(float(r) for r in reynolds))
+
+
+__all__ = ["PairMapFamily", "family_from", "leave_one_out_errors", "reynolds_shear"]
