@@ -5,8 +5,8 @@ number Re = ρ·γ̇·r²/μ only (γ̇ the wall shear rate of the undisturbed f
 the solver). So maps of one shape at a few Re serve every footprint size and every flow: a 30 µm cell at 1 Pa and
 a 10 µm cell at 15 Pa are points of one family, and at Re → 0 the family has a Stokes limit that depends on no Re.
 
-:class:`PairMapFamily` holds members on one node grid (same distances, angles and measurands, in units of the
-members' common footprint radius) and interpolates ψ linearly in Re between them, per pair; outside its range of
+:class:`PairMapFamily` holds members of one shape and footprint radius (their node grids may differ) and
+interpolates ψ linearly in Re between them, per pair; outside its range of
 Re it refuses (:class:`~models.errors.CoverageError`), it never extrapolates. :func:`reynolds_shear` gives Re.
 """
 
@@ -57,11 +57,12 @@ class PairMapFamily:
         members = tuple(self.members[i] for i in order)
         first = members[0]
         for m in members[1:]:
-            if not (np.array_equal(m.d_um, first.d_um) and np.array_equal(m.alpha_deg, first.alpha_deg)
-                    and set(m.psi) == set(first.psi) and m.footprint_radius_um == first.footprint_radius_um
-                    and m.alpha_coverage == first.alpha_coverage):
-                raise ModelError("the maps of a family must share distances, angles, measurands, coverage and "
-                                 "footprint radius")
+            if not (set(m.psi) == set(first.psi) and m.footprint_radius_um == first.footprint_radius_um
+                    and m.alpha_coverage == first.alpha_coverage and m.shape == first.shape
+                    and np.isclose(m.d_min_um, first.d_min_um)
+                    and (m.alpha_coverage == "interval" or np.array_equal(m.alpha_deg, first.alpha_deg))):
+                raise ModelError("the maps of a family must share shape, measurands, angular coverage, footprint "
+                                 "radius and smallest distance")
         object.__setattr__(self, "members", members)
         object.__setattr__(self, "reynolds", tuple(float(v) for v in re))
 
@@ -82,13 +83,29 @@ class PairMapFamily:
         return all(m.reaches_one_everywhere for m in self.members)
 
     def at(self, reynolds: float) -> PairMap:
-        """The map at one Re: node values interpolated linearly in Re between the two members around it."""
+        """The map at one Re: ψ interpolated linearly in Re between the two members around it.
+
+        Its nodes are the union of the two members' nodes (calibrations stop where ψ has reached 1, so
+        members may end at other distances), up to the distance both cover at every angle.
+        """
         k, t = self._bracket(np.array([float(reynolds)]))
         a, b = self.members[int(k[0])], self.members[int(k[0]) + 1]
         w = float(t[0])
-        psi = {name: (1 - w) * a.psi[name] + w * b.psi[name] for name in a.psi}
-        reach = [bool(x and y) for x, y in zip(a.psi_reaches_one, b.psi_reaches_one)]
-        return PairMap(d_um=a.d_um, alpha_deg=a.alpha_deg, psi=psi, psi_reaches_one=reach,
+        alpha = np.union1d(a.alpha_deg, b.alpha_deg)
+        d = np.union1d(a.d_um, b.d_um)
+        reach_a = np.array([_reaches_one_at(a, x) for x in alpha])
+        reach_b = np.array([_reaches_one_at(b, x) for x in alpha])
+        d_end = max(a.d_max_um if reach_b.all() else min(a.d_max_um, b.d_max_um),
+                    b.d_max_um if reach_a.all() else min(a.d_max_um, b.d_max_um))
+        d = d[d <= d_end * (1 + 1e-12)]
+        dd, aa = np.meshgrid(d, alpha, indexing="ij")
+        psi = {}
+        for name in a.psi:
+            va = a.evaluate_folded(dd.ravel(), aa.ravel(), name).reshape(dd.shape)
+            vb = b.evaluate_folded(dd.ravel(), aa.ravel(), name).reshape(dd.shape)
+            psi[name] = (1 - w) * va + w * vb
+        reach = [bool(x and y) for x, y in zip(reach_a, reach_b)]
+        return PairMap(d_um=d, alpha_deg=alpha, psi=psi, psi_reaches_one=reach,
                        alpha_coverage=a.alpha_coverage, shape=a.shape, footprint_radius_um=a.footprint_radius_um,
                        stiffness_pa=a.stiffness_pa,
                        produced_by=f"interpolated in Re at {reynolds:.4g} between family members at "
@@ -125,6 +142,16 @@ class PairMapFamily:
         return fwd, bwd
 
 
+def _reaches_one_at(pmap: PairMap, alpha_deg: float) -> bool:
+    """Has ψ reached 1 at the map's largest distance at this angle (both angle nodes around it)?"""
+    flags = np.asarray(pmap.psi_reaches_one, dtype=bool)
+    nodes = pmap.alpha_deg
+    j = int(np.searchsorted(nodes, alpha_deg, side="left"))
+    if j < nodes.size and nodes[j] == alpha_deg:
+        return bool(flags[j])
+    return bool(flags[max(j - 1, 0)] and flags[min(j, nodes.size - 1)])
+
+
 def leave_one_out_errors(family: PairMapFamily, measurand: str = "psi_mis") -> list[dict]:
     """Each inner member predicted from the family without it: the largest |Δψ| over its nodes.
 
@@ -135,9 +162,13 @@ def leave_one_out_errors(family: PairMapFamily, measurand: str = "psi_mis") -> l
     for i in range(1, len(family.members) - 1):
         rest = PairMapFamily(members=family.members[:i] + family.members[i + 1:],
                              reynolds=family.reynolds[:i] + family.reynolds[i + 1:])
-        predicted = rest.at(family.reynolds[i]).psi[measurand]
+        member = family.members[i]
+        dd, aa = np.meshgrid(member.d_um, member.alpha_deg, indexing="ij")
+        at = rest.at(family.reynolds[i])
+        inside = dd <= at.d_max_um * (1 + 1e-12)
+        predicted = at.evaluate_folded(dd[inside], aa[inside], measurand, beyond="nan")
         out.append({"reynolds": family.reynolds[i],
-                    "max_abs_error": float(np.max(np.abs(predicted - family.members[i].psi[measurand])))})
+                    "max_abs_error": float(np.nanmax(np.abs(predicted - member.psi[measurand][inside])))})
     return out
 
 

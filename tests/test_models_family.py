@@ -29,9 +29,14 @@ def test_the_family_never_extrapolates_in_re():
         _family().at(5.0)
 
 
-def test_members_on_other_grids_are_refused():
+def test_members_of_other_shapes_or_reach_are_refused_but_other_grids_are_not():
     with pytest.raises(ModelError, match="share"):
-        family_from([synthetic_pair_map(), synthetic_pair_map(d_max_um=70.0)], [0.0, 1.0])
+        family_from([synthetic_pair_map(), synthetic_pair_map(d_min_um=12.0)], [0.0, 1.0])
+    # a calibration stops where psi has reached 1, so members may end at other distances
+    fam = family_from([synthetic_pair_map(d_max_um=60.0), synthetic_pair_map(d_max_um=80.0, n_d=15)], [0.0, 1.0])
+    mid = fam.at(0.5)
+    assert mid.d_max_um == 80.0 and set(np.round(fam.members[0].d_um, 9)) <= set(np.round(mid.d_um, 9))
+    np.testing.assert_allclose(mid(70.0, 30.0), 0.5 * (1.0 + fam.members[1](70.0, 30.0)))
     with pytest.raises(ModelError, match="distinct"):
         family_from([synthetic_pair_map(), synthetic_pair_map()], [1.0, 1.0])
 
