@@ -180,7 +180,7 @@ def _run_psi(args) -> int:
 
     from tqdm import tqdm
 
-    from cellmap.atomicio import write_text_atomic
+    from core.atomicio import write_text_atomic
     from models import PairMap, influence
     from models.rules import INFLUENCE_STAGES
 
@@ -250,7 +250,7 @@ def _run_density(args) -> int:
     import json
     from pathlib import Path
 
-    from cellmap.atomicio import atomic_path, write_text_atomic
+    from core.atomicio import atomic_path, write_text_atomic
     from models import CoverageError, PairMap, arbitrary_cell, density_table
 
     _models_check_output(args.output, args.plot)
@@ -547,7 +547,7 @@ def _write_labels_tiff(path, labels, pixel_size_um: float) -> None:
     import numpy as np
     import tifffile
 
-    from cellmap.atomicio import atomic_path
+    from core.atomicio import atomic_path
 
     dtype = np.uint16 if int(labels.max(initial=0)) <= np.iinfo(np.uint16).max else np.uint32
     per_cm = 1e4 / pixel_size_um

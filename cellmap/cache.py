@@ -19,7 +19,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from cellmap.atomicio import write_text_atomic
+from core.atomicio import write_text_atomic
 
 CACHE_ENV_VAR = "CELLMAP_CACHE_DIR"
 _SIGNIFICANT_DIGITS = 12

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from cellmap.atomicio import write_text_atomic
+from core.atomicio import write_text_atomic
 from cellmap.cache import ResultCache
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,

@@ -115,7 +115,7 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mes
     """
     from tqdm import tqdm
 
-    from cellmap.atomicio import write_text_atomic
+    from core.atomicio import write_text_atomic
     from cellmap.cache import ResultCache
 
     cache = cache or ResultCache()

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cellmap.atomicio import atomic_path
+from core.atomicio import atomic_path
 
 DEFAULT_CMAP = "viridis"
 FIGURE_FORMATS = ("png", "svg", "pdf")

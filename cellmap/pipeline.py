@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from cellmap.jsonable import to_jsonable
+from core.jsonable import to_jsonable
 
 DATA_DIR = Path(__file__).with_name("data")
 RULE_NAMES = {"critical": "critical", "nearest": "nearest", "product": "product"}

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from cellmap.atomicio import write_bytes_atomic, write_text_atomic
+from core.atomicio import write_bytes_atomic, write_text_atomic
 from fsi.parallel import find_mpiexec
 
 PAIR_FIDELITY = "navier-stokes/linear/one-way"

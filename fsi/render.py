@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cellmap.atomicio import atomic_path
+from core.atomicio import atomic_path
 
 
 def _p1(function, shape=()):

@@ -401,7 +401,7 @@ class PairMap:
 
     def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``NAME.csv`` and its sidecar ``NAME.json`` atomically; return both paths."""
-        from cellmap.atomicio import write_text_atomic  # stdlib-only helper
+        from core.atomicio import write_text_atomic
 
         csv_path = Path(path)
         if csv_path.suffix.lower() != ".csv":

@@ -92,8 +92,8 @@ def test_cache_command(tmp_path, capsys):
 def test_records_are_strict_json():
     import numpy as np
 
-    from cellmap.jsonable import to_jsonable
+    from core.jsonable import to_jsonable
 
-    assert doctest.testmod(__import__("cellmap.jsonable", fromlist=["x"])).failed == 0
+    assert doctest.testmod(__import__("core.jsonable", fromlist=["x"])).failed == 0
     text = json.dumps(to_jsonable({"a": np.array([1.0, np.inf]), "b": (np.int32(2),)}), allow_nan=False)
     assert json.loads(text) == {"a": [1.0, None], "b": [2]}

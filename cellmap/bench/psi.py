@@ -126,7 +126,7 @@ def run_benchmark(*, out_dir: str | os.PathLike = "bench-out/psi", max_cells: in
     """Measure every rule at every size up to ``max_cells``; write CSV, PNG and JSON; return summary lines."""
     from tqdm import tqdm
 
-    from cellmap.atomicio import atomic_path, write_text_atomic
+    from core.atomicio import atomic_path, write_text_atomic
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from cellmap.atomicio import write_bytes_atomic, write_text_atomic
+    from core.atomicio import write_bytes_atomic, write_text_atomic
 
     image = IMAGES / args.image
     rows = warm_runs(image, args.repeats)
