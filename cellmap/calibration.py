@@ -91,7 +91,7 @@ class CalibrationSpec:
     ----------
     dim : {2, 3}
     shape : str
-        A shape preset of :func:`fsi.problem.shape_preset`.
+        A shape preset of :func:`core.scene.shape_preset`.
     young_pa : float
     inflow_given : {"mean", "at-height", "wall-shear-stress"}
     inflow_value : float
@@ -99,9 +99,9 @@ class CalibrationSpec:
     inflow_height_um : float or None
         Only for ``"at-height"``.
     fidelity : str
-        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`fsi.problem.Fidelity`).
+        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`core.scene.Fidelity`).
     mesh : str
-        A mesh level name of :data:`fsi.problem.MESH_LEVELS`.
+        A mesh level name of :data:`core.scene.MESH_LEVELS`.
     poisson_ratio : float
     """
 
@@ -116,7 +116,7 @@ class CalibrationSpec:
     poisson_ratio: float = 0.49
 
     def __post_init__(self) -> None:
-        from fsi.problem import Fidelity, Inflow, MeshLevel, shape_preset  # fsi.problem is pure Python
+        from core.scene import Fidelity, Inflow, MeshLevel, shape_preset
 
         if self.dim not in (2, 3):
             raise CalibrationError(f"dim must be 2 or 3, got {self.dim!r}")
@@ -130,23 +130,23 @@ class CalibrationSpec:
     # the physical problem -----------------------------------------------------------------------
 
     def cell_shape(self):
-        from fsi.problem import shape_preset
+        from core.scene import shape_preset
 
         return shape_preset(self.shape)
 
     def inflow(self):
-        from fsi.problem import Inflow
+        from core.scene import Inflow
 
         return Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
 
     def velocity_mean_m_s(self) -> float:
-        from fsi.problem import FlowBox, Fluid
+        from core.scene import FlowBox, Fluid
 
         return self.inflow().mean_velocity_m_s(FlowBox(), Fluid())
 
     def flow_record(self) -> dict[str, Any]:
         """The flow as given and converted (SI, units in the keys)."""
-        from fsi.problem import FlowBox, Fluid
+        from core.scene import FlowBox, Fluid
 
         inflow, box, fluid = self.inflow(), FlowBox(), Fluid()
         h = self.cell_shape().height_um
@@ -164,7 +164,7 @@ class CalibrationSpec:
 
     def max_distance_um(self, alpha_sim_deg: float = 0.0) -> float:
         """Largest centre distance at which the pair still fits the flow box with a 5 µm margin per wall."""
-        from fsi.problem import FlowBox
+        from core.scene import FlowBox
 
         box, r = FlowBox(), self.cell_shape().max_radius_um
         a = math.radians(alpha_sim_deg)
@@ -177,7 +177,8 @@ class CalibrationSpec:
 
     def scene(self, d_um: float, alpha_sim_deg: float, *, load_scale: float = 1.0):
         """The pair scene: observed cell at (0, 0), neighbour at d along α_sim (box-centred)."""
-        from fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene
+        from core.scene import Fidelity, Inflow, Material, MeshLevel
+        from fsi.problem import Cell, Scene  # pure Python
 
         shape = self.cell_shape()
         a = math.radians(alpha_sim_deg)
@@ -196,7 +197,7 @@ class CalibrationSpec:
 
     def point_parameters(self, d_um: float, alpha_sim_deg: float) -> dict[str, Any]:
         """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised."""
-        from fsi.problem import MeshLevel
+        from core.scene import MeshLevel
 
         invariance = load_invariance(self.fidelity)
         mesh = MeshLevel.named(self.mesh, self.dim)

@@ -77,7 +77,7 @@ def choose_rung(spec: CalibrationSpec, *, tolerance: float = 0.01, requested: st
     dict
         ``{"rung", "why", "estimated_error", "load", "table"}``.
     """
-    from fsi.problem import Fidelity
+    from core.scene import Fidelity
 
     load = scene_load(spec)
     if requested != "auto":

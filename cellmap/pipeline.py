@@ -177,7 +177,7 @@ def footprints(cells, *, shape: str, cell_radius_um: float | None, method: str) 
             return radii, ("segmented outlines of nuclei (--shape auto): a nuclei image gives positions, not "
                            "footprints; the cells are larger than these radii (give --cell-radius-um)")
         return radii, f"segmented outlines ({method}, --shape auto: equal-area radius)"
-    from fsi.problem import shape_preset  # pure Python
+    from core.scene import shape_preset
 
     return np.full(n, shape_preset(shape).max_radius_um), f"shape preset {shape_preset(shape).name}"
 
