@@ -139,24 +139,26 @@ class CalibrationSpec:
 
         return Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
 
-    def velocity_mean_m_s(self) -> float:
-        from core.scene import FlowBox, Fluid
+    def flow_box(self):
+        """The flow box of every point's scene (the default :class:`core.scene.FlowBox`)."""
+        from core.scene import FlowBox
 
-        return self.inflow().mean_velocity_m_s(FlowBox(), Fluid())
+        return FlowBox()
+
+    def fluid(self):
+        """The fluid of every point's scene (the default :class:`core.scene.Fluid`)."""
+        from core.scene import Fluid
+
+        return Fluid()
+
+    def velocity_mean_m_s(self) -> float:
+        return self.inflow().mean_velocity_m_s(self.flow_box(), self.fluid())
 
     def flow_record(self) -> dict[str, Any]:
         """The flow as given and converted (SI, units in the keys)."""
-        from core.scene import FlowBox, Fluid
+        from core.scene import flow_record
 
-        inflow, box, fluid = self.inflow(), FlowBox(), Fluid()
-        h = self.cell_shape().height_um
-        u_top = inflow.velocity_at_height_m_s(h, box, fluid)
-        return {"given": self.inflow_given, "value": self.inflow_value, "height_um": self.inflow_height_um,
-                "velocity_mean_m_s": inflow.mean_velocity_m_s(box, fluid),
-                "velocity_at_10um_m_s": inflow.velocity_at_height_m_s(10.0, box, fluid),
-                "velocity_at_cell_top_m_s": u_top,
-                "wall_shear_stress_pa": inflow.wall_shear_stress_pa(box, fluid),
-                "reynolds_cell": fluid.density_kg_m3 * u_top * h * 1e-6 / fluid.viscosity_pa_s}
+        return flow_record(self.inflow(), self.flow_box(), self.fluid(), cell_height_um=self.cell_shape().height_um)
 
     def min_distance_um(self) -> float:
         """Closest centre distance of the sweep: footprints :data:`CLOSEST_GAP_UM` apart."""
@@ -164,9 +166,7 @@ class CalibrationSpec:
 
     def max_distance_um(self, alpha_sim_deg: float = 0.0) -> float:
         """Largest centre distance at which the pair still fits the flow box with a 5 µm margin per wall."""
-        from core.scene import FlowBox
-
-        box, r = FlowBox(), self.cell_shape().max_radius_um
+        box, r = self.flow_box(), self.cell_shape().max_radius_um
         a = math.radians(alpha_sim_deg)
         limits = []
         if abs(math.cos(a)) > 1e-12:
@@ -191,33 +191,36 @@ class CalibrationSpec:
         if invariance["velocity"]:
             inflow = Inflow("mean", REFERENCE_VELOCITY_MEAN_M_S)
         young = REFERENCE_YOUNG_PA if invariance["young"] else self.young_pa
-        return Scene(cells=cells, dim=self.dim, inflow=inflow, material=Material(young, self.poisson_ratio),
+        return Scene(cells=cells, dim=self.dim, box=self.flow_box(), fluid=self.fluid(), inflow=inflow,
+                     material=Material(young, self.poisson_ratio),
                      fidelity=Fidelity.parse(self.fidelity), mesh=MeshLevel.named(self.mesh, self.dim),
                      reference_mesh=REFERENCE_MESH)
 
     def point_parameters(self, d_um: float, alpha_sim_deg: float) -> dict[str, Any]:
-        """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised."""
-        from core.scene import MeshLevel
+        """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised.
 
+        Read off the scene the point solves (:meth:`scene`): its shape, box, fluid, material, rung and mesh
+        level, so that a changed default of any of those types changes the key. The layout (``box_um`` as a
+        list, ``fluid`` as a mapping) is the one the cached points and the embedded maps' keys were made with.
+        """
         invariance = load_invariance(self.fidelity)
-        mesh = MeshLevel.named(self.mesh, self.dim)
-        shape = self.cell_shape()
+        scene = self.scene(d_um, alpha_sim_deg)
         params: dict[str, Any] = {
             "kind": "pair-point" if d_um > 0 else "isolated-cell",
-            "dim": self.dim, "d_um": float(d_um), "alpha_sim_deg": float(alpha_sim_deg),
-            "shape": dataclasses.asdict(shape), "fidelity": self.fidelity, "poisson_ratio": self.poisson_ratio,
-            "mesh": {"name": mesh.name, "cell_size_um": mesh.cell_size_um, "far_size_um": mesh.far_size_um},
-            "reference_mesh": REFERENCE_MESH,
-            "box_um": [200.0, 200.0, 75.0], "fluid": {"density_kg_m3": 993.3, "viscosity_pa_s": 0.6913e-3},
+            "dim": scene.dim, "d_um": float(d_um), "alpha_sim_deg": float(alpha_sim_deg),
+            "shape": dataclasses.asdict(scene.cells[0].shape), "fidelity": scene.fidelity.name,
+            "poisson_ratio": scene.material.poisson_ratio, "mesh": dataclasses.asdict(scene.mesh),
+            "reference_mesh": scene.reference_mesh,
+            "box_um": list(dataclasses.astuple(scene.box)), "fluid": dataclasses.asdict(scene.fluid),
         }
         if invariance["velocity"]:
             params["inflow"] = f"normalised: solved at {REFERENCE_VELOCITY_MEAN_M_S} m/s mean; {invariance['why']}"
         else:
-            params["inflow"] = {"velocity_mean_m_s": self.velocity_mean_m_s()}
+            params["inflow"] = {"velocity_mean_m_s": scene.inflow.mean_velocity_m_s(scene.box, scene.fluid)}
         if invariance["young"]:
             params["young_pa"] = f"normalised: solved at {REFERENCE_YOUNG_PA} Pa; {invariance['why']}"
         else:
-            params["young_pa"] = self.young_pa
+            params["young_pa"] = scene.material.young_pa
         return params
 
     def to_dict(self) -> dict[str, Any]:

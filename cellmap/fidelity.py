@@ -42,7 +42,7 @@ def scene_load(spec: CalibrationSpec) -> dict[str, float]:
     """Cell Reynolds number and strain estimate of a calibration's flow and stiffness."""
     flow = spec.flow_record()
     h = spec.cell_shape().height_um
-    tau = 0.6913e-3 * flow["velocity_at_cell_top_m_s"] / (h * 1e-6)
+    tau = spec.fluid().viscosity_pa_s * flow["velocity_at_cell_top_m_s"] / (h * 1e-6)
     return {"reynolds_cell": flow["reynolds_cell"], "strain_estimate": tau / spec.young_pa}
 
 

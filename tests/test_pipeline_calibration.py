@@ -51,6 +51,43 @@ def test_cache_key_drops_only_what_psi_does_not_depend_on():
     assert _spec(mesh="coarse").point_parameters(25.0, 0.0) != _spec().point_parameters(25.0, 0.0)
 
 
+@pytest.mark.parametrize("scene_type, changed", [("Fluid", {"viscosity_pa_s": 1.0e-3}),
+                                                  ("Fluid", {"density_kg_m3": 1000.0}),
+                                                  ("FlowBox", {"height_um": 80.0}),
+                                                  ("FlowBox", {"width_um": 300.0})])
+def test_cache_key_changes_with_a_default_of_the_scene_types(monkeypatch, scene_type, changed):
+    import dataclasses
+
+    import core.scene
+    from cellmap.cache import cache_key
+
+    spec = _spec()
+    before = cache_key(spec.point_parameters(25.0, 0.0), schema_version=PHYSICS_SCHEMA_VERSION)
+    cls = getattr(core.scene, scene_type)
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)} | changed  # the class default, edited
+    monkeypatch.setattr(cls.__init__, "__defaults__", tuple(defaults.values()))
+    assert dataclasses.asdict(spec.scene(25.0, 0.0)) != {}  # the scene is still valid
+    assert getattr(getattr(spec.scene(25.0, 0.0), "fluid" if scene_type == "Fluid" else "box"),
+                   next(iter(changed))) == next(iter(changed.values()))
+    assert cache_key(spec.point_parameters(25.0, 0.0), schema_version=PHYSICS_SCHEMA_VERSION) != before
+
+
+@pytest.mark.parametrize("name", ["pair_map_2d_hemisphere_aligned", "pair_map_3d_hemisphere_default"])
+def test_cache_keys_of_the_embedded_maps_are_those_of_the_current_scene_types(name):
+    # the embedded maps record the cache keys of their points: the key layout must still produce them, or
+    # every cached point (an hour of solver time for the 3D map) would be computed again
+    from cellmap.cache import cache_key
+
+    record = json.loads((DATA / f"{name}.calibration.json").read_text(encoding="utf-8"))
+    spec = CalibrationSpec(**record["spec"])
+    recomputed = {}
+    for point in record["point_keys"]:
+        d, a = (float(v) for v in point.split(","))
+        recomputed[point] = cache_key(spec.point_parameters(d, a), schema_version=record["physics_schema_version"])
+    assert recomputed == record["point_keys"]
+    assert recomputed["0,0"] == record["isolated_key"]
+
+
 def test_wetted_measure_of_the_hemisphere_is_exact():
     from fsi.problem import shape_preset
 
