@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from models.critical import DEFAULT_THRESHOLD, _check_threshold, critical_area
+from models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
 from models.errors import LayoutError, ModelError
 from models.pair_map import PairMap
 
@@ -510,7 +510,8 @@ def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_m
 def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
-              progress: Callable[[str], None] | None = None, state: bool = True) -> InfluenceResult:
+              progress: Callable[[str], None] | None = None, state: bool = True,
+              critical: CriticalArea | None = None) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -540,6 +541,9 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         Also find every cell's neighbours inside its critical area (``n_relevant``, ``influenced``). Only
         ``rules=("nearest",)`` can skip it (``state=False``: both fields are None), saving the pass over all
         pairs within the critical radius.
+    critical : CriticalArea, optional
+        The critical area of ``pair_map`` at ``threshold`` for ``measurand``, when the caller has it already
+        (it is computed otherwise).
 
     Examples
     --------
@@ -557,6 +561,8 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         raise ModelError(f"unknown rule {unknown[0]!r}; expected one of {', '.join(RULES)}")
     if measurand not in pair_map.psi:
         raise ModelError(f"the pair map has no {measurand!r}; it holds {', '.join(pair_map.measurands)}")
+    if critical is not None and critical.threshold != threshold:
+        raise ModelError(f"the critical area given is for threshold {critical.threshold}, not {threshold}")
     notes: list[str] = []
     step = progress or (lambda stage: None)
     step("layout")
@@ -590,7 +596,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     step("pairs")
     n_relevant = None
     if needs_pairs:
-        area = critical_area(pair_map, threshold=threshold, measurand=measurand)
+        area = critical if critical is not None else critical_area(pair_map, threshold=threshold, measurand=measurand)
         crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05)
         radius = pair_map.d_max_um if "product" in rules else crit_radius
         pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
