@@ -67,8 +67,27 @@ def add_command(sub, name: str, help_text: str, handler, **kwargs) -> argparse.A
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show tracebacks instead of one-line errors")
     parser = sub.add_parser(name, help=help_text, description=help_text, parents=[common], **kwargs)
-    parser.set_defaults(handler=handler)
+    parser.set_defaults(handler=handler, command_parser=parser)
     return parser
+
+
+#: Library parameters that a command offers under a flag of another name.
+FLAG_OF_PARAMETER = {"pair_map_path": "pair_map"}
+
+
+def _in_flag_terms(message: str, exc: Exception, command_parser: argparse.ArgumentParser | None) -> str:
+    """A library message names parameters (``height_um``); say them as the command's flags (``--height-um``)."""
+    import re
+
+    parameters = getattr(exc, "parameters", ())
+    if not parameters or command_parser is None:
+        return message
+    flags = {a.dest: max(a.option_strings, key=len) for a in command_parser._actions if a.option_strings}
+    for name in parameters:
+        flag = flags.get(FLAG_OF_PARAMETER.get(name, name))
+        if flag:
+            message = re.sub(rf"(?<![\w-]){re.escape(name)}(?![\w-])", flag, message)
+    return message
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -696,12 +715,7 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
     sim.add_argument("--reference-mesh", choices=("shared", "own"), default="shared",
                      help="mesh of the single-cell reference runs: the scene's own mesh with the other cells "
                           "filled with fluid (default; its mesh scatter cancels in psi) or a mesh of their own")
-    load = sim.add_mutually_exclusive_group()
-    load.add_argument("--velocity-mean-m-s", type=_positive_float, help="mean inlet velocity (m/s)")
-    load.add_argument("--velocity-at-height-m-s", type=_positive_float,
-                      help="inlet velocity at --height-um (m/s; default 0.2 at 10 um, the cell top)")
-    load.add_argument("--wall-shear-stress-pa", type=_positive_float, help="undisturbed wall shear stress (Pa)")
-    sim.add_argument("--height-um", type=_positive_float, help="height of --velocity-at-height-m-s (um)")
+    _add_flow_arguments(sim)
     sim.add_argument("--young-pa", type=_positive_float, default=10e3, help="cell Young's modulus (Pa)")
     sim.add_argument("--poisson-ratio", type=float, default=0.49, help="cell Poisson ratio")
     sim.add_argument("--fidelity", default="navier-stokes/linear/one-way", metavar="FLOW/SOLID/COUPLING",
@@ -732,7 +746,8 @@ def _run_simulate(args) -> int:
     import json
     from pathlib import Path
 
-    from fsi.problem import Cell, CellShape, Fidelity, Inflow, Material, MeshLevel, Scene, shape_preset
+    from core.scene import CellShape, Fidelity, Material, MeshLevel, shape_preset
+    from fsi.problem import Cell, Scene
     from fsi.scene import simulate, summary_table, write_outputs
 
     if args.shape == "custom":
@@ -743,15 +758,7 @@ def _run_simulate(args) -> int:
         raise ValueError("--cell-footprint-radius-um and --cell-height-um apply only to --shape custom")
     else:
         shape = shape_preset(args.shape)
-    if args.height_um is not None and args.velocity_at_height_m_s is None:
-        raise ValueError("--height-um applies only to --velocity-at-height-m-s")
-    if args.velocity_mean_m_s is not None:
-        inflow = Inflow("mean", args.velocity_mean_m_s)
-    elif args.wall_shear_stress_pa is not None:
-        inflow = Inflow("wall-shear-stress", args.wall_shear_stress_pa)
-    else:
-        velocity = 0.2 if args.velocity_at_height_m_s is None else args.velocity_at_height_m_s
-        inflow = Inflow("at-height", velocity, 10.0 if args.height_um is None else args.height_um)
+    inflow = _inflow_from_args(args)
     scene = Scene(cells=tuple(Cell(x, y, shape) for x, y in args.cells), dim=args.dim, inflow=inflow,
                   material=Material(args.young_pa, args.poisson_ratio), fidelity=Fidelity.parse(args.fidelity),
                   mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um,
@@ -799,7 +806,7 @@ def _add_pipeline_commands(sub, bench_sub) -> None:
 
 
 def _add_flow_arguments(parser) -> None:
-    """The load, in one of three ways (default: the source study's headline 0.2 m/s at 10 µm)."""
+    """The load, in one of three ways (default: :data:`core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm)."""
     flow = parser.add_mutually_exclusive_group()
     flow.add_argument("--velocity-mean-m-s", type=_positive_float, metavar="V", help="mean inlet velocity (m/s)")
     flow.add_argument("--velocity-at-height-m-s", type=_positive_float, metavar="V",
@@ -810,17 +817,21 @@ def _add_flow_arguments(parser) -> None:
                         help="height of --velocity-at-height-m-s (µm; default 10)")
 
 
-def _flow_from_args(args) -> dict:
-    """``inflow_given``, ``inflow_value``, ``inflow_height_um`` of a CalibrationSpec from the flow flags."""
-    if args.height_um is not None and args.velocity_at_height_m_s is None:
-        raise ValueError("--height-um goes with --velocity-at-height-m-s")
-    if args.velocity_mean_m_s is not None:
-        return {"inflow_given": "mean", "inflow_value": args.velocity_mean_m_s, "inflow_height_um": None}
-    if args.wall_shear_stress_pa is not None:
-        return {"inflow_given": "wall-shear-stress", "inflow_value": args.wall_shear_stress_pa,
-                "inflow_height_um": None}
-    return {"inflow_given": "at-height", "inflow_value": args.velocity_at_height_m_s or 0.2,
-            "inflow_height_um": args.height_um or 10.0}
+def _inflow_from_args(args):
+    """The :class:`core.scene.Inflow` of the flow flags of :func:`_add_flow_arguments`."""
+    from core.scene import inflow_from_arguments
+
+    return inflow_from_arguments(velocity_mean_m_s=args.velocity_mean_m_s,
+                                 velocity_at_height_m_s=args.velocity_at_height_m_s,
+                                 wall_shear_stress_pa=args.wall_shear_stress_pa, height_um=args.height_um)
+
+
+def _calibration_spec(inflow, **fields):
+    """A :class:`cellmap.calibration.CalibrationSpec` for ``inflow`` and the other ``fields``."""
+    from cellmap.calibration import CalibrationSpec
+
+    return CalibrationSpec(inflow_given=inflow.given, inflow_value=inflow.value, inflow_height_um=inflow.height_um,
+                           **fields)
 
 
 def _add_calibrate_command(sub) -> None:
@@ -853,22 +864,22 @@ def _add_calibrate_command(sub) -> None:
 
 
 def _run_calibrate(args) -> int:
+    import dataclasses
     import json
     import shlex
     from pathlib import Path
 
     from cellmap.cache import ResultCache
-    from cellmap.calibration import CalibrationSpec, calibrate
+    from cellmap.calibration import calibrate
     from cellmap.fidelity import choose_rung
 
     _check_output_folders(args.output)
     if not str(args.output).lower().endswith(".csv"):
         raise ValueError(f"the pair map is written as MAP.csv, got {Path(args.output).name}")
-    flow = _flow_from_args(args)
-    probe = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh, **flow)
+    inflow = _inflow_from_args(args)
+    probe = _calibration_spec(inflow, dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh)
     choice = choose_rung(probe, tolerance=args.tolerance, requested=args.fidelity)
-    spec = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh,
-                           fidelity=choice["rung"], **flow)
+    spec = dataclasses.replace(probe, fidelity=choice["rung"])
     print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)
     result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg, tolerance=args.tolerance,
                        workers=args.workers, scheduler=args.scheduler, cache=ResultCache(args.cache_dir),
@@ -927,14 +938,15 @@ def _add_analyze_command(sub) -> None:
 def _run_analyze(args) -> int:
     import json
 
-    from cellmap.pipeline import analyze
+    from cellmap.pipeline import AnalysisSettings, analyze
 
-    summary = analyze(args.image, args.output, pixel_size_um=args.pixel_size_um, flow_angle_deg=args.flow_angle_deg,
-                      flow=_flow_from_args(args), shape=args.shape, cell_radius_um=args.cell_radius_um,
-                      young_pa=args.young_pa, method=args.method, rule=args.rule, threshold=args.threshold,
-                      no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance,
-                      fidelity=args.fidelity, mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers,
-                      channel=args.channel, z=args.z, frame=args.frame, argv=sys.argv)
+    settings = AnalysisSettings(
+        pixel_size_um=args.pixel_size_um, channel=args.channel, z=args.z, frame=args.frame, method=args.method,
+        flow_angle_deg=args.flow_angle_deg, inflow=_inflow_from_args(args), shape=args.shape,
+        cell_radius_um=args.cell_radius_um, young_pa=args.young_pa, rule=args.rule, threshold=args.threshold,
+        no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance, fidelity=args.fidelity,
+        mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers)
+    summary = analyze(args.image, args.output, settings, argv=sys.argv)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -1040,6 +1052,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
 
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        message = _in_flag_terms(message, exc, getattr(args, "command_parser", None))
         print(f"cellmap {args.command}: error: {message}{rank_label()}", file=sys.stderr)
         abort_all_ranks(EXIT_ERROR)  # under mpiexec the other ranks would wait for this one for ever
         return EXIT_ERROR

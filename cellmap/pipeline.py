@@ -1,19 +1,32 @@
 """``cellmap analyze``: image → cells → pair data → ψ per cell → effective stress → table, overlay, run record.
 
-Order of work: read the image (pixel size and its source) → segment → measure → footprints (from the user,
-the segmented outlines or the shape preset, and the output says which) → the pair data the scene needs (a
-calibrated map: embedded, given, or calibrated now through the cache) → pairs closer than the pair data reach
-are flagged, never extrapolated → ψ by the chosen rule (:func:`models.influence`) → effective stress =
-ψ × the isolated-cell value for that flow (Pa) → ``cells.csv``, ``overlay.png``, ``overlay.svg`` and
-``run.json`` in OUTDIR, all written into a temporary sibling folder that replaces OUTDIR only when everything
-succeeded (a failure leaves no partial OUTDIR content).
+:func:`analyze` is a composition of named steps, each a function of frozen dataclasses that can be run and
+tested alone:
 
-The warm path (a map is at hand) never imports dolfinx: the solver is imported only to compute a missing
-point (:func:`cellmap.calibration.solve_point`).
+1. :class:`AnalysisSettings` — what is asked for, checked on construction; :func:`check_output_folder`.
+2. :func:`pair_data_request` — the scene's shape, stiffness and load as the
+   :class:`~cellmap.calibration.CalibrationSpec` its pair data must match.
+3. :func:`find_cells` — read the image (pixel size and its source), segment and measure: :class:`FoundCells`.
+4. :func:`find_pair_data` — a calibrated map (given, embedded, or calibrated now through the cache):
+   :class:`PairData` with a typed :class:`PairDataSource`.
+5. :func:`footprints` — footprint radii from the user, the segmented outlines or the shape preset, and where
+   they came from: :class:`Footprints`.
+6. :func:`compute_psi` — pairs closer than the pair data reach are flagged, never extrapolated; ψ by the
+   chosen rule (:func:`models.influence`) over the critical area computed once: :class:`PsiResult`.
+7. :func:`cell_table`, :func:`summarize`, :func:`run_record` — the table (effective stress = ψ × the isolated
+   cell's value for that flow, Pa), the summary and ``run.json``.
+8. :func:`write_analysis` — ``cells.csv``, ``overlay.png``, ``overlay.svg`` and ``run.json`` in OUTDIR, all
+   written into a temporary sibling folder that replaces OUTDIR only when everything succeeded (a failure
+   leaves no partial OUTDIR content).
+
+Errors are :class:`AnalyzeError` naming the parameters (``no_simulate``), which a front end maps to its own
+names. The warm path (a map is at hand) never imports dolfinx: the solver is imported only to compute a
+missing point (:func:`cellmap.calibration.solve_point`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -30,20 +43,181 @@ from typing import Any
 import numpy as np
 
 from core.jsonable import to_jsonable
+from core.scene import DEFAULT_INFLOW, Inflow, ParameterError
 
 DATA_DIR = Path(__file__).with_name("data")
-RULE_NAMES = {"critical": "critical", "nearest": "nearest", "product": "product"}
+RULES = ("critical", "nearest", "product")
 #: Relative difference of two loads or stiffnesses below which a map counts as made for the scene.
 MATCH_RTOL = 1e-6
 
 
-class AnalyzeError(ValueError):
+class AnalyzeError(ParameterError):
     """An analysis that cannot be run as asked (inputs, pair data, outputs)."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# what is asked for
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class AnalysisSettings:
+    """Everything :func:`analyze` is asked for apart from the image and the output folder.
+
+    Parameters
+    ----------
+    pixel_size_um : float, optional
+        Overrides the file's calibration.
+    channel, z, frame : int, optional
+        The image plane (see :func:`cellmap.imageio.read_image`).
+    method : {"auto", "nuclei", "phase"}
+        Segmentation method.
+    flow_angle_deg : float
+        Flow direction, counterclockwise from the image's rightward axis as displayed.
+    inflow : Inflow
+        The load (default :data:`core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm).
+    shape : str
+        A shape preset, or ``"auto"`` (footprints from the segmented outlines; hemisphere pair data).
+    cell_radius_um : float, optional
+        Footprint radius of every cell (µm) for the dense-layer check.
+    young_pa : float
+    rule : {"critical", "nearest", "product"}
+    threshold : float
+        ψ threshold of the critical area.
+    no_simulate : bool
+        Never run the solver: the nearest embedded map, with a warning that says how far off it is.
+    pair_map_path : str, optional
+        A map from ``cellmap calibrate`` (with its ``.calibration.json``).
+    tolerance, fidelity, mesh, cache_dir, workers
+        On-demand calibration: allowed ψ error, rung (``"auto"`` or a name), mesh level (default coarse),
+        cache folder and local processes.
+    """
+
+    pixel_size_um: float | None = None
+    channel: int | None = None
+    z: int | None = None
+    frame: int | None = None
+    method: str = "auto"
+    flow_angle_deg: float = 0.0
+    inflow: Inflow = DEFAULT_INFLOW
+    shape: str = "hemisphere"
+    cell_radius_um: float | None = None
+    young_pa: float = 10e3
+    rule: str = "critical"
+    threshold: float = 0.95
+    no_simulate: bool = False
+    pair_map_path: str | None = None
+    tolerance: float = 0.01
+    fidelity: str = "auto"
+    mesh: str | None = None
+    cache_dir: str | None = None
+    workers: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.rule not in RULES:
+            raise AnalyzeError(f"unknown rule {self.rule!r}; expected critical, nearest or product",
+                               parameters=("rule",))
+        if not isinstance(self.inflow, Inflow):
+            raise AnalyzeError(f"inflow must be an Inflow, got {type(self.inflow).__name__}", parameters=("inflow",))
+
+    @property
+    def pair_shape(self) -> str:
+        """The shape of the pair data: the preset, or the hemisphere for ``shape="auto"``."""
+        return "hemisphere" if self.shape == "auto" else self.shape
+
+
+def check_output_folder(out_dir: str | os.PathLike) -> Path:
+    """The parent of ``out_dir`` (it must exist; ``out_dir`` must be a folder if it exists)."""
+    out_dir = Path(out_dir)
+    parent = out_dir.resolve().parent
+    if not parent.is_dir():
+        raise AnalyzeError(f"output folder's parent does not exist: {parent}")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise AnalyzeError(f"{out_dir} exists and is not a folder")
+    return parent
+
+
+def pair_data_request(settings: AnalysisSettings):
+    """The 3D :class:`~cellmap.calibration.CalibrationSpec` the scene's pair data must match (validates the
+    shape and the flow)."""
+    from cellmap.calibration import CalibrationSpec
+
+    inflow = settings.inflow
+    return CalibrationSpec(dim=3, shape=settings.pair_shape, young_pa=settings.young_pa, inflow_given=inflow.given,
+                           inflow_value=inflow.value, inflow_height_um=inflow.height_um)
+
+
+# ----------------------------------------------------------------------------------------------------
+# cells
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class FoundCells:
+    """The segmented image: instance labels, how they were found, and the measured cell table (µm)."""
+
+    labels: np.ndarray
+    method: str
+    reason: str
+    settings: Mapping[str, Any]
+    table: Any  # pandas.DataFrame, one row per cell (cellmap.measure.measure_cells)
+
+
+def find_cells(image, *, method: str, name: str = "the image") -> FoundCells:
+    """Segment ``image`` (a :class:`~cellmap.imageio.MicroscopyImage`) and measure its cells."""
+    from cellmap.measure import measure_cells
+    from cellmap.segmentation import segment
+
+    seg = segment(image.data, method=method, pixel_size_um=image.pixel_size_um)
+    table = measure_cells(seg.labels, pixel_size_um=image.pixel_size_um)
+    if len(table) == 0:
+        raise AnalyzeError(f"no cells found in {name} by {seg.method} ({seg.reason})")
+    return FoundCells(seg.labels, seg.method, seg.reason, seg.settings, table)
 
 
 # ----------------------------------------------------------------------------------------------------
 # pair data at hand
 # ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class PairDataSource:
+    """Where the pair data came from: ``"given"`` (``path`` as given), ``"embedded"`` (made for the scene),
+    ``"embedded-nearest"`` (the nearest embedded map, no solver run allowed) or ``"calibrated"`` (now)."""
+
+    kind: str
+    path: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("given", "embedded", "embedded-nearest", "calibrated"):
+            raise AnalyzeError(f"unknown pair data source {self.kind!r}", parameters=("kind",))
+
+    def __str__(self) -> str:
+        if self.kind == "given":
+            return f"given: {self.path}"
+        if self.kind == "embedded":
+            return f"embedded: {Path(self.path).name}"
+        if self.kind == "embedded-nearest":
+            return f"embedded (nearest, --no-simulate): {Path(self.path).name}"
+        return "calibrated now (cache)"
+
+    def csv_sha256(self) -> str | None:
+        """SHA-256 of the map's CSV file (None for a map calibrated now)."""
+        import hashlib
+
+        return None if self.path is None else hashlib.sha256(Path(self.path).read_bytes()).hexdigest()
+
+
+@dataclasses.dataclass(frozen=True)
+class PairData:
+    """A calibrated pair map for the scene with its record (isolated-cell values, spec, command)."""
+
+    pair_map: Any  # models.PairMap
+    record: Mapping[str, Any]
+    source: PairDataSource
+    #: How the map differs from the scene, ``{parameter: "map X vs scene Y"}`` (empty: made for it).
+    mismatch: Mapping[str, str] = dataclasses.field(default_factory=dict)
+    computed_points: int = 0
 
 
 def embedded_maps() -> list[Path]:
@@ -67,16 +241,16 @@ def load_calibrated_map(csv_path: str | os.PathLike) -> tuple[Any, dict]:
     return PairMap.load(csv_path), json.loads(record_path.read_text(encoding="utf-8"))
 
 
-def mismatch(record: Mapping[str, Any], wanted: Mapping[str, Any]) -> dict[str, str]:
-    """How a calibrated map differs from the scene: ``{parameter: "map X vs scene Y"}`` (empty: a match)."""
+def mismatch(record: Mapping[str, Any], wanted) -> dict[str, str]:
+    """How a calibrated map differs from the scene's ``wanted`` spec: ``{parameter: "map X vs scene Y"}``."""
     spec, flow = record["spec"], record["flow"]
     out = {}
-    if spec["shape"] != wanted["shape"]:
-        out["shape"] = f"map {spec['shape']} vs scene {wanted['shape']}"
+    if spec["shape"] != wanted.shape:
+        out["shape"] = f"map {spec['shape']} vs scene {wanted.shape}"
     invariant = record.get("load_invariance", {})
-    if not invariant.get("young") and not math.isclose(spec["young_pa"], wanted["young_pa"], rel_tol=MATCH_RTOL):
-        out["young_pa"] = f"map {spec['young_pa']:g} Pa vs scene {wanted['young_pa']:g} Pa"
-    v_map, v_scene = flow["velocity_mean_m_s"], wanted["velocity_mean_m_s"]
+    if not invariant.get("young") and not math.isclose(spec["young_pa"], wanted.young_pa, rel_tol=MATCH_RTOL):
+        out["young_pa"] = f"map {spec['young_pa']:g} Pa vs scene {wanted.young_pa:g} Pa"
+    v_map, v_scene = flow["velocity_mean_m_s"], wanted.velocity_mean_m_s()
     if not invariant.get("velocity") and not math.isclose(v_map, v_scene, rel_tol=MATCH_RTOL):
         out["velocity_mean_m_s"] = (f"map {v_map:.4g} m/s vs scene {v_scene:.4g} m/s mean inlet velocity "
                                     f"({v_scene / v_map:.3g}x)")
@@ -86,20 +260,16 @@ def mismatch(record: Mapping[str, Any], wanted: Mapping[str, Any]) -> dict[str, 
 def _distance(record, wanted) -> float:
     """Order maps by closeness to the scene: shape first, then log load and log stiffness."""
     spec, flow = record["spec"], record["flow"]
-    return ((spec["shape"] != wanted["shape"]) * 100.0
-            + abs(math.log(flow["velocity_mean_m_s"] / wanted["velocity_mean_m_s"]))
-            + abs(math.log(spec["young_pa"] / wanted["young_pa"])) + (spec["dim"] != 3) * 1000.0)
+    return ((spec["shape"] != wanted.shape) * 100.0
+            + abs(math.log(flow["velocity_mean_m_s"] / wanted.velocity_mean_m_s()))
+            + abs(math.log(spec["young_pa"] / wanted.young_pa)) + (spec["dim"] != 3) * 1000.0)
 
 
-def find_pair_data(wanted: Mapping[str, Any], *, pair_map_path: str | None, no_simulate: bool,
-                   cache_dir: str | None, tolerance: float, fidelity: str, mesh: str | None,
-                   workers: int | None, say: Callable[[str], None]) -> dict[str, Any]:
+def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], None]) -> PairData:
     """The map for the scene: given, embedded (exact, or nearest with ``no_simulate``), or calibrated now."""
-    if pair_map_path:
-        pmap, record = load_calibrated_map(pair_map_path)
-        diff = mismatch(record, wanted)
-        return {"pair_map": pmap, "record": record, "source": f"given: {pair_map_path}", "mismatch": diff,
-                "computed_points": 0}
+    if settings.pair_map_path:
+        pmap, record = load_calibrated_map(settings.pair_map_path)
+        return PairData(pmap, record, PairDataSource("given", settings.pair_map_path), mismatch(record, wanted))
     candidates = []
     for path in embedded_maps():
         pmap, record = load_calibrated_map(path)
@@ -108,43 +278,39 @@ def find_pair_data(wanted: Mapping[str, Any], *, pair_map_path: str | None, no_s
     exact = [c for c in candidates if not mismatch(c[2], wanted)]
     if exact:
         path, pmap, record = exact[0]
-        return {"pair_map": pmap, "record": record, "source": f"embedded: {path.name}", "mismatch": {},
-                "computed_points": 0}
-    if no_simulate:
+        return PairData(pmap, record, PairDataSource("embedded", str(path)))
+    if settings.no_simulate:
         if not candidates:
-            raise AnalyzeError("no embedded full-circle pair map to fall back on with --no-simulate")
+            raise AnalyzeError("no embedded full-circle pair map to fall back on with no_simulate",
+                               parameters=("no_simulate",))
         path, pmap, record = min(candidates, key=lambda c: _distance(c[2], wanted))
-        diff = mismatch(record, wanted)
-        return {"pair_map": pmap, "record": record, "source": f"embedded (nearest, --no-simulate): {path.name}",
-                "mismatch": diff, "computed_points": 0}
-    return calibrate_for_scene(wanted, cache_dir=cache_dir, tolerance=tolerance, fidelity=fidelity, mesh=mesh,
-                               workers=workers, say=say)
+        return PairData(pmap, record, PairDataSource("embedded-nearest", str(path)), mismatch(record, wanted))
+    return calibrate_for_scene(wanted, settings, say=say)
 
 
-def calibrate_for_scene(wanted, *, cache_dir, tolerance, fidelity, mesh, workers, say) -> dict[str, Any]:
+def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[str], None]) -> PairData:
     """Calibrate the 3D map the scene needs through the cache, saying first what it costs."""
     from cellmap.cache import ResultCache
-    from cellmap.calibration import CalibrationSpec, calibrate, estimate_points
+    from cellmap.calibration import calibrate, estimate_points
     from cellmap.fidelity import choose_rung
 
-    flow = dict(wanted["flow"])
-    probe = CalibrationSpec(dim=3, shape=wanted["shape"], young_pa=wanted["young_pa"], mesh=mesh or "coarse", **flow)
-    choice = choose_rung(probe, tolerance=tolerance, requested=fidelity)
-    spec = CalibrationSpec(dim=3, shape=wanted["shape"], young_pa=wanted["young_pa"], mesh=mesh or "coarse",
-                           fidelity=choice["rung"], **flow)
-    cache = ResultCache(cache_dir)
+    probe = dataclasses.replace(wanted, mesh=settings.mesh or "coarse")
+    choice = choose_rung(probe, tolerance=settings.tolerance, requested=settings.fidelity)
+    spec = dataclasses.replace(probe, fidelity=choice["rung"])
+    cache = ResultCache(settings.cache_dir)
     need = estimate_points(spec, cache=cache)
     per_point = seconds_per_point(spec)
+    flow = {"inflow_given": spec.inflow_given, "inflow_value": spec.inflow_value,
+            "inflow_height_um": spec.inflow_height_um}
     say(f"no pair data for this scene ({', '.join(f'{k}={v}' for k, v in flow.items() if v is not None)}, "
-        f"{wanted['shape']}, E {wanted['young_pa']:g} Pa): calibrating 3D {choice['rung']} on the "
+        f"{spec.shape}, E {spec.young_pa:g} Pa): calibrating 3D {choice['rung']} on the "
         f"{spec.mesh} mesh; at least {need['missing_at_most']} of {need['points_at_most']} points to compute, "
         f"about {need['missing_at_most'] * per_point / 60:.0f} min at {per_point:.0f} s per point "
         f"(plus any angle refinement); finished points are cached. Use --no-simulate to use the nearest "
         f"embedded map instead.")
-    result = calibrate(spec, tolerance=tolerance, workers=workers, cache=cache, log=say)
+    result = calibrate(spec, tolerance=settings.tolerance, workers=settings.workers, cache=cache, log=say)
     record = dict(result.record) | {"isolated": result.isolated, "rung_choice": choice}
-    return {"pair_map": result.pair_map, "record": record, "source": "calibrated now (cache)", "mismatch": {},
-            "computed_points": result.record["computed"]}
+    return PairData(result.pair_map, record, PairDataSource("calibrated"), computed_points=result.record["computed"])
 
 
 def seconds_per_point(spec) -> float:
@@ -161,25 +327,45 @@ def seconds_per_point(spec) -> float:
     return 60.0 if spec.dim == 3 else 5.0
 
 
+def pair_data_warning(pair_data: PairData) -> str | None:
+    """What the output must say when the pair data were not made for the scene (None when they were)."""
+    if not pair_data.mismatch:
+        return None
+    return ("pair data not made for this scene (" + "; ".join(pair_data.mismatch.values()) + "): ψ is the "
+            "nearest calibrated data, not this scene's, and the effective stress uses that map's "
+            "isolated-cell value at its own flow; run without --no-simulate to calibrate this scene")
+
+
 # ----------------------------------------------------------------------------------------------------
-# footprints and dense layers
+# footprints, dense layers and ψ
 # ----------------------------------------------------------------------------------------------------
 
 
-def footprints(cells, *, shape: str, cell_radius_um: float | None, method: str) -> tuple[np.ndarray, str]:
-    """Footprint radius per cell (µm) and where it came from."""
+@dataclasses.dataclass(frozen=True)
+class Footprints:
+    """Footprint radius per cell (µm), where it came from, and what the output must warn about."""
+
+    radius_um: np.ndarray
+    source: str
+    warning: str | None = None
+
+
+def footprints(cells, *, shape: str, cell_radius_um: float | None, method: str) -> Footprints:
+    """Footprint radii of ``cells``: the user's, the segmented outlines (``shape="auto"``) or the preset's."""
     n = len(cells)
     if cell_radius_um is not None:
-        return np.full(n, float(cell_radius_um)), "user (--cell-radius-um)"
+        return Footprints(np.full(n, float(cell_radius_um)), "user (--cell-radius-um)")
     if shape == "auto":
         radii = cells["radius_um"].to_numpy(float)
         if method == "nuclei":
-            return radii, ("segmented outlines of nuclei (--shape auto): a nuclei image gives positions, not "
-                           "footprints; the cells are larger than these radii (give --cell-radius-um)")
-        return radii, f"segmented outlines ({method}, --shape auto: equal-area radius)"
+            source = ("segmented outlines of nuclei (--shape auto): a nuclei image gives positions, not "
+                      "footprints; the cells are larger than these radii (give --cell-radius-um)")
+            return Footprints(radii, source, warning=source)
+        return Footprints(radii, f"segmented outlines ({method}, --shape auto: equal-area radius)")
     from core.scene import shape_preset
 
-    return np.full(n, shape_preset(shape).max_radius_um), f"shape preset {shape_preset(shape).name}"
+    preset = shape_preset(shape)
+    return Footprints(np.full(n, preset.max_radius_um), f"shape preset {preset.name}")
 
 
 def too_close_pairs(xy: np.ndarray, radii: np.ndarray, d_min_um: float) -> np.ndarray:
@@ -197,171 +383,131 @@ def too_close_pairs(xy: np.ndarray, radii: np.ndarray, d_min_um: float) -> np.nd
     return pairs[d < limit]
 
 
-# ----------------------------------------------------------------------------------------------------
-# the analysis
-# ----------------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class PsiResult:
+    """ψ per cell by one rule (NaN outside the pair data) and the dense-layer bookkeeping beside it."""
+
+    psi: np.ndarray
+    n_relevant: np.ndarray
+    influenced: np.ndarray
+    #: Cells with a neighbour closer than the pair data reach (no ψ).
+    outside: np.ndarray
+    n_too_close: np.ndarray
+    #: Neighbours within the map's reach that are outside every model (missing from the products).
+    n_unmodelled: np.ndarray
+    n_too_close_pairs: int
+    notes: tuple[str, ...] = ()
 
 
-def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_size_um: float | None = None,
-            flow_angle_deg: float = 0.0, flow: Mapping[str, Any] | None = None, shape: str = "hemisphere",
-            cell_radius_um: float | None = None, young_pa: float = 10e3, method: str = "auto",
-            rule: str = "critical", threshold: float = 0.95, no_simulate: bool = False,
-            pair_map_path: str | None = None, tolerance: float = 0.01, fidelity: str = "auto",
-            mesh: str | None = None, cache_dir: str | None = None, workers: int | None = None,
-            channel: int | None = None, z: int | None = None, frame: int | None = None,
-            argv: Sequence[str] | None = None, say: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the whole analysis and write OUTDIR; return the summary (also in ``run.json``).
+def compute_psi(xy_um: np.ndarray, radius_um: np.ndarray, pair_map, critical, *, flow_angle_deg: float,
+                threshold: float, rule: str) -> PsiResult:
+    """ψ of the cells at ``xy_um`` by ``rule``; cells closer to a neighbour than the pair data reach get none.
 
-    Parameters
-    ----------
-    image_path : path
-    out_dir : path
-        Created or replaced as a whole, only when everything succeeded.
-    pixel_size_um : float, optional
-        Overrides the file's calibration.
-    flow_angle_deg : float
-        Flow direction, counterclockwise from the image's rightward axis as displayed.
-    flow : mapping, optional
-        ``inflow_given``, ``inflow_value``, ``inflow_height_um`` (default 0.2 m/s at 10 µm).
-    shape : str
-        A shape preset, or ``"auto"`` (footprints from the segmented outlines; hemisphere pair data).
-    cell_radius_um : float, optional
-        Footprint radius of every cell (µm) for the dense-layer check.
-    young_pa : float
-    method : {"auto", "nuclei", "phase"}
-    rule : {"critical", "nearest", "product"}
-    threshold : float
-    no_simulate : bool
-        Never run the solver: the nearest embedded map, with a warning that says how far off it is.
-    pair_map_path : str, optional
-        A map from ``cellmap calibrate`` (with its ``.calibration.json``).
+    ``critical`` is the critical area of ``pair_map`` at ``threshold`` (:func:`models.critical_area`).
     """
-    from cellmap.calibration import CalibrationSpec
-    from cellmap.imageio import read_image
-    from cellmap.measure import flag_uncertain, measure_cells, write_cells_csv
-    from cellmap.segmentation import segment
-    from models import CoverageError, critical_area, influence
+    from models import CoverageError, influence
 
-    say = say or (lambda line: print(line, file=sys.stderr))
-    # matplotlib takes about as long to import as the image takes to segment: import it alongside
-    prefetch = threading.Thread(target=_import_plotting, daemon=True)
-    prefetch.start()
-    timings: dict[str, float] = {}
-    started = clock = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
-        timings[name + "_s"] = round(now - clock, 4)
-        clock = now
-
-    if rule not in RULE_NAMES:
-        raise AnalyzeError(f"unknown rule {rule!r}; expected critical, nearest or product")
-    out_dir = Path(out_dir)
-    parent = out_dir.resolve().parent
-    if not parent.is_dir():
-        raise AnalyzeError(f"output folder's parent does not exist: {parent}")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise AnalyzeError(f"{out_dir} exists and is not a folder")
-    flow = dict(flow or {"inflow_given": "at-height", "inflow_value": 0.2, "inflow_height_um": 10.0})
-    pair_shape = "hemisphere" if shape == "auto" else shape
-    spec = CalibrationSpec(dim=3, shape=pair_shape, young_pa=young_pa, **flow)  # validates shape and flow
-    wanted = {"shape": spec.shape, "young_pa": young_pa, "velocity_mean_m_s": spec.velocity_mean_m_s(),
-              "flow": flow}
-
-    image = read_image(image_path, channel=channel, z=z, frame=frame, pixel_size_um=pixel_size_um)
-    px = image.pixel_size_um
-    lap("read")
-    seg = segment(image.data, method=method, pixel_size_um=px)
-    cells = measure_cells(seg.labels, pixel_size_um=px)
-    lap("segment_measure")
-    if len(cells) == 0:
-        raise AnalyzeError(f"no cells found in {Path(image_path).name} by {seg.method} ({seg.reason})")
-
-    data = find_pair_data(wanted, pair_map_path=pair_map_path, no_simulate=no_simulate, cache_dir=cache_dir,
-                          tolerance=tolerance, fidelity=fidelity, mesh=mesh, workers=workers, say=say)
-    pmap, record = data["pair_map"], data["record"]
-    warnings = []
-    if data["mismatch"]:
-        warnings.append("pair data not made for this scene (" + "; ".join(data["mismatch"].values()) + "): ψ is the "
-                        "nearest calibrated data, not this scene's, and the effective stress uses that map's "
-                        "isolated-cell value at its own flow; run without --no-simulate to calibrate this scene")
-        say("warning: " + warnings[-1])
-    lap("pair_data")
-
-    radii, footprint_source = footprints(cells, shape=shape, cell_radius_um=cell_radius_um, method=seg.method)
-    if "nuclei" in footprint_source and cell_radius_um is None and shape == "auto":
-        warnings.append(footprint_source)
-    xy = cells[["x_um", "y_um"]].to_numpy(float)
-    close = too_close_pairs(xy, radii, pmap.d_min_um)
-    n_close = np.bincount(close.ravel(), minlength=len(cells)) if close.size else np.zeros(len(cells), int)
+    n = len(xy_um)
+    close = too_close_pairs(xy_um, radius_um, pair_map.d_min_um)
+    n_close = np.bincount(close.ravel(), minlength=n) if close.size else np.zeros(n, int)
     outside = n_close > 0
     keep = np.flatnonzero(~outside)
-    psi = np.full(len(cells), np.nan)
-    n_relevant = np.zeros(len(cells), dtype=int)
-    influenced = np.zeros(len(cells), dtype=bool)
-    unmodelled = np.zeros(len(cells), dtype=int)
-    notes: list[str] = []
+    psi = np.full(n, np.nan)
+    n_relevant = np.zeros(n, dtype=int)
+    influenced = np.zeros(n, dtype=bool)
+    unmodelled = np.zeros(n, dtype=int)
+    notes: tuple[str, ...] = ()
     if keep.size:
         try:
-            result = influence(xy[keep], pmap, flow_angle_deg=flow_angle_deg, threshold=threshold, rules=(rule,))
+            result = influence(xy_um[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold,
+                               rules=(rule,), critical=critical)
         except CoverageError as exc:
             raise AnalyzeError(f"the pair data do not cover this layout: {exc}") from None
         psi[keep] = result.psi[rule]
         n_relevant[keep] = result.n_relevant
         influenced[keep] = result.influenced
-        notes += list(result.notes)
+        notes = tuple(result.notes)
         if outside.any():  # neighbours outside every model are missing from the others' products
             from scipy.spatial import cKDTree
 
-            tree = cKDTree(xy[outside])
-            counts = np.array([len(h) for h in tree.query_ball_point(xy[keep], pmap.d_max_um)])
-            unmodelled[keep] = counts
-    lap("psi")
+            tree = cKDTree(xy_um[outside])
+            unmodelled[keep] = np.array([len(h) for h in tree.query_ball_point(xy_um[keep], pair_map.d_max_um)])
+    return PsiResult(psi, n_relevant, influenced, outside, n_close, unmodelled, int(len(close)), notes)
 
-    crit = critical_area(pmap, threshold=threshold)
-    crit_radius = crit.d_crit_max_um if math.isfinite(crit.d_crit_max_um) else pmap.d_max_um
-    cells = flag_uncertain(cells, image_shape=image.data.shape, pixel_size_um=px, critical_radius_um=crit_radius)
-    iso = record["isolated"]
-    cells["footprint_radius_um"] = radii
-    cells["psi"] = psi
-    cells[f"psi_{rule}"] = psi
-    cells["state"] = np.where(outside, "outside-pair-data", np.where(influenced, "influenced", "isolated"))
-    cells["n_relevant"] = n_relevant
-    cells["outside_pair_data"] = outside
-    cells["n_too_close"] = n_close
-    cells["n_unmodelled_neighbours"] = unmodelled
-    cells["effective_stress_pa"] = psi * iso["mises_mean_pa"]
-    cells["isolated_stress_pa"] = iso["mises_mean_pa"]
-    cells.attrs.update(image.metadata())
-    cells.attrs.update({"method": seg.method, "reason": seg.reason, "flow_angle_deg": flow_angle_deg,
-                        "rule": rule, "threshold": threshold, "footprint_source": footprint_source,
-                        "pair_data": data["source"],
+
+# ----------------------------------------------------------------------------------------------------
+# table, summary, run record
+# ----------------------------------------------------------------------------------------------------
+
+
+def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pair_data: PairData, critical,
+               settings: AnalysisSettings):
+    """The output table: the measured cells with border flags, footprints, ψ, state and effective stress."""
+    from cellmap.measure import flag_uncertain
+
+    pmap = pair_data.pair_map
+    crit_radius = critical.d_crit_max_um if math.isfinite(critical.d_crit_max_um) else pmap.d_max_um
+    table = flag_uncertain(cells.table, image_shape=image.data.shape, pixel_size_um=image.pixel_size_um,
+                           critical_radius_um=crit_radius)
+    iso = pair_data.record["isolated"]
+    psi, rule = result.psi, settings.rule
+    table["footprint_radius_um"] = feet.radius_um
+    table["psi"] = psi
+    table[f"psi_{rule}"] = psi
+    table["state"] = np.where(result.outside, "outside-pair-data",
+                              np.where(result.influenced, "influenced", "isolated"))
+    table["n_relevant"] = result.n_relevant
+    table["outside_pair_data"] = result.outside
+    table["n_too_close"] = result.n_too_close
+    table["n_unmodelled_neighbours"] = result.n_unmodelled
+    table["effective_stress_pa"] = psi * iso["mises_mean_pa"]
+    table["isolated_stress_pa"] = iso["mises_mean_pa"]
+    table.attrs.update(image.metadata())
+    table.attrs.update({"method": cells.method, "reason": cells.reason, "flow_angle_deg": settings.flow_angle_deg,
+                        "rule": rule, "threshold": settings.threshold, "footprint_source": feet.source,
+                        "pair_data": str(pair_data.source),
                         "effective_stress": "psi x the isolated cell's mean von Mises stress on its wetted surface "
                                             "(Pa), same flow"})
+    return table
 
-    summary: dict[str, Any] = {
-        "image": str(image_path), "n_cells": int(len(cells)), "method": seg.method, "method_reason": seg.reason,
-        "pixel_size_um": px, "pixel_size_source": image.pixel_size_source, "flow_angle_deg": flow_angle_deg,
-        "rule": rule, "threshold": threshold, "footprint_source": footprint_source,
-        "n_outside_pair_data": int(outside.sum()), "n_too_close_pairs": int(len(close)),
-        "n_with_unmodelled_neighbours": int((unmodelled > 0).sum()),
+
+def summarize(image_path, image, cells: FoundCells, table, feet: Footprints, result: PsiResult,
+              pair_data: PairData, settings: AnalysisSettings, warnings: Sequence[str]) -> dict[str, Any]:
+    """The summary of ``run.json`` (and of ``cellmap analyze --json``)."""
+    psi, outside, influenced = result.psi, result.outside, result.influenced
+    any_psi = bool(np.isfinite(psi).any())
+    return {
+        "image": str(image_path), "n_cells": int(len(table)), "method": cells.method, "method_reason": cells.reason,
+        "pixel_size_um": image.pixel_size_um, "pixel_size_source": image.pixel_size_source,
+        "flow_angle_deg": settings.flow_angle_deg, "rule": settings.rule, "threshold": settings.threshold,
+        "footprint_source": feet.source,
+        "n_outside_pair_data": int(outside.sum()), "n_too_close_pairs": result.n_too_close_pairs,
+        "n_with_unmodelled_neighbours": int((result.n_unmodelled > 0).sum()),
         "n_influenced": int(influenced.sum()), "n_isolated": int((~influenced & ~outside).sum()),
-        "n_uncertain_border": int(cells["uncertain"].sum()),
-        "psi_median": float(np.nanmedian(psi)) if np.isfinite(psi).any() else None,
-        "effective_stress_median_pa": (float(np.nanmedian(cells["effective_stress_pa"]))
-                                       if np.isfinite(psi).any() else None),
-        "isolated_stress_pa": iso["mises_mean_pa"], "warnings": warnings, "notes": notes,
+        "n_uncertain_border": int(table["uncertain"].sum()),
+        "psi_median": float(np.nanmedian(psi)) if any_psi else None,
+        "effective_stress_median_pa": float(np.nanmedian(table["effective_stress_pa"])) if any_psi else None,
+        "isolated_stress_pa": pair_data.record["isolated"]["mises_mean_pa"], "warnings": list(warnings),
+        "notes": list(result.notes),
     }
-    run = {
-        "cellmap": _version(), "command": list(argv) if argv is not None else None,
+
+
+def run_record(image_path, image, cells: FoundCells, pair_data: PairData, wanted, settings: AnalysisSettings,
+               summary: Mapping[str, Any], argv: Sequence[str] | None) -> dict[str, Any]:
+    """``run.json`` without the timings: inputs, scene, pair data, segmentation, summary, versions."""
+    from cellmap import __version__
+
+    pmap, record = pair_data.pair_map, pair_data.record
+    return {
+        "cellmap": __version__, "command": list(argv) if argv is not None else None,
         "inputs": {"image": str(Path(image_path).resolve()), "image_sha256": image.sha256,
-                   "image_shape": list(image.data.shape), "pixel_size_um": px,
+                   "image_shape": list(image.data.shape), "pixel_size_um": image.pixel_size_um,
                    "pixel_size_source": image.pixel_size_source,
-                   "pair_map_csv_sha256": _sha256_of_map(data["source"], pair_map_path)},
-        "scene": {"flow": spec.flow_record(), "flow_angle_deg": flow_angle_deg, "shape": shape,
-                  "pair_shape": spec.shape, "young_pa": young_pa, "cell_radius_um": cell_radius_um},
-        "pair_data": {"source": data["source"], "mismatch": data["mismatch"],
+                   "pair_map_csv_sha256": pair_data.source.csv_sha256()},
+        "scene": {"flow": wanted.flow_record(), "flow_angle_deg": settings.flow_angle_deg, "shape": settings.shape,
+                  "pair_shape": wanted.shape, "young_pa": settings.young_pa,
+                  "cell_radius_um": settings.cell_radius_um},
+        "pair_data": {"source": str(pair_data.source), "mismatch": dict(pair_data.mismatch),
                       "coverage": pmap.describe_coverage(), "produced_by": pmap.produced_by,
                       "calibration_command": record.get("command"), "spec": record.get("spec"),
                       "rung": record.get("spec", {}).get("fidelity"),
@@ -369,32 +515,123 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
                       "calibration_keys": record.get("point_keys"), "isolated_key": record.get("isolated_key"),
                       "physics_schema_version": record.get("physics_schema_version"),
                       "interpolation_error": record.get("interpolation_error"),
-                      "computed_points_now": data["computed_points"]},
-        "segmentation": {"method": seg.method, "reason": seg.reason, "settings": to_jsonable(seg.settings)},
+                      "computed_points_now": pair_data.computed_points},
+        "segmentation": {"method": cells.method, "reason": cells.reason, "settings": to_jsonable(cells.settings)},
         "summary": summary,
         "versions": _versions(),
     }
 
+
+# ----------------------------------------------------------------------------------------------------
+# the analysis
+# ----------------------------------------------------------------------------------------------------
+
+
+class _Stopwatch:
+    """Wall time of consecutive stages (``<stage>_s``) and in total."""
+
+    def __init__(self) -> None:
+        self.started = self._clock = time.perf_counter()
+        self.timings: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timings[name + "_s"] = round(now - self._clock, 4)
+        self._clock = now
+
+    def total(self) -> dict[str, float]:
+        return self.timings | {"total_s": round(time.perf_counter() - self.started, 4)}
+
+
+def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings: AnalysisSettings | None = None, *,
+            argv: Sequence[str] | None = None, say: Callable[[str], None] | None = None,
+            **overrides: Any) -> dict[str, Any]:
+    """Run the whole analysis and write OUTDIR; return the summary (also in ``run.json``).
+
+    Parameters
+    ----------
+    image_path : path
+    out_dir : path
+        Created or replaced as a whole, only when everything succeeded.
+    settings : AnalysisSettings, optional
+        What is asked for (default: :class:`AnalysisSettings` defaults).
+    argv : sequence of str, optional
+        The command line, recorded in ``run.json``.
+    say : callable, optional
+        Receives progress lines (default: stderr).
+    **overrides
+        Fields of :class:`AnalysisSettings` that replace those of ``settings``.
+    """
+    from cellmap.imageio import read_image
+    from models import critical_area
+
+    settings = dataclasses.replace(settings or AnalysisSettings(), **overrides)
+    say = say or (lambda line: print(line, file=sys.stderr))
+    # matplotlib takes about as long to import as the image takes to segment: import it alongside
+    prefetch = threading.Thread(target=_import_plotting, daemon=True)
+    prefetch.start()
+    clock = _Stopwatch()
+
+    parent = check_output_folder(out_dir)
+    wanted = pair_data_request(settings)
+    image = read_image(image_path, channel=settings.channel, z=settings.z, frame=settings.frame,
+                       pixel_size_um=settings.pixel_size_um)
+    clock.lap("read")
+    cells = find_cells(image, method=settings.method, name=Path(image_path).name)
+    clock.lap("segment_measure")
+    pair_data = find_pair_data(wanted, settings, say=say)
+    warnings = [w for w in [pair_data_warning(pair_data)] if w]
+    for warning in warnings:
+        say("warning: " + warning)
+    clock.lap("pair_data")
+
+    feet = footprints(cells.table, shape=settings.shape, cell_radius_um=settings.cell_radius_um,
+                      method=cells.method)
+    warnings += [feet.warning] if feet.warning else []
+    critical = critical_area(pair_data.pair_map, threshold=settings.threshold)
+    result = compute_psi(cells.table[["x_um", "y_um"]].to_numpy(float), feet.radius_um, pair_data.pair_map, critical,
+                         flow_angle_deg=settings.flow_angle_deg, threshold=settings.threshold, rule=settings.rule)
+    clock.lap("psi")
+
+    table = cell_table(image, cells, feet, result, pair_data, critical, settings)
+    summary = summarize(image_path, image, cells, table, feet, result, pair_data, settings, warnings)
+    run = run_record(image_path, image, cells, pair_data, wanted, settings, summary, argv)
+    run["timings"] = write_analysis(Path(out_dir), parent, image, cells, table, settings, run, clock=clock,
+                                    before_overlay=prefetch.join)
+    summary["timings"] = run["timings"]
+    summary["written"] = [str(Path(out_dir) / n) for n in ("cells.csv", "cells.csv.json", "overlay.png",
+                                                          "overlay.svg", "run.json")]
+    return summary
+
+
+def write_analysis(out_dir: Path, parent: Path, image, cells: FoundCells, table, settings: AnalysisSettings,
+                   run: Mapping[str, Any], *, clock: _Stopwatch | None = None,
+                   before_overlay: Callable[[], None] = lambda: None) -> dict[str, float]:
+    """Write ``cells.csv`` (+ sidecar), the overlay and ``run.json`` (with the timings) into a temporary
+    sibling of ``out_dir`` that replaces ``out_dir`` only when all succeeded; return the timings."""
+    from cellmap.measure import write_cells_csv
+
+    clock = clock or _Stopwatch()
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=parent))
     try:
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the output folder is an ordinary one
-        write_cells_csv(cells, tmp / "cells.csv")
-        lap("table")
-        prefetch.join()
-        _write_overlay(image.data, seg.labels, cells, px, flow_angle_deg, rule, tmp)
-        lap("overlay")
-        run["timings"] = timings | {"total_s": round(time.perf_counter() - started, 4)}
-        (tmp / "run.json").write_text(json.dumps(to_jsonable(run), indent=1, sort_keys=True) + "\n", encoding="utf-8")
+        write_cells_csv(table, tmp / "cells.csv")
+        clock.lap("table")
+        before_overlay()
+        _write_overlay(image.data, cells.labels, table, image.pixel_size_um, settings.flow_angle_deg, settings.rule,
+                       tmp)
+        clock.lap("overlay")
+        timings = clock.total()
+        record = dict(run) | {"timings": timings}
+        (tmp / "run.json").write_text(json.dumps(to_jsonable(record), indent=1, sort_keys=True) + "\n",
+                                      encoding="utf-8")
         _replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    summary["timings"] = run["timings"]
-    summary["written"] = [str(out_dir / n) for n in ("cells.csv", "cells.csv.json", "overlay.png", "overlay.svg",
-                                                   "run.json")]
-    return summary
+    return timings
 
 
 def _import_plotting() -> None:
@@ -465,24 +702,6 @@ def _replace_dir(new: Path, target: Path) -> None:
     os.replace(new, target)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
-
-
-def _sha256_of_map(source: str, given: str | None) -> str | None:
-    import hashlib
-
-    if given:
-        path = Path(given)
-    elif source.startswith("embedded"):
-        path = DATA_DIR / source.split(": ", 1)[1]
-    else:
-        return None
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _version() -> str:
-    from cellmap import __version__
-
-    return __version__
 
 
 def _versions() -> dict[str, str]:

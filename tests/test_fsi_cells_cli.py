@@ -53,7 +53,7 @@ def test_bad_arguments_are_errors(capsys, tmp_path):
     code, _, err = run(["simulate", "--cells", "0,0", "--render", str(tmp_path / "missing" / "x.png")], capsys)
     assert code == 1 and "folder does not exist" in err
     code, _, err = run(["simulate", "--cells", "0,0", "--height-um", "5"], capsys)
-    assert code == 1 and "--height-um applies only" in err
+    assert code == 1 and "--height-um goes with --velocity-at-height-m-s" in err
     code, _, err = run(["simulate", "--cells", "0,0", "--fidelity", "euler/linear/one-way"], capsys)
     assert code == 1 and "flow must be one of" in err
     code, _, err = run(["simulate", "--dim", "2", "--cells", "0,0", "30,4"], capsys)

@@ -145,3 +145,80 @@ def test_a_cold_scene_says_what_it_must_compute_and_how_long_before_it_starts(ex
     assert "no pair data for this scene" in line
     assert "points to compute" in line and " min at " in line and "s per point" in line
     assert not (tmp_path / "o").exists()  # nothing written before the work is done
+
+
+# ----------------------------------------------------------------------------------------------------
+# the steps of analyze, one at a time
+# ----------------------------------------------------------------------------------------------------
+
+
+def test_settings_check_the_rule_and_name_the_parameter():
+    from cellmap.pipeline import AnalysisSettings
+
+    with pytest.raises(AnalyzeError, match="unknown rule 'sum'") as caught:
+        AnalysisSettings(rule="sum")
+    assert caught.value.parameters == ("rule",)
+    assert AnalysisSettings(shape="auto").pair_shape == "hemisphere"
+
+
+def test_pair_data_request_is_the_scene_as_a_3d_calibration_spec():
+    from cellmap.pipeline import AnalysisSettings, pair_data_request
+    from core.scene import Inflow
+
+    spec = pair_data_request(AnalysisSettings(shape="high-ellipsoid", young_pa=2e3, inflow=Inflow("mean", 0.05)))
+    assert (spec.dim, spec.shape, spec.young_pa, spec.velocity_mean_m_s()) == (3, "high ellipsoid", 2e3, 0.05)
+
+
+def test_pair_data_source_says_where_the_map_came_from(tmp_path):
+    import hashlib
+
+    from cellmap.pipeline import PairDataSource
+
+    csv = tmp_path / "m.csv"
+    csv.write_text("d_um\n")
+    assert str(PairDataSource("given", str(csv))) == f"given: {csv}"
+    assert str(PairDataSource("embedded", str(csv))) == "embedded: m.csv"
+    assert str(PairDataSource("embedded-nearest", str(csv))) == "embedded (nearest, --no-simulate): m.csv"
+    assert str(PairDataSource("calibrated")) == "calibrated now (cache)"
+    assert PairDataSource("embedded", str(csv)).csv_sha256() == hashlib.sha256(b"d_um\n").hexdigest()
+    assert PairDataSource("calibrated").csv_sha256() is None
+    with pytest.raises(AnalyzeError):
+        PairDataSource("guessed")
+
+
+def test_find_pair_data_takes_the_embedded_map_made_for_the_scene_or_the_nearest():
+    from cellmap.pipeline import AnalysisSettings, find_pair_data, pair_data_request
+    from core.scene import Inflow
+
+    exact = find_pair_data(pair_data_request(AnalysisSettings()), AnalysisSettings(), say=print)
+    assert exact.source.kind == "embedded" and exact.mismatch == {} and exact.computed_points == 0
+    slow = AnalysisSettings(inflow=Inflow("mean", 0.05), no_simulate=True)
+    nearest = find_pair_data(pair_data_request(slow), slow, say=print)
+    assert nearest.source.kind == "embedded-nearest" and set(nearest.mismatch) == {"velocity_mean_m_s"}
+
+
+def test_footprints_say_where_they_came_from_and_warn_for_nuclei():
+    from cellmap.pipeline import footprints
+
+    cells = pd.DataFrame({"radius_um": [3.0, 4.0]})
+    user = footprints(cells, shape="auto", cell_radius_um=12.0, method="nuclei")
+    assert user.radius_um.tolist() == [12.0, 12.0] and user.warning is None
+    nuclei = footprints(cells, shape="auto", cell_radius_um=None, method="nuclei")
+    assert nuclei.radius_um.tolist() == [3.0, 4.0] and nuclei.warning == nuclei.source
+    phase = footprints(cells, shape="auto", cell_radius_um=None, method="phase")
+    assert phase.warning is None and "equal-area radius" in phase.source
+    preset = footprints(cells, shape="hemisphere", cell_radius_um=None, method="nuclei")
+    assert preset.radius_um.tolist() == [10.0, 10.0] and preset.source == "shape preset hemisphere"
+
+
+def test_compute_psi_leaves_cells_closer_than_the_pair_data_without_psi():
+    from cellmap.pipeline import compute_psi
+    from models import critical_area, synthetic_pair_map
+
+    pmap = synthetic_pair_map()
+    xy = np.array([[0.0, 0.0], [pmap.d_min_um / 2, 0.0], [400.0, 0.0], [400.0 + 1.5 * pmap.d_min_um, 0.0]])
+    crit = critical_area(pmap, threshold=0.95)
+    result = compute_psi(xy, np.full(4, 1.0), pmap, crit, flow_angle_deg=0.0, threshold=0.95, rule="nearest")
+    assert result.outside.tolist() == [True, True, False, False] and result.n_too_close_pairs == 1
+    assert np.isnan(result.psi[:2]).all() and np.isfinite(result.psi[2:]).all()
+    assert result.n_too_close.tolist() == [1, 1, 0, 0]
