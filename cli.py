@@ -72,7 +72,7 @@ def add_command(sub, name: str, help_text: str, handler, **kwargs) -> argparse.A
 
 
 #: Library parameters that a command offers under a flag of another name.
-FLAG_OF_PARAMETER = {"pair_map_path": "pair_map"}
+FLAG_OF_PARAMETER = {"pair_map_path": "pair_map", "ground_truth_path": "evaluate"}
 
 
 def _in_flag_terms(message: str, exc: Exception, command_parser: argparse.ArgumentParser | None) -> str:
@@ -467,90 +467,59 @@ def _add_plane_arguments(parser) -> None:
 def _run_segment(args) -> int:
     import json
     import time
-    from pathlib import Path
 
+    from cellmap.cells import evaluate_cells, find_cells, segment_table, write_labels_tiff
     from cellmap.imageio import read_image
-    from cellmap.measure import flag_uncertain, measure_cells, write_cells_csv
+    from cellmap.measure import write_cells_csv
 
     started = time.perf_counter()
     _check_output_folders(args.output, args.labels_out)
     image = read_image(args.image, channel=args.channel, z=args.z, frame=args.frame,
                        pixel_size_um=args.pixel_size_um)
-    px, shape = image.pixel_size_um, image.data.shape
-    if args.method in ("labels", "points") and not args.import_path:
-        raise ValueError(f"--method {args.method} needs --import FILE (the {args.method} made elsewhere)")
-    if args.import_path and args.method not in ("labels", "points"):
-        raise ValueError("--import is for --method labels or points")
-    labels, settings = None, {}
-    if args.method == "labels":
-        from cellmap.importers import import_labels
-
-        labels = import_labels(args.import_path, shape=shape)
-        method, reason = "labels", f"instance labels imported from {Path(args.import_path).name}"
-    elif args.method == "points":
-        from cellmap.importers import import_points, points_to_labels
-
-        cells = import_points(args.import_path, pixel_size_um=px, image_shape=shape)
-        method, reason = "points", f"centroids imported from {Path(args.import_path).name}"
-        if cells["radius_um"].notna().any():
-            labels = points_to_labels(cells, image_shape=shape, pixel_size_um=px)
-    else:
-        from cellmap.segmentation import segment
-
-        result = segment(image.data, method=args.method, pixel_size_um=px)
-        labels, method, reason, settings = result.labels, result.method, result.reason, dict(result.settings)
-    if args.method != "points":
-        cells = measure_cells(labels, pixel_size_um=px)
+    found = find_cells(image, method=args.method, import_path=args.import_path)
     seconds = time.perf_counter() - started
-    if args.critical_radius_um is not None:
-        cells = flag_uncertain(cells, image_shape=shape, pixel_size_um=px,
-                               critical_radius_um=args.critical_radius_um)
-    cells.attrs.update(image.metadata())
-    cells.attrs.update({"method": method, "reason": reason, "settings": settings,
-                        "segment_seconds": round(seconds, 4)})
-    evaluation = None
-    if args.evaluate:
-        if labels is None:
-            raise ValueError("--evaluate needs instance labels; the points have no radius to draw them")
-        from cellmap.metrics import evaluate, read_ground_truth
-
-        truth = read_ground_truth(args.evaluate)
-        if truth.shape != shape:
-            raise ValueError(f"ground truth {Path(args.evaluate).name} has shape {truth.shape}, "
-                             f"the image {shape}")
-        evaluation = evaluate(labels, truth)
+    cells = segment_table(image, found, critical_radius_um=args.critical_radius_um, seconds=seconds)
+    evaluation = evaluate_cells(found, args.evaluate) if args.evaluate else None
     written = []
     if args.labels_out:
-        if labels is None:
+        if found.labels is None:
             raise ValueError("--labels-out needs instance labels; the points have no radius to draw them")
-        _write_labels_tiff(args.labels_out, labels, px)
+        write_labels_tiff(args.labels_out, found.labels, image.pixel_size_um)
         written.append(args.labels_out)
     if args.output:
-        sidecar = write_cells_csv(cells, args.output)
-        written += [args.output, str(sidecar)]
+        written += [args.output, str(write_cells_csv(cells, args.output))]
+    summary = _segment_summary(args.image, image, found, cells, seconds, written, evaluation)
+    if args.json:
+        print(json.dumps(summary, default=float))
+    else:
+        _print_segment_summary(summary)
+    return 0
+
+
+def _segment_summary(image_path, image, found, cells, seconds: float, written, evaluation) -> dict:
     summary = {
-        "image": str(args.image), "n_cells": int(len(cells)),
+        "image": str(image_path), "n_cells": int(len(cells)),
         "n_touching_border": int(cells["touches_border"].sum()),
-        "method": method, "reason": reason, "pixel_size_um": px,
+        "method": found.method, "reason": found.reason, "pixel_size_um": image.pixel_size_um,
         "pixel_size_source": image.pixel_size_source, "seconds": round(seconds, 4), "written": written,
     }
     if "uncertain" in cells:
         summary["n_uncertain"] = int(cells["uncertain"].sum())
     if evaluation is not None:
         summary["evaluation"] = evaluation
-    if args.json:
-        print(json.dumps(summary, default=float))
-    else:
-        print(f"{summary['n_cells']} cells ({summary['n_touching_border']} touching the border) by "
-              f"{method}: {reason}")
-        print(f"pixel size {px:g} µm ({image.pixel_size_source}); {seconds:.2f} s")
-        for key, value in (evaluation or {}).items():
-            if isinstance(value, dict):
-                value = ", ".join(f"{k}: {v:.3g}" for k, v in value.items())
-            print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")
-        for path in written:
-            print(f"wrote {path}")
-    return 0
+    return summary
+
+
+def _print_segment_summary(summary: dict) -> None:
+    print(f"{summary['n_cells']} cells ({summary['n_touching_border']} touching the border) by "
+          f"{summary['method']}: {summary['reason']}")
+    print(f"pixel size {summary['pixel_size_um']:g} µm ({summary['pixel_size_source']}); {summary['seconds']:.2f} s")
+    for key, value in (summary.get("evaluation") or {}).items():
+        if isinstance(value, dict):
+            value = ", ".join(f"{k}: {v:.3g}" for k, v in value.items())
+        print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")
+    for path in summary["written"]:
+        print(f"wrote {path}")
 
 
 def _check_output_folders(*paths) -> None:
@@ -559,21 +528,6 @@ def _check_output_folders(*paths) -> None:
     for path in paths:
         if path and not Path(path).resolve().parent.is_dir():
             raise FileNotFoundError(f"output folder does not exist: {Path(path).parent}")
-
-
-def _write_labels_tiff(path, labels, pixel_size_um: float) -> None:
-    """Labels as uint16 (or uint32 past 65535 cells) with the pixel size in the resolution tags (cm)."""
-    import numpy as np
-    import tifffile
-
-    from core.atomicio import atomic_path
-
-    dtype = np.uint16 if int(labels.max(initial=0)) <= np.iinfo(np.uint16).max else np.uint32
-    per_cm = 1e4 / pixel_size_um
-    with atomic_path(path, suffix=".tif") as tmp:
-        # Deflate at level 1: label images shrink ~50x and every TIFF reader (Fiji too) opens it.
-        tifffile.imwrite(tmp, labels.astype(dtype), resolution=(per_cm, per_cm), resolutionunit="CENTIMETER",
-                         compression="zlib", compressionargs={"level": 1}, tile=(512, 512))
 
 
 def _run_overlay(args) -> int:

@@ -6,7 +6,8 @@ tested alone:
 1. :class:`AnalysisSettings` — what is asked for, checked on construction; :func:`check_output_folder`.
 2. :func:`pair_data_request` — the scene's shape, stiffness and load as the
    :class:`~cellmap.calibration.CalibrationSpec` its pair data must match.
-3. :func:`find_cells` — read the image (pixel size and its source), segment and measure: :class:`FoundCells`.
+3. :func:`find_cells` — read the image (pixel size and its source), segment and measure:
+   :class:`~cellmap.cells.FoundCells`.
 4. :func:`find_pair_data` — a calibrated map (given, embedded, or calibrated now through the cache):
    :class:`PairData` with a typed :class:`PairDataSource`.
 5. :func:`footprints` — footprint radii from the user, the segmented outlines or the shape preset, and where
@@ -43,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from core.jsonable import to_jsonable
+from cellmap.cells import SEGMENTED, FoundCells
 from core.scene import DEFAULT_INFLOW, Inflow, ParameterError
 
 DATA_DIR = Path(__file__).with_name("data")
@@ -152,27 +154,16 @@ def pair_data_request(settings: AnalysisSettings):
 # ----------------------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass(frozen=True)
-class FoundCells:
-    """The segmented image: instance labels, how they were found, and the measured cell table (µm)."""
+def find_cells(image, *, method: str, name: str = "the image"):
+    """Segment ``image`` and measure its cells (:func:`cellmap.cells.find_cells`); none found is an error."""
+    from cellmap.cells import find_cells as find
 
-    labels: np.ndarray
-    method: str
-    reason: str
-    settings: Mapping[str, Any]
-    table: Any  # pandas.DataFrame, one row per cell (cellmap.measure.measure_cells)
-
-
-def find_cells(image, *, method: str, name: str = "the image") -> FoundCells:
-    """Segment ``image`` (a :class:`~cellmap.imageio.MicroscopyImage`) and measure its cells."""
-    from cellmap.measure import measure_cells
-    from cellmap.segmentation import segment
-
-    seg = segment(image.data, method=method, pixel_size_um=image.pixel_size_um)
-    table = measure_cells(seg.labels, pixel_size_um=image.pixel_size_um)
-    if len(table) == 0:
-        raise AnalyzeError(f"no cells found in {name} by {seg.method} ({seg.reason})")
-    return FoundCells(seg.labels, seg.method, seg.reason, seg.settings, table)
+    if method not in SEGMENTED:
+        raise AnalyzeError(f"method must be one of {', '.join(SEGMENTED)}, got {method!r}", parameters=("method",))
+    cells = find(image, method=method)
+    if len(cells.table) == 0:
+        raise AnalyzeError(f"no cells found in {name} by {cells.method} ({cells.reason})")
+    return cells
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -63,7 +63,9 @@ def test_segment_labels_writes_table_sidecar_and_labels(scene, capsys):
 
 def test_labels_out_switches_to_uint32_past_65535_cells(tmp_path):
     labels = np.arange(300 * 300, dtype=np.int32).reshape(300, 300)
-    cli._write_labels_tiff(tmp_path / "many.tif", labels, 0.5)
+    from cellmap.cells import write_labels_tiff
+
+    write_labels_tiff(tmp_path / "many.tif", labels, 0.5)
     written = tifffile.imread(tmp_path / "many.tif")
     assert written.dtype == np.uint32
     np.testing.assert_array_equal(written, labels)
