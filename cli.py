@@ -144,14 +144,6 @@ def _add_models_commands(sub, bench_sub) -> None:
     b.add_argument("--repeats", type=int, default=3, help="repeats per size and rule; the median is kept")
 
 
-def _models_check_output(*paths) -> None:
-    from pathlib import Path
-
-    for path in paths:
-        if path and not Path(path).resolve().parent.is_dir():
-            raise FileNotFoundError(f"output folder does not exist: {Path(path).resolve().parent}")
-
-
 def _models_read_cells(path):
     """CELLS.csv -> (ids, positions (n, 2) in µm), checked; one clear error line otherwise."""
     import numpy as np
@@ -203,7 +195,7 @@ def _run_psi(args) -> int:
     from models import PairMap, influence
     from models.rules import INFLUENCE_STAGES
 
-    _models_check_output(args.output, args.critical_area_out)
+    _check_output_folders(args.output, args.critical_area_out)
     if not args.threshold <= 1:
         raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
     ids, positions = _models_read_cells(args.cells)
@@ -272,7 +264,7 @@ def _run_density(args) -> int:
     from core.atomicio import atomic_path, write_text_atomic
     from models import CoverageError, PairMap, arbitrary_cell, density_table
 
-    _models_check_output(args.output, args.plot)
+    _check_output_folders(args.output, args.plot)
     if not args.threshold <= 1:
         raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
     if not args.densities_per_mm2:
@@ -527,7 +519,7 @@ def _check_output_folders(*paths) -> None:
 
     for path in paths:
         if path and not Path(path).resolve().parent.is_dir():
-            raise FileNotFoundError(f"output folder does not exist: {Path(path).parent}")
+            raise FileNotFoundError(f"output folder does not exist: {Path(path).resolve().parent}")
 
 
 def _run_overlay(args) -> int:

@@ -624,10 +624,8 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     d_min = spec.min_distance_um()
     if distances_um is None:
         distances = default_distances_um(spec)
-        stop_early = True
     else:
         distances = sorted(float(d) for d in distances_um)
-        stop_early = True
         if distances[0] < d_min - 1e-9:
             raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
                                    f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
@@ -671,10 +669,10 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                     _, grids, _ = _psi_grid(points, [d], sim_angles)
                     reached = bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance))
                     reached_streak = reached_streak + 1 if reached else 0
-                    if stop_early and reached_streak >= 2 and len(used) >= 3:
+                    if reached_streak >= 2 and len(used) >= 3:
                         break
                 k += len(chunk)
-                if stop_early and reached_streak >= 2 and len(used) >= 3:
+                if reached_streak >= 2 and len(used) >= 3:
                     break
             say(f"distances {used[0]:g}..{used[-1]:g} µm ({len(used)} nodes)"
                 f"{'; psi reached 1' if reached_streak >= 2 else ''}")

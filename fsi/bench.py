@@ -526,40 +526,6 @@ def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse
     yield f"wrote {out}"
 
 
-def _read_csv(path: Path) -> list[dict[str, Any]]:
-    def parse(value: str):
-        if value in ("True", "False"):
-            return value == "True"
-        try:
-            number = float(value)
-        except ValueError:
-            return value if value != "" else None
-        return int(number) if number.is_integer() and "." not in value and "e" not in value else number
-
-    with open(path, newline="", encoding="utf-8") as handle:
-        return [{k: parse(v) for k, v in row.items()} for row in csv.DictReader(handle)]
-
-
-def replot(out_dir: str | os.PathLike) -> list[Path]:
-    """Redraw the charts from the CSVs of an earlier run (no solving)."""
-    out = Path(out_dir)
-    written = []
-    if (out / "fsi_convergence_summary.csv").exists():
-        rows, summary = _read_csv(out / "fsi_convergence.csv"), _read_csv(out / "fsi_convergence_summary.csv")
-        write_bytes_atomic(out / "fsi_convergence.png", _figure_bytes(plot_convergence(rows, summary)))
-        written.append(out / "fsi_convergence.png")
-    if (out / "fsi_mesh_scatter.csv").exists():
-        write_bytes_atomic(out / "fsi_mesh_scatter.png",
-                           _figure_bytes(plot_mesh_scatter(_read_csv(out / "fsi_mesh_scatter.csv"))))
-        written.append(out / "fsi_mesh_scatter.png")
-    if (out / "fsi_rungs.csv").exists():
-        rows = _read_csv(out / "fsi_rungs.csv")
-        if any(r.get("error_vs_top") is not None for r in rows):
-            write_bytes_atomic(out / "fsi_speed_accuracy.png", _figure_bytes(plot_speed_accuracy(rows)))
-            written.append(out / "fsi_speed_accuracy.png")
-    return written
-
-
 if __name__ == "__main__":
     from fsi.parallel import abort_all_ranks, rank_label
 

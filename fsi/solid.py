@@ -388,8 +388,6 @@ class SolidProblem:
             raise ValueError(f"load_steps must be >= 1, got {load_steps}")
         start = time.perf_counter()
         total, factor, increment, halvings, step = 0, 0.0, 1.0 / load_steps, 0, 0
-        if load_steps == 1:
-            factor = 0.0
         while factor < 1.0 - 1e-14:
             trial = min(1.0, factor + increment)
             saved = self.w.x.array.copy()
