@@ -865,8 +865,9 @@ def _add_analyze_command(sub) -> None:
                     help="footprint radius of every cell (µm) for the dense-layer check")
     an.add_argument("--young-pa", type=_positive_float, default=10e3, metavar="E", help="Young's modulus (Pa)")
     an.add_argument("--method", choices=["auto", "nuclei", "phase"], default="auto", help="segmentation method")
-    an.add_argument("--rule", choices=["critical", "nearest", "product"], default="critical",
-                    help="how pairs combine (default critical: the neighbourhood rule over the critical area)")
+    an.add_argument("--rule", choices=["critical", "nearest", "product", "density"], default="critical",
+                    help="how pairs combine (default critical: the neighbourhood rule over the critical area; "
+                    "density: the square-grid model at each cell's local density)")
     an.add_argument("--threshold", type=float, default=0.95, help="psi threshold of the critical area")
     an.add_argument("--no-simulate", action="store_true",
                     help="never run the solver: the nearest calibrated data, with a warning how far off")
@@ -902,8 +903,9 @@ def _run_analyze(args) -> int:
         stress = summary["effective_stress_median_pa"]
         print(f"psi ({summary['rule']} rule): median {'n/a' if med is None else f'{med:.3f}'}; "
               f"{summary['n_influenced']} influenced, "
-              f"{summary['n_isolated']} isolated, {summary['n_outside_pair_data']} outside the pair data "
-              f"(closer than any calibrated pair), {summary['n_uncertain_border']} uncertain at the border")
+              f"{summary['n_isolated']} isolated, {summary['n_without_psi']} without psi, "
+              f"{summary['n_uncertain_border']} uncertain at the border")
+        print("answered by: " + ", ".join(f"{k} {v}" for k, v in summary["psi_models"].items()))
         print(f"effective stress median {'n/a' if stress is None else f'{stress:.4g}'} Pa "
               f"(isolated cell {summary['isolated_stress_pa']:.4g} Pa); {summary['timings']['total_s']:.2f} s")
         for path in summary["written"]:

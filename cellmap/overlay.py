@@ -35,7 +35,8 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                  cmap: str = DEFAULT_CMAP, vmin: float | None = None, vmax: float | None = None,
                  colorbar_label: str | None = None, title: str | None = None,
                  scale_bar_um: float | None = None, fill_alpha: float = 0.6,
-                 width_in: float = 7.0, max_display_px: int = 2400, mark_uncertain: bool = True):
+                 width_in: float = 7.0, max_display_px: int = 2400, mark_uncertain: bool = True,
+                 marks: Sequence[tuple[str, str]] = ()):
     """Draw the image with its cells coloured by ``cells[column]``.
 
     Parameters
@@ -77,6 +78,9 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
         the image, nearest for the labels), which bounds time, memory and file size; a 7-inch figure at
         300 dpi has about 1800 pixels across its image anyway. Positions stay exact: the extent is that
         of the full image.
+    marks : sequence of (column, label)
+        Boolean columns whose cells get a small white dot, with ``label`` in the legend (e.g. the cells
+        the crowded model answered).
     mark_uncertain : bool
         Mark the cells of a boolean ``uncertain`` column (see :func:`cellmap.measure.flag_uncertain`)
         with a red cross.
@@ -172,6 +176,11 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
             segments.append([position[int(a)], position[int(b)]])
         ax.add_collection(LineCollection(segments, colors="#ff7f0e", linewidths=0.9, label="neighbour link"))
 
+    for column_name, label in marks:
+        marked = cells[column_name].astype(bool).to_numpy()
+        if marked.any():
+            ax.scatter(cells["x_um"].to_numpy()[marked], cells["y_um"].to_numpy()[marked], marker="o", s=5,
+                       linewidths=0.4, facecolor="white", edgecolor="black", zorder=4, label=label)
     if mark_uncertain and "uncertain" in cells.columns:
         flagged = cells["uncertain"].astype(bool).to_numpy()
         if flagged.any():

@@ -48,7 +48,7 @@ from cellmap.cells import SEGMENTED, FoundCells
 from core.scene import DEFAULT_INFLOW, Inflow, ParameterError
 
 DATA_DIR = Path(__file__).with_name("data")
-RULES = ("critical", "nearest", "product")
+RULES = ("critical", "nearest", "product", "density")
 #: Relative difference of two loads or stiffnesses below which a map counts as made for the scene.
 MATCH_RTOL = 1e-6
 
@@ -117,7 +117,7 @@ class AnalysisSettings:
 
     def __post_init__(self) -> None:
         if self.rule not in RULES:
-            raise AnalyzeError(f"unknown rule {self.rule!r}; expected critical, nearest or product",
+            raise AnalyzeError(f"unknown rule {self.rule!r}; expected critical, nearest, product or density",
                                parameters=("rule",))
         if not isinstance(self.inflow, Inflow):
             raise AnalyzeError(f"inflow must be an Inflow, got {type(self.inflow).__name__}", parameters=("inflow",))
@@ -359,71 +359,80 @@ def footprints(cells, *, shape: str, cell_radius_um: float | None, method: str) 
     return Footprints(np.full(n, preset.max_radius_um), f"shape preset {preset.name}")
 
 
-def too_close_pairs(xy: np.ndarray, radii: np.ndarray, d_min_um: float) -> np.ndarray:
-    """Pairs (i, j) closer than the pair data reach: d < max(smallest calibrated d, r_i + r_j)."""
-    from scipy.spatial import cKDTree
-
-    if len(xy) < 2:
-        return np.empty((0, 2), dtype=int)
-    reach = max(d_min_um, 2.0 * float(radii.max()))
-    pairs = cKDTree(xy).query_pairs(reach, output_type="ndarray")
-    if pairs.size == 0:
-        return pairs.reshape(0, 2)
-    d = np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=1)
-    limit = np.maximum(d_min_um, radii[pairs[:, 0]] + radii[pairs[:, 1]])
-    return pairs[d < limit]
-
-
 @dataclasses.dataclass(frozen=True)
 class PsiResult:
-    """ψ per cell by one rule (NaN outside the pair data) and the dense-layer bookkeeping beside it."""
+    """ψ of every cell (:func:`models.layer.layer_psi`) and the Reynolds numbers behind it."""
 
-    psi: np.ndarray
-    n_relevant: np.ndarray
-    influenced: np.ndarray
-    #: Cells with a neighbour closer than the pair data reach (no ψ).
-    outside: np.ndarray
-    n_too_close: np.ndarray
-    #: Neighbours within the map's reach that are outside every model (missing from the products).
+    layer: Any  # models.layer.LayerPsi
+    #: Each cell's Re = ρ·γ̇·r²/μ at its modelled footprint, in the scene's flow.
+    reynolds_cell: np.ndarray
+    #: The Re of the pair data read for it (one map: the map's Re at its own footprint, read in units of r).
+    reynolds_pair_data: np.ndarray
+    #: Overlapping neighbours (no ψ, left out of the products) within the map's reach of each cell.
     n_unmodelled: np.ndarray
-    n_too_close_pairs: int
     notes: tuple[str, ...] = ()
 
+    @property
+    def psi(self) -> np.ndarray:
+        return self.layer.psi
 
-def compute_psi(xy_um: np.ndarray, radius_um: np.ndarray, pair_map, critical, *, flow_angle_deg: float,
-                threshold: float, rule: str) -> PsiResult:
-    """ψ of the cells at ``xy_um`` by ``rule``; cells closer to a neighbour than the pair data reach get none.
+    @property
+    def answered(self) -> np.ndarray:
+        return np.isfinite(self.layer.psi)
 
-    ``critical`` is the critical area of ``pair_map`` at ``threshold`` (:func:`models.critical_area`).
-    """
-    from models import CoverageError, influence
 
+def scene_reynolds(wall_shear_stress_pa: float, radius_um):
+    """Cell Reynolds number ρ·γ̇·r²/μ of cells of ``radius_um`` in a flow of wall shear stress τ (water, 37 °C)."""
+    from core.scene import Fluid
+    from models.family import reynolds_shear
+
+    fluid = Fluid()
+    return reynolds_shear(wall_shear_stress_pa, radius_um, density_kg_m3=fluid.density_kg_m3,
+                          viscosity_pa_s=fluid.viscosity_pa_s)
+
+
+def compute_psi(xy_um: np.ndarray, radius_um: np.ndarray, pair_data: PairData, *, bounds_um, flow_angle_deg: float,
+                threshold: float, rule: str, wall_shear_stress_pa: float) -> PsiResult:
+    """ψ of every cell at ``xy_um``: the pair rules, crowded footprints where neighbours limit them, the
+    density model, and for each cell which model answered (:func:`models.layer.layer_psi`)."""
+    from models import CoverageError, ModelError
+    from models.layer import layer_psi
+
+    pmap = pair_data.pair_map
+    try:
+        layer = layer_psi(xy_um, radius_um, pmap, bounds_um=bounds_um, rule=rule, flow_angle_deg=flow_angle_deg,
+                          threshold=threshold)
+    except (CoverageError, ModelError) as exc:
+        raise AnalyzeError(f"the pair data do not cover this layout: {exc}") from None
     n = len(xy_um)
-    close = too_close_pairs(xy_um, radius_um, pair_map.d_min_um)
-    n_close = np.bincount(close.ravel(), minlength=n) if close.size else np.zeros(n, int)
-    outside = n_close > 0
-    keep = np.flatnonzero(~outside)
-    psi = np.full(n, np.nan)
-    n_relevant = np.zeros(n, dtype=int)
-    influenced = np.zeros(n, dtype=bool)
     unmodelled = np.zeros(n, dtype=int)
-    notes: tuple[str, ...] = ()
-    if keep.size:
-        try:
-            result = influence(xy_um[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold,
-                               rules=(rule,), critical=critical)
-        except CoverageError as exc:
-            raise AnalyzeError(f"the pair data do not cover this layout: {exc}") from None
-        psi[keep] = result.psi[rule]
-        n_relevant[keep] = result.n_relevant
-        influenced[keep] = result.influenced
-        notes = tuple(result.notes)
-        if outside.any():  # neighbours outside every model are missing from the others' products
-            from scipy.spatial import cKDTree
+    if layer.overlapping.any() and (~layer.overlapping).any():
+        from scipy.spatial import cKDTree
 
-            tree = cKDTree(xy_um[outside])
-            unmodelled[keep] = np.array([len(h) for h in tree.query_ball_point(xy_um[keep], pair_map.d_max_um)])
-    return PsiResult(psi, n_relevant, influenced, outside, n_close, unmodelled, int(len(close)), notes)
+        keep = np.flatnonzero(~layer.overlapping)
+        tree = cKDTree(xy_um[layer.overlapping])
+        unmodelled[keep] = np.array([len(h) for h in tree.query_ball_point(xy_um[keep], pmap.d_max_um)])
+    r_map = float(pmap.footprint_radius_um)
+    re_map = float(scene_reynolds(pair_data.record["flow"]["wall_shear_stress_pa"], r_map))
+    re_cell = scene_reynolds(wall_shear_stress_pa, layer.footprint_radius_um)
+    # one map answers every size in units of radius, at its own Re
+    re_data = np.where(np.isfinite(layer.psi), re_map, np.nan)
+    return PsiResult(layer=layer, reynolds_cell=re_cell, reynolds_pair_data=re_data, n_unmodelled=unmodelled,
+                     notes=layer.notes)
+
+
+def reynolds_note(result: PsiResult) -> str | None:
+    """What the output must say when cells were read from pair data at another Reynolds number."""
+    ok = result.answered
+    if not ok.any():
+        return None
+    ratio = result.reynolds_cell[ok] / result.reynolds_pair_data[ok]
+    if np.all(np.abs(ratio - 1.0) < 1e-6):
+        return None
+    return (f"{int((np.abs(ratio - 1.0) >= 1e-6).sum())} cell(s) read from pair data at another cell Reynolds number "
+            f"(cell Re / data Re {np.min(ratio):.3g}..{np.max(ratio):.3g}; columns reynolds_cell and "
+            "reynolds_pair_data): ψ depends on Re (docs/benchmarks/family.md: in 2D it moves by 0.02-0.03 between "
+            "Stokes and Re 0.1-0.3 and by 0.2 at Re 3), so these ψ are the pair data's, not this flow's")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -441,16 +450,24 @@ def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pa
     table = flag_uncertain(cells.table, image_shape=image.data.shape, pixel_size_um=image.pixel_size_um,
                            critical_radius_um=crit_radius)
     iso = pair_data.record["isolated"]
-    psi, rule = result.psi, settings.rule
-    table["footprint_radius_um"] = feet.radius_um
+    psi, rule, layer = result.psi, settings.rule, result.layer
+    answered = result.answered
+    table["footprint_radius_um"] = layer.footprint_radius_um
+    table["preset_footprint_radius_um"] = layer.preset_radius_um
+    table["footprint_source"] = np.where(layer.clipped, "limited by the nearest neighbour",
+                                         np.where(layer.overlapping, "none: overlaps a neighbour", feet.source))
+    table["nearest_neighbour_um"] = layer.nearest_um
     table["psi"] = psi
     table[f"psi_{rule}"] = psi
-    table["state"] = np.where(result.outside, "outside-pair-data",
-                              np.where(result.influenced, "influenced", "isolated"))
-    table["n_relevant"] = result.n_relevant
-    table["outside_pair_data"] = result.outside
-    table["n_too_close"] = result.n_too_close
+    table["psi_model"] = layer.psi_model
+    table["state"] = np.where(~answered, "no-psi", np.where(layer.influenced, "influenced", "isolated"))
+    table["n_relevant"] = layer.n_relevant
     table["n_unmodelled_neighbours"] = result.n_unmodelled
+    table["density_per_mm2"] = layer.density_per_mm2
+    table["density_at_border"] = layer.density_at_border
+    table["psi_density"] = layer.psi_density
+    table["reynolds_cell"] = result.reynolds_cell
+    table["reynolds_pair_data"] = result.reynolds_pair_data
     table["effective_stress_pa"] = psi * iso["mises_mean_pa"]
     table["isolated_stress_pa"] = iso["mises_mean_pa"]
     table.attrs.update(image.metadata())
@@ -458,23 +475,30 @@ def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pa
                         "rule": rule, "threshold": settings.threshold, "footprint_source": feet.source,
                         "pair_data": str(pair_data.source),
                         "effective_stress": "psi x the isolated cell's mean von Mises stress on its wetted surface "
-                                            "(Pa), same flow"})
+                                            "(Pa), same flow",
+                        "crowded_model": f"footprints limited to the nearest-neighbour distance / {layer.contact_ratio:.4g} "
+                                         "(the pair data's closest distance in units of radius), scaled preset shape; "
+                                         "pairs read in units of their mean radius",
+                        "density_model": "local density = 1 / Voronoi area in the field; psi_density = the square-grid "
+                                         "model's arbitrary cell at that density (SPEC §5), crowded footprints"})
     return table
 
 
 def summarize(image_path, image, cells: FoundCells, table, feet: Footprints, result: PsiResult,
               pair_data: PairData, settings: AnalysisSettings, warnings: Sequence[str]) -> dict[str, Any]:
     """The summary of ``run.json`` (and of ``cellmap analyze --json``)."""
-    psi, outside, influenced = result.psi, result.outside, result.influenced
-    any_psi = bool(np.isfinite(psi).any())
+    psi, layer = result.psi, result.layer
+    answered, influenced = result.answered, layer.influenced
+    any_psi = bool(answered.any())
     return {
         "image": str(image_path), "n_cells": int(len(table)), "method": cells.method, "method_reason": cells.reason,
         "pixel_size_um": image.pixel_size_um, "pixel_size_source": image.pixel_size_source,
         "flow_angle_deg": settings.flow_angle_deg, "rule": settings.rule, "threshold": settings.threshold,
         "footprint_source": feet.source,
-        "n_outside_pair_data": int(outside.sum()), "n_too_close_pairs": result.n_too_close_pairs,
+        "n_without_psi": int((~answered).sum()), "psi_models": layer.counts(),
+        "n_footprints_limited": int(layer.clipped.sum()),
         "n_with_unmodelled_neighbours": int((result.n_unmodelled > 0).sum()),
-        "n_influenced": int(influenced.sum()), "n_isolated": int((~influenced & ~outside).sum()),
+        "n_influenced": int((influenced & answered).sum()), "n_isolated": int((~influenced & answered).sum()),
         "n_uncertain_border": int(table["uncertain"].sum()),
         "psi_median": float(np.nanmedian(psi)) if any_psi else None,
         "effective_stress_median_pa": float(np.nanmedian(table["effective_stress_pa"])) if any_psi else None,
@@ -580,9 +604,24 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
                       method=cells.method)
     warnings += [feet.warning] if feet.warning else []
     critical = critical_area(pair_data.pair_map, threshold=settings.threshold)
-    result = compute_psi(cells.table[["x_um", "y_um"]].to_numpy(float), feet.radius_um, pair_data.pair_map, critical,
-                         flow_angle_deg=settings.flow_angle_deg, threshold=settings.threshold, rule=settings.rule)
+    px = image.pixel_size_um
+    n_rows, n_cols = image.data.shape[:2]
+    result = compute_psi(cells.table[["x_um", "y_um"]].to_numpy(float), feet.radius_um, pair_data,
+                         bounds_um=(-px / 2, -px / 2, (n_cols - 0.5) * px, (n_rows - 0.5) * px),
+                         flow_angle_deg=settings.flow_angle_deg, threshold=settings.threshold, rule=settings.rule,
+                         wall_shear_stress_pa=wanted.flow_record()["wall_shear_stress_pa"])
     clock.lap("psi")
+    if not result.answered.any():
+        raise AnalyzeError(f"no cell got a ψ ({'; '.join(f'{k}: {v}' for k, v in result.layer.counts().items())})")
+    if not result.answered.all():
+        lacking = {k: v for k, v in result.layer.counts().items() if k.startswith("none")}
+        warnings.append(f"{int((~result.answered).sum())} of {len(result.psi)} cells have no ψ (" +
+                        "; ".join(f"{v} {k[len('none: '):]}" for k, v in lacking.items()) + "): see psi_model")
+        say("warning: " + warnings[-1])
+    note = reynolds_note(result)
+    if note:
+        warnings.append(note)
+        say("warning: " + note)
 
     table = cell_table(image, cells, feet, result, pair_data, critical, settings)
     summary = summarize(image_path, image, cells, table, feet, result, pair_data, settings, warnings)
@@ -652,10 +691,12 @@ def _write_overlay(image, labels, cells, px, flow_angle_deg, rule, folder: Path)
 
     from cellmap.overlay import plot_overlay, save_figure
 
+    cells = cells.assign(crowded_model=cells["psi_model"] == "crowded")
     fig = plot_overlay(image, labels, cells, column="psi", pixel_size_um=px, flow_angle_deg=flow_angle_deg,
                        vmin=min(0.5, float(np.nanmin(cells["psi"]))) if np.isfinite(cells["psi"]).any() else 0.5,
                        vmax=1.0, colorbar_label=f"ψ_Mis ({rule} rule)",
-                       title=f"ψ per cell ({rule} rule); grey: outside the pair data")
+                       title=f"ψ per cell ({rule} rule); grey: no ψ (see psi_model)",
+                       marks=(("crowded_model", "crowded model (footprint limited by its neighbours)"),))
     _save_png_and_svg(fig, folder / "overlay.png", save_figure)
     plt.close(fig)
 

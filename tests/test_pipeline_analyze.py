@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from cellmap.pipeline import AnalyzeError, analyze, embedded_maps, load_calibrated_map, too_close_pairs
+from cellmap.pipeline import AnalyzeError, analyze, embedded_maps, load_calibrated_map
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,14 +34,6 @@ def test_an_embedded_full_circle_map_with_its_record_ships():
     assert record["isolated"]["mises_mean_pa"] > 0
 
 
-def test_too_close_pairs_are_those_inside_the_footprints_or_the_pair_data():
-    xy = np.array([[0.0, 0.0], [15.0, 0.0], [60.0, 0.0], [81.0, 0.0]])
-    radii = np.array([10.0, 10.0, 10.0, 10.0])
-    assert too_close_pairs(xy, radii, 21.0).tolist() == [[0, 1]]
-    assert too_close_pairs(xy, radii, 22.0).tolist() == [[0, 1], [2, 3]]
-    assert too_close_pairs(xy, np.array([5.0, 5.0, 12.0, 12.0]), 10.0).tolist() == [[2, 3]]
-
-
 def test_analyze_writes_table_overlays_and_run_record(example_image, tmp_path):
     out = tmp_path / "out"
     done = _run(["analyze", str(example_image), "--no-simulate", "--json", "-o", str(out)], check=True)
@@ -62,9 +54,14 @@ def test_analyze_writes_table_overlays_and_run_record(example_image, tmp_path):
     assert (cells.loc[ok, "psi"] > 0).all() and (cells.loc[ok, "psi"] <= 1.05).all()
     iso = run["summary"]["isolated_stress_pa"]
     np.testing.assert_allclose(cells.loc[ok, "effective_stress_pa"], cells.loc[ok, "psi"] * iso, rtol=1e-6)
-    # cells too close for any pair data: flagged, counted, never given a psi
-    assert (cells["outside_pair_data"] == cells["psi"].isna()).all()
-    assert summary["n_outside_pair_data"] == int(cells["outside_pair_data"].sum())
+    # every cell says which model answered it; the example's two overlapping pairs are crowded, not blanks
+    assert set(cells["psi_model"]) <= {"pair-rules", "crowded"} and (cells["psi_model"] == "crowded").sum() >= 2
+    assert cells["psi"].notna().all() and summary["n_without_psi"] == 0
+    assert summary["psi_models"] == cells["psi_model"].value_counts().to_dict()
+    crowded = cells["psi_model"] == "crowded"
+    assert (cells.loc[crowded, "footprint_radius_um"] < 10).any()
+    assert (cells.loc[~crowded, "footprint_radius_um"] == 10).all()
+    assert cells["density_per_mm2"].gt(0).all() and cells["psi_density"].between(0, 1.05).all()
     assert summary["footprint_source"] == "shape preset hemisphere"
     # the aligned rows of the example are shielded: some cell is clearly influenced
     assert (cells.loc[ok, "psi"] < 0.95).any()
@@ -89,11 +86,16 @@ def test_a_scene_the_map_was_not_made_for_warns_how_far_off(example_image, tmp_p
     assert run["summary"]["warnings"]
 
 
-def test_footprints_from_the_user_flag_more_cells_as_outside_the_pair_data(example_image, tmp_path):
+def test_bigger_footprints_from_the_user_are_limited_by_more_neighbours_and_say_how_far_off(example_image, tmp_path):
+    said = []
     small = analyze(example_image, tmp_path / "a", no_simulate=True, say=lambda s: None)
-    big = analyze(example_image, tmp_path / "b", no_simulate=True, cell_radius_um=25.0, say=lambda s: None)
+    big = analyze(example_image, tmp_path / "b", no_simulate=True, cell_radius_um=25.0, say=said.append)
     assert big["footprint_source"] == "user (--cell-radius-um)"
-    assert big["n_outside_pair_data"] > small["n_outside_pair_data"]
+    assert big["n_footprints_limited"] > small["n_footprints_limited"] and big["n_without_psi"] == 0
+    cells = pd.read_csv(tmp_path / "b" / "cells.csv")
+    # read from the 10 µm map in units of radius: the cells' Re is not the map's, and the output says so
+    assert (cells["reynolds_cell"] != cells["reynolds_pair_data"]).any()
+    assert any("another cell Reynolds number" in line for line in said)
     auto = analyze(example_image, tmp_path / "c", no_simulate=True, shape="auto", say=lambda s: None)
     assert "nuclei" in auto["footprint_source"] and "positions, not footprints" in auto["footprint_source"]
 
@@ -125,7 +127,8 @@ def test_analyze_a_bbbc039_image(shared_data, tmp_path):
     summary = analyze(image, tmp_path / "o", no_simulate=True, say=lambda s: None)
     assert summary["pixel_size_um"] == pytest.approx(0.645) and summary["pixel_size_source"] == "metamorph"
     assert 69 <= summary["n_cells"] <= 231 * 1.3
-    assert summary["n_influenced"] + summary["n_isolated"] + summary["n_outside_pair_data"] == summary["n_cells"]
+    assert summary["n_influenced"] + summary["n_isolated"] + summary["n_without_psi"] == summary["n_cells"]
+    assert summary["n_without_psi"] == 0  # the crowded model answers the dense cells
 
 
 def test_a_cold_scene_says_what_it_must_compute_and_how_long_before_it_starts(example_image, tmp_path):
@@ -211,14 +214,20 @@ def test_footprints_say_where_they_came_from_and_warn_for_nuclei():
     assert preset.radius_um.tolist() == [10.0, 10.0] and preset.source == "shape preset hemisphere"
 
 
-def test_compute_psi_leaves_cells_closer_than_the_pair_data_without_psi():
-    from cellmap.pipeline import compute_psi
-    from models import critical_area, synthetic_pair_map
+def test_compute_psi_answers_crowded_cells_and_leaves_overlaps_without_psi():
+    from cellmap.pipeline import PairData, PairDataSource, compute_psi
+    from models import synthetic_pair_map
 
-    pmap = synthetic_pair_map()
-    xy = np.array([[0.0, 0.0], [pmap.d_min_um / 2, 0.0], [400.0, 0.0], [400.0 + 1.5 * pmap.d_min_um, 0.0]])
-    crit = critical_area(pmap, threshold=0.95)
-    result = compute_psi(xy, np.full(4, 1.0), pmap, crit, flow_angle_deg=0.0, threshold=0.95, rule="nearest")
-    assert result.outside.tolist() == [True, True, False, False] and result.n_too_close_pairs == 1
-    assert np.isnan(result.psi[:2]).all() and np.isfinite(result.psi[2:]).all()
-    assert result.n_too_close.tolist() == [1, 1, 0, 0]
+    pmap = synthetic_pair_map(d_min_um=21.0, d_max_um=80.0)
+    record = {"flow": {"wall_shear_stress_pa": 14.8}, "isolated": {"mises_mean_pa": 100.0}}
+    data = PairData(pair_map=pmap, record=record, source=PairDataSource(kind="given", path="synthetic"),
+                    mismatch={}, computed_points=0)
+    xy = np.array([[10.0, 50.0], [24.0, 50.0], [200.0, 50.0], [202.0, 50.0], [300.0, 50.0]])
+    result = compute_psi(xy, np.full(5, 10.0), data, bounds_um=(0, 0, 400, 100), flow_angle_deg=0.0, threshold=0.95,
+                         rule="nearest", wall_shear_stress_pa=14.8)
+    assert result.layer.psi_model.tolist()[:2] == ["crowded", "crowded"]
+    assert result.layer.psi_model[2].startswith("none: overlaps") and np.isnan(result.psi[2:4]).all()
+    assert np.isfinite(result.psi[[0, 1, 4]]).all()
+    # the crowded cells are smaller, so their Re is lower than the map's; the lone cell's is the map's
+    assert (result.reynolds_cell[:2] < result.reynolds_pair_data[:2]).all()
+    assert result.reynolds_cell[4] == pytest.approx(result.reynolds_pair_data[4])
