@@ -114,6 +114,9 @@ def _add_models_commands(sub, bench_sub) -> None:
     p.add_argument("--first-shell", choices=("gabriel", "delaunay"), default="gabriel",
                    help="first shell of the nearest rule: Delaunay edges with no cell on their diametral circle "
                    "(gabriel, default) or every Delaunay edge")
+    p.add_argument("--cell-radius-um", type=_positive_float, default=None,
+                   help="footprint radius of a cell alone (µm; default: the map's); cells whose neighbours are "
+                   "closer get footprints limited by them (the crowded model)")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the table here (and OUT.json with the "
                    "parameters); default: CSV on stdout")
     p.add_argument("--json", action="store_true", help="print the rows as a JSON list on stdout")
@@ -201,24 +204,38 @@ def _run_psi(args) -> int:
     ids, positions = _models_read_cells(args.cells)
     pair_map = PairMap.load(args.pair_map)
     crit_text = _models_critical_area_csv(pair_map, args.threshold, args.measurand) if args.critical_area_out else None
-    # a progress bar for layouts that take seconds; silent for small ones
-    with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
-              disable=len(ids) < 50_000) as bar:
-        result = influence(positions, pair_map, flow_angle_deg=args.flow_angle_deg, threshold=args.threshold,
-                           measurand=args.measurand, neighbours_for=(args.rule,), first_shell=args.first_shell,
-                           progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
-    counted = result.neighbours[args.rule]
+    extra = {}
+    r_map = pair_map.footprint_radius_um
+    if r_map is None or pair_map.d_min_um <= 2.0 * r_map:  # no size to scale by: the pair rules as calibrated
+        # a progress bar for layouts that take seconds; silent for small ones
+        with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
+                  disable=len(ids) < 50_000) as bar:
+            result = influence(positions, pair_map, flow_angle_deg=args.flow_angle_deg, threshold=args.threshold,
+                               measurand=args.measurand, neighbours_for=(args.rule,), first_shell=args.first_shell,
+                               progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
+        counted, psi_by_rule, state, notes = result.neighbours[args.rule], result.psi, result.state, result.notes
+    else:
+        from models.layer import layer_psi, layout_bounds
+
+        layer = layer_psi(positions, args.cell_radius_um or pair_map.footprint_radius_um, pair_map,
+                          bounds_um=layout_bounds(positions), rule=args.rule, flow_angle_deg=args.flow_angle_deg,
+                          threshold=args.threshold, measurand=args.measurand, also=("product", "nearest", "critical"))
+        counted, psi_by_rule, notes = layer.neighbours, layer.psi_by_rule, layer.notes
+        state = np.where(np.isfinite(layer.psi), np.where(layer.influenced, "influenced", "isolated"), "no-psi")
+        extra = {"psi_model": layer.psi_model, "footprint_radius_um": layer.footprint_radius_um,
+                 "density_per_mm2": layer.density_per_mm2, "density_at_border": layer.density_at_border,
+                 "psi_density": layer.psi_density}
     id_text = np.array([str(v) for v in ids], dtype=object)
     neighbour_text = id_text[counted.rows]
     bounds = counted.indptr
     table = pd.DataFrame({
         "id": ids, "x_um": positions[:, 0], "y_um": positions[:, 1],
-        **{f"psi_{rule}": result.psi[rule] for rule in ("product", "nearest", "critical")},
+        **{f"psi_{rule}": psi_by_rule[rule] for rule in ("product", "nearest", "critical")},
         "n_relevant": np.diff(bounds),
         "relevant_ids": [" ".join(neighbour_text[bounds[r]:bounds[r + 1]]) for r in range(len(ids))],
-        "state": result.state,
+        "state": state, **extra,
     })
-    for note in result.notes:
+    for note in notes:
         print(f"cellmap psi: note: {note}", file=sys.stderr)
     if args.output or not args.json:
         text = table.to_csv(index=False, lineterminator="\n")  # floats round-trip exactly; NaN -> empty
@@ -227,7 +244,8 @@ def _run_psi(args) -> int:
             params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
                       "pair_map_metadata": pair_map.metadata(), "rule": args.rule, "threshold": args.threshold,
                       "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
-                      "first_shell": args.first_shell, "notes": list(result.notes)}
+                      "first_shell": args.first_shell, "cell_radius_um": args.cell_radius_um,
+                      "notes": list(notes)}
             write_text_atomic(out.with_suffix(".json") if out.suffix != ".json" else out.with_name(out.name + ".params.json"),
                               json.dumps(params, indent=2) + "\n")
             write_text_atomic(out, text)

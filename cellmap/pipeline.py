@@ -479,8 +479,9 @@ def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pa
                         "crowded_model": f"footprints limited to the nearest-neighbour distance / {layer.contact_ratio:.4g} "
                                          "(the pair data's closest distance in units of radius), scaled preset shape; "
                                          "pairs read in units of their mean radius",
-                        "density_model": "local density = 1 / Voronoi area in the field; psi_density = the square-grid "
-                                         "model's arbitrary cell at that density (SPEC §5), crowded footprints"})
+                        "density_model": "local density = 1 / (mean distance of the 4 nearest neighbours)²; "
+                                         "psi_density = the square-grid model's arbitrary cell at that density "
+                                         "(SPEC §5), crowded footprints"})
     return table
 
 

@@ -243,6 +243,43 @@ class LocalDensity:
     at_border: np.ndarray
 
 
+def nearest_neighbour_density(positions_um, bounds_um, *, k: int = 4) -> LocalDensity:
+    """Local density of every cell from its ``k`` nearest neighbours: 1 / d̄², d̄ their mean distance.
+
+    It is the density of the square grid whose spacing is the mean distance of a cell's first ``k = 4``
+    neighbours, the square-grid model's own reading of a layout (SPEC §5): exact on a square grid, local, and
+    a KD-tree query (a million cells in about a second, where Voronoi regions take a minute). Cells nearer to
+    the field's edge than their k-th neighbour are flagged: neighbours beyond the image are missing, so d̄ is
+    too large and the density too small there.
+
+    Examples
+    --------
+    >>> g = np.stack(np.meshgrid(np.arange(6) * 20.0 + 10, np.arange(6) * 20.0 + 10), -1).reshape(-1, 2)
+    >>> est = nearest_neighbour_density(g, (0, 0, 120, 120))
+    >>> float(est.density_per_mm2[14]), bool(est.at_border[14]), bool(est.at_border[0])
+    (2500.0, False, True)
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(positions_um, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] == 0 or not np.all(np.isfinite(pts)):
+        raise ModelError(f"positions must be a non-empty (n, 2) array of finite µm, got shape {pts.shape}")
+    x0, y0, x1, y1 = (float(v) for v in bounds_um)
+    if not (x1 > x0 and y1 > y0):
+        raise ModelError(f"field bounds must be (x_min, y_min, x_max, y_max) with max > min, got {bounds_um!r}")
+    n = pts.shape[0]
+    if n <= k:
+        area = np.full(n, (x1 - x0) * (y1 - y0) / n)
+        return LocalDensity(density_per_mm2=1e6 / area, area_um2=area, at_border=np.ones(n, dtype=bool))
+    dist = cKDTree(pts).query(pts, k=k + 1, workers=2)[0][:, 1:]
+    if np.any(dist[:, 0] <= 0):
+        raise ModelError("two cells share one position: no spacing to read a density from (merge duplicates first)")
+    mean = dist.mean(axis=1)
+    edge = np.minimum.reduce([pts[:, 0] - x0, x1 - pts[:, 0], pts[:, 1] - y0, y1 - pts[:, 1]])
+    area = mean * mean
+    return LocalDensity(density_per_mm2=1e6 / area, area_um2=area, at_border=edge < dist[:, -1])
+
+
 def local_density(positions_um, bounds_um) -> LocalDensity:
     """Local density of every cell: the inverse area of its Voronoi region clipped by the field of view.
 
@@ -314,4 +351,5 @@ def local_density(positions_um, bounds_um) -> LocalDensity:
 
 __all__ = ["CONFLUENT_PER_MM2", "DIAG_COUNTS", "ArbitraryCell", "GridDensity", "LocalDensity", "arbitrary_cell",
            "cells_per_side", "density_table", "diagonal_pairs", "grid_cell_at_spacing", "grid_density", "grid_psi_at_spacings",
-           "local_density"]
+           "local_density",
+           "nearest_neighbour_density"]

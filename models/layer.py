@@ -7,9 +7,9 @@ One step from positions and preset footprints to per-cell ψ (numpy and scipy on
 2. ψ of every other cell by the chosen pair rule (:func:`models.rules.influence`), each pair read from the
    map in units of its mean footprint radius, so crowded cells are answered at the closest distance the pair
    data reach in units of radius instead of being blanks;
-3. each cell's local density (Voronoi region in the field, :func:`models.density.local_density`) and the
-   square-grid model's ψ of an arbitrary cell at that density (SPEC §5), with the footprints of a grid that
-   dense limited by the same crowding rule.
+3. each cell's local density (the square grid of its four nearest neighbours' mean distance,
+   :func:`models.density.nearest_neighbour_density`) and the square-grid model's ψ of an arbitrary cell at
+   that density (SPEC §5), with the footprints of a grid that dense limited by the same crowding rule.
 
 ``psi_model`` says which model answered each cell:
 
@@ -39,11 +39,11 @@ import numpy as np
 
 from models.critical import DEFAULT_THRESHOLD
 from models.crowding import MIN_FOOTPRINT_RADIUS_UM, contact_ratio_of, crowded_footprints
-from models.density import grid_psi_at_spacings, local_density
+from models.density import grid_psi_at_spacings, nearest_neighbour_density
 from models.errors import CoverageError, ModelError
 from models.family import PairMapFamily
 from models.pair_map import PairMap
-from models.rules import RULES, influence
+from models.rules import RULES, Neighbours, influence
 
 LAYER_RULES = (*RULES, "density")
 DENSITY_TABLE_RTOL = 5e-4
@@ -70,7 +70,7 @@ class LayerPsi:
     density_per_mm2, psi_density : ndarray (n,)
         Local density (cells/mm²) and the square-grid model's ψ at it.
     density_at_border : ndarray (n,) of bool
-        The cell's Voronoi region was cut by the field edge (density overestimated).
+        The cell is nearer to the field edge than its 4th neighbour (density underestimated).
     reynolds_ratio : ndarray (n,)
         (footprint radius / map's footprint radius)²: the cell's Re over the map's at the same shear rate.
     notes : tuple of str
@@ -92,11 +92,30 @@ class LayerPsi:
     rule: str
     contact_ratio: float
     notes: tuple[str, ...]
+    #: ψ by every pair rule computed (the main rule's and those asked for with ``also``).
+    psi_by_rule: dict | None = None
+    #: The neighbours that counted for the main pair rule, rows of the input (:class:`models.rules.Neighbours`).
+    neighbours: object | None = None
 
     def counts(self) -> dict[str, int]:
         """How many cells each model answered (``none: ...`` reasons counted apart)."""
         values, n = np.unique(self.psi_model, return_counts=True)
         return {str(v): int(c) for v, c in zip(values, n)}
+
+
+def layout_bounds(positions_um) -> tuple[float, float, float, float]:
+    """The field of a layout given without an image: its bounding box grown by half the median
+    nearest-neighbour distance on every side (the cells' own share beyond the outermost centres).
+
+    >>> layout_bounds([[0, 0], [10, 0], [0, 10], [10, 10]])
+    (-5.0, -5.0, 15.0, 15.0)
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(positions_um, dtype=float)
+    half = 0.5 * float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])) if len(pts) > 1 else 1.0
+    lo, hi = pts.min(axis=0) - half, pts.max(axis=0) + half
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
 def density_psi(density_per_mm2, pair_map: PairMap, *, preset_radius_um: float, threshold: float = DEFAULT_THRESHOLD,
@@ -146,7 +165,7 @@ def density_psi(density_per_mm2, pair_map: PairMap, *, preset_radius_um: float, 
 def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, rule: str = "critical",
               flow_angle_deg: float = 0.0, threshold: float = DEFAULT_THRESHOLD, measurand: str = "psi_mis",
               min_radius_um: float = MIN_FOOTPRINT_RADIUS_UM, workers: int = 2,
-              reynolds: float | None = None) -> LayerPsi:
+              reynolds: float | None = None, also: tuple[str, ...] = ()) -> LayerPsi:
     """ψ of every cell of a layer (see the module docstring).
 
     Parameters
@@ -163,6 +182,8 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
         The rule of the main ``psi``.
     reynolds : float, optional
         With a family: the scene's cell Reynolds number at the family's footprint radius.
+    also : tuple of rule names
+        Further pair rules to evaluate in the same pass (``psi_by_rule``).
 
     Examples
     --------
@@ -183,43 +204,54 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
     feet = crowded_footprints(pts, preset_radius_um, contact_ratio=c, min_radius_um=min_radius_um)
     n = pts.shape[0]
     notes: list[str] = []
-    psi_rule = np.full(n, np.nan)
+    pair_rule = "critical" if rule == "density" else rule
+    rules = tuple(dict.fromkeys((pair_rule, *also)))
+    if any(r not in RULES for r in rules):
+        raise ModelError(f"unknown pair rule in {rules}; expected {', '.join(RULES)}")
+    by_rule = {r: np.full(n, np.nan) for r in rules}
+    psi_rule = by_rule[pair_rule]
     n_relevant = np.zeros(n, dtype=int)
     influenced = np.zeros(n, dtype=bool)
     model = np.empty(n, dtype=object)
     for i in np.flatnonzero(feet.overlapping):
         model[i] = f"none: overlaps a cell {feet.nearest_um[i]:.3g} µm away"
     keep = np.flatnonzero(~feet.overlapping)
+    neighbours = Neighbours(indptr=np.zeros(n + 1, dtype=np.intp), rows=np.empty(0, dtype=np.intp))
     own_size = np.isclose(feet.radius_um, r_map, rtol=1e-9, atol=0.0)
     if keep.size:
-        pair_rule = "critical" if rule == "density" else rule
         try:
             result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold,
-                               rules=(pair_rule,), measurand=measurand, neighbours_for=(pair_rule,),
+                               rules=rules, measurand=measurand, neighbours_for=(pair_rule,),
                                radii_um=feet.radius_um[keep], workers=workers, reynolds=reynolds)
         except CoverageError as exc:
             raise ModelError(f"the pair data do not cover this layout: {exc}") from None
-        psi_rule[keep] = result.psi[pair_rule]
+        for r in rules:
+            by_rule[r][keep] = result.psi[r]
         n_relevant[keep] = result.n_relevant
         influenced[keep] = result.influenced
         notes += list(result.notes)
         lists = result.neighbours[pair_rule]
-        for k, i in enumerate(keep):
-            if not np.isfinite(psi_rule[i]):
-                model[i] = "none: a partner lies beyond the pair data, which have not reached psi = 1"
-                continue
-            counted = keep[lists.of(k)]
-            cells = np.concatenate([[i], counted])
-            if feet.clipped[cells].any():
-                model[i] = "crowded"
-            elif own_size[cells].all():
-                model[i] = "pair-rules"
-            else:
-                model[i] = "scaled"
+        # a cell's model: crowded if it or a counted neighbour was clipped, else its own size or scaled
+        counts = np.diff(lists.indptr)
+        owner = np.repeat(np.arange(keep.size), counts)
+        nb_clipped = np.zeros(keep.size, dtype=bool)
+        nb_scaled = np.zeros(keep.size, dtype=bool)
+        np.logical_or.at(nb_clipped, owner, feet.clipped[keep[lists.rows]])
+        np.logical_or.at(nb_scaled, owner, ~own_size[keep[lists.rows]])
+        clipped_k = feet.clipped[keep] | nb_clipped
+        scaled_k = ~own_size[keep] | nb_scaled
+        model[keep] = np.where(clipped_k, "crowded", np.where(scaled_k, "scaled", "pair-rules"))
+        per_cell = np.zeros(n, dtype=np.intp)
+        per_cell[keep] = counts
+        indptr = np.zeros(n + 1, dtype=np.intp)
+        np.cumsum(per_cell, out=indptr[1:])
+        neighbours = Neighbours(indptr=indptr, rows=keep[lists.rows])
+        unknown = keep[~np.isfinite(psi_rule[keep])]
+        model[unknown] = "none: a partner lies beyond the pair data, which have not reached psi = 1"
         if feet.overlapping.any():
             notes.append(f"{int(feet.overlapping.sum())} cell(s) overlap a neighbour (nearest closer than "
                          f"{2 * min_radius_um:g} µm): no ψ, and their neighbours' ψ leaves them out")
-    dens = local_density(pts, bounds_um)
+    dens = nearest_neighbour_density(pts, bounds_um)
     preset_for_grid = float(np.median(feet.preset_radius_um))
     psi_density = density_psi(dens.density_per_mm2, pair_map, preset_radius_um=preset_for_grid, threshold=threshold,
                               flow_angle_deg=flow_angle_deg, measurand=measurand, reynolds=reynolds)
@@ -234,7 +266,8 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
                     overlapping=feet.overlapping, n_relevant=n_relevant, influenced=influenced,
                     density_per_mm2=dens.density_per_mm2, psi_density=psi_density,
                     density_at_border=dens.at_border, reynolds_ratio=(feet.radius_um / r_map) ** 2, rule=rule,
-                    contact_ratio=c, notes=tuple(notes))
+                    contact_ratio=c, notes=tuple(notes), psi_by_rule=by_rule,
+                    neighbours=neighbours)
 
 
-__all__ = ["DENSITY_TABLE_RTOL", "LAYER_RULES", "LayerPsi", "density_psi", "layer_psi"]
+__all__ = ["DENSITY_TABLE_RTOL", "LAYER_RULES", "LayerPsi", "density_psi", "layer_psi", "layout_bounds"]

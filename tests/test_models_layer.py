@@ -52,10 +52,11 @@ def test_overlapping_nuclei_get_a_reason_and_no_number():
 def test_the_density_rule_answers_every_cell_from_its_local_density():
     g = np.stack(np.meshgrid(np.arange(10) * 20.0 + 10, np.arange(10) * 20.0 + 10), -1).reshape(-1, 2)
     r = layer_psi(g, 10.0, M, bounds_um=(0, 0, 200, 200), rule="density")
-    np.testing.assert_allclose(r.density_per_mm2, 2500.0, rtol=1e-9)
-    assert set(r.psi_model) == {"density"}
-    np.testing.assert_allclose(r.psi, density_psi([2500.0], M, preset_radius_um=10.0)[0])
-    assert r.density_at_border.sum() == 36
+    inside = ~r.density_at_border
+    assert r.density_at_border.sum() == 36  # the outer ring: 10 µm from the edge, its 4th neighbour at 20 µm
+    np.testing.assert_allclose(r.density_per_mm2[inside], 2500.0, rtol=1e-9)
+    assert set(r.psi_model) == {"density"} and np.isfinite(r.psi).all()
+    np.testing.assert_allclose(r.psi[inside], density_psi([2500.0], M, preset_radius_um=10.0)[0])
 
 
 def test_the_density_model_is_monotone_and_refuses_impossible_densities():

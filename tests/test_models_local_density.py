@@ -80,3 +80,16 @@ def test_the_vectorised_grid_model_equals_the_one_cell_version():
     np.testing.assert_allclose(grid_psi_at_spacings(spacings, m, flow_angle_deg=20.0), one, rtol=1e-12)
     with pytest.raises(CoverageError):  # closer than the map reaches: an error in both, never a number
         grid_psi_at_spacings([5.5], m)
+
+
+def test_the_nearest_neighbour_density_of_a_grid_is_its_density_and_flags_the_edge():
+    from models.density import nearest_neighbour_density
+
+    pts = _grid(20, 15.0, origin=(7.5, 7.5))
+    est = nearest_neighbour_density(pts, (0.0, 0.0, 300.0, 300.0))
+    inside = ~est.at_border
+    assert inside.sum() == 18 * 18
+    np.testing.assert_allclose(est.density_per_mm2[inside], 1e6 / 15.0**2, rtol=1e-9)
+    assert est.density_per_mm2[est.at_border].min() < 1e6 / 15.0**2  # edge cells miss neighbours
+    with pytest.raises(ModelError, match="share one position"):
+        nearest_neighbour_density([[0, 0], [0, 0], [5, 5], [9, 9], [1, 8], [7, 2]], (-1, -1, 10, 10))
