@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from cellmap.atomicio import write_text_atomic
+from core.atomicio import write_text_atomic
 from cellmap.cache import ResultCache
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
@@ -91,7 +91,7 @@ class CalibrationSpec:
     ----------
     dim : {2, 3}
     shape : str
-        A shape preset of :func:`fsi.problem.shape_preset`.
+        A shape preset of :func:`core.scene.shape_preset`.
     young_pa : float
     inflow_given : {"mean", "at-height", "wall-shear-stress"}
     inflow_value : float
@@ -99,9 +99,9 @@ class CalibrationSpec:
     inflow_height_um : float or None
         Only for ``"at-height"``.
     fidelity : str
-        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`fsi.problem.Fidelity`).
+        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`core.scene.Fidelity`).
     mesh : str
-        A mesh level name of :data:`fsi.problem.MESH_LEVELS`.
+        A mesh level name of :data:`core.scene.MESH_LEVELS`.
     poisson_ratio : float
     """
 
@@ -116,7 +116,7 @@ class CalibrationSpec:
     poisson_ratio: float = 0.49
 
     def __post_init__(self) -> None:
-        from fsi.problem import Fidelity, Inflow, MeshLevel, shape_preset  # fsi.problem is pure Python
+        from core.scene import Fidelity, Inflow, MeshLevel, shape_preset
 
         if self.dim not in (2, 3):
             raise CalibrationError(f"dim must be 2 or 3, got {self.dim!r}")
@@ -130,33 +130,35 @@ class CalibrationSpec:
     # the physical problem -----------------------------------------------------------------------
 
     def cell_shape(self):
-        from fsi.problem import shape_preset
+        from core.scene import shape_preset
 
         return shape_preset(self.shape)
 
     def inflow(self):
-        from fsi.problem import Inflow
+        from core.scene import Inflow
 
         return Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
 
-    def velocity_mean_m_s(self) -> float:
-        from fsi.problem import FlowBox, Fluid
+    def flow_box(self):
+        """The flow box of every point's scene (the default :class:`core.scene.FlowBox`)."""
+        from core.scene import FlowBox
 
-        return self.inflow().mean_velocity_m_s(FlowBox(), Fluid())
+        return FlowBox()
+
+    def fluid(self):
+        """The fluid of every point's scene (the default :class:`core.scene.Fluid`)."""
+        from core.scene import Fluid
+
+        return Fluid()
+
+    def velocity_mean_m_s(self) -> float:
+        return self.inflow().mean_velocity_m_s(self.flow_box(), self.fluid())
 
     def flow_record(self) -> dict[str, Any]:
         """The flow as given and converted (SI, units in the keys)."""
-        from fsi.problem import FlowBox, Fluid
+        from core.scene import flow_record
 
-        inflow, box, fluid = self.inflow(), FlowBox(), Fluid()
-        h = self.cell_shape().height_um
-        u_top = inflow.velocity_at_height_m_s(h, box, fluid)
-        return {"given": self.inflow_given, "value": self.inflow_value, "height_um": self.inflow_height_um,
-                "velocity_mean_m_s": inflow.mean_velocity_m_s(box, fluid),
-                "velocity_at_10um_m_s": inflow.velocity_at_height_m_s(10.0, box, fluid),
-                "velocity_at_cell_top_m_s": u_top,
-                "wall_shear_stress_pa": inflow.wall_shear_stress_pa(box, fluid),
-                "reynolds_cell": fluid.density_kg_m3 * u_top * h * 1e-6 / fluid.viscosity_pa_s}
+        return flow_record(self.inflow(), self.flow_box(), self.fluid(), cell_height_um=self.cell_shape().height_um)
 
     def min_distance_um(self) -> float:
         """Closest centre distance of the sweep: footprints :data:`CLOSEST_GAP_UM` apart."""
@@ -164,9 +166,7 @@ class CalibrationSpec:
 
     def max_distance_um(self, alpha_sim_deg: float = 0.0) -> float:
         """Largest centre distance at which the pair still fits the flow box with a 5 µm margin per wall."""
-        from fsi.problem import FlowBox
-
-        box, r = FlowBox(), self.cell_shape().max_radius_um
+        box, r = self.flow_box(), self.cell_shape().max_radius_um
         a = math.radians(alpha_sim_deg)
         limits = []
         if abs(math.cos(a)) > 1e-12:
@@ -177,7 +177,8 @@ class CalibrationSpec:
 
     def scene(self, d_um: float, alpha_sim_deg: float, *, load_scale: float = 1.0):
         """The pair scene: observed cell at (0, 0), neighbour at d along α_sim (box-centred)."""
-        from fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene
+        from core.scene import Fidelity, Inflow, Material, MeshLevel
+        from fsi.problem import Cell, Scene  # pure Python
 
         shape = self.cell_shape()
         a = math.radians(alpha_sim_deg)
@@ -190,33 +191,36 @@ class CalibrationSpec:
         if invariance["velocity"]:
             inflow = Inflow("mean", REFERENCE_VELOCITY_MEAN_M_S)
         young = REFERENCE_YOUNG_PA if invariance["young"] else self.young_pa
-        return Scene(cells=cells, dim=self.dim, inflow=inflow, material=Material(young, self.poisson_ratio),
+        return Scene(cells=cells, dim=self.dim, box=self.flow_box(), fluid=self.fluid(), inflow=inflow,
+                     material=Material(young, self.poisson_ratio),
                      fidelity=Fidelity.parse(self.fidelity), mesh=MeshLevel.named(self.mesh, self.dim),
                      reference_mesh=REFERENCE_MESH)
 
     def point_parameters(self, d_um: float, alpha_sim_deg: float) -> dict[str, Any]:
-        """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised."""
-        from fsi.problem import MeshLevel
+        """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised.
 
+        Read off the scene the point solves (:meth:`scene`): its shape, box, fluid, material, rung and mesh
+        level, so that a changed default of any of those types changes the key. The layout (``box_um`` as a
+        list, ``fluid`` as a mapping) is the one the cached points and the embedded maps' keys were made with.
+        """
         invariance = load_invariance(self.fidelity)
-        mesh = MeshLevel.named(self.mesh, self.dim)
-        shape = self.cell_shape()
+        scene = self.scene(d_um, alpha_sim_deg)
         params: dict[str, Any] = {
             "kind": "pair-point" if d_um > 0 else "isolated-cell",
-            "dim": self.dim, "d_um": float(d_um), "alpha_sim_deg": float(alpha_sim_deg),
-            "shape": dataclasses.asdict(shape), "fidelity": self.fidelity, "poisson_ratio": self.poisson_ratio,
-            "mesh": {"name": mesh.name, "cell_size_um": mesh.cell_size_um, "far_size_um": mesh.far_size_um},
-            "reference_mesh": REFERENCE_MESH,
-            "box_um": [200.0, 200.0, 75.0], "fluid": {"density_kg_m3": 993.3, "viscosity_pa_s": 0.6913e-3},
+            "dim": scene.dim, "d_um": float(d_um), "alpha_sim_deg": float(alpha_sim_deg),
+            "shape": dataclasses.asdict(scene.cells[0].shape), "fidelity": scene.fidelity.name,
+            "poisson_ratio": scene.material.poisson_ratio, "mesh": dataclasses.asdict(scene.mesh),
+            "reference_mesh": scene.reference_mesh,
+            "box_um": list(dataclasses.astuple(scene.box)), "fluid": dataclasses.asdict(scene.fluid),
         }
         if invariance["velocity"]:
             params["inflow"] = f"normalised: solved at {REFERENCE_VELOCITY_MEAN_M_S} m/s mean; {invariance['why']}"
         else:
-            params["inflow"] = {"velocity_mean_m_s": self.velocity_mean_m_s()}
+            params["inflow"] = {"velocity_mean_m_s": scene.inflow.mean_velocity_m_s(scene.box, scene.fluid)}
         if invariance["young"]:
             params["young_pa"] = f"normalised: solved at {REFERENCE_YOUNG_PA} Pa; {invariance['why']}"
         else:
-            params["young_pa"] = self.young_pa
+            params["young_pa"] = scene.material.young_pa
         return params
 
     def to_dict(self) -> dict[str, Any]:
@@ -620,10 +624,8 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     d_min = spec.min_distance_um()
     if distances_um is None:
         distances = default_distances_um(spec)
-        stop_early = True
     else:
         distances = sorted(float(d) for d in distances_um)
-        stop_early = True
         if distances[0] < d_min - 1e-9:
             raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
                                    f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
@@ -667,10 +669,10 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                     _, grids, _ = _psi_grid(points, [d], sim_angles)
                     reached = bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance))
                     reached_streak = reached_streak + 1 if reached else 0
-                    if stop_early and reached_streak >= 2 and len(used) >= 3:
+                    if reached_streak >= 2 and len(used) >= 3:
                         break
                 k += len(chunk)
-                if stop_early and reached_streak >= 2 and len(used) >= 3:
+                if reached_streak >= 2 and len(used) >= 3:
                     break
             say(f"distances {used[0]:g}..{used[-1]:g} µm ({len(used)} nodes)"
                 f"{'; psi reached 1' if reached_streak >= 2 else ''}")

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from models.critical import DEFAULT_THRESHOLD, _check_threshold, critical_area
+from models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
 from models.errors import LayoutError, ModelError
 from models.pair_map import PairMap
 
@@ -555,7 +555,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
               progress: Callable[[str], None] | None = None, state: bool = True,
-              radii_um=None, reynolds: float | None = None) -> InfluenceResult:
+              radii_um=None, reynolds: float | None = None, critical: CriticalArea | None = None) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -596,6 +596,9 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         With a :class:`~models.family.PairMapFamily` as ``pair_map``: the scene's cell Reynolds number at the
         family's footprint radius. Each pair is then read at its own Re, reynolds · (r_pair / r_map)², so
         crowded (smaller) cells are read at their lower Re.
+    critical : CriticalArea, optional
+        The critical area of ``pair_map`` at ``threshold`` for ``measurand``, when the caller has it already
+        (it is computed otherwise; not with a family of maps).
 
     Examples
     --------
@@ -620,6 +623,10 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         raise ModelError(f"unknown rule {unknown[0]!r}; expected one of {', '.join(RULES)}")
     if measurand not in pair_map.psi:
         raise ModelError(f"the pair map has no {measurand!r}; it holds {', '.join(pair_map.measurands)}")
+    if critical is not None and critical.threshold != threshold:
+        raise ModelError(f"the critical area given is for threshold {critical.threshold}, not {threshold}")
+    if critical is not None and family is not None:
+        raise ModelError("a family of pair maps is read at the scene's Re: its critical area is computed here")
     notes: list[str] = []
     step = progress or (lambda stage: None)
     step("layout")
@@ -661,7 +668,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     step("pairs")
     n_relevant = None
     if needs_pairs:
-        area = critical_area(pair_map, threshold=threshold, measurand=measurand)
+        area = critical if critical is not None else critical_area(pair_map, threshold=threshold, measurand=measurand)
         # pairs at their own Re may reach further than the scene's critical area: visit all within the map
         crit_radius = (pair_map.d_max_um if family is not None and scale is not None
                        else min(pair_map.d_max_um, area.d_crit_max_um * 1.05)) * reach_factor
