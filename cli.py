@@ -841,7 +841,7 @@ def _add_calibrate_command(sub) -> None:
                      help="fixed map angles in [0, 180] (3D; default: adaptive from 0, 90, 180)")
     cal.add_argument("--tolerance", type=_positive_float, default=0.01,
                      help="allowed psi error (reach of 1, angle refinement, rung choice; default 0.01)")
-    cal.add_argument("--workers", type=int, metavar="N", help="local processes (default: the number of CPUs)")
+    cal.add_argument("--workers", type=_positive_int, metavar="N", help="local processes (default: the number of CPUs)")
     cal.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler, e.g. tcp://host:8786")
     cal.add_argument("--mpi-processes", type=_positive_int, default=1, metavar="N",
                      help="MPI ranks per point: each point is solved under mpiexec -n N (large 3D cases)")
@@ -857,13 +857,17 @@ def _run_calibrate(args) -> int:
     import shlex
     from pathlib import Path
 
+    from cellmap.atomicio import check_output_target
     from cellmap.cache import ResultCache
-    from cellmap.calibration import CalibrationSpec, calibrate
+    from cellmap.calibration import CalibrationSpec, calibrate, calibration_output_paths, check_options
     from cellmap.fidelity import choose_rung
 
     _check_output_folders(args.output)
-    if not str(args.output).lower().endswith(".csv"):
-        raise ValueError(f"the pair map is written as MAP.csv, got {Path(args.output).name}")
+    for target in calibration_output_paths(args.output):  # all three outputs writable, before any work
+        check_output_target(target)
+    check_options(dim=args.dim, mesh=args.mesh, fidelity=args.fidelity, tolerance=args.tolerance,
+                  distances_um=args.distances_um)
+    cache = ResultCache(args.cache_dir)
     flow = _flow_from_args(args)
     probe = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh, **flow)
     choice = choose_rung(probe, tolerance=args.tolerance, requested=args.fidelity)
@@ -871,7 +875,7 @@ def _run_calibrate(args) -> int:
                            fidelity=choice["rung"], **flow)
     print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)
     result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg, tolerance=args.tolerance,
-                       workers=args.workers, scheduler=args.scheduler, cache=ResultCache(args.cache_dir),
+                       workers=args.workers, scheduler=args.scheduler, cache=cache,
                        progress=args.progress, log=lambda line: print(line, file=sys.stderr),
                        mpi_processes=args.mpi_processes)
     result.record["rung_choice"] = choice
@@ -879,6 +883,7 @@ def _run_calibrate(args) -> int:
     written = [str(p) for p in result.save(args.output, command=command)]
     summary = {"written": written, "rung": choice["rung"], "why": choice["why"],
                "computed": result.record["computed"], "from_cache": result.record["from_cache"],
+               "duplicated": result.record["duplicated"], "failed_points": result.record["failed_points"],
                "distances_um": result.record["distances_um"], "angles_deg": result.record["angles_deg"],
                "interpolation_error": {k: v for k, v in result.record["interpolation_error"].items()
                                        if k != "alpha_history"},
@@ -917,7 +922,7 @@ def _add_analyze_command(sub) -> None:
     an.add_argument("--fidelity", default="auto", help="rung for on-demand calibration (default auto)")
     an.add_argument("--mesh", help="mesh level for on-demand calibration (default coarse)")
     an.add_argument("--tolerance", type=_positive_float, default=0.01, help="allowed psi error (default 0.01)")
-    an.add_argument("--workers", type=int, metavar="N", help="local processes for on-demand calibration")
+    an.add_argument("--workers", type=_positive_int, metavar="N", help="local processes for on-demand calibration")
     an.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
     an.add_argument("-o", "--output", default="cellmap-out", metavar="OUTDIR",
                     help="output folder (default cellmap-out; replaced as a whole)")
@@ -1023,11 +1028,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if handler is None:
         parser.print_help()
         return EXIT_USAGE
+    previous_sigterm = _end_cleanly_on_sigterm()
     try:
         return int(handler(args) or 0)
-    except KeyboardInterrupt:
-        print("cellmap: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the cleanup above has run (workers ended)
+        # objects cut off mid-construction by the interrupt (PETSc solvers) complain when collected
+        sys.unraisablehook = _quiet_after_interrupt
+        terminated = isinstance(exc, Terminated)
+        print(f"cellmap: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
     except Exception as exc:  # one clear line for every failure, the traceback only on request
         from fsi.parallel import abort_all_ranks, rank_label, world_size
 
@@ -1043,6 +1052,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"cellmap {args.command}: error: {message}{rank_label()}", file=sys.stderr)
         abort_all_ranks(EXIT_ERROR)  # under mpiexec the other ranks would wait for this one for ever
         return EXIT_ERROR
+    finally:
+        _restore_sigterm(previous_sigterm)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C so that cleanup runs (workers ended, temporaries removed)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def _end_cleanly_on_sigterm():
+    """Turn SIGTERM into :class:`Terminated` for this command (Python's default would skip all cleanup)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+def _restore_sigterm(previous) -> None:
+    import signal
+
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _quiet_after_interrupt(unraisable) -> None:
+    """After an interrupt, drop the complaints of half-built objects' ``__del__``; show anything else."""
+    if unraisable.exc_type is AttributeError or "__del__" in str(getattr(unraisable, "err_msg", "") or ""):
+        return
+    sys.__unraisablehook__(unraisable)
 
 
 if __name__ == "__main__":

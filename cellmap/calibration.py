@@ -39,7 +39,6 @@ from typing import Any
 
 import numpy as np
 
-from cellmap.atomicio import write_text_atomic
 from cellmap.cache import ResultCache
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
@@ -278,10 +277,13 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
 
     ``d_um = 0`` solves the isolated cell at the box centre (the reference for effective stresses).
     """
+    if "petsc4py.PETSc" not in sys.modules:  # signals stay Python's (see _restore_python_sigterm)
+        os.environ["PETSC_OPTIONS"] = (os.environ.get("PETSC_OPTIONS", "") + " -no_signal_handler").strip()
     import dolfinx_solver  # noqa: F401  (must precede dolfinx: it finds the MPI library)
 
     from fsi.scene import simulate
 
+    _restore_python_sigterm()
     scene = spec.scene(d_um, alpha_sim_deg)
     started = time.perf_counter()
     shift_um = 0.0
@@ -294,6 +296,8 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
         placed = scene.placed_cells()
         scene = dataclasses.replace(scene, origin_um=(placed[0].x_um + shift_um, placed[0].y_um + shift_um))
         result = simulate(scene, progress=False)
+    finally:
+        _restore_python_sigterm()
     cells = result["cells"]
     out: dict[str, Any] = {
         "wall_time_s": time.perf_counter() - started,
@@ -310,30 +314,59 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
     return out
 
 
+def _restore_python_sigterm() -> None:
+    """Give SIGTERM back to Python after dolfinx's MPI/PETSc start-up took it over at the C level.
+
+    Otherwise a SIGTERM prints PETSc's "Caught signal number 15" and aborts through MPI, skipping
+    cellmap's cleanup (pool workers ended, temporary files removed) and, in a pool worker, its quiet end.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        handler = signal.getsignal(signal.SIGTERM)
+        if handler is not None:
+            signal.signal(signal.SIGTERM, handler)
+
+
 def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: float,
                   cache_root: str | None, mpi_processes: int = 1) -> dict[str, Any]:
     """The cached result of one point, solving it only when no calibration has stored it yet.
 
-    Runs in a worker process (pool or Dask); returns ``{"result", "key", "computed"}``. With
-    ``mpi_processes > 1`` the solve runs under ``mpiexec -n mpi_processes`` (:func:`solve_point_under_mpiexec`).
+    Runs in a worker process (pool or Dask); returns ``{"result", "key", "computed", "duplicate"}``, where
+    ``duplicate`` says another calibration stored the same point while this one was solving it (the work was
+    done twice; the first entry is kept). A solver failure (:class:`fsi.errors.FsiError`: divergence,
+    meshing failure, inverted elements) is returned as ``{"failed": reason}``: the sweep records the point as
+    failed and goes on; nothing is cached for it, so a later run tries it again. With ``mpi_processes > 1``
+    the solve runs under ``mpiexec -n mpi_processes`` (:func:`solve_point_under_mpiexec`).
     """
+    from fsi.errors import FsiError  # pure Python
+
+    try:
+        return _compute_point(spec_dict, d_um, alpha_sim_deg, cache_root, mpi_processes)
+    except FsiError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        return {"failed": f"{type(exc).__name__}: {first}"}
+
+
+def _compute_point(spec_dict, d_um, alpha_sim_deg, cache_root, mpi_processes):
     spec = CalibrationSpec(**spec_dict)
     cache = ResultCache(cache_root)
     params = spec.point_parameters(d_um, alpha_sim_deg)
     schema = physics_schema_version(spec.fidelity)
     entry = cache.get(params, schema_version=schema)
     if entry is not None:
-        return {"result": entry.result, "key": entry.key, "computed": False}
+        return {"result": entry.result, "key": entry.key, "computed": False, "duplicate": False}
     if mpi_processes > 1:
         solve_point_under_mpiexec(spec, d_um, alpha_sim_deg, cache, processes=mpi_processes)
         entry = cache.get(params, schema_version=schema)
         if entry is None:
             raise CalibrationError(f"the mpiexec run of point d = {d_um:g} µm, alpha = {alpha_sim_deg:g} deg "
                                    "stored no result")
-        return {"result": entry.result, "key": entry.key, "computed": True}
+        return {"result": entry.result, "key": entry.key, "computed": True, "duplicate": False}
     result = solve_point(spec, d_um, alpha_sim_deg)
     entry = cache.put(params, result, schema_version=schema)
-    return {"result": entry.result, "key": entry.key, "computed": True}
+    return {"result": entry.result, "key": entry.key, "computed": True, "duplicate": entry.duplicate}
 
 
 def solve_point_under_mpiexec(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float, cache: ResultCache, *,
@@ -414,6 +447,8 @@ class PointRunner:
         self.progress = progress
         self.computed: list[str] = []
         self.from_cache: list[str] = []
+        self.duplicated: list[str] = []
+        self.failed: dict[tuple[float, float], str] = {}
         self.wall_times_s: list[float] = []
         self.keys: dict[tuple[float, float], str] = {}
         self._pool = None
@@ -422,14 +457,19 @@ class PointRunner:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, exc, tb):
         if self._pool is not None:
+            if exc_type is not None:  # interrupted or failed: end the running solves now, leave no orphans
+                terminate_pool(self._pool)
             self._pool.shutdown(wait=True, cancel_futures=True)
         if self._client is not None:
             self._client.close()
 
     def run(self, points: Sequence[tuple[float, float]]) -> dict[tuple[float, float], dict]:
-        """Results of ``points`` (pairs of d_um, alpha_sim_deg), computing the missing ones."""
+        """Results of ``points`` (pairs of d_um, alpha_sim_deg), computing the missing ones.
+
+        Points whose solve failed are left out of the answer and listed in :attr:`failed` with the reason.
+        """
         results: dict[tuple[float, float], dict] = {}
         missing = []
         for d, a in points:
@@ -443,9 +483,16 @@ class PointRunner:
                 self.from_cache.append(entry.key)
                 self._tick()
         for (d, a), answer in self._compute(missing):
+            if "failed" in answer:
+                self.failed[(d, a)] = answer["failed"]
+                self._tick()
+                continue
+            self.failed.pop((d, a), None)
             results[(d, a)] = answer["result"]
             self.keys[(d, a)] = answer["key"]
             (self.computed if answer["computed"] else self.from_cache).append(answer["key"])
+            if answer.get("duplicate"):
+                self.duplicated.append(answer["key"])
             if answer["computed"]:
                 self.wall_times_s.append(float(answer["result"]["wall_time_s"]))
             self._tick()
@@ -478,10 +525,56 @@ class PointRunner:
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
             if self._pool is None:  # spawn: a forked MPI/PETSc process is not safe
-                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_pool_worker_init, initargs=(os.getpid(),))
             futures = {self._pool.submit(compute_point, spec_dict, d, a, root, ranks): (d, a) for d, a in missing}
             for future in as_completed(futures):
                 yield futures[future], future.result()
+
+
+def _pool_worker_init(parent_pid: int) -> None:
+    """Start of a pool worker: it leaves Ctrl-C to the parent and never outlives it.
+
+    SIGINT is ignored (the terminal sends it to every process of the group; the parent ends the workers
+    itself, so no worker prints a traceback). The worker ends when its parent does, even by SIGKILL:
+    ``PR_SET_PDEATHSIG`` on Linux, and everywhere a watchdog thread that notices the parent is gone.
+    """
+    import signal
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="cellmap-parent-watchdog", daemon=True).start()
+
+
+def terminate_pool(pool) -> None:
+    """End the worker processes of a ``ProcessPoolExecutor`` now (SIGTERM, then SIGKILL after 5 s)."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
+    deadline = time.monotonic() + 5.0
+    for proc in processes:
+        proc.join(max(0.0, deadline - time.monotonic()))
+        if proc.is_alive():
+            proc.kill()
+            proc.join(1.0)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -498,15 +591,32 @@ class Calibration:
     record: dict[str, Any]
 
     def save(self, path: str | os.PathLike, *, command: str | None = None) -> list[Path]:
-        """Write ``MAP.csv`` + ``MAP.json`` (models format) and ``MAP.calibration.json`` beside them."""
-        csv_path, json_path = self.pair_map.save(path)
+        """Write ``MAP.csv`` + ``MAP.json`` (models format) and ``MAP.calibration.json`` beside them.
+
+        All three appear together or none does (a failure leaves no partial map).
+        """
+        from cellmap.atomicio import atomic_paths
+
+        csv_path, json_path, side = calibration_output_paths(path)
         record = dict(self.record)
         if command is not None:
             record["command"] = command
         record["isolated"] = self.isolated
-        side = calibration_record_path(csv_path)
-        write_text_atomic(side, json.dumps(record, indent=1, sort_keys=True) + "\n")
+        csv_text, json_text = self.pair_map.file_texts()
+        with atomic_paths([csv_path, json_path, side]) as temps:
+            for tmp, text in zip(temps, (csv_text, json_text, json.dumps(record, indent=1, sort_keys=True) + "\n")):
+                tmp.write_text(text, encoding="utf-8")
         return [csv_path, json_path, side]
+
+
+def calibration_output_paths(path: str | os.PathLike) -> tuple[Path, Path, Path]:
+    """``MAP.csv`` -> (``MAP.csv``, ``MAP.json``, ``MAP.calibration.json``): the files a calibration writes."""
+    from models.pair_map import sidecar_path
+
+    csv_path = Path(path)
+    if csv_path.suffix.lower() != ".csv":
+        raise CalibrationError(f"the pair map is written as MAP.csv, got {csv_path.name}")
+    return csv_path, sidecar_path(csv_path), calibration_record_path(csv_path)
 
 
 def calibration_record_path(csv_path: str | os.PathLike) -> Path:
@@ -624,6 +734,13 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     else:
         distances = sorted(float(d) for d in distances_um)
         stop_early = True
+        if not distances:
+            raise CalibrationError("no distances given; expected at least two, e.g. --distances-um 21,30")
+        if not all(math.isfinite(d) for d in distances):
+            raise CalibrationError(f"distances must be finite numbers in µm, got {distances}")
+        repeated = sorted({d for d in distances if distances.count(d) > 1})
+        if repeated:
+            raise CalibrationError(f"distance {repeated[0]:g} µm is listed twice; expected distinct distances")
         if distances[0] < d_min - 1e-9:
             raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
                                    f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
@@ -643,6 +760,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         raise CalibrationError(f"fewer than two of the distances fit the 200 µm flow box for {spec.shape} cells "
                                f"(largest {spec.max_distance_um(0):g} µm)")
     distances = fits
+    cache.check_writable()  # a read-only, missing or full cache is found before the first solve
     started = time.perf_counter()
     bar = tqdm(total=1, desc=f"calibrate {spec.dim}D {spec.shape}", unit="point", disable=not progress,
                file=sys.stderr, dynamic_ncols=True)
@@ -652,7 +770,10 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     try:
         with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=bar,
                          mpi_processes=mpi_processes) as runner:
-            isolated_point = runner.run([(0.0, 0.0)])[(0.0, 0.0)]
+            isolated_point = runner.run([(0.0, 0.0)]).get((0.0, 0.0))
+            if isolated_point is None:
+                raise CalibrationError(f"the isolated-cell reference run failed, so no pair point can be "
+                                       f"normalised: {runner.failed[(0.0, 0.0)]}")
             # sweep d outwards, a batch of `workers` distances at a time, at the current angles
             k = 0
             reached_streak = 0
@@ -663,6 +784,9 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                 bar.refresh()
                 points.update(runner.run([(d, a) for d in chunk for a in sim_angles]))
                 for d in chunk:
+                    if any((d, a) in runner.failed for a in sim_angles):
+                        reached_streak = 0  # no data here: the walk goes on outwards
+                        continue
                     used.append(d)
                     _, grids, _ = _psi_grid(points, [d], sim_angles)
                     reached = bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance))
@@ -672,6 +796,9 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                 k += len(chunk)
                 if stop_early and reached_streak >= 2 and len(used) >= 3:
                     break
+            if len(used) < 2:
+                raise CalibrationError(f"fewer than two distances have data ({len(runner.failed)} points failed; "
+                                       f"first: {_failure_text(runner.failed)})")
             say(f"distances {used[0]:g}..{used[-1]:g} µm ({len(used)} nodes)"
                 f"{'; psi reached 1' if reached_streak >= 2 else ''}")
             # refine alpha by bisection while the coarser map mispredicts the midpoints
@@ -688,6 +815,10 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                 bar.refresh()
                 points.update(runner.run([(d, a) for d in used for a in new_sim]))
                 sim_angles = sorted(sim_angles + new_sim)
+                used = [d for d in used if all((d, a) in points for a in sim_angles)]  # drop failed rows
+                if len(used) < 2:
+                    raise CalibrationError(f"fewer than two distances have data at every angle "
+                                           f"({_failure_text(runner.failed)})")
                 angles_new, grids_new, _ = _psi_grid(points, used, sim_angles)
                 mids = [a for a in angles_new if a not in angles]
                 cols = [list(angles_new).index(a) for a in mids]
@@ -697,7 +828,12 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                 say(f"alpha step {step:g}° -> {step / 2:g}°: midpoints mispredicted by up to {err:.3g}")
                 if err <= tolerance:
                     break
+            failed = [{"d_um": d, "alpha_sim_deg": a, "reason": why} for (d, a), why in sorted(runner.failed.items())]
+            for f in failed:
+                say(f"warning: point d = {f['d_um']:g} µm, alpha_sim = {f['alpha_sim_deg']:g} deg failed "
+                    f"({f['reason']}); the map has no node there")
             stats = {"computed": len(runner.computed), "from_cache": len(runner.from_cache),
+                     "duplicated": len(runner.duplicated), "failed_points": failed,
                      "computed_keys": list(runner.computed),
                      "solver_wall_time_s_per_point": (float(np.median(runner.wall_times_s))
                                                       if runner.wall_times_s else None),
@@ -732,6 +868,11 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
              f"{alpha_err if alpha_err is None else round(alpha_err, 4)}; tolerance {tolerance}")
     if invariance["why"]:
         notes += "; " + invariance["why"]
+    if stats["failed_points"]:
+        notes += ("; NO DATA at " + ", ".join(f"d = {f['d_um']:g} um, alpha_sim {f['alpha_sim_deg']:g} deg "
+                                              f"({f['reason']})" for f in stats["failed_points"])
+                  + ": the solver failed there, those distances are not nodes (interpolated across, or outside "
+                    "the map when at its ends)")
     if unresolved:
         notes += (f"; left out {', '.join(unresolved)}: at the largest distance, where psi_Mis is within the "
                   f"tolerance of 1, they still deviate from 1 by up to "
@@ -759,6 +900,41 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         "wall_time_s": time.perf_counter() - started, "scheduler": scheduler, "workers": workers, "mpi_processes": mpi_processes, **stats,
     }
     return Calibration(pair_map, isolated, record)
+
+
+def check_options(*, dim: int, mesh: str | None, fidelity: str, tolerance: float,
+                  distances_um: Sequence[float] | None = None) -> None:
+    """Check calibration options before any work (also where a calibration may only be needed later).
+
+    One :class:`CalibrationError` naming the option, what it was and what is expected.
+    """
+    from fsi.problem import MESH_LEVELS, Fidelity, ProblemError
+
+    if mesh is not None and mesh not in MESH_LEVELS[dim]:
+        raise CalibrationError(f"--mesh {mesh!r} is not a mesh level; expected one of {', '.join(MESH_LEVELS[dim])}")
+    if fidelity != "auto":
+        try:
+            Fidelity.parse(fidelity)
+        except ProblemError as exc:
+            raise CalibrationError(f"--fidelity {fidelity!r}: {exc}; or auto") from None
+    if not (isinstance(tolerance, (int, float)) and 0 < tolerance < 0.5):
+        raise CalibrationError(f"--tolerance must lie in (0, 0.5) (an allowed error of psi), got {tolerance!r}")
+    if distances_um is not None:
+        values = [float(d) for d in distances_um]
+        if len(values) < 2:
+            raise CalibrationError(f"--distances-um needs at least two distances, got {values}")
+        if not all(math.isfinite(d) and d > 0 for d in values):
+            raise CalibrationError(f"--distances-um must be positive finite distances in µm, got {values}")
+        repeated = sorted({d for d in values if values.count(d) > 1})
+        if repeated:
+            raise CalibrationError(f"--distances-um lists {repeated[0]:g} µm twice; expected distinct distances")
+
+
+def _failure_text(failed: Mapping[tuple[float, float], str]) -> str:
+    if not failed:
+        return "none failed"
+    (d, a), why = next(iter(sorted(failed.items())))
+    return f"d = {d:g} µm, alpha_sim = {a:g} deg: {why}"
 
 
 def estimate_points(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = None,

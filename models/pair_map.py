@@ -400,21 +400,27 @@ class PairMap:
     # ------------------------------------------------------------------------------------------------
 
     def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
-        """Write ``NAME.csv`` and its sidecar ``NAME.json`` atomically; return both paths."""
-        from cellmap.atomicio import write_text_atomic  # stdlib-only helper
+        """Write ``NAME.csv`` and its sidecar ``NAME.json`` atomically, both or neither; return both paths."""
+        from cellmap.atomicio import atomic_paths  # stdlib-only helper
 
         csv_path = Path(path)
         if csv_path.suffix.lower() != ".csv":
             raise ModelError(f"a pair map is saved as NAME.csv (with NAME.json beside it), got {csv_path.name}")
+        json_path = sidecar_path(csv_path)
+        csv_text, json_text = self.file_texts()
+        with atomic_paths([csv_path, json_path]) as (csv_tmp, json_tmp):
+            json_tmp.write_text(json_text, encoding="utf-8")
+            csv_tmp.write_text(csv_text, encoding="utf-8")
+        return csv_path, json_path
+
+    def file_texts(self) -> tuple[str, str]:
+        """The text of ``NAME.csv`` and of its sidecar ``NAME.json``."""
         names = self.measurands
         lines = [",".join(("d_um", "alpha_deg") + names)]
         for i, d in enumerate(self.d_um):
             for k, a in enumerate(self.alpha_deg):
                 lines.append(",".join(repr(float(v)) for v in (d, a, *(self.psi[m][i, k] for m in names))))
-        json_path = sidecar_path(csv_path)
-        write_text_atomic(json_path, json.dumps(self.metadata(), indent=2) + "\n")
-        write_text_atomic(csv_path, "\n".join(lines) + "\n")
-        return csv_path, json_path
+        return "\n".join(lines) + "\n", json.dumps(self.metadata(), indent=2) + "\n"
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> PairMap:
