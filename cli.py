@@ -128,9 +128,20 @@ def _add_models_commands(sub, bench_sub) -> None:
 def _models_check_output(*paths) -> None:
     from pathlib import Path
 
+    from cellmap.atomicio import check_output_target
+
     for path in paths:
-        if path and not Path(path).resolve().parent.is_dir():
+        if path is not None and not Path(path).resolve().parent.is_dir():
             raise FileNotFoundError(f"output folder does not exist: {Path(path).resolve().parent}")
+        if path is not None:
+            check_output_target(path)  # an empty path or a folder is an error before any work
+
+
+def _psi_params_path(output):
+    from pathlib import Path
+
+    out = Path(output)
+    return out.with_suffix(".json") if out.suffix != ".json" else out.with_name(out.name + ".params.json")
 
 
 def _models_read_cells(path):
@@ -180,11 +191,12 @@ def _run_psi(args) -> int:
 
     from tqdm import tqdm
 
-    from cellmap.atomicio import write_text_atomic
+    from cellmap.atomicio import atomic_paths
     from models import PairMap, influence
     from models.rules import INFLUENCE_STAGES
 
-    _models_check_output(args.output, args.critical_area_out)
+    _models_check_output(args.output, args.critical_area_out,
+                         _psi_params_path(args.output) if args.output else None)
     if not args.threshold <= 1:
         raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
     ids, positions = _models_read_cells(args.cells)
@@ -209,21 +221,23 @@ def _run_psi(args) -> int:
     })
     for note in result.notes:
         print(f"cellmap psi: note: {note}", file=sys.stderr)
+    files: dict = {}  # every output file, written together at the end or not at all
     if args.output or not args.json:
         text = table.to_csv(index=False, lineterminator="\n")  # floats round-trip exactly; NaN -> empty
         if args.output:
-            out = Path(args.output)
             params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
                       "pair_map_metadata": pair_map.metadata(), "rule": args.rule, "threshold": args.threshold,
                       "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
                       "first_shell": args.first_shell, "notes": list(result.notes)}
-            write_text_atomic(out.with_suffix(".json") if out.suffix != ".json" else out.with_name(out.name + ".params.json"),
-                              json.dumps(params, indent=2) + "\n")
-            write_text_atomic(out, text)
+            files[_psi_params_path(args.output)] = json.dumps(params, indent=2) + "\n"
+            files[Path(args.output)] = text
         else:
             sys.stdout.write(text)
     if crit_text is not None:
-        write_text_atomic(Path(args.critical_area_out), crit_text)
+        files[Path(args.critical_area_out)] = crit_text
+    with atomic_paths(list(files)) as temps:
+        for tmp, content in zip(temps, files.values()):
+            tmp.write_text(content, encoding="utf-8")
     if args.json:
         records = table.astype(object).where(table.notna(), None).to_dict("records")
         print(json.dumps(records, default=lambda v: v.item() if hasattr(v, "item") else str(v)))
@@ -454,7 +468,7 @@ def _run_segment(args) -> int:
     from cellmap.measure import flag_uncertain, measure_cells, write_cells_csv
 
     started = time.perf_counter()
-    _check_output_folders(args.output, args.labels_out)
+    _check_output_folders(args.output, args.labels_out, args.output and args.output + ".json")
     image = read_image(args.image, channel=args.channel, z=args.z, frame=args.frame,
                        pixel_size_um=args.pixel_size_um)
     px, shape = image.pixel_size_um, image.data.shape
@@ -535,11 +549,16 @@ def _run_segment(args) -> int:
 
 
 def _check_output_folders(*paths) -> None:
+    """Every output can be written (its folder exists, it is not a folder), before any work."""
     from pathlib import Path
 
+    from cellmap.atomicio import check_output_target
+
     for path in paths:
-        if path and not Path(path).resolve().parent.is_dir():
+        if path is not None and not Path(path).resolve().parent.is_dir():
             raise FileNotFoundError(f"output folder does not exist: {Path(path).parent}")
+        if path is not None:
+            check_output_target(path)
 
 
 def _write_labels_tiff(path, labels, pixel_size_um: float) -> None:
@@ -569,7 +588,9 @@ def _run_overlay(args) -> int:
     from cellmap.measure import read_cells_csv
     from cellmap.overlay import plot_overlay, save_figure
 
-    _check_output_folders(args.output)
+    from cellmap.overlay import figure_paths
+
+    _check_output_folders(args.output, *figure_paths(args.output))
     cells = read_cells_csv(args.cells)
     table_px = cells.attrs.get("pixel_size_um")
     plane = {"channel": args.channel, "z": args.z, "frame": args.frame}
@@ -925,7 +946,8 @@ def _add_analyze_command(sub) -> None:
     an.add_argument("--workers", type=_positive_int, metavar="N", help="local processes for on-demand calibration")
     an.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
     an.add_argument("-o", "--output", default="cellmap-out", metavar="OUTDIR",
-                    help="output folder (default cellmap-out; replaced as a whole)")
+                    help="output folder (default cellmap-out); replaced as a whole when it holds only cellmap's own "
+                    "outputs, refused when it holds anything else")
     an.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -968,6 +990,10 @@ def _run_cache(args) -> int:
         print(cache.root)
     elif args.action == "clear":
         print(f"deleted {cache.clear()} entries from {cache.root}")
+        if cache.problems:  # only entries that prove to be cellmap's own are deleted
+            print(f"cellmap cache: kept {len(cache.problems)} file(s) that are not intact cellmap entries "
+                  f"(first: {cache.problems[0][1]}); remove them yourself if they are yours to remove",
+                  file=sys.stderr)
     elif args.action == "show":
         if not args.key:
             raise ValueError("cache show needs a KEY (see `cellmap cache list`)")
@@ -977,6 +1003,8 @@ def _run_cache(args) -> int:
     else:
         rows = [{"key": e.key, "schema_version": e.schema_version, "parameters": e.parameters}
                 for e in cache.entries()]
+        for _path, why in cache.problems:  # the others are listed; a bad file is named, not fatal
+            print(f"cellmap cache: warning: {why}", file=sys.stderr)
         if args.json:
             print(json.dumps(rows))
         else:

@@ -24,15 +24,19 @@ plane of a many-gigabyte time lapse costs the memory of that plane.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import math
 import os
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from struct import error as struct_error
 
 import numpy as np
 
+#: Pixel sizes cellmap accepts (µm): 10 nm (below any light microscope, expansion microscopy included) to 1 mm.
+PIXEL_SIZE_RANGE_UM = (1e-2, 1e3)
 PIXEL_SIZE_SOURCES = ("ome", "imagej", "metamorph", "nis-elements", "resolution-tags", "user")
 
 # Nikon NIS-Elements private tags: calibration in µm/px, and the binary metadata blocks that prove the
@@ -359,15 +363,16 @@ def _read_tiff(path: Path) -> tuple[np.ndarray, str, float | None, str | None]:
     import tifffile
 
     try:
-        with tifffile.TiffFile(path) as tif:
-            series = tif.series[0]
+        with _tifffile_log() as log, tifffile.TiffFile(path) as tif:
+            series = _first_series(tif, path, log)
             _check_tiff_dtype(series.dtype, path)
+            _check_pixel_count(series.shape, path)
             array = series.asarray()
             size, source = _tiff_pixel_size(tif, series)
     except (ImageReadError, AxisSelectionError, PixelSizeError):
         raise
     except _TIFF_ERRORS as exc:
-        raise _tiff_error(path, exc) from exc
+        raise _tiff_error(path, exc, log) from exc
     if array.size == 0:
         raise ImageReadError(f"the TIFF {path.name} holds no pixels (shape {array.shape})")
     return array, series.axes, size, source
@@ -378,20 +383,21 @@ def _read_tiff_plane(path: Path, *, channel, z, frame):
     import tifffile
 
     try:
-        with tifffile.TiffFile(path) as tif:
-            series = tif.series[0]
+        with _tifffile_log() as log, tifffile.TiffFile(path) as tif:
+            series = _first_series(tif, path, log)
             axes, shape, dtype = series.axes, tuple(series.shape), series.dtype
             _check_tiff_dtype(dtype, path)
             if 0 in shape:
                 raise ImageReadError(f"the TIFF {path.name} holds no pixels (shape {shape})")
             plan = _plan_selection(shape, axes, channel=channel, z=z, frame=frame)
+            _check_pixel_count(shape[-2:], path)
             array, plan = _read_planned_pages(series, shape, plan)
             plane = _apply_plan(array, axes, plan)
             size, source = _tiff_pixel_size(tif, series)
     except (ImageReadError, AxisSelectionError, PixelSizeError):
         raise
     except _TIFF_ERRORS as exc:
-        raise _tiff_error(path, exc) from exc
+        raise _tiff_error(path, exc, log) from exc
     return plane, plan.selection, axes, shape, dtype, size, source
 
 
@@ -409,12 +415,55 @@ def _read_planned_pages(series, shape, plan: _Plan):
     return series.asarray(), plan
 
 
-_TIFF_ERRORS = (ValueError, OSError, EOFError, IndexError, KeyError)
+_TIFF_ERRORS = (ValueError, OSError, EOFError, IndexError, KeyError, TypeError, AttributeError, ZeroDivisionError,
+                OverflowError, MemoryError, RecursionError, struct_error, UnicodeDecodeError)
+#: Largest plane read (pixels): 16384 x 16384 as promised, with room for a non-square frame of that area.
+MAX_PLANE_PIXELS = 16384 * 16384
 
 
-def _tiff_error(path: Path, exc: Exception) -> ImageReadError:
+def _tiff_error(path: Path, exc: BaseException, log: list[str] | None = None) -> ImageReadError:
+    if isinstance(exc, MemoryError):
+        return ImageReadError(f"cannot read TIFF {path.name}: not enough memory for its pixels")
     first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    return ImageReadError(f"cannot read TIFF {path.name} (truncated or damaged?): {first}")
+    said = f"; tifffile: {log[0]}" if log else ""
+    return ImageReadError(f"cannot read TIFF {path.name} (truncated or damaged?): {first}{said}")
+
+
+@contextlib.contextmanager
+def _tifffile_log():
+    """Collect tifffile's logged warnings instead of letting them reach stderr (they go into our message)."""
+    import logging
+
+    lines: list[str] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            text = record.getMessage().strip().splitlines()
+            lines.append(text[0] if text else record.levelname)
+
+    logger = logging.getLogger("tifffile")
+    handler, propagate = Collect(), logger.propagate
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        yield lines
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+
+
+def _first_series(tif, path: Path, log: list[str]):
+    if not tif.pages or not tif.series:
+        said = f" ({log[0]})" if log else ""
+        raise ImageReadError(f"the TIFF {path.name} has no readable image (truncated or damaged?){said}")
+    return tif.series[0]
+
+
+def _check_pixel_count(shape, path: Path) -> None:
+    """Refuse a plane larger than cellmap reads before its pixels are allocated."""
+    if len(shape) >= 2 and int(shape[-1]) * int(shape[-2]) > MAX_PLANE_PIXELS:
+        raise ImageReadError(f"{path.name} has {int(shape[-2])} x {int(shape[-1])} pixels per plane; cellmap reads "
+                             f"at most {MAX_PLANE_PIXELS // 10**6} Mpx (16384 x 16384): crop or bin it")
 
 
 def _check_tiff_dtype(dtype, path: Path) -> None:
@@ -532,11 +581,29 @@ def _resolution_tag_pixel_size(page) -> float | None:
     return _isotropic(sizes, "TIFF X/YResolution")
 
 
+def _open_pillow(path: Path, Image):
+    """``Image.open`` with cellmap's own pixel limit (16k x 16k) in place of Pillow's 89 Mpx warning."""
+    limit = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = MAX_PLANE_PIXELS
+    try:
+        return Image.open(path)
+    finally:
+        Image.MAX_IMAGE_PIXELS = limit
+
+
 def _read_pillow(path: Path) -> tuple[np.ndarray, str, float | None, str | None]:
+    import warnings
+
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as img:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            warnings.simplefilter("ignore", UserWarning)  # e.g. a broken ICC profile: not a pixel matter
+            img = _open_pillow(path, Image)
+        with img:
+            width, height = img.size
+            _check_pixel_count((height, width), path)
             img.load()
             info = dict(img.info)
             if img.mode == "P":
@@ -546,8 +613,15 @@ def _read_pillow(path: Path) -> tuple[np.ndarray, str, float | None, str | None]
             elif img.mode in ("1", "LA", "PA"):
                 img = img.convert("L" if img.mode != "LA" else "LA")
             array = np.array(img)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise ImageReadError(f"cannot read {path.name} (truncated or damaged?): {exc}") from exc
+    except MemoryError:
+        raise ImageReadError(f"cannot read {path.name}: not enough memory for its pixels") from None
+    except (Image.DecompressionBombWarning, Image.DecompressionBombError):
+        raise ImageReadError(f"{path.name} has more pixels than cellmap reads (at most "
+                             f"{MAX_PLANE_PIXELS // 10**6} Mpx, 16384 x 16384): crop or bin it") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, TypeError, IndexError, KeyError,
+            struct_error, EOFError, ZeroDivisionError, OverflowError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ImageReadError(f"cannot read {path.name} (truncated or damaged?): {first}") from None
     if array.ndim == 3 and array.shape[2] == 2:  # grey + alpha
         array = array[..., 0]
     axes = "YXS" if array.ndim == 3 else "YX"
@@ -592,6 +666,9 @@ def _check_pixel_size(value, what: str) -> None:
         raise PixelSizeError(f"{what} must be a number in µm, got {value!r}") from None
     if not (math.isfinite(number) and number > 0):
         raise PixelSizeError(f"{what} must be a positive finite size in µm, got {value!r}")
+    if not PIXEL_SIZE_RANGE_UM[0] <= number <= PIXEL_SIZE_RANGE_UM[1]:
+        raise PixelSizeError(f"{what} is {number:g} µm; expected {PIXEL_SIZE_RANGE_UM[0]:g} to "
+                             f"{PIXEL_SIZE_RANGE_UM[1]:g} µm (a light-microscope pixel; check the unit)")
 
 
 def _luminance(rgb: np.ndarray) -> np.ndarray:

@@ -100,10 +100,35 @@ def _relabel_sequential(array: np.ndarray, name: str) -> np.ndarray:
     if dense:
         lookup = np.zeros(top + 1, dtype=np.int32)
         lookup[ids] = np.arange(1, len(ids) + 1, dtype=np.int32)
-        return lookup[array]
-    from skimage.segmentation import relabel_sequential
+        out = lookup[array]
+    else:
+        from skimage.segmentation import relabel_sequential
 
-    return relabel_sequential(array)[0].astype(np.int32, copy=False)
+        out = relabel_sequential(array)[0].astype(np.int32, copy=False)
+    _check_one_region_per_label(out, ids, name)
+    return out
+
+
+#: Largest label image whose regions are checked for connectivity (the check needs 8 bytes per pixel).
+_CONNECTIVITY_CHECK_MAX_PIXELS = 1 << 26
+
+
+def _check_one_region_per_label(labels: np.ndarray, ids: np.ndarray, name: str) -> None:
+    """A label id on two separate blobs would put its centroid in empty space: an error."""
+    if labels.size > _CONNECTIVITY_CHECK_MAX_PIXELS or len(ids) < 2:
+        return
+    from skimage.measure import label as connected
+
+    parts = connected(labels, background=0, connectivity=2)
+    n_parts = int(parts.max(initial=0))
+    if n_parts <= len(ids):
+        return
+    owner = np.zeros(n_parts + 1, dtype=np.int64)
+    owner[parts.ravel()] = labels.ravel()
+    counts = np.bincount(owner[1:], minlength=len(ids) + 1)
+    split = int(np.flatnonzero(counts > 1)[0])
+    raise LabelImageError(f"{name}: label {int(ids[split - 1])} covers {int(counts[split])} separate regions; "
+                          "expected one connected region per cell id (relabel, e.g. skimage.measure.label)")
 
 
 def import_points(source, *, pixel_size_um: float, image_shape: tuple[int, int]) -> pd.DataFrame:

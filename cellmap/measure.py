@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 
 from cellmap.jsonable import to_jsonable
-from cellmap.atomicio import atomic_path, write_text_atomic
+from cellmap.atomicio import atomic_paths
 
 CELL_COLUMNS = (
     "id", "x_um", "y_um", "area_um2", "radius_um", "major_axis_um", "minor_axis_um", "orientation_deg",
@@ -260,9 +260,10 @@ def write_cells_csv(cells: pd.DataFrame, path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     sidecar = path.with_name(path.name + ".json")
-    with atomic_path(path) as tmp:
+    with atomic_paths([path, sidecar]) as (tmp, tmp_sidecar):  # both or neither
         cells.to_csv(tmp, index=False, float_format="%.8g")
-    write_text_atomic(sidecar, json.dumps(to_jsonable(cells.attrs), indent=1, sort_keys=True) + "\n")
+        tmp_sidecar.write_text(json.dumps(to_jsonable(cells.attrs), indent=1, sort_keys=True) + "\n",
+                               encoding="utf-8")
     return sidecar
 
 

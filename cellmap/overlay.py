@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cellmap.atomicio import atomic_path
+from cellmap.atomicio import atomic_paths
 
 DEFAULT_CMAP = "viridis"
 FIGURE_FORMATS = ("png", "svg", "pdf")
@@ -205,17 +205,21 @@ def save_figure(fig, path: str | os.PathLike, *, formats: Sequence[str] = FIGURE
 
     Returns the paths written, in the order of ``formats``.
     """
-    path = Path(path)
-    stem = path.with_suffix("") if path.suffix.lower().lstrip(".") in FIGURE_FORMATS else path
-    written = []
     for fmt in formats:
         if fmt not in FIGURE_FORMATS:
             raise ValueError(f"unknown figure format {fmt!r}; expected one of {', '.join(FIGURE_FORMATS)}")
-        target = stem.with_name(f"{stem.name}.{fmt}")
-        with atomic_path(target) as tmp:
+    written = figure_paths(path, formats)
+    with atomic_paths(written) as temps:  # every format or none
+        for fmt, tmp in zip(formats, temps):
             fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_metadata(fmt))
-        written.append(target)
     return written
+
+
+def figure_paths(path: str | os.PathLike, formats: Sequence[str] = FIGURE_FORMATS) -> list[Path]:
+    """The files :func:`save_figure` writes for ``path``: its stem with each format's suffix."""
+    path = Path(path)
+    stem = path.with_suffix("") if path.suffix.lower().lstrip(".") in FIGURE_FORMATS else path
+    return [stem.with_name(f"{stem.name}.{fmt}") for fmt in formats]
 
 
 def column_label(column: str) -> str:

@@ -20,7 +20,6 @@ import os
 import platform
 import shutil
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -33,6 +32,8 @@ from cellmap.jsonable import to_jsonable
 
 DATA_DIR = Path(__file__).with_name("data")
 RULE_NAMES = {"critical": "critical", "nearest": "nearest", "product": "product"}
+#: The files ``analyze`` writes into OUTDIR (the only ones it may replace there).
+OUTPUT_FILES = ("cells.csv", "cells.csv.json", "overlay.png", "overlay.svg", "run.json")
 #: Relative difference of two loads or stiffnesses below which a map counts as made for the scene.
 MATCH_RTOL = 1e-6
 
@@ -257,12 +258,17 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
 
     if rule not in RULE_NAMES:
         raise AnalyzeError(f"unknown rule {rule!r}; expected critical, nearest or product")
-    out_dir = Path(out_dir)
-    parent = out_dir.resolve().parent
-    if not parent.is_dir():
-        raise AnalyzeError(f"output folder's parent does not exist: {parent}")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise AnalyzeError(f"{out_dir} exists and is not a folder")
+    from cellmap.calibration import check_options
+    from cellmap.outdir import check_output_folder, temporary_folder
+
+    out_dir = check_output_folder(out_dir, OUTPUT_FILES)  # never deletes what cellmap did not write
+    check_options(dim=3, mesh=mesh, fidelity=fidelity, tolerance=tolerance)  # before work, even if unused
+    if cache_dir is not None:
+        from cellmap.cache import ResultCache
+
+        ResultCache(cache_dir)  # an empty path is an error now, not after the segmentation
+    if not 0 < threshold <= 1:
+        raise AnalyzeError(f"--threshold must lie in (0, 1], got {threshold}")
     flow = dict(flow or {"inflow_given": "at-height", "inflow_value": 0.2, "inflow_height_um": 10.0})
     pair_shape = "hemisphere" if shape == "auto" else shape
     spec = CalibrationSpec(dim=3, shape=pair_shape, young_pa=young_pa, **flow)  # validates shape and flow
@@ -375,7 +381,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
         "versions": _versions(),
     }
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=parent))
+    tmp = temporary_folder(out_dir)
     try:
         umask = os.umask(0)
         os.umask(umask)
@@ -392,8 +398,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary["timings"] = run["timings"]
-    summary["written"] = [str(out_dir / n) for n in ("cells.csv", "cells.csv.json", "overlay.png", "overlay.svg",
-                                                   "run.json")]
+    summary["written"] = [str(out_dir / n) for n in OUTPUT_FILES]
     return summary
 
 
@@ -458,9 +463,11 @@ def _save_png_and_svg(fig, path: Path, save_figure) -> None:
 
 def _replace_dir(new: Path, target: Path) -> None:
     """Put folder ``new`` at ``target`` (an existing target is swapped out, then removed)."""
+    from cellmap.outdir import old_folder_name
+
     old = None
     if target.exists():
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
+        old = old_folder_name(target)
         os.replace(target, old)
     os.replace(new, target)
     if old is not None:

@@ -30,9 +30,16 @@ CONFLUENT_PER_MM2 = 2500.0
 """Hemispheres of radius 10 µm just touch on the grid at this density (d_grid = 20 µm)."""
 
 
+#: Densest grid the model takes: 1 µm spacing, far denser than any cell layer (and its pair counts stay exact).
+MAX_DENSITY_PER_MM2 = 1e6
+
+
 def cells_per_side(n_per_mm2: float) -> int:
     """k = √N, checking that N is a square number."""
     n = float(n_per_mm2)
+    if not math.isfinite(n) or n > MAX_DENSITY_PER_MM2:
+        raise ModelError(f"density {n_per_mm2!r} cells/mm² is not a finite number up to {MAX_DENSITY_PER_MM2:g} "
+                         "(a 1 µm grid); expected square numbers such as 100, 400, 2500")
     k = int(round(math.sqrt(n))) if n > 0 else 0
     if n <= 0 or k * k != n:
         lower, upper = max(1, math.isqrt(int(max(n, 1)))), math.isqrt(int(max(n, 1))) + 1

@@ -47,6 +47,9 @@ MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp")
 
 FORMAT_NAME = "cellmap-pair-map"
 FORMAT_VERSION = 1
+PSI_MAX = 1.5
+"""Largest pair factor a map may hold. The solver's maps stay within 0.43..1.06; ψ = 1.6 or 1e6 would
+multiply into nonsense (ψ_product 8e5) and is refused as a broken file."""
 REACH_TOLERANCE = 0.02
 """Where a map says psi has reached 1 at its largest distance, every node value there must lie within
 this distance of 1 (otherwise returning exactly 1 beyond it would be a jump)."""
@@ -156,6 +159,9 @@ class PairMap:
                 raise ModelError(f"{name} must have shape (n_d, n_alpha) = {(d.size, a.size)}, got {arr.shape}")
             if np.any(arr <= 0):
                 raise ModelError(f"{name} must be > 0 everywhere (psi is a ratio of stresses)")
+            if np.any(arr > PSI_MAX):
+                raise ModelError(f"{name} reaches {float(arr.max()):.6g}; expected at most {PSI_MAX} (a neighbour "
+                                 "that raised the stress by more than half is no pair factor: a wrong column?)")
             psi[name] = arr
         reach = self.psi_reaches_one
         reach = (bool(reach),) * a.size if isinstance(reach, (bool, np.bool_)) else tuple(bool(r) for r in reach)
@@ -490,16 +496,45 @@ def _read_sidecar(json_path: Path) -> dict:
     if unknown:
         raise PairMapFormatError(f"pair-map metadata {json_path.name} has unknown keys {sorted(unknown)}; expected "
                                  f"{sorted(_METADATA_KEYS)}")
-    if meta.get("format", FORMAT_NAME) != FORMAT_NAME or meta.get("version", FORMAT_VERSION) != FORMAT_VERSION:
+    version = meta.get("version")
+    if (meta.get("format") != FORMAT_NAME or type(version) is not int  # noqa: E721 (true is not 1)
+            or version != FORMAT_VERSION):
         raise PairMapFormatError(f"pair-map metadata {json_path.name} is format {meta.get('format')!r} version "
-                                 f"{meta.get('version')!r}; expected {FORMAT_NAME!r} version {FORMAT_VERSION}")
+                                 f"{meta.get('version')!r}; expected \"format\": {FORMAT_NAME!r} and \"version\": "
+                                 f"{FORMAT_VERSION} (a whole number)")
     units = meta.get("units", _UNITS)
     if units != _UNITS:
         raise PairMapFormatError(f"pair-map metadata {json_path.name} has units {units}; expected {_UNITS}")
     for key in ("produced_by", "alpha_coverage", "psi_reaches_one"):
         if key not in meta:
             raise PairMapFormatError(f"pair-map metadata {json_path.name} lacks {key!r}")
+    _check_sidecar_types(meta, json_path.name)
     return {k: v for k, v in meta.items() if k not in ("format", "version", "units")}
+
+
+def _check_sidecar_types(meta: dict, name: str) -> None:
+    """Every sidecar value of the type the format says: JSON booleans are true/false, never "false"."""
+    def fail(key: str, expected: str) -> None:
+        raise PairMapFormatError(f"pair-map metadata {name}: {key} is {meta[key]!r}; expected {expected}")
+
+    def is_number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+    for key in ("produced_by", "notes", "shape", "alpha_coverage"):
+        if key in meta and not isinstance(meta[key], str):
+            fail(key, "text")
+    reach = meta["psi_reaches_one"]
+    if not (isinstance(reach, bool) or (isinstance(reach, list) and reach
+                                        and all(isinstance(r, bool) for r in reach))):
+        fail("psi_reaches_one", "true/false or a list of true/false, one per angle node (JSON booleans)")
+    for key in ("stiffness_pa", "footprint_radius_um"):
+        if key in meta and meta[key] is not None and not (is_number(meta[key]) and meta[key] > 0):
+            fail(key, "a positive number or null")
+    if "flow" in meta:
+        flow = meta["flow"]
+        if not isinstance(flow, dict) or not all(
+                isinstance(v, str) or v is None or is_number(v) for v in flow.values()):
+            fail("flow", "an object of numbers and text")
 
 
 class _IntervalLocator:

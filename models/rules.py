@@ -101,6 +101,10 @@ class InfluenceResult:
         return np.where(self.influenced, "influenced", "isolated")
 
 
+#: Largest |x| or |y| of a cell (µm): 1 km, far beyond any flow chamber; beyond it distances lose their digits.
+MAX_COORDINATE_UM = 1e9
+
+
 def _validate_positions(positions_um) -> np.ndarray:
     pts = np.asarray(positions_um, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2:
@@ -110,6 +114,11 @@ def _validate_positions(positions_um) -> np.ndarray:
     if not np.all(np.isfinite(pts)):
         row = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
         raise LayoutError(f"cell position in row {row} is NaN or infinite")
+    too_far = np.abs(pts) > MAX_COORDINATE_UM
+    if too_far.any():
+        row = int(np.flatnonzero(too_far.any(axis=1))[0])
+        raise LayoutError(f"cell position in row {row} ({pts[row, 0]:.6g}, {pts[row, 1]:.6g}) lies beyond "
+                          f"±{MAX_COORDINATE_UM:g} µm (1 km); expected positions in µm")
     return pts
 
 
