@@ -8,7 +8,8 @@ everything succeeded. This module decides, before any work, whether OUTDIR may b
   user did not ask it to;
 - the current folder (``-o .``) or a folder that contains it is refused;
 - temporary folders left by a killed run (``.NAME.cellmap-tmp-HOST-PID-*`` of a process that is gone, on
-  this host, holding only cellmap's own files) are removed: they provably are cellmap's.
+  this host, holding only cellmap's own files or their atomic temporaries) are removed: they provably are
+  cellmap's.
 """
 
 from __future__ import annotations
@@ -76,10 +77,15 @@ def remove_stale_temporaries(out_dir: Path, own: set[str]) -> list[Path]:
         match = pattern.match(candidate.name)
         if not match or not candidate.is_dir() or _alive(int(match.group(1))):
             continue
-        if all(p.is_file() and p.name in own for p in candidate.iterdir()):
+        if all(p.is_file() and _is_own(p.name, own) for p in candidate.iterdir()):
             shutil.rmtree(candidate, ignore_errors=True)
             removed.append(candidate)
     return removed
+
+
+def _is_own(name: str, own: set[str]) -> bool:
+    """One of cellmap's outputs, or the atomic temporary of one (``.NAME.<random>.<suffix>``)."""
+    return name in own or any(name.startswith(f".{o}.") for o in own)
 
 
 def glob_escape(name: str) -> str:
