@@ -285,7 +285,15 @@ def read_cells_csv(path: str | os.PathLike) -> pd.DataFrame:
             cells[column] = cells[column].astype(float)
     sidecar = path.with_name(path.name + ".json")
     if sidecar.is_file():
-        cells.attrs.update(json.loads(sidecar.read_text(encoding="utf-8")))
+        try:
+            attrs = json.loads(sidecar.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+            reason = getattr(exc, "msg", None) or type(exc).__name__
+            raise ValueError(f"cannot read the table's sidecar {sidecar.name}: {reason}; expected the JSON "
+                             "object that `cellmap segment` writes (or remove it)") from None
+        if not isinstance(attrs, dict):
+            raise ValueError(f"the table's sidecar {sidecar.name} must be a JSON object, got {type(attrs).__name__}")
+        cells.attrs.update(attrs)
     return cells
 
 

@@ -65,7 +65,17 @@ def load_calibrated_map(csv_path: str | os.PathLike) -> tuple[Any, dict]:
     if not record_path.exists():
         raise AnalyzeError(f"{csv_path.name} has no {record_path.name} beside it: the isolated-cell values for the "
                            "effective stress come from `cellmap calibrate`")
-    return PairMap.load(csv_path), json.loads(record_path.read_text(encoding="utf-8"))
+    pair_map = PairMap.load(csv_path)
+    try:
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise AnalyzeError(f"cannot read {record_path.name}: {getattr(exc, 'msg', None) or type(exc).__name__}; "
+                           "expected the JSON record `cellmap calibrate` writes") from None
+    needed = {"spec": dict, "flow": dict, "isolated": dict}
+    if not isinstance(record, dict) or any(not isinstance(record.get(k), t) for k, t in needed.items()):
+        raise AnalyzeError(f"{record_path.name} is not a calibration record: expected a JSON object with spec, "
+                           "flow and isolated (as `cellmap calibrate` writes)")
+    return pair_map, record
 
 
 def mismatch(record: Mapping[str, Any], wanted: Mapping[str, Any]) -> dict[str, str]:
