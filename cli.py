@@ -157,8 +157,9 @@ def _models_read_cells(path):
         raise ValueError(f"cannot read cell table {path}: {str(exc).splitlines()[0]}") from None
     missing = [c for c in ("x_um", "y_um") if c not in table.columns]
     if missing:
+        got = ",".join(repr(str(c))[1:-1] for c in table.columns)  # escaped: one line whatever the names
         raise ValueError(f"cell table {path} lacks column(s) {','.join(missing)}; expected x_um,y_um "
-                         f"(optional id,radius_um), got {','.join(map(str, table.columns))}")
+                         f"(optional id,radius_um), got {got[:200]}")
     if len(table) == 0:
         raise ValueError(f"cell table {path} has no rows")
     coords = table[["x_um", "y_um"]].apply(pd.to_numeric, errors="coerce").to_numpy(float)

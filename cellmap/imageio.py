@@ -415,8 +415,11 @@ def _read_planned_pages(series, shape, plan: _Plan):
     return series.asarray(), plan
 
 
+# what tifffile and imagecodecs raise on damaged files (codec errors such as imagecodecs.DeflateError are
+# RuntimeErrors)
 _TIFF_ERRORS = (ValueError, OSError, EOFError, IndexError, KeyError, TypeError, AttributeError, ZeroDivisionError,
-                OverflowError, MemoryError, RecursionError, struct_error, UnicodeDecodeError)
+                OverflowError, MemoryError, RecursionError, struct_error, UnicodeDecodeError, RuntimeError,
+                AssertionError)  # tifffile asserts on some inconsistent headers (a page without a dtype)
 #: Largest plane read (pixels): 16384 x 16384 as promised, with room for a non-square frame of that area.
 MAX_PLANE_PIXELS = 16384 * 16384
 
@@ -467,6 +470,8 @@ def _check_pixel_count(shape, path: Path) -> None:
 
 
 def _check_tiff_dtype(dtype, path: Path) -> None:
+    if dtype is None:  # np.dtype(None) would be float64
+        raise ImageReadError(f"the TIFF {path.name} declares no pixel type it can be read with (damaged?)")
     dtype = np.dtype(dtype)
     if dtype.kind not in "uifb":
         raise ImageReadError(f"unsupported pixel type {dtype} in {path.name}; expected integer or float")

@@ -164,6 +164,9 @@ def import_points(source, *, pixel_size_um: float, image_shape: tuple[int, int])
     name = Path(source).name if isinstance(source, (str, os.PathLike)) else "the points table"
     table = _read_points_file(Path(source)) if isinstance(source, (str, os.PathLike)) else source.copy()
     table.columns = [str(c).strip() for c in table.columns]
+    twice = sorted({c for c in table.columns if list(table.columns).count(c) > 1})
+    if twice:
+        raise PointsTableError(f"{name}: column {twice[0]!r} appears twice; expected each column once")
     if table.empty:
         raise PointsTableError(f"{name}: the table has no rows")
     if {"x_um", "y_um"} <= set(table.columns):

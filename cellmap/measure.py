@@ -282,7 +282,11 @@ def read_cells_csv(path: str | os.PathLike) -> pd.DataFrame:
     # A float written as "13" reads back as an integer; the measured columns are floats.
     for column in CELL_COLUMNS[1:-1]:
         if column in cells.columns:
-            cells[column] = cells[column].astype(float)
+            try:
+                cells[column] = cells[column].astype(float)
+            except (ValueError, TypeError):
+                raise ValueError(f"the cell table {path.name}: column {column} holds a value that is not a "
+                                 "number") from None
     sidecar = path.with_name(path.name + ".json")
     if sidecar.is_file():
         try:

@@ -206,3 +206,23 @@ def test_a_real_divergence_of_the_reference_run_ends_the_calibration_cleanly(tmp
     assert "Traceback" not in done.stderr
     assert not (tmp_path / "m.csv").exists() and not (tmp_path / "m.json").exists()
     assert _assert_cache_intact(tmp_path / "cache") == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupt_during_an_in_process_solve_prints_one_line(tmp_path, sig):
+    """Ctrl-C (or SIGTERM) in the middle of a solve (--workers 1: in this process): no PETSc or __del__ noise."""
+    cache = tmp_path / "cache"
+    proc = subprocess.Popen(_command(cache, tmp_path / "m.csv", workers=1), cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(cache.glob("??/*.json")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.7)  # inside the next point's solve (a coarsest point takes about 2 s)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == (130 if sig == signal.SIGINT else 143), err
+    lines = err.strip().splitlines()
+    assert lines[0].startswith("rung ") and lines[-1] in ("cellmap: interrupted", "cellmap: terminated")
+    assert len(lines) == 2, err
+    _assert_cache_intact(cache)
