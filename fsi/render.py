@@ -112,7 +112,11 @@ def render_scene(cells, fluid, *, dim: int, slice_y_um: float | None = None,
                  window_size: tuple[int, int] = (1400, 700)) -> np.ndarray:
     """Draw σ_zz on the cells and the fluid speed (a slice in 3D); return the RGB image array."""
     import pyvista
+    from vtkmodules.vtkCommonCore import vtkLogger
 
+    # off screen VTK first tries an X display and logs "bad X server connection" where there is none, then
+    # renders all the same: only errors reach stderr
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_ERROR)
     pyvista.OFF_SCREEN = True
     plotter = pyvista.Plotter(off_screen=True, window_size=list(window_size))
     bounds = cells.bounds

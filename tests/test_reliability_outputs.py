@@ -167,3 +167,16 @@ def _cells(tmp_path: Path) -> Path:
     path = tmp_path / "cells.csv"
     path.write_text("x_um,y_um\n0,0\n30,0\n")
     return path
+
+
+@pytest.mark.slow
+def test_render_without_a_display_prints_no_vtk_line(tmp_path):
+    """Off-screen rendering where there is no X server: the PNG, and nothing from VTK on stderr."""
+    env = dict(os.environ)
+    env.pop("DISPLAY", None)
+    done = subprocess.run([sys.executable, "-m", "cli", "simulate", "--dim", "2", "--mesh", "coarsest", "--cells",
+                           "0,0", "25,0", "--render", str(tmp_path / "r.png")], cwd=ROOT, capture_output=True,
+                          text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert (tmp_path / "r.png").stat().st_size > 1000
+    assert "X server" not in done.stderr and "vtk" not in done.stderr.lower()
