@@ -536,13 +536,19 @@ def _pool_worker_init(parent_pid: int) -> None:
     """Start of a pool worker: it leaves Ctrl-C to the parent and never outlives it.
 
     SIGINT is ignored (the terminal sends it to every process of the group; the parent ends the workers
-    itself, so no worker prints a traceback). The worker ends when its parent does, even by SIGKILL:
+    itself, so no worker prints a traceback), and tqdm gets a thread lock (below). The worker ends when its parent does, even by SIGKILL:
     ``PR_SET_PDEATHSIG`` on Linux, and everywhere a watchdog thread that notices the parent is gone.
     """
     import signal
     import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # tqdm's default lock is a multiprocessing semaphore registered with the parent's resource tracker; a
+    # worker ended by its parent cannot unregister it, and the tracker then warns of a "leaked semaphore".
+    # A worker draws no bar: a thread lock will do.
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
     if sys.platform.startswith("linux"):
         try:
             import ctypes
