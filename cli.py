@@ -147,6 +147,13 @@ def _add_models_commands(sub, bench_sub) -> None:
     b.add_argument("--repeats", type=int, default=3, help="repeats per size and rule; the median is kept")
 
 
+def _psi_params_path(output):
+    from pathlib import Path
+
+    out = Path(output)
+    return out.with_suffix(".json") if out.suffix != ".json" else out.with_name(out.name + ".params.json")
+
+
 def _models_read_cells(path):
     """CELLS.csv -> (ids, positions (n, 2) in µm), checked; one clear error line otherwise."""
     import numpy as np
@@ -160,8 +167,9 @@ def _models_read_cells(path):
         raise ValueError(f"cannot read cell table {path}: {str(exc).splitlines()[0]}") from None
     missing = [c for c in ("x_um", "y_um") if c not in table.columns]
     if missing:
+        got = ",".join(repr(str(c))[1:-1] for c in table.columns)  # escaped: one line whatever the names
         raise ValueError(f"cell table {path} lacks column(s) {','.join(missing)}; expected x_um,y_um "
-                         f"(optional id,radius_um), got {','.join(map(str, table.columns))}")
+                         f"(optional id,radius_um), got {got[:200]}")
     if len(table) == 0:
         raise ValueError(f"cell table {path} has no rows")
     coords = table[["x_um", "y_um"]].apply(pd.to_numeric, errors="coerce").to_numpy(float)
@@ -194,11 +202,11 @@ def _run_psi(args) -> int:
 
     from tqdm import tqdm
 
-    from core.atomicio import write_text_atomic
+    from core.atomicio import atomic_paths
     from models import PairMap, influence
     from models.rules import INFLUENCE_STAGES
 
-    _check_output_folders(args.output, args.critical_area_out)
+    _check_output_folders(args.output, args.critical_area_out, _psi_params_path(args.output) if args.output else None)
     if not args.threshold <= 1:
         raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
     ids, positions = _models_read_cells(args.cells)
@@ -237,22 +245,24 @@ def _run_psi(args) -> int:
     })
     for note in notes:
         print(f"cellmap psi: note: {note}", file=sys.stderr)
+    files: dict = {}  # every output file, written together at the end or not at all
     if args.output or not args.json:
         text = table.to_csv(index=False, lineterminator="\n")  # floats round-trip exactly; NaN -> empty
         if args.output:
-            out = Path(args.output)
             params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
                       "pair_map_metadata": pair_map.metadata(), "rule": args.rule, "threshold": args.threshold,
                       "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
                       "first_shell": args.first_shell, "cell_radius_um": args.cell_radius_um,
                       "notes": list(notes)}
-            write_text_atomic(out.with_suffix(".json") if out.suffix != ".json" else out.with_name(out.name + ".params.json"),
-                              json.dumps(params, indent=2) + "\n")
-            write_text_atomic(out, text)
+            files[_psi_params_path(args.output)] = json.dumps(params, indent=2) + "\n"
+            files[Path(args.output)] = text
         else:
             sys.stdout.write(text)
     if crit_text is not None:
-        write_text_atomic(Path(args.critical_area_out), crit_text)
+        files[Path(args.critical_area_out)] = crit_text
+    with atomic_paths(list(files)) as temps:
+        for tmp, content in zip(temps, files.values()):
+            tmp.write_text(content, encoding="utf-8")
     if args.json:
         records = table.astype(object).where(table.notna(), None).to_dict("records")
         print(json.dumps(records, default=lambda v: v.item() if hasattr(v, "item") else str(v)))
@@ -483,7 +493,7 @@ def _run_segment(args) -> int:
     from cellmap.measure import write_cells_csv
 
     started = time.perf_counter()
-    _check_output_folders(args.output, args.labels_out)
+    _check_output_folders(args.output, args.labels_out, args.output and args.output + ".json")
     image = read_image(args.image, channel=args.channel, z=args.z, frame=args.frame,
                        pixel_size_um=args.pixel_size_um)
     found = find_cells(image, method=args.method, import_path=args.import_path)
@@ -533,11 +543,16 @@ def _print_segment_summary(summary: dict) -> None:
 
 
 def _check_output_folders(*paths) -> None:
+    """Every output can be written (its folder exists, it is not a folder), before any work."""
     from pathlib import Path
 
+    from core.atomicio import check_output_target
+
     for path in paths:
-        if path and not Path(path).resolve().parent.is_dir():
+        if path is not None and not Path(path).resolve().parent.is_dir():
             raise FileNotFoundError(f"output folder does not exist: {Path(path).resolve().parent}")
+        if path is not None:
+            check_output_target(path)
 
 
 def _run_overlay(args) -> int:
@@ -552,7 +567,9 @@ def _run_overlay(args) -> int:
     from cellmap.measure import read_cells_csv
     from cellmap.overlay import plot_overlay, save_figure
 
-    _check_output_folders(args.output)
+    from cellmap.overlay import figure_paths
+
+    _check_output_folders(args.output, *figure_paths(args.output))
     cells = read_cells_csv(args.cells)
     table_px = cells.attrs.get("pixel_size_um")
     plane = {"channel": args.channel, "z": args.z, "frame": args.frame}
@@ -816,7 +833,7 @@ def _add_calibrate_command(sub) -> None:
                      help="fixed map angles in [0, 180] (3D; default: adaptive from 0, 90, 180)")
     cal.add_argument("--tolerance", type=_positive_float, default=0.01,
                      help="allowed psi error (reach of 1, angle refinement, rung choice; default 0.01)")
-    cal.add_argument("--workers", type=int, metavar="N", help="local processes (default: the number of CPUs)")
+    cal.add_argument("--workers", type=_positive_int, metavar="N", help="local processes (default: the number of CPUs)")
     cal.add_argument("--scheduler", metavar="ADDRESS", help="Dask distributed scheduler, e.g. tcp://host:8786")
     cal.add_argument("--mpi-processes", type=_positive_int, default=1, metavar="N",
                      help="MPI ranks per point: each point is solved under mpiexec -n N (large 3D cases)")
@@ -833,20 +850,27 @@ def _run_calibrate(args) -> int:
     import shlex
     from pathlib import Path
 
+    from core.atomicio import check_output_target
     from cellmap.cache import ResultCache
-    from cellmap.calibration import calibrate
+    from cellmap.calibration import calibrate, calibration_output_paths, check_options
     from cellmap.fidelity import choose_rung
+    from core.atomicio import check_output_target
 
     _check_output_folders(args.output)
     if not str(args.output).lower().endswith(".csv"):
         raise ValueError(f"the pair map is written as MAP.csv, got {Path(args.output).name}")
+    for target in calibration_output_paths(args.output):  # all three outputs writable, before any work
+        check_output_target(target)
+    check_options(dim=args.dim, mesh=args.mesh, fidelity=args.fidelity, tolerance=args.tolerance,
+                  distances_um=args.distances_um)
+    cache = ResultCache(args.cache_dir)
     inflow = _inflow_from_args(args)
     probe = _calibration_spec(inflow, dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh)
     choice = choose_rung(probe, tolerance=args.tolerance, requested=args.fidelity)
     spec = dataclasses.replace(probe, fidelity=choice["rung"])
     print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)
     result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg, tolerance=args.tolerance,
-                       workers=args.workers, scheduler=args.scheduler, cache=ResultCache(args.cache_dir),
+                       workers=args.workers, scheduler=args.scheduler, cache=cache,
                        progress=args.progress, log=lambda line: print(line, file=sys.stderr),
                        mpi_processes=args.mpi_processes)
     result.record["rung_choice"] = choice
@@ -854,6 +878,7 @@ def _run_calibrate(args) -> int:
     written = [str(p) for p in result.save(args.output, command=command)]
     summary = {"written": written, "rung": choice["rung"], "why": choice["why"],
                "computed": result.record["computed"], "from_cache": result.record["from_cache"],
+               "duplicated": result.record["duplicated"], "failed_points": result.record["failed_points"],
                "distances_um": result.record["distances_um"], "angles_deg": result.record["angles_deg"],
                "interpolation_error": {k: v for k, v in result.record["interpolation_error"].items()
                                        if k != "alpha_history"},
@@ -893,10 +918,11 @@ def _add_analyze_command(sub) -> None:
     an.add_argument("--fidelity", default="auto", help="rung for on-demand calibration (default auto)")
     an.add_argument("--mesh", help="mesh level for on-demand calibration (default coarse)")
     an.add_argument("--tolerance", type=_positive_float, default=0.01, help="allowed psi error (default 0.01)")
-    an.add_argument("--workers", type=int, metavar="N", help="local processes for on-demand calibration")
+    an.add_argument("--workers", type=_positive_int, metavar="N", help="local processes for on-demand calibration")
     an.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
     an.add_argument("-o", "--output", default="cellmap-out", metavar="OUTDIR",
-                    help="output folder (default cellmap-out; replaced as a whole)")
+                    help="output folder (default cellmap-out); replaced as a whole when it holds only cellmap's own "
+                    "outputs, refused when it holds anything else")
     an.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -941,6 +967,10 @@ def _run_cache(args) -> int:
         print(cache.root)
     elif args.action == "clear":
         print(f"deleted {cache.clear()} entries from {cache.root}")
+        if cache.problems:  # only entries that prove to be cellmap's own are deleted
+            print(f"cellmap cache: kept {len(cache.problems)} file(s) that are not intact cellmap entries "
+                  f"(first: {cache.problems[0][1]}); remove them yourself if they are yours to remove",
+                  file=sys.stderr)
     elif args.action == "show":
         if not args.key:
             raise ValueError("cache show needs a KEY (see `cellmap cache list`)")
@@ -950,6 +980,8 @@ def _run_cache(args) -> int:
     else:
         rows = [{"key": e.key, "schema_version": e.schema_version, "parameters": e.parameters}
                 for e in cache.entries()]
+        for _path, why in cache.problems:  # the others are listed; a bad file is named, not fatal
+            print(f"cellmap cache: warning: {why}", file=sys.stderr)
         if args.json:
             print(json.dumps(rows))
         else:
@@ -1001,11 +1033,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     if handler is None:
         parser.print_help()
         return EXIT_USAGE
+    previous_sigterm = _end_cleanly_on_sigterm()
     try:
         return int(handler(args) or 0)
-    except KeyboardInterrupt:
-        print("cellmap: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the cleanup above has run (workers ended)
+        # objects cut off mid-construction by the interrupt (PETSc solvers) complain when collected
+        sys.unraisablehook = _quiet_after_interrupt
+        terminated = isinstance(exc, Terminated)
+        print(f"cellmap: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else 130
     except Exception as exc:  # one clear line for every failure, the traceback only on request
         from fsi.parallel import abort_all_ranks, rank_label, world_size
 
@@ -1022,6 +1058,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"cellmap {args.command}: error: {message}{rank_label()}", file=sys.stderr)
         abort_all_ranks(EXIT_ERROR)  # under mpiexec the other ranks would wait for this one for ever
         return EXIT_ERROR
+    finally:
+        _restore_sigterm(previous_sigterm)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C so that cleanup runs (workers ended, temporaries removed)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def _end_cleanly_on_sigterm():
+    """Turn SIGTERM into :class:`Terminated` for this command (Python's default would skip all cleanup)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+def _restore_sigterm(previous) -> None:
+    import signal
+
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _quiet_after_interrupt(unraisable) -> None:
+    """After an interrupt, drop the complaints of half-built objects' ``__del__``; show anything else."""
+    if unraisable.exc_type is AttributeError or "__del__" in str(getattr(unraisable, "err_msg", "") or ""):
+        return
+    sys.__unraisablehook__(unraisable)
 
 
 if __name__ == "__main__":

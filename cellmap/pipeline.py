@@ -34,7 +34,6 @@ import os
 import platform
 import shutil
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -49,6 +48,8 @@ from core.scene import DEFAULT_INFLOW, Inflow, ParameterError
 
 DATA_DIR = Path(__file__).with_name("data")
 RULES = ("critical", "nearest", "product", "density")
+#: The files ``analyze`` writes into OUTDIR (the only ones it may replace there).
+OUTPUT_FILES = ("cells.csv", "cells.csv.json", "overlay.png", "overlay.svg", "run.json")
 #: Relative difference of two loads or stiffnesses below which a map counts as made for the scene.
 MATCH_RTOL = 1e-6
 
@@ -129,14 +130,24 @@ class AnalysisSettings:
 
 
 def check_output_folder(out_dir: str | os.PathLike) -> Path:
-    """The parent of ``out_dir`` (it must exist; ``out_dir`` must be a folder if it exists)."""
-    out_dir = Path(out_dir)
-    parent = out_dir.resolve().parent
-    if not parent.is_dir():
-        raise AnalyzeError(f"output folder's parent does not exist: {parent}")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise AnalyzeError(f"{out_dir} exists and is not a folder")
-    return parent
+    """``out_dir`` once it is safe to fill (:func:`cellmap.outdir.check_output_folder`: a new folder, an empty
+    one or one holding only cellmap's own outputs; never the current folder), before any work."""
+    from cellmap.outdir import check_output_folder as check
+
+    return check(out_dir, OUTPUT_FILES)  # never deletes what cellmap did not write
+
+
+def check_settings_before_work(settings: AnalysisSettings) -> None:
+    """The options an on-demand calibration would use, and the cache folder, checked before any work."""
+    from cellmap.calibration import check_options
+
+    check_options(dim=3, mesh=settings.mesh, fidelity=settings.fidelity, tolerance=settings.tolerance)
+    if settings.cache_dir is not None:
+        from cellmap.cache import ResultCache
+
+        ResultCache(settings.cache_dir)  # an empty path is an error now, not after the segmentation
+    if not 0 < settings.threshold <= 1:
+        raise AnalyzeError(f"the threshold must lie in (0, 1], got {settings.threshold}", parameters=("threshold",))
 
 
 def pair_data_request(settings: AnalysisSettings):
@@ -229,7 +240,17 @@ def load_calibrated_map(csv_path: str | os.PathLike) -> tuple[Any, dict]:
     if not record_path.exists():
         raise AnalyzeError(f"{csv_path.name} has no {record_path.name} beside it: the isolated-cell values for the "
                            "effective stress come from `cellmap calibrate`")
-    return PairMap.load(csv_path), json.loads(record_path.read_text(encoding="utf-8"))
+    pair_map = PairMap.load(csv_path)
+    try:
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise AnalyzeError(f"cannot read {record_path.name}: {getattr(exc, 'msg', None) or type(exc).__name__}; "
+                           "expected the JSON record `cellmap calibrate` writes") from None
+    needed = {"spec": dict, "flow": dict, "isolated": dict}
+    if not isinstance(record, dict) or any(not isinstance(record.get(k), t) for k, t in needed.items()):
+        raise AnalyzeError(f"{record_path.name} is not a calibration record: expected a JSON object with spec, "
+                           "flow and isolated (as `cellmap calibrate` writes)")
+    return pair_map, record
 
 
 def mismatch(record: Mapping[str, Any], wanted) -> dict[str, str]:
@@ -588,7 +609,8 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
     prefetch.start()
     clock = _Stopwatch()
 
-    parent = check_output_folder(out_dir)
+    out_dir = check_output_folder(out_dir)
+    check_settings_before_work(settings)
     wanted = pair_data_request(settings)
     image = read_image(image_path, channel=settings.channel, z=settings.z, frame=settings.frame,
                        pixel_size_um=settings.pixel_size_um)
@@ -627,15 +649,14 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
     table = cell_table(image, cells, feet, result, pair_data, critical, settings)
     summary = summarize(image_path, image, cells, table, feet, result, pair_data, settings, warnings)
     run = run_record(image_path, image, cells, pair_data, wanted, settings, summary, argv)
-    run["timings"] = write_analysis(Path(out_dir), parent, image, cells, table, settings, run, clock=clock,
+    run["timings"] = write_analysis(out_dir, image, cells, table, settings, run, clock=clock,
                                     before_overlay=prefetch.join)
     summary["timings"] = run["timings"]
-    summary["written"] = [str(Path(out_dir) / n) for n in ("cells.csv", "cells.csv.json", "overlay.png",
-                                                          "overlay.svg", "run.json")]
+    summary["written"] = [str(out_dir / n) for n in OUTPUT_FILES]
     return summary
 
 
-def write_analysis(out_dir: Path, parent: Path, image, cells: FoundCells, table, settings: AnalysisSettings,
+def write_analysis(out_dir: Path, image, cells: FoundCells, table, settings: AnalysisSettings,
                    run: Mapping[str, Any], *, clock: _Stopwatch | None = None,
                    before_overlay: Callable[[], None] = lambda: None) -> dict[str, float]:
     """Write ``cells.csv`` (+ sidecar), the overlay and ``run.json`` (with the timings) into a temporary
@@ -643,7 +664,9 @@ def write_analysis(out_dir: Path, parent: Path, image, cells: FoundCells, table,
     from cellmap.measure import write_cells_csv
 
     clock = clock or _Stopwatch()
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=parent))
+    from cellmap.outdir import temporary_folder
+
+    tmp = temporary_folder(out_dir)
     try:
         umask = os.umask(0)
         os.umask(umask)
@@ -728,9 +751,11 @@ def _save_png_and_svg(fig, path: Path, save_figure) -> None:
 
 def _replace_dir(new: Path, target: Path) -> None:
     """Put folder ``new`` at ``target`` (an existing target is swapped out, then removed)."""
+    from cellmap.outdir import old_folder_name
+
     old = None
     if target.exists():
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
+        old = old_folder_name(target)
         os.replace(target, old)
     os.replace(new, target)
     if old is not None:
