@@ -23,7 +23,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fsi.problem import Fluid  # noqa: E402  (pure Python: no solver import)
+from core.scene import Fluid  # noqa: E402
 from models.family import family_from, leave_one_out_errors, reynolds_shear  # noqa: E402
 from models.pair_map import PairMap  # noqa: E402
 
