@@ -916,7 +916,7 @@ def check_options(*, dim: int, mesh: str | None, fidelity: str, tolerance: float
 
     One :class:`CalibrationError` naming the option, what it was and what is expected.
     """
-    from fsi.problem import MESH_LEVELS, Fidelity, ProblemError
+    from core.scene import MESH_LEVELS, Fidelity, ProblemError
 
     if mesh is not None and mesh not in MESH_LEVELS[dim]:
         raise CalibrationError(f"--mesh {mesh!r} is not a mesh level; expected one of {', '.join(MESH_LEVELS[dim])}")
