@@ -395,9 +395,19 @@ def solve_point_under_mpiexec(spec: CalibrationSpec, d_um: float, alpha_sim_deg:
     done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s, env=env)
     if done.returncode != 0:
         lines = done.stderr.strip().splitlines() or ["no output"]
+        failure = next((line for line in lines if _MPI_SOLVER_FAILURE in line), None)
+        if failure is not None:  # the solver's own failure: a failed point, as in a local sweep
+            from fsi.errors import FsiError
+
+            reason = failure.split(_MPI_SOLVER_FAILURE, 1)[1].strip()
+            raise type("MpiPointSolverFailure", (FsiError,), {})(f"under mpiexec -n {processes}: {reason}")
         last = next((line for line in reversed(lines) if "error:" in line), lines[-1])  # ours, not MPI's
         raise CalibrationError(f"mpiexec -n {processes} run of point d = {d_um:g} µm, alpha = "
                                f"{alpha_sim_deg:g} deg failed: {last}")
+
+
+#: Marks a rank's solver failure on stderr, so that the parent records the point as failed (not as a crash).
+_MPI_SOLVER_FAILURE = "cellmap calibrate point: solver failure:"
 
 
 def _mpi_point_main(argv: Sequence[str]) -> int:
@@ -417,7 +427,13 @@ def _mpi_point_main(argv: Sequence[str]) -> int:
                                   schema_version=physics_schema_version(spec.fidelity))
         MPI.COMM_WORLD.barrier()
     except Exception as exc:
-        print(f"cellmap calibrate point: error: {exc}{rank_label()}", file=sys.stderr)
+        from fsi.errors import FsiError
+
+        if isinstance(exc, FsiError):
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            print(f"{_MPI_SOLVER_FAILURE} {type(exc).__name__}: {first}{rank_label()}", file=sys.stderr)
+        else:
+            print(f"cellmap calibrate point: error: {exc}{rank_label()}", file=sys.stderr)
         abort_all_ranks(1)
         return 1
     return 0

@@ -235,3 +235,16 @@ def test_a_point_of_the_embedded_3d_map_is_reproduced_by_the_current_solver():
     point = solve_point(CalibrationSpec(**record["spec"]), 26.0, 0.0)
     assert point["psi_observed"]["psi_mis"] == pytest.approx(float(pmap(26.0, 0.0)), abs=record["tolerance"])
     assert point["psi_neighbour"]["psi_mis"] == pytest.approx(float(pmap(26.0, 180.0)), abs=record["tolerance"])
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(MPIEXEC is None, reason="mpiexec not found next to the Python interpreter")
+def test_a_solver_failure_under_mpiexec_is_a_failed_point_not_a_crash(tmp_path):
+    from cellmap.calibration import compute_point
+
+    # a 1 Pa Neo-Hookean cell in two-way coupling really diverges, on every rank (no injection)
+    spec = _spec(fidelity="navier-stokes/neo-hookean/two-way", young_pa=1.0)
+    answer = compute_point(spec.to_dict(), 21.0, 0.0, str(tmp_path), mpi_processes=2)
+    assert set(answer) == {"failed"} and "mpiexec -n 2" in answer["failed"]
+    assert "SolverDivergedError" in answer["failed"] or "InvertedElementError" in answer["failed"]
+    assert not list(ResultCache(tmp_path).entries())  # nothing cached: a later run tries it again
