@@ -1057,18 +1057,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if handler is None:
         parser.print_help()
         return EXIT_USAGE
-    previous_sigterm = _end_cleanly_on_sigterm()
+    previous_handlers = _end_cleanly_on_signals()
     try:
         return int(handler(args) or 0)
     except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the cleanup above has run (workers ended)
-        # objects cut off mid-construction by the interrupt (PETSc solvers) complain when collected
-        sys.unraisablehook = _quiet_after_interrupt
-        terminated = isinstance(exc, Terminated)
-        print(f"cellmap: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
-        return 143 if terminated else 130
+        return _interrupted(isinstance(exc, Terminated) or signal_received() == "SIGTERM")
     except Exception as exc:  # one clear line for every failure, the traceback only on request
         from fsi.parallel import abort_all_ranks, rank_label, world_size
 
+        if signal_received() and not getattr(args, "debug", False):
+            # the interrupt arrived inside a C callback (a PETSc solve turns it into "error code 101")
+            return _interrupted(signal_received() == "SIGTERM")
         if getattr(args, "debug", False):
             if world_size() > 1:
                 import traceback
@@ -1082,32 +1081,58 @@ def main(argv: Sequence[str] | None = None) -> int:
         abort_all_ranks(EXIT_ERROR)  # under mpiexec the other ranks would wait for this one for ever
         return EXIT_ERROR
     finally:
-        _restore_sigterm(previous_sigterm)
+        _restore_signals(previous_handlers)
 
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM, raised in the main thread like Ctrl-C so that cleanup runs (workers ended, temporaries removed)."""
 
 
-def _raise_terminated(signum, frame) -> None:
-    raise Terminated()
+_SIGNALS_RECEIVED: list[str] = []
 
 
-def _end_cleanly_on_sigterm():
-    """Turn SIGTERM into :class:`Terminated` for this command (Python's default would skip all cleanup)."""
+def signal_received() -> str | None:
+    """``"SIGINT"`` or ``"SIGTERM"`` once this command was interrupted, else None."""
+    return _SIGNALS_RECEIVED[-1] if _SIGNALS_RECEIVED else None
+
+
+def _on_signal(signum, frame) -> None:
+    import signal
+
+    name = signal.Signals(signum).name
+    _SIGNALS_RECEIVED.append(name)
+    raise Terminated() if name == "SIGTERM" else KeyboardInterrupt()
+
+
+def _end_cleanly_on_signals():
+    """SIGTERM and SIGINT raise in Python for this command (SIGTERM's default would skip all cleanup), and
+    are remembered, so that an interrupt which reaches us wrapped in another error still reads as one."""
     import signal
     import threading
 
+    _SIGNALS_RECEIVED.clear()
     if threading.current_thread() is not threading.main_thread():
         return None
-    return signal.signal(signal.SIGTERM, _raise_terminated)
+    previous = {}
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        if signal.getsignal(sig) in (signal.SIG_IGN, None):  # e.g. SIGINT of a background job: keep ignoring
+            continue
+        previous[sig] = signal.signal(sig, _on_signal)
+    return previous
 
 
-def _restore_sigterm(previous) -> None:
+def _restore_signals(previous) -> None:
     import signal
 
-    if previous is not None:
-        signal.signal(signal.SIGTERM, previous)
+    for sig, handler in (previous or {}).items():
+        signal.signal(sig, handler)
+
+
+def _interrupted(terminated: bool) -> int:
+    # objects cut off mid-construction by the interrupt (PETSc solvers) complain when collected
+    sys.unraisablehook = _quiet_after_interrupt
+    print(f"cellmap: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+    return 143 if terminated else 130
 
 
 def _quiet_after_interrupt(unraisable) -> None:

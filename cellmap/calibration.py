@@ -324,9 +324,10 @@ def _restore_python_sigterm() -> None:
     import threading
 
     if threading.current_thread() is threading.main_thread():
-        handler = signal.getsignal(signal.SIGTERM)
-        if handler is not None:
-            signal.signal(signal.SIGTERM, handler)
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            handler = signal.getsignal(sig)
+            if handler is not None:
+                signal.signal(sig, handler)
 
 
 def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: float,

@@ -226,3 +226,26 @@ def test_an_interrupt_during_an_in_process_solve_prints_one_line(tmp_path, sig):
     assert lines[0].startswith("rung ") and lines[-1] in ("cellmap: interrupted", "cellmap: terminated")
     assert len(lines) == 2, err
     _assert_cache_intact(cache)
+
+
+@pytest.mark.parametrize("sig, code, line", [(signal.SIGTERM, 143, "cellmap: terminated"),
+                                             (signal.SIGINT, 130, "cellmap: interrupted")])
+def test_an_interrupt_wrapped_by_a_c_callback_still_reads_as_an_interrupt(tmp_path, capsys, monkeypatch, sig, code,
+                                                                          line):
+    """petsc4py turns a Python exception raised inside a solver callback into its "error code 101": the
+    signal must still end the command as an interrupt, not as an error (seen once under load)."""
+    import cli
+    from cellmap.cache import ResultCache as Cache
+
+    def entries_interrupted_inside_c(self):
+        try:
+            os.kill(os.getpid(), sig)
+            time.sleep(5)  # the handler raises here
+        except KeyboardInterrupt:
+            raise RuntimeError("error code 101") from None  # what the C layer hands back
+        yield from ()
+
+    monkeypatch.setattr(Cache, "entries", entries_interrupted_inside_c)
+    assert cli.main(["cache", "list", "--cache-dir", str(tmp_path)]) == code
+    assert capsys.readouterr().err.strip().splitlines() == [line]
+    assert signal.getsignal(signal.SIGTERM) is not cli._on_signal  # handlers restored after the command
