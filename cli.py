@@ -67,8 +67,27 @@ def add_command(sub, name: str, help_text: str, handler, **kwargs) -> argparse.A
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show tracebacks instead of one-line errors")
     parser = sub.add_parser(name, help=help_text, description=help_text, parents=[common], **kwargs)
-    parser.set_defaults(handler=handler)
+    parser.set_defaults(handler=handler, command_parser=parser)
     return parser
+
+
+#: Library parameters that a command offers under a flag of another name.
+FLAG_OF_PARAMETER = {"pair_map_path": "pair_map", "ground_truth_path": "evaluate"}
+
+
+def _in_flag_terms(message: str, exc: Exception, command_parser: argparse.ArgumentParser | None) -> str:
+    """A library message names parameters (``height_um``); say them as the command's flags (``--height-um``)."""
+    import re
+
+    parameters = getattr(exc, "parameters", ())
+    if not parameters or command_parser is None:
+        return message
+    flags = {a.dest: max(a.option_strings, key=len) for a in command_parser._actions if a.option_strings}
+    for name in parameters:
+        flag = flags.get(FLAG_OF_PARAMETER.get(name, name))
+        if flag:
+            message = re.sub(rf"(?<![\w-]){re.escape(name)}(?![\w-])", flag, message)
+    return message
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -95,6 +114,9 @@ def _add_models_commands(sub, bench_sub) -> None:
     p.add_argument("--first-shell", choices=("gabriel", "delaunay"), default="gabriel",
                    help="first shell of the nearest rule: Delaunay edges with no cell on their diametral circle "
                    "(gabriel, default) or every Delaunay edge")
+    p.add_argument("--cell-radius-um", type=_positive_float, default=None,
+                   help="footprint radius of a cell alone (µm; default: the map's); cells whose neighbours are "
+                   "closer get footprints limited by them (the crowded model)")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the table here (and OUT.json with the "
                    "parameters); default: CSV on stdout")
     p.add_argument("--json", action="store_true", help="print the rows as a JSON list on stdout")
@@ -123,18 +145,6 @@ def _add_models_commands(sub, bench_sub) -> None:
     b.add_argument("--out-dir", default="bench-out/psi", help="output folder (default bench-out/psi)")
     b.add_argument("--max-cells", type=float, default=1e6, help="largest layout (default 1e6)")
     b.add_argument("--repeats", type=int, default=3, help="repeats per size and rule; the median is kept")
-
-
-def _models_check_output(*paths) -> None:
-    from pathlib import Path
-
-    from cellmap.atomicio import check_output_target
-
-    for path in paths:
-        if path is not None and not Path(path).resolve().parent.is_dir():
-            raise FileNotFoundError(f"output folder does not exist: {Path(path).resolve().parent}")
-        if path is not None:
-            check_output_target(path)  # an empty path or a folder is an error before any work
 
 
 def _psi_params_path(output):
@@ -192,35 +202,48 @@ def _run_psi(args) -> int:
 
     from tqdm import tqdm
 
-    from cellmap.atomicio import atomic_paths
+    from core.atomicio import atomic_paths
     from models import PairMap, influence
     from models.rules import INFLUENCE_STAGES
 
-    _models_check_output(args.output, args.critical_area_out,
-                         _psi_params_path(args.output) if args.output else None)
+    _check_output_folders(args.output, args.critical_area_out, _psi_params_path(args.output) if args.output else None)
     if not args.threshold <= 1:
         raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
     ids, positions = _models_read_cells(args.cells)
     pair_map = PairMap.load(args.pair_map)
     crit_text = _models_critical_area_csv(pair_map, args.threshold, args.measurand) if args.critical_area_out else None
-    # a progress bar for layouts that take seconds; silent for small ones
-    with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
-              disable=len(ids) < 50_000) as bar:
-        result = influence(positions, pair_map, flow_angle_deg=args.flow_angle_deg, threshold=args.threshold,
-                           measurand=args.measurand, neighbours_for=(args.rule,), first_shell=args.first_shell,
-                           progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
-    counted = result.neighbours[args.rule]
+    extra = {}
+    r_map = pair_map.footprint_radius_um
+    if r_map is None or pair_map.d_min_um <= 2.0 * r_map:  # no size to scale by: the pair rules as calibrated
+        # a progress bar for layouts that take seconds; silent for small ones
+        with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
+                  disable=len(ids) < 50_000) as bar:
+            result = influence(positions, pair_map, flow_angle_deg=args.flow_angle_deg, threshold=args.threshold,
+                               measurand=args.measurand, neighbours_for=(args.rule,), first_shell=args.first_shell,
+                               progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
+        counted, psi_by_rule, state, notes = result.neighbours[args.rule], result.psi, result.state, result.notes
+    else:
+        from models.layer import layer_psi, layout_bounds
+
+        layer = layer_psi(positions, args.cell_radius_um or pair_map.footprint_radius_um, pair_map,
+                          bounds_um=layout_bounds(positions), rule=args.rule, flow_angle_deg=args.flow_angle_deg,
+                          threshold=args.threshold, measurand=args.measurand, also=("product", "nearest", "critical"))
+        counted, psi_by_rule, notes = layer.neighbours, layer.psi_by_rule, layer.notes
+        state = np.where(np.isfinite(layer.psi), np.where(layer.influenced, "influenced", "isolated"), "no-psi")
+        extra = {"psi_model": layer.psi_model, "footprint_radius_um": layer.footprint_radius_um,
+                 "density_per_mm2": layer.density_per_mm2, "density_at_border": layer.density_at_border,
+                 "psi_density": layer.psi_density}
     id_text = np.array([str(v) for v in ids], dtype=object)
     neighbour_text = id_text[counted.rows]
     bounds = counted.indptr
     table = pd.DataFrame({
         "id": ids, "x_um": positions[:, 0], "y_um": positions[:, 1],
-        **{f"psi_{rule}": result.psi[rule] for rule in ("product", "nearest", "critical")},
+        **{f"psi_{rule}": psi_by_rule[rule] for rule in ("product", "nearest", "critical")},
         "n_relevant": np.diff(bounds),
         "relevant_ids": [" ".join(neighbour_text[bounds[r]:bounds[r + 1]]) for r in range(len(ids))],
-        "state": result.state,
+        "state": state, **extra,
     })
-    for note in result.notes:
+    for note in notes:
         print(f"cellmap psi: note: {note}", file=sys.stderr)
     files: dict = {}  # every output file, written together at the end or not at all
     if args.output or not args.json:
@@ -229,7 +252,8 @@ def _run_psi(args) -> int:
             params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
                       "pair_map_metadata": pair_map.metadata(), "rule": args.rule, "threshold": args.threshold,
                       "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
-                      "first_shell": args.first_shell, "notes": list(result.notes)}
+                      "first_shell": args.first_shell, "cell_radius_um": args.cell_radius_um,
+                      "notes": list(notes)}
             files[_psi_params_path(args.output)] = json.dumps(params, indent=2) + "\n"
             files[Path(args.output)] = text
         else:
@@ -265,10 +289,10 @@ def _run_density(args) -> int:
     import json
     from pathlib import Path
 
-    from cellmap.atomicio import atomic_path, write_text_atomic
+    from core.atomicio import atomic_path, write_text_atomic
     from models import CoverageError, PairMap, arbitrary_cell, density_table
 
-    _models_check_output(args.output, args.plot)
+    _check_output_folders(args.output, args.plot)
     if not args.threshold <= 1:
         raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
     if not args.densities_per_mm2:
@@ -463,118 +487,72 @@ def _add_plane_arguments(parser) -> None:
 def _run_segment(args) -> int:
     import json
     import time
-    from pathlib import Path
 
+    from cellmap.cells import evaluate_cells, find_cells, segment_table, write_labels_tiff
     from cellmap.imageio import read_image
-    from cellmap.measure import flag_uncertain, measure_cells, write_cells_csv
+    from cellmap.measure import write_cells_csv
 
     started = time.perf_counter()
     _check_output_folders(args.output, args.labels_out, args.output and args.output + ".json")
     image = read_image(args.image, channel=args.channel, z=args.z, frame=args.frame,
                        pixel_size_um=args.pixel_size_um)
-    px, shape = image.pixel_size_um, image.data.shape
-    if args.method in ("labels", "points") and not args.import_path:
-        raise ValueError(f"--method {args.method} needs --import FILE (the {args.method} made elsewhere)")
-    if args.import_path and args.method not in ("labels", "points"):
-        raise ValueError("--import is for --method labels or points")
-    labels, settings = None, {}
-    if args.method == "labels":
-        from cellmap.importers import import_labels
-
-        labels = import_labels(args.import_path, shape=shape)
-        method, reason = "labels", f"instance labels imported from {Path(args.import_path).name}"
-    elif args.method == "points":
-        from cellmap.importers import import_points, points_to_labels
-
-        cells = import_points(args.import_path, pixel_size_um=px, image_shape=shape)
-        method, reason = "points", f"centroids imported from {Path(args.import_path).name}"
-        if cells["radius_um"].notna().any():
-            labels = points_to_labels(cells, image_shape=shape, pixel_size_um=px)
-    else:
-        from cellmap.segmentation import segment
-
-        result = segment(image.data, method=args.method, pixel_size_um=px)
-        labels, method, reason, settings = result.labels, result.method, result.reason, dict(result.settings)
-    if args.method != "points":
-        cells = measure_cells(labels, pixel_size_um=px)
+    found = find_cells(image, method=args.method, import_path=args.import_path)
     seconds = time.perf_counter() - started
-    if args.critical_radius_um is not None:
-        cells = flag_uncertain(cells, image_shape=shape, pixel_size_um=px,
-                               critical_radius_um=args.critical_radius_um)
-    cells.attrs.update(image.metadata())
-    cells.attrs.update({"method": method, "reason": reason, "settings": settings,
-                        "segment_seconds": round(seconds, 4)})
-    evaluation = None
-    if args.evaluate:
-        if labels is None:
-            raise ValueError("--evaluate needs instance labels; the points have no radius to draw them")
-        from cellmap.metrics import evaluate, read_ground_truth
-
-        truth = read_ground_truth(args.evaluate)
-        if truth.shape != shape:
-            raise ValueError(f"ground truth {Path(args.evaluate).name} has shape {truth.shape}, "
-                             f"the image {shape}")
-        evaluation = evaluate(labels, truth)
+    cells = segment_table(image, found, critical_radius_um=args.critical_radius_um, seconds=seconds)
+    evaluation = evaluate_cells(found, args.evaluate) if args.evaluate else None
     written = []
     if args.labels_out:
-        if labels is None:
+        if found.labels is None:
             raise ValueError("--labels-out needs instance labels; the points have no radius to draw them")
-        _write_labels_tiff(args.labels_out, labels, px)
+        write_labels_tiff(args.labels_out, found.labels, image.pixel_size_um)
         written.append(args.labels_out)
     if args.output:
-        sidecar = write_cells_csv(cells, args.output)
-        written += [args.output, str(sidecar)]
+        written += [args.output, str(write_cells_csv(cells, args.output))]
+    summary = _segment_summary(args.image, image, found, cells, seconds, written, evaluation)
+    if args.json:
+        print(json.dumps(summary, default=float))
+    else:
+        _print_segment_summary(summary)
+    return 0
+
+
+def _segment_summary(image_path, image, found, cells, seconds: float, written, evaluation) -> dict:
     summary = {
-        "image": str(args.image), "n_cells": int(len(cells)),
+        "image": str(image_path), "n_cells": int(len(cells)),
         "n_touching_border": int(cells["touches_border"].sum()),
-        "method": method, "reason": reason, "pixel_size_um": px,
+        "method": found.method, "reason": found.reason, "pixel_size_um": image.pixel_size_um,
         "pixel_size_source": image.pixel_size_source, "seconds": round(seconds, 4), "written": written,
     }
     if "uncertain" in cells:
         summary["n_uncertain"] = int(cells["uncertain"].sum())
     if evaluation is not None:
         summary["evaluation"] = evaluation
-    if args.json:
-        print(json.dumps(summary, default=float))
-    else:
-        print(f"{summary['n_cells']} cells ({summary['n_touching_border']} touching the border) by "
-              f"{method}: {reason}")
-        print(f"pixel size {px:g} µm ({image.pixel_size_source}); {seconds:.2f} s")
-        for key, value in (evaluation or {}).items():
-            if isinstance(value, dict):
-                value = ", ".join(f"{k}: {v:.3g}" for k, v in value.items())
-            print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")
-        for path in written:
-            print(f"wrote {path}")
-    return 0
+    return summary
+
+
+def _print_segment_summary(summary: dict) -> None:
+    print(f"{summary['n_cells']} cells ({summary['n_touching_border']} touching the border) by "
+          f"{summary['method']}: {summary['reason']}")
+    print(f"pixel size {summary['pixel_size_um']:g} µm ({summary['pixel_size_source']}); {summary['seconds']:.2f} s")
+    for key, value in (summary.get("evaluation") or {}).items():
+        if isinstance(value, dict):
+            value = ", ".join(f"{k}: {v:.3g}" for k, v in value.items())
+        print(f"{key}: {value:.4g}" if isinstance(value, float) else f"{key}: {value}")
+    for path in summary["written"]:
+        print(f"wrote {path}")
 
 
 def _check_output_folders(*paths) -> None:
     """Every output can be written (its folder exists, it is not a folder), before any work."""
     from pathlib import Path
 
-    from cellmap.atomicio import check_output_target
+    from core.atomicio import check_output_target
 
     for path in paths:
         if path is not None and not Path(path).resolve().parent.is_dir():
-            raise FileNotFoundError(f"output folder does not exist: {Path(path).parent}")
+            raise FileNotFoundError(f"output folder does not exist: {Path(path).resolve().parent}")
         if path is not None:
             check_output_target(path)
-
-
-def _write_labels_tiff(path, labels, pixel_size_um: float) -> None:
-    """Labels as uint16 (or uint32 past 65535 cells) with the pixel size in the resolution tags (cm)."""
-    import numpy as np
-    import tifffile
-
-    from cellmap.atomicio import atomic_path
-
-    dtype = np.uint16 if int(labels.max(initial=0)) <= np.iinfo(np.uint16).max else np.uint32
-    per_cm = 1e4 / pixel_size_um
-    with atomic_path(path, suffix=".tif") as tmp:
-        # Deflate at level 1: label images shrink ~50x and every TIFF reader (Fiji too) opens it.
-        tifffile.imwrite(tmp, labels.astype(dtype), resolution=(per_cm, per_cm), resolutionunit="CENTIMETER",
-                         compression="zlib", compressionargs={"level": 1}, tile=(512, 512))
 
 
 def _run_overlay(args) -> int:
@@ -718,12 +696,7 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
     sim.add_argument("--reference-mesh", choices=("shared", "own"), default="shared",
                      help="mesh of the single-cell reference runs: the scene's own mesh with the other cells "
                           "filled with fluid (default; its mesh scatter cancels in psi) or a mesh of their own")
-    load = sim.add_mutually_exclusive_group()
-    load.add_argument("--velocity-mean-m-s", type=_positive_float, help="mean inlet velocity (m/s)")
-    load.add_argument("--velocity-at-height-m-s", type=_positive_float,
-                      help="inlet velocity at --height-um (m/s; default 0.2 at 10 um, the cell top)")
-    load.add_argument("--wall-shear-stress-pa", type=_positive_float, help="undisturbed wall shear stress (Pa)")
-    sim.add_argument("--height-um", type=_positive_float, help="height of --velocity-at-height-m-s (um)")
+    _add_flow_arguments(sim)
     sim.add_argument("--young-pa", type=_positive_float, default=10e3, help="cell Young's modulus (Pa)")
     sim.add_argument("--poisson-ratio", type=float, default=0.49, help="cell Poisson ratio")
     sim.add_argument("--fidelity", default="navier-stokes/linear/one-way", metavar="FLOW/SOLID/COUPLING",
@@ -754,7 +727,8 @@ def _run_simulate(args) -> int:
     import json
     from pathlib import Path
 
-    from fsi.problem import Cell, CellShape, Fidelity, Inflow, Material, MeshLevel, Scene, shape_preset
+    from core.scene import CellShape, Fidelity, Material, MeshLevel, shape_preset
+    from fsi.problem import Cell, Scene
     from fsi.scene import simulate, summary_table, write_outputs
 
     if args.shape == "custom":
@@ -765,15 +739,7 @@ def _run_simulate(args) -> int:
         raise ValueError("--cell-footprint-radius-um and --cell-height-um apply only to --shape custom")
     else:
         shape = shape_preset(args.shape)
-    if args.height_um is not None and args.velocity_at_height_m_s is None:
-        raise ValueError("--height-um applies only to --velocity-at-height-m-s")
-    if args.velocity_mean_m_s is not None:
-        inflow = Inflow("mean", args.velocity_mean_m_s)
-    elif args.wall_shear_stress_pa is not None:
-        inflow = Inflow("wall-shear-stress", args.wall_shear_stress_pa)
-    else:
-        velocity = 0.2 if args.velocity_at_height_m_s is None else args.velocity_at_height_m_s
-        inflow = Inflow("at-height", velocity, 10.0 if args.height_um is None else args.height_um)
+    inflow = _inflow_from_args(args)
     scene = Scene(cells=tuple(Cell(x, y, shape) for x, y in args.cells), dim=args.dim, inflow=inflow,
                   material=Material(args.young_pa, args.poisson_ratio), fidelity=Fidelity.parse(args.fidelity),
                   mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um,
@@ -821,7 +787,7 @@ def _add_pipeline_commands(sub, bench_sub) -> None:
 
 
 def _add_flow_arguments(parser) -> None:
-    """The load, in one of three ways (default: the source study's headline 0.2 m/s at 10 µm)."""
+    """The load, in one of three ways (default: :data:`core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm)."""
     flow = parser.add_mutually_exclusive_group()
     flow.add_argument("--velocity-mean-m-s", type=_positive_float, metavar="V", help="mean inlet velocity (m/s)")
     flow.add_argument("--velocity-at-height-m-s", type=_positive_float, metavar="V",
@@ -832,17 +798,21 @@ def _add_flow_arguments(parser) -> None:
                         help="height of --velocity-at-height-m-s (µm; default 10)")
 
 
-def _flow_from_args(args) -> dict:
-    """``inflow_given``, ``inflow_value``, ``inflow_height_um`` of a CalibrationSpec from the flow flags."""
-    if args.height_um is not None and args.velocity_at_height_m_s is None:
-        raise ValueError("--height-um goes with --velocity-at-height-m-s")
-    if args.velocity_mean_m_s is not None:
-        return {"inflow_given": "mean", "inflow_value": args.velocity_mean_m_s, "inflow_height_um": None}
-    if args.wall_shear_stress_pa is not None:
-        return {"inflow_given": "wall-shear-stress", "inflow_value": args.wall_shear_stress_pa,
-                "inflow_height_um": None}
-    return {"inflow_given": "at-height", "inflow_value": args.velocity_at_height_m_s or 0.2,
-            "inflow_height_um": args.height_um or 10.0}
+def _inflow_from_args(args):
+    """The :class:`core.scene.Inflow` of the flow flags of :func:`_add_flow_arguments`."""
+    from core.scene import inflow_from_arguments
+
+    return inflow_from_arguments(velocity_mean_m_s=args.velocity_mean_m_s,
+                                 velocity_at_height_m_s=args.velocity_at_height_m_s,
+                                 wall_shear_stress_pa=args.wall_shear_stress_pa, height_um=args.height_um)
+
+
+def _calibration_spec(inflow, **fields):
+    """A :class:`cellmap.calibration.CalibrationSpec` for ``inflow`` and the other ``fields``."""
+    from cellmap.calibration import CalibrationSpec
+
+    return CalibrationSpec(inflow_given=inflow.given, inflow_value=inflow.value, inflow_height_um=inflow.height_um,
+                           **fields)
 
 
 def _add_calibrate_command(sub) -> None:
@@ -875,26 +845,29 @@ def _add_calibrate_command(sub) -> None:
 
 
 def _run_calibrate(args) -> int:
+    import dataclasses
     import json
     import shlex
     from pathlib import Path
 
-    from cellmap.atomicio import check_output_target
+    from core.atomicio import check_output_target
     from cellmap.cache import ResultCache
-    from cellmap.calibration import CalibrationSpec, calibrate, calibration_output_paths, check_options
+    from cellmap.calibration import calibrate, calibration_output_paths, check_options
     from cellmap.fidelity import choose_rung
+    from core.atomicio import check_output_target
 
     _check_output_folders(args.output)
+    if not str(args.output).lower().endswith(".csv"):
+        raise ValueError(f"the pair map is written as MAP.csv, got {Path(args.output).name}")
     for target in calibration_output_paths(args.output):  # all three outputs writable, before any work
         check_output_target(target)
     check_options(dim=args.dim, mesh=args.mesh, fidelity=args.fidelity, tolerance=args.tolerance,
                   distances_um=args.distances_um)
     cache = ResultCache(args.cache_dir)
-    flow = _flow_from_args(args)
-    probe = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh, **flow)
+    inflow = _inflow_from_args(args)
+    probe = _calibration_spec(inflow, dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh)
     choice = choose_rung(probe, tolerance=args.tolerance, requested=args.fidelity)
-    spec = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh,
-                           fidelity=choice["rung"], **flow)
+    spec = dataclasses.replace(probe, fidelity=choice["rung"])
     print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)
     result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg, tolerance=args.tolerance,
                        workers=args.workers, scheduler=args.scheduler, cache=cache,
@@ -935,8 +908,9 @@ def _add_analyze_command(sub) -> None:
                     help="footprint radius of every cell (µm) for the dense-layer check")
     an.add_argument("--young-pa", type=_positive_float, default=10e3, metavar="E", help="Young's modulus (Pa)")
     an.add_argument("--method", choices=["auto", "nuclei", "phase"], default="auto", help="segmentation method")
-    an.add_argument("--rule", choices=["critical", "nearest", "product"], default="critical",
-                    help="how pairs combine (default critical: the neighbourhood rule over the critical area)")
+    an.add_argument("--rule", choices=["critical", "nearest", "product", "density"], default="critical",
+                    help="how pairs combine (default critical: the neighbourhood rule over the critical area; "
+                    "density: the square-grid model at each cell's local density)")
     an.add_argument("--threshold", type=float, default=0.95, help="psi threshold of the critical area")
     an.add_argument("--no-simulate", action="store_true",
                     help="never run the solver: the nearest calibrated data, with a warning how far off")
@@ -955,14 +929,15 @@ def _add_analyze_command(sub) -> None:
 def _run_analyze(args) -> int:
     import json
 
-    from cellmap.pipeline import analyze
+    from cellmap.pipeline import AnalysisSettings, analyze
 
-    summary = analyze(args.image, args.output, pixel_size_um=args.pixel_size_um, flow_angle_deg=args.flow_angle_deg,
-                      flow=_flow_from_args(args), shape=args.shape, cell_radius_um=args.cell_radius_um,
-                      young_pa=args.young_pa, method=args.method, rule=args.rule, threshold=args.threshold,
-                      no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance,
-                      fidelity=args.fidelity, mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers,
-                      channel=args.channel, z=args.z, frame=args.frame, argv=sys.argv)
+    settings = AnalysisSettings(
+        pixel_size_um=args.pixel_size_um, channel=args.channel, z=args.z, frame=args.frame, method=args.method,
+        flow_angle_deg=args.flow_angle_deg, inflow=_inflow_from_args(args), shape=args.shape,
+        cell_radius_um=args.cell_radius_um, young_pa=args.young_pa, rule=args.rule, threshold=args.threshold,
+        no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance, fidelity=args.fidelity,
+        mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers)
+    summary = analyze(args.image, args.output, settings, argv=sys.argv)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -972,8 +947,9 @@ def _run_analyze(args) -> int:
         stress = summary["effective_stress_median_pa"]
         print(f"psi ({summary['rule']} rule): median {'n/a' if med is None else f'{med:.3f}'}; "
               f"{summary['n_influenced']} influenced, "
-              f"{summary['n_isolated']} isolated, {summary['n_outside_pair_data']} outside the pair data "
-              f"(closer than any calibrated pair), {summary['n_uncertain_border']} uncertain at the border")
+              f"{summary['n_isolated']} isolated, {summary['n_without_psi']} without psi, "
+              f"{summary['n_uncertain_border']} uncertain at the border")
+        print("answered by: " + ", ".join(f"{k} {v}" for k, v in summary["psi_models"].items()))
         print(f"effective stress median {'n/a' if stress is None else f'{stress:.4g}'} Pa "
               f"(isolated cell {summary['isolated_stress_pa']:.4g} Pa); {summary['timings']['total_s']:.2f} s")
         for path in summary["written"]:
@@ -1077,6 +1053,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
 
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        message = _in_flag_terms(message, exc, getattr(args, "command_parser", None))
         print(f"cellmap {args.command}: error: {message}{rank_label()}", file=sys.stderr)
         abort_all_ranks(EXIT_ERROR)  # under mpiexec the other ranks would wait for this one for ever
         return EXIT_ERROR

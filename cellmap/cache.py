@@ -27,7 +27,7 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from cellmap.atomicio import current_umask, write_text_atomic
+from core.atomicio import current_umask, write_text_atomic
 
 CACHE_ENV_VAR = "CELLMAP_CACHE_DIR"
 _SIGNIFICANT_DIGITS = 12

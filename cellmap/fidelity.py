@@ -42,7 +42,7 @@ def scene_load(spec: CalibrationSpec) -> dict[str, float]:
     """Cell Reynolds number and strain estimate of a calibration's flow and stiffness."""
     flow = spec.flow_record()
     h = spec.cell_shape().height_um
-    tau = 0.6913e-3 * flow["velocity_at_cell_top_m_s"] / (h * 1e-6)
+    tau = spec.fluid().viscosity_pa_s * flow["velocity_at_cell_top_m_s"] / (h * 1e-6)
     return {"reynolds_cell": flow["reynolds_cell"], "strain_estimate": tau / spec.young_pa}
 
 
@@ -77,7 +77,7 @@ def choose_rung(spec: CalibrationSpec, *, tolerance: float = 0.01, requested: st
     dict
         ``{"rung", "why", "estimated_error", "load", "table"}``.
     """
-    from fsi.problem import Fidelity
+    from core.scene import Fidelity
 
     load = scene_load(spec)
     if requested != "auto":
@@ -115,7 +115,7 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mes
     """
     from tqdm import tqdm
 
-    from cellmap.atomicio import write_text_atomic
+    from core.atomicio import write_text_atomic
     from cellmap.cache import ResultCache
 
     cache = cache or ResultCache()

@@ -407,7 +407,7 @@ class PairMap:
 
     def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``NAME.csv`` and its sidecar ``NAME.json`` atomically, both or neither; return both paths."""
-        from cellmap.atomicio import atomic_paths  # stdlib-only helper
+        from core.atomicio import atomic_paths  # stdlib-only helper
 
         csv_path = Path(path)
         if csv_path.suffix.lower() != ".csv":

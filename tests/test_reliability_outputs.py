@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 import cli
-from cellmap.atomicio import write_text_atomic
+from core.atomicio import write_text_atomic
 from cellmap.cache import ResultCache
 from cellmap.outdir import OutputFolderError, check_output_folder, remove_stale_temporaries
 from cellmap.pipeline import OUTPUT_FILES
