@@ -352,9 +352,13 @@ def _add_image_commands(sub, bench_sub) -> None:
     seg = add_command(sub, "segment", "find the cells of a microscopy image and measure them in µm",
                       _run_segment)
     seg.add_argument("image", metavar="IMAGE", help="TIFF (ImageJ, OME, MetaMorph), PNG or JPEG")
-    seg.add_argument("--method", choices=["auto", "nuclei", "phase", "labels", "points"], default="auto",
-                     help="auto picks nuclei or phase and says why; labels/points import --import FILE "
-                     "(default auto)")
+    seg.add_argument("--method", choices=["auto", "nuclei", "phase", "phase-classical", "labels", "points"],
+                     default="auto", help="auto picks nuclei or phase and says why; phase is the learned "
+                     "phase-contrast model (--model), phase-classical the texture threshold; labels/points "
+                     "import --import FILE (default auto)")
+    seg.add_argument("--model", metavar="MODEL",
+                     help="for --method phase or auto: a model made by `cellmap train` (default: the shipped "
+                     "Usiigaci model)")
     seg.add_argument("--import", dest="import_path", metavar="FILE",
                      help="for --method labels: an instance label image (Cellpose, StarDist, Fiji, napari); "
                      "for --method points: a CSV with x_um,y_um or x_px,y_px [,id, radius_um|radius_px]")
@@ -395,6 +399,52 @@ def _add_image_commands(sub, bench_sub) -> None:
                     "or id,alpha_deg,d_crit_um")
     ov.add_argument("--json", action="store_true", help="print the files written as JSON")
     _add_segmentation_bench(bench_sub)
+    _add_train_command(sub)
+
+
+def _add_train_command(sub) -> None:
+    """Register ``cellmap train``: a phase-contrast pixel classifier from the user's annotated images."""
+    tr = add_command(sub, "train", "train the learned phase-contrast segmenter on annotated images "
+                     "(instance masks from napari, Fiji, Cellpose): MODEL and MODEL.json", _run_train)
+    tr.add_argument("images", nargs="+", metavar="IMAGE", help="phase-contrast images (TIFF, PNG, JPEG)")
+    tr.add_argument("--labels", nargs="+", required=True, metavar="MASK",
+                    help="instance label images, one per IMAGE and in the same order (0 = background)")
+    tr.add_argument("--pixel-size-um", type=_positive_float, metavar="U",
+                    help="pixel size of every image in µm (default: each file's calibration)")
+    tr.add_argument("-o", "--output", required=True, metavar="MODEL",
+                    help="model file to write (MODEL.json beside it records the command, data hashes, metrics)")
+    tr.add_argument("--seed", type=int, default=0, help="seed of the pixel sample and the forest (default 0)")
+    tr.add_argument("--trees", type=_positive_int, help="number of trees (default 24)")
+    tr.add_argument("--samples-per-image", type=_positive_int, help="training pixels per image (default 6000)")
+    tr.add_argument("--jobs", type=_positive_int, default=1, help="threads for training (default 1)")
+    tr.add_argument("--channel", type=int, metavar="C", help="channel (or RGB sample) index, from 0")
+    tr.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _run_train(args) -> int:
+    import json
+
+    from cellmap.training import train_from_files
+
+    # The command as parsed (canonical flags), so that the sidecar can be replayed as is.
+    argv = ["cellmap", "train", *args.images, "--labels", *args.labels, "-o", args.output, "--seed", str(args.seed)]
+    for flag, value in (("--pixel-size-um", args.pixel_size_um), ("--trees", args.trees),
+                        ("--samples-per-image", args.samples_per_image), ("--channel", args.channel)):
+        if value is not None:
+            argv += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
+    summary = train_from_files(args.images, args.labels, args.output, pixel_size_um=args.pixel_size_um,
+                               seed=args.seed, trees=args.trees, samples_per_image=args.samples_per_image,
+                               jobs=args.jobs, channel=args.channel, argv=argv)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        metrics = summary["metrics_on_training_images"]
+        print(f"trained on {summary['n_images']} images ({summary['n_cells']} cells) in "
+              f"{summary['train_seconds']:.0f} s; on the training images (not a held-out estimate): centroid F1 "
+              f"{metrics['centroid_f1']:.3f}, AP@0.5 {metrics['ap50']:.3f}")
+        for path in summary["written"]:
+            print(f"wrote {path}")
+    return 0
 
 
 def _add_segmentation_bench(bench_sub) -> None:
@@ -462,6 +512,8 @@ def _run_segment(args) -> int:
         raise ValueError(f"--method {args.method} needs --import FILE (the {args.method} made elsewhere)")
     if args.import_path and args.method not in ("labels", "points"):
         raise ValueError("--import is for --method labels or points")
+    if args.model and args.method not in ("auto", "phase"):
+        raise ValueError(f"--model is for --method phase or auto, not {args.method}")
     labels, settings = None, {}
     if args.method == "labels":
         from cellmap.importers import import_labels
@@ -478,7 +530,7 @@ def _run_segment(args) -> int:
     else:
         from cellmap.segmentation import segment
 
-        result = segment(image.data, method=args.method, pixel_size_um=px)
+        result = segment(image.data, method=args.method, pixel_size_um=px, model=args.model)
         labels, method, reason, settings = result.labels, result.method, result.reason, dict(result.settings)
     if args.method != "points":
         cells = measure_cells(labels, pixel_size_um=px)
@@ -907,7 +959,10 @@ def _add_analyze_command(sub) -> None:
     an.add_argument("--cell-radius-um", type=_positive_float, metavar="R",
                     help="footprint radius of every cell (µm) for the dense-layer check")
     an.add_argument("--young-pa", type=_positive_float, default=10e3, metavar="E", help="Young's modulus (Pa)")
-    an.add_argument("--method", choices=["auto", "nuclei", "phase"], default="auto", help="segmentation method")
+    an.add_argument("--method", choices=["auto", "nuclei", "phase", "phase-classical"], default="auto",
+                    help="segmentation method (phase: the learned phase-contrast model)")
+    an.add_argument("--model", metavar="MODEL",
+                    help="for --method phase or auto: a model made by `cellmap train` (default: the shipped one)")
     an.add_argument("--rule", choices=["critical", "nearest", "product"], default="critical",
                     help="how pairs combine (default critical: the neighbourhood rule over the critical area)")
     an.add_argument("--threshold", type=float, default=0.95, help="psi threshold of the critical area")
@@ -931,7 +986,7 @@ def _run_analyze(args) -> int:
 
     summary = analyze(args.image, args.output, pixel_size_um=args.pixel_size_um, flow_angle_deg=args.flow_angle_deg,
                       flow=_flow_from_args(args), shape=args.shape, cell_radius_um=args.cell_radius_um,
-                      young_pa=args.young_pa, method=args.method, rule=args.rule, threshold=args.threshold,
+                      young_pa=args.young_pa, method=args.method, model=args.model, rule=args.rule, threshold=args.threshold,
                       no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance,
                       fidelity=args.fidelity, mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers,
                       channel=args.channel, z=args.z, frame=args.frame, argv=sys.argv)
@@ -1006,7 +1061,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-HELP_ORDER = ["analyze", "segment", "overlay", "psi", "density", "calibrate", "simulate", "validate", "cache",
+HELP_ORDER = ["analyze", "segment", "train", "overlay", "psi", "density", "calibrate", "simulate", "validate", "cache",
               "bench"]
 
 

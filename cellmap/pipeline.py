@@ -205,7 +205,7 @@ def too_close_pairs(xy: np.ndarray, radii: np.ndarray, d_min_um: float) -> np.nd
 def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_size_um: float | None = None,
             flow_angle_deg: float = 0.0, flow: Mapping[str, Any] | None = None, shape: str = "hemisphere",
             cell_radius_um: float | None = None, young_pa: float = 10e3, method: str = "auto",
-            rule: str = "critical", threshold: float = 0.95, no_simulate: bool = False,
+            model: str | None = None, rule: str = "critical", threshold: float = 0.95, no_simulate: bool = False,
             pair_map_path: str | None = None, tolerance: float = 0.01, fidelity: str = "auto",
             mesh: str | None = None, cache_dir: str | None = None, workers: int | None = None,
             channel: int | None = None, z: int | None = None, frame: int | None = None,
@@ -228,7 +228,9 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
     cell_radius_um : float, optional
         Footprint radius of every cell (µm) for the dense-layer check.
     young_pa : float
-    method : {"auto", "nuclei", "phase"}
+    method : {"auto", "nuclei", "phase", "phase-classical"}
+    model : str, optional
+        For ``phase`` (and ``auto`` choosing it): a model made by ``cellmap train``; default the shipped one.
     rule : {"critical", "nearest", "product"}
     threshold : float
     no_simulate : bool
@@ -272,7 +274,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, *, pixel_
     image = read_image(image_path, channel=channel, z=z, frame=frame, pixel_size_um=pixel_size_um)
     px = image.pixel_size_um
     lap("read")
-    seg = segment(image.data, method=method, pixel_size_um=px)
+    seg = segment(image.data, method=method, pixel_size_um=px, model=model)
     cells = measure_cells(seg.labels, pixel_size_um=px)
     lap("segment_measure")
     if len(cells) == 0:

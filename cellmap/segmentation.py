@@ -38,7 +38,9 @@ from scipy.sparse.csgraph import connected_components
 from skimage.filters import threshold_otsu
 from skimage.segmentation import watershed
 
-METHODS = ("nuclei", "phase")
+#: ``phase`` is the learned phase-contrast model (:mod:`cellmap.segmentation_learned`); ``phase-classical``
+#: the texture-threshold pipeline below.
+METHODS = ("nuclei", "phase", "phase-classical")
 
 #: Defaults of :func:`segment_nuclei` (lengths in µm, areas in µm²). Chosen once on all 9 BBBC039 images.
 NUCLEI_DEFAULTS: dict[str, float] = {
@@ -84,7 +86,7 @@ class SegmentationResult:
     labels : (M, N) int32 array
         0 = background, 1..n = cells.
     method : str
-        ``"nuclei"`` or ``"phase"``.
+        ``"nuclei"``, ``"phase"`` (learned model) or ``"phase-classical"``.
     reason : str
         One line: why ``auto`` chose the method, or ``"requested"``.
     settings : dict
@@ -505,7 +507,7 @@ FLUORESCENCE_SKEW = 3.0
 
 
 def choose_method(image: np.ndarray) -> tuple[str, str]:
-    """Pick ``nuclei`` or ``phase`` from the intensity histogram; return ``(method, reason)``.
+    """Pick ``nuclei`` or ``phase`` (the learned model) from the intensity histogram; return ``(method, reason)``.
 
     Fluorescence has a dark background holding most pixels and few bright objects: the spread above the
     median (to the 99.5th percentile) is many times the spread below it (to the 0.5th). Phase contrast
@@ -519,23 +521,28 @@ def choose_method(image: np.ndarray) -> tuple[str, str]:
         return "nuclei", (f"bright sparse objects on a dark background (spread above/below median "
                           f"{ratio:.1f} >= {FLUORESCENCE_SKEW:g}): fluorescence nuclei")
     return "phase", (f"mid-grey background with detail on both sides (spread above/below median "
-                     f"{ratio:.1f} < {FLUORESCENCE_SKEW:g}): phase contrast or bright field")
+                     f"{ratio:.1f} < {FLUORESCENCE_SKEW:g}): phase contrast or bright field, segmented by "
+                     "the learned phase-contrast model")
 
 
 def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
-            tile_px: int | None = None, **settings) -> SegmentationResult:
+            tile_px: int | None = None, model=None, **settings) -> SegmentationResult:
     """Segment cells with a named method, or let ``auto`` choose from the image.
 
     Parameters
     ----------
     image_2d : (M, N) array
-    method : {"auto", "nuclei", "phase"}
+    method : {"auto", "nuclei", "phase", "phase-classical"}
+        ``phase`` is the learned phase-contrast model; ``auto`` takes it for phase contrast.
     pixel_size_um : float
         Pixel size in µm (> 0).
     tile_px : int, optional
-        Core tile size for large images.
+        Core tile size for large images (classical methods).
+    model : path-like or PhaseModel, optional
+        For ``phase``: a model made by ``cellmap train``; default the shipped Usiigaci model.
     **settings
-        Overrides of the chosen method's defaults (:data:`NUCLEI_DEFAULTS`, :data:`PHASE_DEFAULTS`).
+        Overrides of the chosen method's defaults (:data:`NUCLEI_DEFAULTS`, :data:`PHASE_DEFAULTS`, or the
+        post-processing settings of the learned model).
 
     Returns
     -------
@@ -550,6 +557,20 @@ def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
     else:
         raise SegmentationError(f"unknown segmentation method {method!r}; expected auto, "
                                 f"{', '.join(METHODS)}")
+    if model is not None and method != "phase":
+        raise SegmentationError(f"a model is for the phase method, but the method is {method} ({reason})")
+    if method == "phase":
+        from cellmap.segmentation_learned import PhaseModel, load_model, segment_learned
+
+        phase_model = model if isinstance(model, PhaseModel) else load_model(model)
+        labels = segment_learned(image, pixel_size_um=px, model=phase_model, tile_px=tile_px, **settings)
+        meta = phase_model.metadata
+        reason = (f"{reason}; learned pixel classifier {phase_model.name} (trained on "
+                  f"{meta.get('n_images', '?')} images, {meta.get('n_cells', '?')} cells)")
+        resolved = {**phase_model.settings, **{k: float(v) for k, v in settings.items()},
+                    "model": phase_model.path or phase_model.name,
+                    "model_sha256": meta.get("model_sha256"), "pixel_size_um": px}
+        return SegmentationResult(labels=labels, method=method, reason=reason, settings=resolved)
     defaults = NUCLEI_DEFAULTS if method == "nuclei" else PHASE_DEFAULTS
     resolved = _resolve(defaults, settings, method)
     function = segment_nuclei if method == "nuclei" else segment_phase

@@ -68,3 +68,18 @@ def test_missing_data_is_a_clear_error_and_writes_nothing(tmp_path, capsys):
     assert main(["bench", "segmentation", "--data-dir", str(tmp_path), "--out-dir", str(out)]) == 1
     assert "cellmap bench: error: no BBBC039 or Usiigaci images" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_learned_chart_and_folds():
+    from cellmap.bench.segmentation import cross_validation_folds, plot_learned
+
+    folds = cross_validation_folds(43, folds=5, seed=0)
+    assert sorted(np.concatenate(folds).tolist()) == list(range(43)) and len(folds) == 5
+    assert [len(f) for f in folds] == [9, 9, 9, 8, 8]
+    curve = pd.DataFrame([dict(n_train_images=n, image=f"i{k}", centroid_f1=0.5 + 0.01 * n, ap50=0.3)
+                          for n in (2, 4, 8) for k in range(3)])
+    cv = pd.DataFrame([dict(fold=f, image=f"i{f}", centroid_f1=0.6, ap50=0.4) for f in range(5)])
+    held = pd.DataFrame([dict(image="set1", centroid_f1=0.7, ap50=0.5)])
+    fig = plot_learned(curve, cv, held)
+    assert len(fig.axes) == 2
+    assert len(fig.axes[1].get_xticklabels()) == 6       # 5 folds + held-out

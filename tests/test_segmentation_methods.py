@@ -152,15 +152,17 @@ def test_bbbc039_is_recognised_as_fluorescence(shared_data):
 
 @pytest.mark.data
 def test_usiigaci_phase_contrast_beats_the_baseline(shared_data):
-    # The goal is centroid F1 >= 0.75; this classical pipeline reaches 0.53 on the mean of the
+    # The classical texture pipeline (auto takes the learned model, tested in test_segmentation_learned.py)
+    # reaches 0.53 on the mean of the
     # three sets (see docs/benchmarks/segmentation.md), so the test guards what it does reach: well
     # above the untuned baseline (0.27-0.41).
     scores = []
     for name in ("set1", "set20", "set50"):
         image = tifffile.imread(shared_data / "usiigaci" / name / "raw.tif")
         truth = read_ground_truth(shared_data / "usiigaci" / name / "instances_ids.png")
-        result = segment(image, pixel_size_um=USIIGACI_PIXEL_UM)
-        assert result.method == "phase"
+        assert choose_method(image)[0] == "phase"
+        result = segment(image, method="phase-classical", pixel_size_um=USIIGACI_PIXEL_UM)
+        assert result.method == "phase-classical"
         scores.append(evaluate(result.labels, truth)["centroid_f1"])
     assert np.mean(scores) >= 0.50
 

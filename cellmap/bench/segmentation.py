@@ -47,12 +47,15 @@ VARIANTS: list[tuple[str, str | None, float | None]] = [
     ("nuclei", "distance_smoothing_um", 1.0), ("nuclei", "distance_smoothing_um", 3.0),
     ("nuclei", "streak_length_um", 0.0), ("nuclei", "merge_ratio", 0.9),
     ("nuclei", "min_area_um2", 3.0), ("nuclei", "min_area_um2", 30.0),
+    ("phase-classical", None, None),
+    ("phase-classical", "seed_separation_um", 12.0), ("phase-classical", "seed_separation_um", 30.0),
+    ("phase-classical", "texture_um", 2.0),
+    ("phase-classical", "halo_erosion_um", 1.5), ("phase-classical", "halo_erosion_um", 5.0),
+    ("phase-classical", "merge_ratio", 1.0), ("phase-classical", "merge_ratio", 0.6),
+    ("phase-classical", "min_area_um2", 150.0), ("phase-classical", "min_area_um2", 800.0),
     ("phase", None, None),
-    ("phase", "seed_separation_um", 12.0), ("phase", "seed_separation_um", 30.0),
-    ("phase", "texture_um", 2.0),
-    ("phase", "halo_erosion_um", 1.5), ("phase", "halo_erosion_um", 5.0),
-    ("phase", "merge_ratio", 1.0), ("phase", "merge_ratio", 0.6),
-    ("phase", "min_area_um2", 150.0), ("phase", "min_area_um2", 800.0),
+    ("phase", "seed_threshold", 0.4), ("phase", "seed_threshold", 0.6),
+    ("phase", "min_seed_area_um2", 40.0), ("phase", "min_seed_area_um2", 400.0),
     ("baseline", None, None),
 ]
 
@@ -80,8 +83,12 @@ def _segmenter(method: str, setting: str | None, value: float | None) -> Callabl
     overrides = {} if setting is None else {setting: value}
     if method == "nuclei":
         return lambda image, px: segment_nuclei(image, pixel_size_um=px, **overrides)
-    if method == "phase":
+    if method == "phase-classical":
         return lambda image, px: segment_phase(image, pixel_size_um=px, **overrides)
+    if method == "phase":
+        from cellmap.segmentation_learned import load_model, segment_learned
+
+        return lambda image, px: segment_learned(image, pixel_size_um=px, model=load_model(), **overrides)
     return lambda image, px: segment_baseline(image, pixel_size_um=px)
 
 
@@ -147,7 +154,7 @@ def _scores(labels: np.ndarray, truth: np.ndarray) -> dict:
 
 def measure_accuracy(items: list[dict], *, repeats: int, cross: bool = True) -> pd.DataFrame:
     """Every variant on the images of its own kind; with ``cross``, the defaults on the other kind too."""
-    native = {"bbbc039": {"nuclei", "baseline"}, "usiigaci": {"phase", "baseline"}}
+    native = {"bbbc039": {"nuclei", "baseline"}, "usiigaci": {"phase", "phase-classical", "baseline"}}
     jobs = []
     for item in items:
         for method, setting, value in VARIANTS:
@@ -192,14 +199,15 @@ def measure_stability(items: list[dict], *, images_per_dataset: int = 3, seed: i
     chosen = []
     for dataset in ("bbbc039", "usiigaci"):
         chosen += [i for i in items if i["dataset"] == dataset][:images_per_dataset]
-    method_of = {"bbbc039": "nuclei", "usiigaci": "phase"}
+    methods_of = {"bbbc039": ("nuclei",), "usiigaci": ("phase-classical", "phase")}
     jobs = []
     for item in chosen:
         for axis, levels in (("noise", NOISE_LEVELS), ("blur_um", BLUR_LEVELS_UM),
                              ("illumination", ILLUMINATION_LEVELS)):
             for level in levels:
-                jobs.append((axis, level, item))
-    for method in ("nuclei", "phase"):
+                for method in methods_of[item["dataset"]]:
+                    jobs.append((axis, level, {**item, "method": method}))
+    for method in ("nuclei", "phase-classical", "phase"):
         for level in DENSITY_LEVELS_PER_MM2:
             for repeat in range(2):
                 jobs.append(("density_per_mm2", level, dict(method=method, repeat=repeat)))
@@ -210,13 +218,14 @@ def measure_stability(items: list[dict], *, images_per_dataset: int = 3, seed: i
             shape = (512, 512)
             area_mm2 = shape[0] * shape[1] * px**2 * 1e-6
             maker = nuclei_scene if method == "nuclei" else phase_scene
+            # Same scene for both phase methods (the seed does not depend on the method).
             # Touching cells (overlap of bounding circles up to 2 µm): the realistic way density fails.
             scene = maker(shape=shape, pixel_size_um=px, n_cells=int(round(level * area_mm2)),
                           min_gap_um=-2.0, seed=seed + 17 * item["repeat"] + int(level))
             image, truth, name = scene.image, scene.labels, f"synthetic {method} #{item['repeat']}"
             achieved = (truth.max()) / area_mm2
         else:
-            method, px = method_of[item["dataset"]], item["pixel_size_um"]
+            method, px = item["method"], item["pixel_size_um"]
             image, truth, name = item["data"].astype(np.float32), item["truth"], item["image"]
             if axis == "noise":
                 image = add_noise(image, level, seed=seed)
@@ -238,6 +247,81 @@ def measure_stability(items: list[dict], *, images_per_dataset: int = 3, seed: i
     return pd.DataFrame(rows)
 
 
+def load_training_set(data_dir: Path) -> list[dict]:
+    """The Usiigaci training images (``usiigaci-train/set*``; never the held-out ``usiigaci/``)."""
+    from cellmap.imageio import read_image
+
+    paths = sorted((Path(data_dir) / "usiigaci-train").glob("set*/raw.tif"),
+                   key=lambda p: int(p.parent.name.removeprefix("set")))
+    return [dict(dataset="usiigaci-train", image=p.parent.name, path=p,
+                 data=read_image(p, pixel_size_um=USIIGACI_PIXEL_UM).data,
+                 truth=read_ground_truth(p.parent / "instances_ids.png"), pixel_size_um=USIIGACI_PIXEL_UM)
+            for p in paths]
+
+
+def _train(items: list[dict], *, seed: int, train_settings: dict | None = None):
+    from cellmap.segmentation_learned import train_model
+
+    start = time.perf_counter()
+    model = train_model([i["data"] for i in items], [i["truth"] for i in items],
+                        pixel_size_um=[i["pixel_size_um"] for i in items], seed=seed,
+                        train_settings=train_settings)
+    return model, time.perf_counter() - start
+
+
+def _score_learned(model, items: list[dict]) -> list[dict]:
+    from cellmap.segmentation_learned import segment_learned
+
+    rows = []
+    for item in items:
+        start = time.perf_counter()
+        labels = segment_learned(item["data"], pixel_size_um=item["pixel_size_um"], model=model)
+        rows.append(dict(image=item["image"], time_s=time.perf_counter() - start,
+                         **_scores(labels, item["truth"])))
+    return rows
+
+
+def cross_validation_folds(n_items: int, *, folds: int = 5, seed: int = 0) -> list[np.ndarray]:
+    """Image indices of each fold: a seeded permutation split in ``folds`` near-equal parts."""
+    if n_items < folds:
+        raise ValueError(f"{folds}-fold cross-validation needs at least {folds} images, got {n_items}")
+    return np.array_split(np.random.default_rng(seed).permutation(n_items), folds)
+
+
+def measure_cross_validation(items: list[dict], *, folds: int = 5, seed: int = 0,
+                             train_settings: dict | None = None) -> pd.DataFrame:
+    """k-fold cross-validation of the learned model on the training images (every image scored once,
+    by the model trained without its fold)."""
+    rows = []
+    for fold, test in enumerate(tqdm(cross_validation_folds(len(items), folds=folds, seed=seed),
+                                     desc="bench segmentation: cross-validation", file=sys.stderr)):
+        held = set(int(k) for k in test)
+        model, seconds = _train([items[k] for k in range(len(items)) if k not in held], seed=seed,
+                                train_settings=train_settings)
+        for row in _score_learned(model, [items[k] for k in sorted(held)]):
+            rows.append(dict(fold=fold, n_train_images=len(items) - len(held), train_s=seconds, **row))
+    return pd.DataFrame(rows)
+
+
+#: Numbers of training images of the learning curve (the last is every image outside the test fold).
+LEARNING_CURVE_SIZES = (2, 4, 8, 16)
+
+
+def measure_learning_curve(items: list[dict], *, sizes=LEARNING_CURVE_SIZES, seed: int = 0,
+                           train_settings: dict | None = None) -> pd.DataFrame:
+    """F1/AP on the first cross-validation fold's images against the number of training images, drawn
+    (seeded, nested) from the other folds."""
+    test = set(int(k) for k in cross_validation_folds(len(items), seed=seed)[0])
+    pool = [k for k in np.random.default_rng(seed + 1).permutation(len(items)) if int(k) not in test]
+    sizes = sorted({min(int(n), len(pool)) for n in sizes} | {len(pool)})
+    rows = []
+    for n in tqdm(sizes, desc="bench segmentation: learning curve", file=sys.stderr):
+        model, seconds = _train([items[k] for k in pool[:n]], seed=seed, train_settings=train_settings)
+        for row in _score_learned(model, [items[k] for k in sorted(test)]):
+            rows.append(dict(n_train_images=n, train_s=seconds, **row))
+    return pd.DataFrame(rows)
+
+
 _LARGE_SCRIPT = r"""
 import json, resource, sys, time
 import numpy as np
@@ -255,17 +339,25 @@ print(json.dumps(dict(size_px=size, time_s=seconds, cpu_s=cpu, n_cells=int(label
 """
 
 
-def measure_speed(*, repeats: int, large: bool) -> pd.DataFrame:
-    """Median time on 2048 x 2048 synthetic images; with ``large``, a tiled 16k x 16k run."""
+def measure_speed(*, repeats: int, large: bool, real_1024: dict | None = None) -> pd.DataFrame:
+    """Median time on 2048 x 2048 synthetic images, the learned model on a real 1022 x 1024 Usiigaci image
+    (``real_1024``); with ``large``, a tiled 16k x 16k run."""
     rows = []
+    phase = phase_scene(shape=(2048, 2048), pixel_size_um=0.87, n_cells=300, seed=5)
     scenes = {"nuclei": nuclei_scene(shape=(2048, 2048), pixel_size_um=0.645, n_cells=1500, seed=5),
-              "phase": phase_scene(shape=(2048, 2048), pixel_size_um=0.87, n_cells=300, seed=5)}
+              "phase-classical": phase, "phase": phase}
     for method, scene in tqdm(scenes.items(), desc="bench segmentation: speed", file=sys.stderr):
         run = _segmenter(method, None, None)
         image = scene.image.astype(np.uint16)
         labels, seconds, cpu = _timed(lambda: run(image, scene.pixel_size_um), repeats)
         rows.append(dict(method=method, size_px=2048, time_s=seconds, cpu_s=cpu, repeats=repeats,
                          n_cells=int(labels.max()), peak_rss_gb=np.nan, **_scores(labels, scene.labels)))
+    if real_1024 is not None:   # the inference goal of issue 13: a 1024 x 1024 phase-contrast image
+        run = _segmenter("phase", None, None)
+        image = real_1024["data"]
+        labels, seconds, cpu = _timed(lambda: run(image, real_1024["pixel_size_um"]), repeats)
+        rows.append(dict(method="phase", size_px=max(image.shape), time_s=seconds, cpu_s=cpu, repeats=repeats,
+                         n_cells=int(labels.max()), peak_rss_gb=np.nan, **_scores(labels, real_1024["truth"])))
     if large:
         done = subprocess.run([sys.executable, "-c", _LARGE_SCRIPT, "16384"], capture_output=True,
                               text=True, check=True)
@@ -278,7 +370,8 @@ def measure_speed(*, repeats: int, large: bool) -> pd.DataFrame:
 # charts (data in, Figure out)
 # ------------------------------------------------------------------------------------------------
 
-_COLOURS = {"nuclei": "#0072B2", "phase": "#D55E00", "baseline": "#7F7F7F"}   # Okabe-Ito
+_COLOURS = {"nuclei": "#0072B2", "phase-classical": "#E69F00", "phase": "#D55E00",
+            "baseline": "#7F7F7F"}   # Okabe-Ito; phase = the learned model
 
 
 def plot_speed_accuracy(accuracy: pd.DataFrame):
@@ -314,17 +407,18 @@ def plot_speed_accuracy(accuracy: pd.DataFrame):
             ax.set_title(f"{dataset}: {label} against time")
             ax.set_ylim(0, 1)
             ax.grid(alpha=0.3)
-            goal = {("bbbc039", "ap50"): 0.80, ("bbbc039", "centroid_f1"): 0.92,
-                    ("usiigaci", "centroid_f1"): 0.75}.get((dataset, metric))
+            goal = {("bbbc039", "ap50"): 0.85, ("bbbc039", "centroid_f1"): 0.92,
+                    ("usiigaci", "ap50"): 0.60, ("usiigaci", "centroid_f1"): 0.80}.get((dataset, metric))
             if goal is not None:
                 ax.axhline(goal, color="black", ls=":", lw=1)
                 ax.text(0.01, goal + 0.01, f"goal {goal:g}", fontsize=7, transform=ax.get_yaxis_transform())
         key_text = "\n".join(f"{k}: {v}" for k, v in zip(means.key, means.variant))
         axes[1, col].text(0.0, -0.16, key_text, transform=axes[1, col].transAxes, va="top", fontsize=6.5,
                           family="monospace")
-    handles = [plt.Line2D([], [], color=c, marker="o", ls="", label=m) for m, c in _COLOURS.items()]
+    handles = [plt.Line2D([], [], color=c, marker="o", ls="", label="phase (learned)" if m == "phase" else m)
+               for m, c in _COLOURS.items()]
     handles.append(plt.Line2D([], [], color="grey", marker="*", ls="", markersize=12, label="defaults"))
-    fig.legend(handles=handles, loc="upper center", ncol=4, frameon=False)
+    fig.legend(handles=handles, loc="upper center", ncol=5, frameon=False)
     return fig
 
 
@@ -341,7 +435,7 @@ def plot_stability(stability: pd.DataFrame):
     fig, axes = plt.subplots(1, 4, figsize=(17, 4.4), sharey=True)
     for ax, (axis, label) in zip(axes, axes_info):
         table = stability[stability.axis == axis]
-        for method in ("nuclei", "phase"):
+        for method in ("nuclei", "phase-classical", "phase"):
             sub = table[table.method == method]
             if sub.empty:
                 continue
@@ -356,8 +450,63 @@ def plot_stability(stability: pd.DataFrame):
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("accuracy (mean over images)")
     axes[0].legend(fontsize=8, loc="lower left")
-    fig.suptitle("Stability: real images (nuclei: BBBC039, phase: Usiigaci) degraded one way at a time; "
-                 "density on synthetic scenes")
+    fig.suptitle("Stability: real images (nuclei: BBBC039; phase-classical and phase (learned): Usiigaci) "
+                 "degraded one way at a time; density on synthetic scenes")
+    fig.tight_layout()
+    return fig
+
+
+def plot_learned(curve: pd.DataFrame, cv: pd.DataFrame, held_out: pd.DataFrame):
+    """Learning curve, cross-validation per fold and the held-out result of the learned phase model.
+
+    Parameters
+    ----------
+    curve : DataFrame
+        :func:`measure_learning_curve` rows (``n_train_images``, ``centroid_f1``, ``ap50``).
+    cv : DataFrame
+        :func:`measure_cross_validation` rows (``fold``, ``centroid_f1``, ``ap50``).
+    held_out : DataFrame
+        Rows of the shipped model on the held-out images (``image``, ``centroid_f1``, ``ap50``).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(13, 4.8))
+    for metric, label, marker in (("centroid_f1", "centroid F1", "o"), ("ap50", "AP@0.5", "s")):
+        if not curve.empty:
+            mean = curve.groupby("n_train_images")[metric].agg(["mean", "std"])
+            left.errorbar(mean.index, mean["mean"], yerr=mean["std"], marker=marker, capsize=3,
+                          color=_COLOURS["phase"], ls="-" if metric == "centroid_f1" else "--", label=label)
+    left.set_xscale("log", base=2)
+    left.set_xlabel("training images (Usiigaci-train, nested random subsets)")
+    left.set_ylabel("mean over the test fold's images (bars: SD)")
+    left.set_title(f"Learning curve (test: {curve.image.nunique() if not curve.empty else 0} training-set "
+                   "images never trained on)")
+    for goal in (0.80, 0.60):
+        left.axhline(goal, color="black", ls=":", lw=1)
+    left.set_ylim(0, 1)
+    left.grid(alpha=0.3)
+    left.legend(loc="lower right")
+    groups = [("CV fold " + str(f), sub) for f, sub in cv.groupby("fold")] if not cv.empty else []
+    if not held_out.empty:
+        groups.append(("held-out\nUsiigaci", held_out))
+    x = np.arange(len(groups))
+    for offset, (metric, label) in ((-0.18, ("centroid_f1", "centroid F1")), (0.18, ("ap50", "AP@0.5"))):
+        means = [float(sub[metric].mean()) for _, sub in groups]
+        right.bar(x + offset, means, width=0.34, label=label, color=_COLOURS["phase"],
+                  alpha=1.0 if metric == "centroid_f1" else 0.5)
+        for k, (_, sub) in enumerate(groups):
+            right.scatter(np.full(len(sub), x[k] + offset), sub[metric], s=9, color="black", zorder=3)
+    right.set_xticks(x, [name for name, _ in groups], fontsize=8)
+    for goal in (0.80, 0.60):
+        right.axhline(goal, color="black", ls=":", lw=1)
+    right.set_ylim(0, 1)
+    right.set_ylabel("accuracy (bars: mean; dots: images)")
+    right.set_title("5-fold cross-validation on Usiigaci-train, and the shipped model on the held-out sets")
+    right.legend(loc="lower right")
+    right.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     return fig
 
@@ -386,7 +535,7 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
         if variant.endswith("defaults"):
             summary[f"{dataset} / {variant}"] = {**{k: round(float(v), 4) for k, v in row.items()},
                                                  "time_s_max": round(float(worst[(dataset, variant)]), 4)}
-    for dataset, method in (("bbbc039", "nuclei"), ("usiigaci", "phase")):
+    for dataset, method in (("bbbc039", "nuclei"), ("usiigaci", "phase-classical")):
         held = loo[loo.dataset == dataset] if not loo.empty else loo
         if not held.empty:
             summary[f"{dataset} / {method} leave-one-out"] = {
@@ -400,8 +549,12 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
 
 
 def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int = 3,
-        large: bool = False, stability: bool = True) -> dict:
+        large: bool = False, stability: bool = True, learned: bool = True) -> dict:
     """Run the whole benchmark and write its CSVs, charts and ``summary.json`` to ``out_dir``.
+
+    With ``learned`` (and ``usiigaci-train`` present): the learning curve and the 5-fold
+    cross-validation of the learned phase model on the training images -> ``learned_curve.csv``,
+    ``learned_cv.csv``, ``learned.png``.
 
     Returns the summary (the figures compared with the goals).
     """
@@ -409,15 +562,17 @@ def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     items = load_datasets(data_dir)
+    training = load_training_set(data_dir) if learned else []
     out_dir.mkdir(parents=True, exist_ok=True)
     load_at_start = round(os.getloadavg()[0], 2)
     accuracy = measure_accuracy(items, repeats=repeats)
     # Chosen by each set's goal metric: AP@0.5 for the nuclei, centroid F1 for phase contrast.
     loo = pd.concat([leave_one_out(accuracy, dataset=dataset, method=method, by=by)
                      for dataset, method, by in (("bbbc039", "nuclei", "ap50"),
-                                                 ("usiigaci", "phase", "centroid_f1"))
+                                                 ("usiigaci", "phase-classical", "centroid_f1"))
                      if (accuracy.dataset == dataset).any()], ignore_index=True)
-    speed = measure_speed(repeats=repeats, large=large)
+    real = next((i for i in items if i["dataset"] == "usiigaci"), None)
+    speed = measure_speed(repeats=repeats, large=large, real_1024=real)
     _write_csv(accuracy, out_dir / "accuracy.csv")
     if not loo.empty:
         _write_csv(loo, out_dir / "leave_one_out.csv")
@@ -428,7 +583,21 @@ def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int
         _write_csv(table, out_dir / "stability.csv")
         _write_figure(plot_stability(table), out_dir / "stability.png")
     summary = summarize(accuracy, loo, speed)
-    summary["settings"] = {"nuclei": NUCLEI_DEFAULTS, "phase": PHASE_DEFAULTS}
+    if training:
+        curve = measure_learning_curve(training)
+        cv = measure_cross_validation(training)
+        _write_csv(curve, out_dir / "learned_curve.csv")
+        _write_csv(cv, out_dir / "learned_cv.csv")
+        held = accuracy[(accuracy.dataset == "usiigaci") & (accuracy.variant == "phase defaults")]
+        _write_figure(plot_learned(curve, cv, held), out_dir / "learned.png")
+        summary["usiigaci-train / phase 5-fold cross-validation"] = {
+            k: round(float(cv[k].mean()), 4) for k in ("centroid_f1", "ap50", "dsb_mean")}
+        summary["usiigaci-train / phase learning curve (centroid F1)"] = {
+            str(n): round(float(v), 4) for n, v in curve.groupby("n_train_images").centroid_f1.mean().items()}
+    from cellmap.segmentation_learned import DEFAULT_MODEL_PATH, load_model
+
+    summary["settings"] = {"nuclei": NUCLEI_DEFAULTS, "phase-classical": PHASE_DEFAULTS,
+                           "phase": {"model": DEFAULT_MODEL_PATH.name, **load_model().settings}}
     # Timings on a shared machine: the load (runnable processes, 2 cores here) says how shared it was.
     summary["load_average_1min"] = {"start": load_at_start, "end": round(os.getloadavg()[0], 2)}
     write_text_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")

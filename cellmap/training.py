@@ -1,0 +1,111 @@
+"""``cellmap train``: a phase-contrast model from annotated image files, checked first, written atomically.
+
+Everything is read and checked before any training starts (counts, shapes, empty masks, pixel sizes), so a
+bad input costs nothing and writes nothing. The sidecar records the exact command, the SHA-256 of every
+image and mask, the settings and seed, the metrics on the training images and the library versions.
+"""
+
+from __future__ import annotations
+
+import shlex
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from cellmap.segmentation_learned import ModelError, file_sha256, save_model, segment_learned, train_model
+
+
+def read_training_pairs(images: Sequence[str], masks: Sequence[str], *, pixel_size_um: float | None = None,
+                        channel: int | None = None) -> list[dict]:
+    """Read and check image/mask pairs; return dicts with ``image``, ``labels``, ``pixel_size_um`` and names.
+
+    Raises
+    ------
+    ModelError, ImageReadError, PixelSizeError, LabelImageError
+        One line naming the file and what is wrong: counts that differ, fewer than two images, a mask of
+        another shape than its image, an empty mask, an image without a pixel size.
+    """
+    from cellmap.imageio import read_image
+    from cellmap.importers import import_labels
+
+    if len(images) != len(masks):
+        raise ModelError(f"{len(images)} images but {len(masks)} masks (--labels): give one mask per image, "
+                         "in the same order")
+    if len(images) < 2:
+        raise ModelError(f"training needs at least 2 annotated images, got {len(images)}")
+    pairs = []
+    for image_path, mask_path in zip(images, masks):
+        picture = read_image(image_path, channel=channel, pixel_size_um=pixel_size_um)
+        labels = import_labels(mask_path, shape=picture.data.shape)
+        if not (labels > 0).any():
+            raise ModelError(f"mask {Path(mask_path).name} is empty (no labelled cell): every training mask "
+                             "needs cells")
+        pairs.append({"image": picture.data, "labels": labels, "pixel_size_um": picture.pixel_size_um,
+                      "pixel_size_source": picture.pixel_size_source, "image_path": str(image_path),
+                      "mask_path": str(mask_path)})
+    return pairs
+
+
+def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *,
+                     pixel_size_um: float | None = None, seed: int = 0, trees: int | None = None,
+                     samples_per_image: int | None = None, jobs: int = 1, channel: int | None = None,
+                     argv: Sequence[str] | None = None) -> dict:
+    """Train a model on image files and write ``output`` and ``output.json``; return a summary.
+
+    Parameters
+    ----------
+    images, masks : sequences of paths
+        Phase-contrast images and their instance masks, in the same order.
+    output : path
+        The model file; its folder must exist.
+    pixel_size_um : float, optional
+        Pixel size of every image (µm); default each file's own calibration (an error where it has none).
+    seed : int
+        Seeds the pixel sample and the forest.
+    trees, samples_per_image : int, optional
+        Overrides of :data:`cellmap.segmentation_learned.TRAIN_DEFAULTS`.
+    jobs : int
+        Training threads.
+    channel : int, optional
+        Channel of multi-channel images.
+    argv : sequence of str, optional
+        The command line, recorded in the sidecar.
+    """
+    from cellmap.metrics import evaluate
+
+    output = Path(output)
+    if not output.resolve().parent.is_dir():
+        raise FileNotFoundError(f"output folder does not exist: {output.parent}")
+    pairs = read_training_pairs(images, masks, pixel_size_um=pixel_size_um, channel=channel)
+    train_settings = {}
+    if trees is not None:
+        train_settings["n_estimators"] = int(trees)
+    if samples_per_image is not None:
+        train_settings["samples_per_image"] = int(samples_per_image)
+    start = time.perf_counter()
+    model = train_model([p["image"] for p in pairs], [p["labels"] for p in pairs],
+                        pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
+                        train_settings=train_settings, n_jobs=jobs,
+                        names=[(Path(p["image_path"]).name, Path(p["mask_path"]).name) for p in pairs])
+    train_seconds = time.perf_counter() - start
+    scores = [evaluate(segment_learned(p["image"], pixel_size_um=p["pixel_size_um"], model=model, n_jobs=jobs),
+                       p["labels"]) for p in pairs]
+    metrics = {key: round(float(np.mean([s[key] for s in scores])), 4)
+               for key in ("centroid_f1", "ap50", "dsb_mean")}
+    command = "cellmap " + " ".join(shlex.quote(a) for a in list(argv or [])[1:]) if argv else None
+    extra = {
+        "command": command,
+        "training_data": [{"image": p["image_path"], "image_sha256": file_sha256(p["image_path"]),
+                           "mask": p["mask_path"], "mask_sha256": file_sha256(p["mask_path"]),
+                           "pixel_size_um": p["pixel_size_um"], "pixel_size_source": p["pixel_size_source"],
+                           "n_cells": int(p["labels"].max())} for p in pairs],
+        "train_seconds": round(train_seconds, 2),
+        "metrics_on_training_images": {**metrics, "note": "resubstitution on the training images, not a "
+                                       "held-out estimate (see docs/benchmarks/segmentation.md)"},
+    }
+    sidecar = save_model(model, output, extra=extra)
+    return {"n_images": len(pairs), "n_cells": int(sum(p["labels"].max() for p in pairs)),
+            "train_seconds": train_seconds, "metrics_on_training_images": metrics,
+            "written": [str(output), str(sidecar)]}
