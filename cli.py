@@ -463,16 +463,24 @@ def _add_segmentation_bench(bench_sub) -> None:
                        help="also segment a 16384 x 16384 image in tiles and record its peak memory")
     bench.add_argument("--no-stability", dest="stability", action="store_false",
                        help="skip the stability sweeps")
+    bench.add_argument("--no-learned", dest="learned", action="store_false",
+                       help="skip the learning curve and the cross-validation of the learned phase model "
+                       "(on usiigaci-train)")
+    bench.add_argument("--learned-only", action="store_true",
+                       help="only the learning curve, cross-validation and held-out result of the learned model")
     bench.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
 def _run_segmentation_bench(args) -> int:
     import json
 
-    from cellmap.bench.segmentation import run
+    from cellmap.bench.segmentation import run, run_learned
 
-    summary = run(args.data_dir, args.out_dir, repeats=args.repeats, large=args.large,
-                  stability=args.stability)
+    if args.learned_only:
+        summary = run_learned(args.data_dir, args.out_dir)
+    else:
+        summary = run(args.data_dir, args.out_dir, repeats=args.repeats, large=args.large,
+                      stability=args.stability, learned=args.learned)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -3,9 +3,10 @@
 The way ilastik works, in three steps, every length in µm:
 
 1. **features**: the image is flattened (divided by its own wide blur), scaled by its robust spread and
-   resampled to a fixed working pixel size (so one model serves every magnification); then scikit-image's
-   :func:`~skimage.feature.multiscale_basic_features` (intensity, edges, texture at scales from
-   ``sigma_min_um`` to ``sigma_max_um``) plus the local standard deviation at the same scales;
+   resampled to a fixed working pixel size (so one model serves every magnification); then ilastik's filter
+   bank at scales from ``sigma_min_um`` to ``sigma_max_um``: Gaussian smoothing, gradient magnitude, the two
+   Hessian eigenvalues and the local standard deviation (OpenCV filters: the same features as
+   :func:`skimage.feature.multiscale_basic_features` gives, about 3x faster);
 2. **pixel classes**: a classifier trained on hand-outlined instance masks gives every pixel the
    probabilities of background, cell boundary (a band ``boundary_um`` wide inside each outline, which
    also separates touching cells) and cell interior;
@@ -55,7 +56,7 @@ LEARNED_DEFAULTS: dict[str, float] = {
     "num_sigma": 5,
     "boundary_um": 3.0,
     "foreground_threshold": 0.5,
-    "seed_threshold": 0.5,
+    "seed_threshold": 0.6,
     "min_seed_area_um2": 150.0,
     "min_area_um2": 150.0,
 }
@@ -150,7 +151,7 @@ def phase_features(image: np.ndarray, *, pixel_size_um: float, settings: dict | 
     >>> from cellmap.segmentation_synthetic import phase_scene
     >>> scene = phase_scene(shape=(120, 100), pixel_size_um=0.87, n_cells=3, seed=0)
     >>> phase_features(scene.image, pixel_size_um=0.87).shape
-    (70, 58, 25)
+    (70, 58, 26)
     """
     image = _check_image(image)
     px = _check_pixel_size(pixel_size_um)
@@ -313,11 +314,9 @@ def train_model(images, labels, *, pixel_size_um, seed: int = 0, settings: dict 
     >>> scenes = [phase_scene(shape=(160, 160), pixel_size_um=0.87, n_cells=6, seed=k) for k in (1, 2)]
     >>> model = train_model([s.image for s in scenes], [s.labels for s in scenes], pixel_size_um=0.87,
     ...                     train_settings={"n_estimators": 5, "samples_per_image": 3000})
-    >>> segment_learned(scenes[0].image, pixel_size_um=0.87, model=model).max() > 0
+    >>> bool(segment_learned(scenes[0].image, pixel_size_um=0.87, model=model).max() > 0)
     True
     """
-    from sklearn.ensemble import RandomForestClassifier
-
     images, labels = list(images), list(labels)
     if len(images) != len(labels):
         raise ModelError(f"{len(images)} images but {len(labels)} masks: give one mask per image")
@@ -336,26 +335,44 @@ def train_model(images, labels, *, pixel_size_um, seed: int = 0, settings: dict 
     t = {**TRAIN_DEFAULTS, **(train_settings or {})}
     for k, (image, mask) in enumerate(zip(images, labels)):
         _check_training_pair(k, np.asarray(image), np.asarray(mask), names[k])
-    rng = np.random.default_rng(seed)
-    x_parts, y_parts = [], []
+    samples = []
     for k, (image, mask) in enumerate(zip(images, labels)):
-        features = phase_features(image, pixel_size_um=sizes[k], settings=s)
-        classes = pixel_classes(mask, pixel_size_um=sizes[k], settings=s)
-        index = _sample(classes, int(t["samples_per_image"]), rng)
-        x_parts.append(features.reshape(-1, features.shape[-1])[index])
-        y_parts.append(classes.ravel()[index])
+        samples.append(training_pixels(image, mask, pixel_size_um=sizes[k], settings=s,
+                                       n=int(t["samples_per_image"]), seed=[seed, k]))
         if progress is not None:
             progress(names[k][0])
-    x, y = np.concatenate(x_parts), np.concatenate(y_parts)
+    return fit_model(samples, settings=s, seed=seed, train_settings=t, n_jobs=n_jobs,
+                     n_cells=int(sum(len(np.unique(np.asarray(m))) - 1 for m in labels)))
+
+
+def training_pixels(image: np.ndarray, labels: np.ndarray, *, pixel_size_um: float, settings: dict, n: int,
+                    seed) -> tuple[np.ndarray, np.ndarray]:
+    """The features and classes of ``n`` pixels of one image (a third per class), seeded per image.
+
+    Returns ``(x, y)``: (n, F) float32 features and (n,) uint8 classes.
+    """
+    features = phase_features(image, pixel_size_um=pixel_size_um, settings=settings)
+    classes = pixel_classes(labels, pixel_size_um=pixel_size_um, settings=settings)
+    index = _sample(classes, n, np.random.default_rng(seed))
+    return features.reshape(-1, features.shape[-1])[index], classes.ravel()[index]
+
+
+def fit_model(samples, *, settings: dict, seed: int = 0, train_settings: dict | None = None, n_jobs: int = 1,
+              n_cells: int | None = None) -> PhaseModel:
+    """Fit the random forest on the ``(x, y)`` pixel samples of several images (see :func:`train_model`)."""
+    from sklearn.ensemble import RandomForestClassifier
+
+    t = {**TRAIN_DEFAULTS, **(train_settings or {})}
+    x = np.concatenate([sample[0] for sample in samples])
+    y = np.concatenate([sample[1] for sample in samples])
     classifier = RandomForestClassifier(
         n_estimators=int(t["n_estimators"]), max_depth=int(t["max_depth"]),
         min_samples_leaf=int(t["min_samples_leaf"]), n_jobs=n_jobs, random_state=seed)
     classifier.fit(x, y)
     classifier.n_jobs = 1   # prediction threads are chosen at prediction time
-    metadata = {"seed": int(seed), "train_settings": t, "n_images": len(images),
-                "n_cells": int(sum(len(np.unique(np.asarray(m))) - 1 for m in labels)),
+    metadata = {"seed": int(seed), "train_settings": t, "n_images": len(samples), "n_cells": n_cells,
                 "n_training_pixels": int(len(y))}
-    return PhaseModel(classifier=classifier, settings=s, metadata=metadata)
+    return PhaseModel(classifier=classifier, settings=dict(settings), metadata=metadata)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -526,6 +543,10 @@ def save_model(model: PhaseModel, path: str | os.PathLike, *, extra: dict | None
     with atomic_path(path) as tmp_model, atomic_path(side) as tmp_side:
         tmp_model.write_bytes(payload)
         tmp_side.write_text(json.dumps(sidecar, indent=2, default=_json_default) + "\n", encoding="utf-8")
+        umask = os.umask(0)
+        os.umask(umask)
+        for tmp in (tmp_model, tmp_side):   # temporary files are private; a model is for reading by all
+            os.chmod(tmp, 0o666 & ~umask)
     return side
 
 

@@ -259,13 +259,21 @@ def load_training_set(data_dir: Path) -> list[dict]:
             for p in paths]
 
 
-def _train(items: list[dict], *, seed: int, train_settings: dict | None = None):
-    from cellmap.segmentation_learned import train_model
+def _pixel_samples(items: list[dict], *, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The training pixels of every image, computed once (seeded per image) and shared by all fits."""
+    from cellmap.segmentation_learned import LEARNED_DEFAULTS, TRAIN_DEFAULTS, training_pixels
+
+    return [training_pixels(item["data"], item["truth"], pixel_size_um=item["pixel_size_um"],
+                            settings=LEARNED_DEFAULTS, n=int(TRAIN_DEFAULTS["samples_per_image"]),
+                            seed=[seed, k])
+            for k, item in enumerate(tqdm(items, desc="bench segmentation: training pixels", file=sys.stderr))]
+
+
+def _fit(samples: list, indices, *, seed: int):
+    from cellmap.segmentation_learned import LEARNED_DEFAULTS, fit_model
 
     start = time.perf_counter()
-    model = train_model([i["data"] for i in items], [i["truth"] for i in items],
-                        pixel_size_um=[i["pixel_size_um"] for i in items], seed=seed,
-                        train_settings=train_settings)
+    model = fit_model([samples[k] for k in indices], settings=LEARNED_DEFAULTS, seed=seed, n_jobs=1)
     return model, time.perf_counter() - start
 
 
@@ -288,38 +296,41 @@ def cross_validation_folds(n_items: int, *, folds: int = 5, seed: int = 0) -> li
     return np.array_split(np.random.default_rng(seed).permutation(n_items), folds)
 
 
-def measure_cross_validation(items: list[dict], *, folds: int = 5, seed: int = 0,
-                             train_settings: dict | None = None) -> pd.DataFrame:
-    """k-fold cross-validation of the learned model on the training images (every image scored once,
-    by the model trained without its fold)."""
-    rows = []
-    for fold, test in enumerate(tqdm(cross_validation_folds(len(items), folds=folds, seed=seed),
-                                     desc="bench segmentation: cross-validation", file=sys.stderr)):
-        held = set(int(k) for k in test)
-        model, seconds = _train([items[k] for k in range(len(items)) if k not in held], seed=seed,
-                                train_settings=train_settings)
-        for row in _score_learned(model, [items[k] for k in sorted(held)]):
-            rows.append(dict(fold=fold, n_train_images=len(items) - len(held), train_s=seconds, **row))
-    return pd.DataFrame(rows)
-
-
-#: Numbers of training images of the learning curve (the last is every image outside the test fold).
+#: Numbers of training images of the learning curve (plus every image outside the test fold).
 LEARNING_CURVE_SIZES = (2, 4, 8, 16)
 
 
-def measure_learning_curve(items: list[dict], *, sizes=LEARNING_CURVE_SIZES, seed: int = 0,
-                           train_settings: dict | None = None) -> pd.DataFrame:
-    """F1/AP on the first cross-validation fold's images against the number of training images, drawn
-    (seeded, nested) from the other folds."""
-    test = set(int(k) for k in cross_validation_folds(len(items), seed=seed)[0])
-    pool = [k for k in np.random.default_rng(seed + 1).permutation(len(items)) if int(k) not in test]
-    sizes = sorted({min(int(n), len(pool)) for n in sizes} | {len(pool)})
-    rows = []
-    for n in tqdm(sizes, desc="bench segmentation: learning curve", file=sys.stderr):
-        model, seconds = _train([items[k] for k in pool[:n]], seed=seed, train_settings=train_settings)
-        for row in _score_learned(model, [items[k] for k in sorted(test)]):
-            rows.append(dict(n_train_images=n, train_s=seconds, **row))
-    return pd.DataFrame(rows)
+def measure_learned(items: list[dict], *, folds: int = 5, sizes=LEARNING_CURVE_SIZES,
+                    seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Cross-validation and learning curve of the learned model on the training images.
+
+    * k-fold cross-validation: every image scored once, by the model trained (shipped settings) on the
+      other folds' images;
+    * learning curve: the first fold's images scored by models trained on seeded, nested random subsets
+      of the other folds' images (the largest: all of them, the fold's own cross-validation model).
+
+    Each image's training pixels are drawn once and shared by all fits. Returns ``(curve, cv)``.
+    """
+    samples = _pixel_samples(items, seed=seed)
+    split = cross_validation_folds(len(items), folds=folds, seed=seed)
+    cv_rows, first_model = [], None
+    for fold, test in enumerate(tqdm(split, desc="bench segmentation: cross-validation", file=sys.stderr)):
+        held = {int(k) for k in test}
+        model, seconds = _fit(samples, [k for k in range(len(items)) if k not in held], seed=seed)
+        first_model = model if fold == 0 else first_model
+        for row in _score_learned(model, [items[k] for k in sorted(held)]):
+            cv_rows.append(dict(fold=fold, n_train_images=len(items) - len(held), train_s=seconds, **row))
+    test = sorted(int(k) for k in split[0])
+    pool = [int(k) for k in np.random.default_rng(seed + 1).permutation(len(items)) if int(k) not in set(test)]
+    curve_rows = [dict(n_train_images=len(pool), train_s=r["train_s"], **{k: v for k, v in r.items()
+                  if k not in ("fold", "n_train_images", "train_s")}) for r in cv_rows if r["fold"] == 0]
+    for n in tqdm(sorted({min(int(n), len(pool)) for n in sizes} - {len(pool)}),
+                  desc="bench segmentation: learning curve", file=sys.stderr):
+        model, seconds = _fit(samples, pool[:n], seed=seed)
+        for row in _score_learned(model, [items[k] for k in test]):
+            curve_rows.append(dict(n_train_images=n, train_s=seconds, **row))
+    curve = pd.DataFrame(curve_rows).sort_values(["n_train_images", "image"]).reset_index(drop=True)
+    return curve, pd.DataFrame(cv_rows)
 
 
 _LARGE_SCRIPT = r"""
@@ -548,6 +559,39 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
     return summary
 
 
+def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict:
+    """Only the learned model's learning curve, cross-validation and held-out result (``learned_*.csv``,
+    ``learned.png``, ``learned_summary.json``): the part of :func:`run` that trains."""
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    training = load_training_set(data_dir)
+    if not training:
+        raise FileNotFoundError(f"no training images under {data_dir / 'usiigaci-train'} (expected set*/raw.tif)")
+    held_items = [i for i in load_datasets(data_dir) if i["dataset"] == "usiigaci"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    from cellmap.segmentation_learned import load_model
+
+    curve, cv = measure_learned(training)
+    held = pd.DataFrame(_score_learned(load_model(), held_items))
+    _write_csv(curve, out_dir / "learned_curve.csv")
+    _write_csv(cv, out_dir / "learned_cv.csv")
+    _write_csv(held, out_dir / "learned_held_out.csv")
+    _write_figure(plot_learned(curve, cv, held), out_dir / "learned.png")
+    summary = _learned_summary(curve, cv)
+    summary["usiigaci (held out) / phase"] = {k: round(float(held[k].mean()), 4)
+                                              for k in ("centroid_f1", "ap50", "dsb_mean", "time_s")}
+    write_text_atomic(out_dir / "learned_summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _learned_summary(curve: pd.DataFrame, cv: pd.DataFrame) -> dict:
+    return {"usiigaci-train / phase 5-fold cross-validation": {
+                k: round(float(cv[k].mean()), 4) for k in ("centroid_f1", "ap50", "dsb_mean")},
+            "usiigaci-train / phase learning curve (centroid F1)": {
+                str(n): round(float(v), 4) for n, v in curve.groupby("n_train_images").centroid_f1.mean().items()},
+            "usiigaci-train / phase learning curve (AP@0.5)": {
+                str(n): round(float(v), 4) for n, v in curve.groupby("n_train_images").ap50.mean().items()}}
+
+
 def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int = 3,
         large: bool = False, stability: bool = True, learned: bool = True) -> dict:
     """Run the whole benchmark and write its CSVs, charts and ``summary.json`` to ``out_dir``.
@@ -584,16 +628,12 @@ def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int
         _write_figure(plot_stability(table), out_dir / "stability.png")
     summary = summarize(accuracy, loo, speed)
     if training:
-        curve = measure_learning_curve(training)
-        cv = measure_cross_validation(training)
+        curve, cv = measure_learned(training)
         _write_csv(curve, out_dir / "learned_curve.csv")
         _write_csv(cv, out_dir / "learned_cv.csv")
         held = accuracy[(accuracy.dataset == "usiigaci") & (accuracy.variant == "phase defaults")]
         _write_figure(plot_learned(curve, cv, held), out_dir / "learned.png")
-        summary["usiigaci-train / phase 5-fold cross-validation"] = {
-            k: round(float(cv[k].mean()), 4) for k in ("centroid_f1", "ap50", "dsb_mean")}
-        summary["usiigaci-train / phase learning curve (centroid F1)"] = {
-            str(n): round(float(v), 4) for n, v in curve.groupby("n_train_images").centroid_f1.mean().items()}
+        summary.update(_learned_summary(curve, cv))
     from cellmap.segmentation_learned import DEFAULT_MODEL_PATH, load_model
 
     summary["settings"] = {"nuclei": NUCLEI_DEFAULTS, "phase-classical": PHASE_DEFAULTS,
