@@ -507,7 +507,7 @@ FLUORESCENCE_SKEW = 3.0
 
 
 def choose_method(image: np.ndarray) -> tuple[str, str]:
-    """Pick ``nuclei`` or ``phase`` (the learned model) from the intensity histogram; return ``(method, reason)``.
+    """Pick ``nuclei`` or ``phase`` (phase contrast) from the intensity histogram; return ``(method, reason)``.
 
     Fluorescence has a dark background holding most pixels and few bright objects: the spread above the
     median (to the 99.5th percentile) is many times the spread below it (to the 0.5th). Phase contrast
@@ -521,8 +521,7 @@ def choose_method(image: np.ndarray) -> tuple[str, str]:
         return "nuclei", (f"bright sparse objects on a dark background (spread above/below median "
                           f"{ratio:.1f} >= {FLUORESCENCE_SKEW:g}): fluorescence nuclei")
     return "phase", (f"mid-grey background with detail on both sides (spread above/below median "
-                     f"{ratio:.1f} < {FLUORESCENCE_SKEW:g}): phase contrast or bright field, segmented by "
-                     "the learned phase-contrast model")
+                     f"{ratio:.1f} < {FLUORESCENCE_SKEW:g}): phase contrast or bright field")
 
 
 def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
@@ -533,7 +532,9 @@ def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
     ----------
     image_2d : (M, N) array
     method : {"auto", "nuclei", "phase", "phase-classical"}
-        ``phase`` is the learned phase-contrast model; ``auto`` takes it for phase contrast.
+        ``phase`` is the learned phase-contrast model. For phase contrast ``auto`` takes it when ``model`` is
+        given, else ``phase-classical`` (measured better on the held-out Usiigaci sets than the shipped
+        model), and says so.
     pixel_size_um : float
         Pixel size in µm (> 0).
     tile_px : int, optional
@@ -552,6 +553,15 @@ def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
     px = _check_pixel_size(pixel_size_um)
     if method == "auto":
         method, reason = choose_method(image)
+        if method == "phase" and model is None:
+            # Measured (docs/benchmarks/segmentation.md): the shipped learned model does not beat the
+            # classical pipeline on the held-out Usiigaci sets, so auto takes it only for a user's own model.
+            method = "phase-classical"
+            reason += (": the classical texture pipeline (the shipped learned model scores lower on the "
+                       "held-out Usiigaci sets, centroid F1 0.40 against 0.53; --model uses your own trained "
+                       "model, --method phase the shipped one)")
+        elif method == "phase":
+            reason += ": the learned model given"
     elif method in METHODS:
         reason = "requested"
     else:

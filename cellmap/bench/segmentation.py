@@ -515,8 +515,8 @@ def plot_learned(curve: pd.DataFrame, cv: pd.DataFrame, held_out: pd.DataFrame):
         right.axhline(goal, color="black", ls=":", lw=1)
     right.set_ylim(0, 1)
     right.set_ylabel("accuracy (bars: mean; dots: images)")
-    right.set_title("5-fold cross-validation on Usiigaci-train, and the shipped model on the held-out sets")
-    right.legend(loc="lower right")
+    right.set_title("5-fold CV on Usiigaci-train; shipped model on the held-out sets")
+    right.legend(loc="upper right", fontsize=8)
     right.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     return fig
