@@ -39,7 +39,6 @@ from typing import Any
 
 import numpy as np
 
-from cellmap.atomicio import write_text_atomic
 from cellmap.cache import ResultCache
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
@@ -91,7 +90,7 @@ class CalibrationSpec:
     ----------
     dim : {2, 3}
     shape : str
-        A shape preset of :func:`fsi.problem.shape_preset`.
+        A shape preset of :func:`core.scene.shape_preset`.
     young_pa : float
     inflow_given : {"mean", "at-height", "wall-shear-stress"}
     inflow_value : float
@@ -99,9 +98,9 @@ class CalibrationSpec:
     inflow_height_um : float or None
         Only for ``"at-height"``.
     fidelity : str
-        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`fsi.problem.Fidelity`).
+        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`core.scene.Fidelity`).
     mesh : str
-        A mesh level name of :data:`fsi.problem.MESH_LEVELS`.
+        A mesh level name of :data:`core.scene.MESH_LEVELS`.
     poisson_ratio : float
     """
 
@@ -116,7 +115,7 @@ class CalibrationSpec:
     poisson_ratio: float = 0.49
 
     def __post_init__(self) -> None:
-        from fsi.problem import Fidelity, Inflow, MeshLevel, shape_preset  # fsi.problem is pure Python
+        from core.scene import Fidelity, Inflow, MeshLevel, shape_preset
 
         if self.dim not in (2, 3):
             raise CalibrationError(f"dim must be 2 or 3, got {self.dim!r}")
@@ -130,33 +129,35 @@ class CalibrationSpec:
     # the physical problem -----------------------------------------------------------------------
 
     def cell_shape(self):
-        from fsi.problem import shape_preset
+        from core.scene import shape_preset
 
         return shape_preset(self.shape)
 
     def inflow(self):
-        from fsi.problem import Inflow
+        from core.scene import Inflow
 
         return Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
 
-    def velocity_mean_m_s(self) -> float:
-        from fsi.problem import FlowBox, Fluid
+    def flow_box(self):
+        """The flow box of every point's scene (the default :class:`core.scene.FlowBox`)."""
+        from core.scene import FlowBox
 
-        return self.inflow().mean_velocity_m_s(FlowBox(), Fluid())
+        return FlowBox()
+
+    def fluid(self):
+        """The fluid of every point's scene (the default :class:`core.scene.Fluid`)."""
+        from core.scene import Fluid
+
+        return Fluid()
+
+    def velocity_mean_m_s(self) -> float:
+        return self.inflow().mean_velocity_m_s(self.flow_box(), self.fluid())
 
     def flow_record(self) -> dict[str, Any]:
         """The flow as given and converted (SI, units in the keys)."""
-        from fsi.problem import FlowBox, Fluid
+        from core.scene import flow_record
 
-        inflow, box, fluid = self.inflow(), FlowBox(), Fluid()
-        h = self.cell_shape().height_um
-        u_top = inflow.velocity_at_height_m_s(h, box, fluid)
-        return {"given": self.inflow_given, "value": self.inflow_value, "height_um": self.inflow_height_um,
-                "velocity_mean_m_s": inflow.mean_velocity_m_s(box, fluid),
-                "velocity_at_10um_m_s": inflow.velocity_at_height_m_s(10.0, box, fluid),
-                "velocity_at_cell_top_m_s": u_top,
-                "wall_shear_stress_pa": inflow.wall_shear_stress_pa(box, fluid),
-                "reynolds_cell": fluid.density_kg_m3 * u_top * h * 1e-6 / fluid.viscosity_pa_s}
+        return flow_record(self.inflow(), self.flow_box(), self.fluid(), cell_height_um=self.cell_shape().height_um)
 
     def min_distance_um(self) -> float:
         """Closest centre distance of the sweep: footprints :data:`CLOSEST_GAP_UM` apart."""
@@ -164,9 +165,7 @@ class CalibrationSpec:
 
     def max_distance_um(self, alpha_sim_deg: float = 0.0) -> float:
         """Largest centre distance at which the pair still fits the flow box with a 5 µm margin per wall."""
-        from fsi.problem import FlowBox
-
-        box, r = FlowBox(), self.cell_shape().max_radius_um
+        box, r = self.flow_box(), self.cell_shape().max_radius_um
         a = math.radians(alpha_sim_deg)
         limits = []
         if abs(math.cos(a)) > 1e-12:
@@ -177,7 +176,8 @@ class CalibrationSpec:
 
     def scene(self, d_um: float, alpha_sim_deg: float, *, load_scale: float = 1.0):
         """The pair scene: observed cell at (0, 0), neighbour at d along α_sim (box-centred)."""
-        from fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene
+        from core.scene import Fidelity, Inflow, Material, MeshLevel
+        from fsi.problem import Cell, Scene  # pure Python
 
         shape = self.cell_shape()
         a = math.radians(alpha_sim_deg)
@@ -190,33 +190,36 @@ class CalibrationSpec:
         if invariance["velocity"]:
             inflow = Inflow("mean", REFERENCE_VELOCITY_MEAN_M_S)
         young = REFERENCE_YOUNG_PA if invariance["young"] else self.young_pa
-        return Scene(cells=cells, dim=self.dim, inflow=inflow, material=Material(young, self.poisson_ratio),
+        return Scene(cells=cells, dim=self.dim, box=self.flow_box(), fluid=self.fluid(), inflow=inflow,
+                     material=Material(young, self.poisson_ratio),
                      fidelity=Fidelity.parse(self.fidelity), mesh=MeshLevel.named(self.mesh, self.dim),
                      reference_mesh=REFERENCE_MESH)
 
     def point_parameters(self, d_um: float, alpha_sim_deg: float) -> dict[str, Any]:
-        """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised."""
-        from fsi.problem import MeshLevel
+        """Canonical cache parameters of one point: the physics, the mesh settings, and what is normalised.
 
+        Read off the scene the point solves (:meth:`scene`): its shape, box, fluid, material, rung and mesh
+        level, so that a changed default of any of those types changes the key. The layout (``box_um`` as a
+        list, ``fluid`` as a mapping) is the one the cached points and the embedded maps' keys were made with.
+        """
         invariance = load_invariance(self.fidelity)
-        mesh = MeshLevel.named(self.mesh, self.dim)
-        shape = self.cell_shape()
+        scene = self.scene(d_um, alpha_sim_deg)
         params: dict[str, Any] = {
             "kind": "pair-point" if d_um > 0 else "isolated-cell",
-            "dim": self.dim, "d_um": float(d_um), "alpha_sim_deg": float(alpha_sim_deg),
-            "shape": dataclasses.asdict(shape), "fidelity": self.fidelity, "poisson_ratio": self.poisson_ratio,
-            "mesh": {"name": mesh.name, "cell_size_um": mesh.cell_size_um, "far_size_um": mesh.far_size_um},
-            "reference_mesh": REFERENCE_MESH,
-            "box_um": [200.0, 200.0, 75.0], "fluid": {"density_kg_m3": 993.3, "viscosity_pa_s": 0.6913e-3},
+            "dim": scene.dim, "d_um": float(d_um), "alpha_sim_deg": float(alpha_sim_deg),
+            "shape": dataclasses.asdict(scene.cells[0].shape), "fidelity": scene.fidelity.name,
+            "poisson_ratio": scene.material.poisson_ratio, "mesh": dataclasses.asdict(scene.mesh),
+            "reference_mesh": scene.reference_mesh,
+            "box_um": list(dataclasses.astuple(scene.box)), "fluid": dataclasses.asdict(scene.fluid),
         }
         if invariance["velocity"]:
             params["inflow"] = f"normalised: solved at {REFERENCE_VELOCITY_MEAN_M_S} m/s mean; {invariance['why']}"
         else:
-            params["inflow"] = {"velocity_mean_m_s": self.velocity_mean_m_s()}
+            params["inflow"] = {"velocity_mean_m_s": scene.inflow.mean_velocity_m_s(scene.box, scene.fluid)}
         if invariance["young"]:
             params["young_pa"] = f"normalised: solved at {REFERENCE_YOUNG_PA} Pa; {invariance['why']}"
         else:
-            params["young_pa"] = self.young_pa
+            params["young_pa"] = scene.material.young_pa
         return params
 
     def to_dict(self) -> dict[str, Any]:
@@ -278,10 +281,13 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
 
     ``d_um = 0`` solves the isolated cell at the box centre (the reference for effective stresses).
     """
+    if "petsc4py.PETSc" not in sys.modules:  # signals stay Python's (see _restore_python_sigterm)
+        os.environ["PETSC_OPTIONS"] = (os.environ.get("PETSC_OPTIONS", "") + " -no_signal_handler").strip()
     import dolfinx_solver  # noqa: F401  (must precede dolfinx: it finds the MPI library)
 
     from fsi.scene import simulate
 
+    _restore_python_sigterm()
     scene = spec.scene(d_um, alpha_sim_deg)
     started = time.perf_counter()
     shift_um = 0.0
@@ -294,6 +300,8 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
         placed = scene.placed_cells()
         scene = dataclasses.replace(scene, origin_um=(placed[0].x_um + shift_um, placed[0].y_um + shift_um))
         result = simulate(scene, progress=False)
+    finally:
+        _restore_python_sigterm()
     cells = result["cells"]
     out: dict[str, Any] = {
         "wall_time_s": time.perf_counter() - started,
@@ -310,30 +318,59 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
     return out
 
 
+def _restore_python_sigterm() -> None:
+    """Give SIGTERM back to Python after dolfinx's MPI/PETSc start-up took it over at the C level.
+
+    Otherwise a SIGTERM prints PETSc's "Caught signal number 15" and aborts through MPI, skipping
+    cellmap's cleanup (pool workers ended, temporary files removed) and, in a pool worker, its quiet end.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        handler = signal.getsignal(signal.SIGTERM)
+        if handler is not None:
+            signal.signal(signal.SIGTERM, handler)
+
+
 def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: float,
                   cache_root: str | None, mpi_processes: int = 1) -> dict[str, Any]:
     """The cached result of one point, solving it only when no calibration has stored it yet.
 
-    Runs in a worker process (pool or Dask); returns ``{"result", "key", "computed"}``. With
-    ``mpi_processes > 1`` the solve runs under ``mpiexec -n mpi_processes`` (:func:`solve_point_under_mpiexec`).
+    Runs in a worker process (pool or Dask); returns ``{"result", "key", "computed", "duplicate"}``, where
+    ``duplicate`` says another calibration stored the same point while this one was solving it (the work was
+    done twice; the first entry is kept). A solver failure (:class:`fsi.errors.FsiError`: divergence,
+    meshing failure, inverted elements) is returned as ``{"failed": reason}``: the sweep records the point as
+    failed and goes on; nothing is cached for it, so a later run tries it again. With ``mpi_processes > 1``
+    the solve runs under ``mpiexec -n mpi_processes`` (:func:`solve_point_under_mpiexec`).
     """
+    from fsi.errors import FsiError  # pure Python
+
+    try:
+        return _compute_point(spec_dict, d_um, alpha_sim_deg, cache_root, mpi_processes)
+    except FsiError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        return {"failed": f"{type(exc).__name__}: {first}"}
+
+
+def _compute_point(spec_dict, d_um, alpha_sim_deg, cache_root, mpi_processes):
     spec = CalibrationSpec(**spec_dict)
     cache = ResultCache(cache_root)
     params = spec.point_parameters(d_um, alpha_sim_deg)
     schema = physics_schema_version(spec.fidelity)
     entry = cache.get(params, schema_version=schema)
     if entry is not None:
-        return {"result": entry.result, "key": entry.key, "computed": False}
+        return {"result": entry.result, "key": entry.key, "computed": False, "duplicate": False}
     if mpi_processes > 1:
         solve_point_under_mpiexec(spec, d_um, alpha_sim_deg, cache, processes=mpi_processes)
         entry = cache.get(params, schema_version=schema)
         if entry is None:
             raise CalibrationError(f"the mpiexec run of point d = {d_um:g} µm, alpha = {alpha_sim_deg:g} deg "
                                    "stored no result")
-        return {"result": entry.result, "key": entry.key, "computed": True}
+        return {"result": entry.result, "key": entry.key, "computed": True, "duplicate": False}
     result = solve_point(spec, d_um, alpha_sim_deg)
     entry = cache.put(params, result, schema_version=schema)
-    return {"result": entry.result, "key": entry.key, "computed": True}
+    return {"result": entry.result, "key": entry.key, "computed": True, "duplicate": entry.duplicate}
 
 
 def solve_point_under_mpiexec(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float, cache: ResultCache, *,
@@ -358,9 +395,19 @@ def solve_point_under_mpiexec(spec: CalibrationSpec, d_um: float, alpha_sim_deg:
     done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s, env=env)
     if done.returncode != 0:
         lines = done.stderr.strip().splitlines() or ["no output"]
+        failure = next((line for line in lines if _MPI_SOLVER_FAILURE in line), None)
+        if failure is not None:  # the solver's own failure: a failed point, as in a local sweep
+            from fsi.errors import FsiError
+
+            reason = failure.split(_MPI_SOLVER_FAILURE, 1)[1].strip()
+            raise type("MpiPointSolverFailure", (FsiError,), {})(f"under mpiexec -n {processes}: {reason}")
         last = next((line for line in reversed(lines) if "error:" in line), lines[-1])  # ours, not MPI's
         raise CalibrationError(f"mpiexec -n {processes} run of point d = {d_um:g} µm, alpha = "
                                f"{alpha_sim_deg:g} deg failed: {last}")
+
+
+#: Marks a rank's solver failure on stderr, so that the parent records the point as failed (not as a crash).
+_MPI_SOLVER_FAILURE = "cellmap calibrate point: solver failure:"
 
 
 def _mpi_point_main(argv: Sequence[str]) -> int:
@@ -380,7 +427,13 @@ def _mpi_point_main(argv: Sequence[str]) -> int:
                                   schema_version=physics_schema_version(spec.fidelity))
         MPI.COMM_WORLD.barrier()
     except Exception as exc:
-        print(f"cellmap calibrate point: error: {exc}{rank_label()}", file=sys.stderr)
+        from fsi.errors import FsiError
+
+        if isinstance(exc, FsiError):
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            print(f"{_MPI_SOLVER_FAILURE} {type(exc).__name__}: {first}{rank_label()}", file=sys.stderr)
+        else:
+            print(f"cellmap calibrate point: error: {exc}{rank_label()}", file=sys.stderr)
         abort_all_ranks(1)
         return 1
     return 0
@@ -414,6 +467,8 @@ class PointRunner:
         self.progress = progress
         self.computed: list[str] = []
         self.from_cache: list[str] = []
+        self.duplicated: list[str] = []
+        self.failed: dict[tuple[float, float], str] = {}
         self.wall_times_s: list[float] = []
         self.keys: dict[tuple[float, float], str] = {}
         self._pool = None
@@ -422,14 +477,19 @@ class PointRunner:
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, exc, tb):
         if self._pool is not None:
+            if exc_type is not None:  # interrupted or failed: end the running solves now, leave no orphans
+                terminate_pool(self._pool)
             self._pool.shutdown(wait=True, cancel_futures=True)
         if self._client is not None:
             self._client.close()
 
     def run(self, points: Sequence[tuple[float, float]]) -> dict[tuple[float, float], dict]:
-        """Results of ``points`` (pairs of d_um, alpha_sim_deg), computing the missing ones."""
+        """Results of ``points`` (pairs of d_um, alpha_sim_deg), computing the missing ones.
+
+        Points whose solve failed are left out of the answer and listed in :attr:`failed` with the reason.
+        """
         results: dict[tuple[float, float], dict] = {}
         missing = []
         for d, a in points:
@@ -443,9 +503,16 @@ class PointRunner:
                 self.from_cache.append(entry.key)
                 self._tick()
         for (d, a), answer in self._compute(missing):
+            if "failed" in answer:
+                self.failed[(d, a)] = answer["failed"]
+                self._tick()
+                continue
+            self.failed.pop((d, a), None)
             results[(d, a)] = answer["result"]
             self.keys[(d, a)] = answer["key"]
             (self.computed if answer["computed"] else self.from_cache).append(answer["key"])
+            if answer.get("duplicate"):
+                self.duplicated.append(answer["key"])
             if answer["computed"]:
                 self.wall_times_s.append(float(answer["result"]["wall_time_s"]))
             self._tick()
@@ -478,10 +545,62 @@ class PointRunner:
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
             if self._pool is None:  # spawn: a forked MPI/PETSc process is not safe
-                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+                self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_pool_worker_init, initargs=(os.getpid(),))
             futures = {self._pool.submit(compute_point, spec_dict, d, a, root, ranks): (d, a) for d, a in missing}
             for future in as_completed(futures):
                 yield futures[future], future.result()
+
+
+def _pool_worker_init(parent_pid: int) -> None:
+    """Start of a pool worker: it leaves Ctrl-C to the parent and never outlives it.
+
+    SIGINT is ignored (the terminal sends it to every process of the group; the parent ends the workers
+    itself, so no worker prints a traceback), and tqdm gets a thread lock (below). The worker ends when its parent does, even by SIGKILL:
+    ``PR_SET_PDEATHSIG`` on Linux, and everywhere a watchdog thread that notices the parent is gone.
+    """
+    import signal
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # tqdm's default lock is a multiprocessing semaphore registered with the parent's resource tracker; a
+    # worker ended by its parent cannot unregister it, and the tracker then warns of a "leaked semaphore".
+    # A worker draws no bar: a thread lock will do.
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the line above took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="cellmap-parent-watchdog", daemon=True).start()
+
+
+def terminate_pool(pool) -> None:
+    """End the worker processes of a ``ProcessPoolExecutor`` now (SIGTERM, then SIGKILL after 5 s)."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
+    deadline = time.monotonic() + 5.0
+    for proc in processes:
+        proc.join(max(0.0, deadline - time.monotonic()))
+        if proc.is_alive():
+            proc.kill()
+            proc.join(1.0)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -498,15 +617,32 @@ class Calibration:
     record: dict[str, Any]
 
     def save(self, path: str | os.PathLike, *, command: str | None = None) -> list[Path]:
-        """Write ``MAP.csv`` + ``MAP.json`` (models format) and ``MAP.calibration.json`` beside them."""
-        csv_path, json_path = self.pair_map.save(path)
+        """Write ``MAP.csv`` + ``MAP.json`` (models format) and ``MAP.calibration.json`` beside them.
+
+        All three appear together or none does (a failure leaves no partial map).
+        """
+        from core.atomicio import atomic_paths
+
+        csv_path, json_path, side = calibration_output_paths(path)
         record = dict(self.record)
         if command is not None:
             record["command"] = command
         record["isolated"] = self.isolated
-        side = calibration_record_path(csv_path)
-        write_text_atomic(side, json.dumps(record, indent=1, sort_keys=True) + "\n")
+        csv_text, json_text = self.pair_map.file_texts()
+        with atomic_paths([csv_path, json_path, side]) as temps:
+            for tmp, text in zip(temps, (csv_text, json_text, json.dumps(record, indent=1, sort_keys=True) + "\n")):
+                tmp.write_text(text, encoding="utf-8")
         return [csv_path, json_path, side]
+
+
+def calibration_output_paths(path: str | os.PathLike) -> tuple[Path, Path, Path]:
+    """``MAP.csv`` -> (``MAP.csv``, ``MAP.json``, ``MAP.calibration.json``): the files a calibration writes."""
+    from models.pair_map import sidecar_path
+
+    csv_path = Path(path)
+    if csv_path.suffix.lower() != ".csv":
+        raise CalibrationError(f"the pair map is written as MAP.csv, got {csv_path.name}")
+    return csv_path, sidecar_path(csv_path), calibration_record_path(csv_path)
 
 
 def calibration_record_path(csv_path: str | os.PathLike) -> Path:
@@ -620,10 +756,15 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     d_min = spec.min_distance_um()
     if distances_um is None:
         distances = default_distances_um(spec)
-        stop_early = True
     else:
         distances = sorted(float(d) for d in distances_um)
-        stop_early = True
+        if not distances:
+            raise CalibrationError("no distances given; expected at least two, e.g. --distances-um 21,30")
+        if not all(math.isfinite(d) for d in distances):
+            raise CalibrationError(f"distances must be finite numbers in µm, got {distances}")
+        repeated = sorted({d for d in distances if distances.count(d) > 1})
+        if repeated:
+            raise CalibrationError(f"distance {repeated[0]:g} µm is listed twice; expected distinct distances")
         if distances[0] < d_min - 1e-9:
             raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
                                    f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
@@ -643,6 +784,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         raise CalibrationError(f"fewer than two of the distances fit the 200 µm flow box for {spec.shape} cells "
                                f"(largest {spec.max_distance_um(0):g} µm)")
     distances = fits
+    cache.check_writable()  # a read-only, missing or full cache is found before the first solve
     started = time.perf_counter()
     bar = tqdm(total=1, desc=f"calibrate {spec.dim}D {spec.shape}", unit="point", disable=not progress,
                file=sys.stderr, dynamic_ncols=True)
@@ -652,7 +794,10 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     try:
         with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=bar,
                          mpi_processes=mpi_processes) as runner:
-            isolated_point = runner.run([(0.0, 0.0)])[(0.0, 0.0)]
+            isolated_point = runner.run([(0.0, 0.0)]).get((0.0, 0.0))
+            if isolated_point is None:
+                raise CalibrationError(f"the isolated-cell reference run failed, so no pair point can be "
+                                       f"normalised: {runner.failed[(0.0, 0.0)]}")
             # sweep d outwards, a batch of `workers` distances at a time, at the current angles
             k = 0
             reached_streak = 0
@@ -663,15 +808,21 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                 bar.refresh()
                 points.update(runner.run([(d, a) for d in chunk for a in sim_angles]))
                 for d in chunk:
+                    if any((d, a) in runner.failed for a in sim_angles):
+                        reached_streak = 0  # no data here: the walk goes on outwards
+                        continue
                     used.append(d)
                     _, grids, _ = _psi_grid(points, [d], sim_angles)
                     reached = bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance))
                     reached_streak = reached_streak + 1 if reached else 0
-                    if stop_early and reached_streak >= 2 and len(used) >= 3:
+                    if reached_streak >= 2 and len(used) >= 3:
                         break
                 k += len(chunk)
-                if stop_early and reached_streak >= 2 and len(used) >= 3:
+                if reached_streak >= 2 and len(used) >= 3:
                     break
+            if len(used) < 2:
+                raise CalibrationError(f"fewer than two distances have data ({len(runner.failed)} points failed; "
+                                       f"first: {_failure_text(runner.failed)})")
             say(f"distances {used[0]:g}..{used[-1]:g} µm ({len(used)} nodes)"
                 f"{'; psi reached 1' if reached_streak >= 2 else ''}")
             # refine alpha by bisection while the coarser map mispredicts the midpoints
@@ -688,6 +839,10 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                 bar.refresh()
                 points.update(runner.run([(d, a) for d in used for a in new_sim]))
                 sim_angles = sorted(sim_angles + new_sim)
+                used = [d for d in used if all((d, a) in points for a in sim_angles)]  # drop failed rows
+                if len(used) < 2:
+                    raise CalibrationError(f"fewer than two distances have data at every angle "
+                                           f"({_failure_text(runner.failed)})")
                 angles_new, grids_new, _ = _psi_grid(points, used, sim_angles)
                 mids = [a for a in angles_new if a not in angles]
                 cols = [list(angles_new).index(a) for a in mids]
@@ -697,7 +852,12 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                 say(f"alpha step {step:g}° -> {step / 2:g}°: midpoints mispredicted by up to {err:.3g}")
                 if err <= tolerance:
                     break
+            failed = [{"d_um": d, "alpha_sim_deg": a, "reason": why} for (d, a), why in sorted(runner.failed.items())]
+            for f in failed:
+                say(f"warning: point d = {f['d_um']:g} µm, alpha_sim = {f['alpha_sim_deg']:g} deg failed "
+                    f"({f['reason']}); the map has no node there")
             stats = {"computed": len(runner.computed), "from_cache": len(runner.from_cache),
+                     "duplicated": len(runner.duplicated), "failed_points": failed,
                      "computed_keys": list(runner.computed),
                      "solver_wall_time_s_per_point": (float(np.median(runner.wall_times_s))
                                                       if runner.wall_times_s else None),
@@ -732,6 +892,11 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
              f"{alpha_err if alpha_err is None else round(alpha_err, 4)}; tolerance {tolerance}")
     if invariance["why"]:
         notes += "; " + invariance["why"]
+    if stats["failed_points"]:
+        notes += ("; NO DATA at " + ", ".join(f"d = {f['d_um']:g} um, alpha_sim {f['alpha_sim_deg']:g} deg "
+                                              f"({f['reason']})" for f in stats["failed_points"])
+                  + ": the solver failed there, those distances are not nodes (interpolated across, or outside "
+                    "the map when at its ends)")
     if unresolved:
         notes += (f"; left out {', '.join(unresolved)}: at the largest distance, where psi_Mis is within the "
                   f"tolerance of 1, they still deviate from 1 by up to "
@@ -759,6 +924,41 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         "wall_time_s": time.perf_counter() - started, "scheduler": scheduler, "workers": workers, "mpi_processes": mpi_processes, **stats,
     }
     return Calibration(pair_map, isolated, record)
+
+
+def check_options(*, dim: int, mesh: str | None, fidelity: str, tolerance: float,
+                  distances_um: Sequence[float] | None = None) -> None:
+    """Check calibration options before any work (also where a calibration may only be needed later).
+
+    One :class:`CalibrationError` naming the option, what it was and what is expected.
+    """
+    from core.scene import MESH_LEVELS, Fidelity, ProblemError
+
+    if mesh is not None and mesh not in MESH_LEVELS[dim]:
+        raise CalibrationError(f"--mesh {mesh!r} is not a mesh level; expected one of {', '.join(MESH_LEVELS[dim])}")
+    if fidelity != "auto":
+        try:
+            Fidelity.parse(fidelity)
+        except ProblemError as exc:
+            raise CalibrationError(f"--fidelity {fidelity!r}: {exc}; or auto") from None
+    if not (isinstance(tolerance, (int, float)) and 0 < tolerance < 0.5):
+        raise CalibrationError(f"--tolerance must lie in (0, 0.5) (an allowed error of psi), got {tolerance!r}")
+    if distances_um is not None:
+        values = [float(d) for d in distances_um]
+        if len(values) < 2:
+            raise CalibrationError(f"--distances-um needs at least two distances, got {values}")
+        if not all(math.isfinite(d) and d > 0 for d in values):
+            raise CalibrationError(f"--distances-um must be positive finite distances in µm, got {values}")
+        repeated = sorted({d for d in values if values.count(d) > 1})
+        if repeated:
+            raise CalibrationError(f"--distances-um lists {repeated[0]:g} µm twice; expected distinct distances")
+
+
+def _failure_text(failed: Mapping[tuple[float, float], str]) -> str:
+    if not failed:
+        return "none failed"
+    (d, a), why = next(iter(sorted(failed.items())))
+    return f"d = {d:g} µm, alpha_sim = {a:g} deg: {why}"
 
 
 def estimate_points(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = None,

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cellmap.jsonable import to_jsonable
-from cellmap.atomicio import atomic_path, write_text_atomic
+from core.jsonable import to_jsonable
+from core.atomicio import atomic_path, atomic_paths, write_text_atomic
 
 CELL_COLUMNS = (
     "id", "x_um", "y_um", "area_um2", "radius_um", "major_axis_um", "minor_axis_um", "orientation_deg",
@@ -260,9 +260,10 @@ def write_cells_csv(cells: pd.DataFrame, path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     sidecar = path.with_name(path.name + ".json")
-    with atomic_path(path) as tmp:
+    with atomic_paths([path, sidecar]) as (tmp, tmp_sidecar):  # both or neither
         cells.to_csv(tmp, index=False, float_format="%.8g")
-    write_text_atomic(sidecar, json.dumps(to_jsonable(cells.attrs), indent=1, sort_keys=True) + "\n")
+        tmp_sidecar.write_text(json.dumps(to_jsonable(cells.attrs), indent=1, sort_keys=True) + "\n",
+                               encoding="utf-8")
     return sidecar
 
 
@@ -281,10 +282,22 @@ def read_cells_csv(path: str | os.PathLike) -> pd.DataFrame:
     # A float written as "13" reads back as an integer; the measured columns are floats.
     for column in CELL_COLUMNS[1:-1]:
         if column in cells.columns:
-            cells[column] = cells[column].astype(float)
+            try:
+                cells[column] = cells[column].astype(float)
+            except (ValueError, TypeError):
+                raise ValueError(f"the cell table {path.name}: column {column} holds a value that is not a "
+                                 "number") from None
     sidecar = path.with_name(path.name + ".json")
     if sidecar.is_file():
-        cells.attrs.update(json.loads(sidecar.read_text(encoding="utf-8")))
+        try:
+            attrs = json.loads(sidecar.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+            reason = getattr(exc, "msg", None) or type(exc).__name__
+            raise ValueError(f"cannot read the table's sidecar {sidecar.name}: {reason}; expected the JSON "
+                             "object that `cellmap segment` writes (or remove it)") from None
+        if not isinstance(attrs, dict):
+            raise ValueError(f"the table's sidecar {sidecar.name} must be a JSON object, got {type(attrs).__name__}")
+        cells.attrs.update(attrs)
     return cells
 
 

@@ -528,7 +528,7 @@ def save_model(model: PhaseModel, path: str | os.PathLike, *, extra: dict | None
     """
     import joblib
 
-    from cellmap.atomicio import atomic_path
+    from core.atomicio import atomic_path
 
     path = Path(path)
     buffer = io.BytesIO()

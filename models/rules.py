@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from models.critical import DEFAULT_THRESHOLD, _check_threshold, critical_area
+from models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
 from models.errors import LayoutError, ModelError
 from models.pair_map import PairMap
 
@@ -101,6 +101,10 @@ class InfluenceResult:
         return np.where(self.influenced, "influenced", "isolated")
 
 
+#: Largest |x| or |y| of a cell (µm): 1 km, far beyond any flow chamber; beyond it distances lose their digits.
+MAX_COORDINATE_UM = 1e9
+
+
 def _validate_positions(positions_um) -> np.ndarray:
     pts = np.asarray(positions_um, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2:
@@ -110,6 +114,11 @@ def _validate_positions(positions_um) -> np.ndarray:
     if not np.all(np.isfinite(pts)):
         row = int(np.flatnonzero(~np.isfinite(pts).all(axis=1))[0])
         raise LayoutError(f"cell position in row {row} is NaN or infinite")
+    too_far = np.abs(pts) > MAX_COORDINATE_UM
+    if too_far.any():
+        row = int(np.flatnonzero(too_far.any(axis=1))[0])
+        raise LayoutError(f"cell position in row {row} ({pts[row, 0]:.6g}, {pts[row, 1]:.6g}) lies beyond "
+                          f"±{MAX_COORDINATE_UM:g} µm (1 km); expected positions in µm")
     return pts
 
 
@@ -137,9 +146,13 @@ class _PairEvaluator:
     """psi for both directions of undirected pairs (i, j), in chunks on a small thread pool."""
 
     def __init__(self, pts: np.ndarray, pair_map: PairMap, flow_angle_deg: float, measurand: str,
-                 workers: int) -> None:
+                 workers: int, radius_scale: np.ndarray | None = None, family=None,
+                 reynolds: float | None = None) -> None:
         self.pts = pts
         self.map = pair_map
+        self.radius_scale = radius_scale  # each cell's footprint radius over the map's, or None
+        self.family = family  # a PairMapFamily read at each pair's own Re, or None
+        self.reynolds = reynolds  # the scene's Re at the map's footprint radius
         self.flow_unit = (np.cos(np.radians(flow_angle_deg)), np.sin(np.radians(flow_angle_deg)))
         self.measurand = measurand
         self.workers = max(1, int(workers))
@@ -148,11 +161,18 @@ class _PairEvaluator:
         dx = self.pts[j, 0] - self.pts[i, 0]
         dy = self.pts[j, 1] - self.pts[i, 1]
         d = np.sqrt(dx * dx + dy * dy)
+        r_pair = None
+        if self.radius_scale is not None:  # the map in units of the pair's mean footprint radius
+            r_pair = 0.5 * (self.radius_scale[i] + self.radius_scale[j])
+            d = d / r_pair
         # direction from the observed cell i to its neighbour j against the flow, folded to 0..180° by
         # the mirror symmetry: atan2(|cross|, dot) is accurate at 0° and 180° (aligned rows)
         fx, fy = self.flow_unit
         folded = np.degrees(np.arctan2(np.abs(fx * dy - fy * dx), fx * dx + fy * dy))
         # seen from j, the neighbour i lies at alpha + 180°, whose folded angle is 180° - folded
+        if self.family is not None and r_pair is not None:  # Re ∝ r² at the scene's shear rate
+            return self.family.evaluate_both_directions(d, folded, self.reynolds * r_pair * r_pair, self.measurand,
+                                                        beyond=beyond)
         return self.map.evaluate_both_directions(d, folded, self.measurand, beyond=beyond)
 
     def stream(self, i: np.ndarray, j: np.ndarray, consume: Callable, beyond: str = "raise") -> None:
@@ -507,10 +527,44 @@ def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_m
                           "never extrapolates")
 
 
+def _radius_scale(radii_um, pair_map: PairMap, n: int) -> np.ndarray | None:
+    """Each cell's footprint radius over the map's, checked; None without radii."""
+    if radii_um is None:
+        return None
+    radii = np.asarray(radii_um, dtype=float)
+    if radii.shape != (n,):
+        raise ModelError(f"radii_um must hold one radius per cell ({n}), got shape {radii.shape}")
+    if not np.all(np.isfinite(radii)) or np.any(radii <= 0):
+        raise ModelError("radii_um must be positive and finite (µm)")
+    if pair_map.footprint_radius_um is None:
+        raise ModelError("cells of their own sizes need a pair map that records its footprint_radius_um")
+    return radii / float(pair_map.footprint_radius_um)
+
+
+def _check_min_scaled_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_map: PairMap,
+                               scale: np.ndarray) -> None:
+    """LayoutError when a pair, in units of its mean radius, is closer than the map's smallest distance."""
+    limit = pair_map.d_min_um * (1 - 1e-9)
+    close = tree.query_pairs(limit * float(scale.max()), output_type="ndarray")
+    if not close.size:
+        return
+    d = np.hypot(*(pts[close[:, 1]] - pts[close[:, 0]]).T)
+    r_pair = 0.5 * (scale[close[:, 0]] + scale[close[:, 1]])
+    bad = d / r_pair < limit
+    if np.any(bad):
+        a, b = close[bad][0]
+        r_um = float(pair_map.footprint_radius_um)
+        raise LayoutError(f"cells in rows {rows[a]} and {rows[b]} are {float(np.hypot(*(pts[b] - pts[a]))):.4g} µm apart "
+                          f"with footprint radii {scale[a] * r_um:.4g} and {scale[b] * r_um:.4g} µm: closer in units of "
+                          f"radius than the pair map's smallest distance ({pair_map.d_min_um:g} µm at {r_um:g} µm, "
+                          f"{int(bad.sum())} such pairs); the map never extrapolates")
+
+
 def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
-              progress: Callable[[str], None] | None = None, state: bool = True) -> InfluenceResult:
+              progress: Callable[[str], None] | None = None, state: bool = True,
+              radii_um=None, reynolds: float | None = None, critical: CriticalArea | None = None) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -540,6 +594,20 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         Also find every cell's neighbours inside its critical area (``n_relevant``, ``influenced``). Only
         ``rules=("nearest",)`` can skip it (``state=False``: both fields are None), saving the pass over all
         pairs within the critical radius.
+    radii_um : array (n,), optional
+        Each cell's footprint radius (µm), for cells that differ from the map's (crowded cells with
+        footprints limited by their neighbours, or another cell size). A pair is then looked up at the same
+        distance in units of radius, d · r_map / r_pair, with r_pair the mean radius of its two cells and
+        r_map the map's ``footprint_radius_um``: the map read as the dimensionless ψ(d/r, α) of its shape.
+        That is exact when the flow has the map's Reynolds number at the cell's size (the caller's to
+        check); without ``radii_um`` every cell is the map's own.
+    reynolds : float, optional
+        With a :class:`~models.family.PairMapFamily` as ``pair_map``: the scene's cell Reynolds number at the
+        family's footprint radius. Each pair is then read at its own Re, reynolds · (r_pair / r_map)², so
+        crowded (smaller) cells are read at their lower Re.
+    critical : CriticalArea, optional
+        The critical area of ``pair_map`` at ``threshold`` for ``measurand``, when the caller has it already
+        (it is computed otherwise; not with a family of maps).
 
     Examples
     --------
@@ -548,6 +616,13 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     >>> r.psi["nearest"].round(4).tolist()   # psi_ante(20), psi_post(20) psi_ante(20), psi_post(20)
     [0.925, 0.6475, 0.7]
     """
+    from models.family import PairMapFamily
+
+    family = None
+    if isinstance(pair_map, PairMapFamily):
+        if reynolds is None:
+            raise ModelError("a family of pair maps needs the scene's reynolds number")
+        family, pair_map = pair_map, pair_map.at(reynolds)
     pts_in = _validate_positions(positions_um)
     threshold = _check_threshold(threshold)
     if not np.isfinite(flow_angle_deg):
@@ -557,6 +632,10 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         raise ModelError(f"unknown rule {unknown[0]!r}; expected one of {', '.join(RULES)}")
     if measurand not in pair_map.psi:
         raise ModelError(f"the pair map has no {measurand!r}; it holds {', '.join(pair_map.measurands)}")
+    if critical is not None and critical.threshold != threshold:
+        raise ModelError(f"the critical area given is for threshold {critical.threshold}, not {threshold}")
+    if critical is not None and family is not None:
+        raise ModelError("a family of pair maps is read at the scene's Re: its critical area is computed here")
     notes: list[str] = []
     step = progress or (lambda stage: None)
     step("layout")
@@ -574,9 +653,17 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     m = pts.shape[0]
     if m < rep.size:
         tree = cKDTree(pts)
-    _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
-                        np.inf if knn is None else knn[2])
-    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers)
+    scale = _radius_scale(radii_um, pair_map, rep.size)
+    reach_factor = 1.0
+    if scale is None:
+        _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
+                            np.inf if knn is None else knn[2])
+    else:
+        scale = scale[unique_rows]
+        reach_factor = float(scale.max())
+        _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
+    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers, scale, family, reynolds)
+    beyond_reach = "raise" if scale is None else "nan"  # scaled pairs found within reach may lie beyond the map
     psi_u: dict[str, np.ndarray] = {}
     nb_u: dict[str, Neighbours] = {}
     needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
@@ -590,9 +677,11 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     step("pairs")
     n_relevant = None
     if needs_pairs:
-        area = critical_area(pair_map, threshold=threshold, measurand=measurand)
-        crit_radius = min(pair_map.d_max_um, area.d_crit_max_um * 1.05)
-        radius = pair_map.d_max_um if "product" in rules else crit_radius
+        area = critical if critical is not None else critical_area(pair_map, threshold=threshold, measurand=measurand)
+        # pairs at their own Re may reach further than the scene's critical area: visit all within the map
+        crit_radius = (pair_map.d_max_um if family is not None and scale is not None
+                       else min(pair_map.d_max_um, area.d_crit_max_um * 1.05)) * reach_factor
+        radius = pair_map.d_max_um * reach_factor if "product" in rules else crit_radius
         pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
         i, j = pairs[:, 0], pairs[:, 1]
         want_product = "product" in rules
@@ -629,7 +718,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
                 crit["j_f"].append(jj[rf])
                 crit["i_b"].append(ii[rb])
 
-        evaluate.stream(i, j, consume)
+        evaluate.stream(i, j, consume, beyond=beyond_reach)
 
         def cat(parts, dtype):
             return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
