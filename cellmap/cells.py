@@ -19,8 +19,9 @@ import numpy as np
 
 from core.scene import ParameterError
 
-#: Ways to find cells: segmented here (``auto``, ``nuclei``, ``phase``) or imported (``labels``, ``points``).
-SEGMENTED = ("auto", "nuclei", "phase")
+#: Ways to find cells: segmented here (``auto``, ``nuclei``, ``phase`` (the learned model), ``phase-classical``)
+#: or imported (``labels``, ``points``).
+SEGMENTED = ("auto", "nuclei", "phase", "phase-classical")
 IMPORTED = ("labels", "points")
 
 
@@ -36,7 +37,8 @@ class FoundCells:
     table: Any  # pandas.DataFrame (cellmap.measure.measure_cells, cellmap.importers.import_points)
 
 
-def find_cells(image, *, method: str = "auto", import_path: str | os.PathLike | None = None) -> FoundCells:
+def find_cells(image, *, method: str = "auto", import_path: str | os.PathLike | None = None,
+               model: str | os.PathLike | None = None) -> FoundCells:
     """Segment ``image`` (a :class:`~cellmap.imageio.MicroscopyImage`), or import its cells, and measure them.
 
     Parameters
@@ -47,6 +49,8 @@ def find_cells(image, *, method: str = "auto", import_path: str | os.PathLike | 
         of centroids (see :func:`cellmap.importers.import_points`); otherwise :func:`cellmap.segmentation.segment`.
     import_path : path, optional
         The labels or points file (only for the imported methods).
+    model : path, optional
+        For ``phase`` and ``auto``: a model made by ``cellmap train`` (default: the shipped one for ``phase``).
     """
     from cellmap.measure import measure_cells
 
@@ -71,7 +75,7 @@ def find_cells(image, *, method: str = "auto", import_path: str | os.PathLike | 
     else:
         from cellmap.segmentation import segment
 
-        result = segment(image.data, method=method, pixel_size_um=px)
+        result = segment(image.data, method=method, pixel_size_um=px, model=model)
         labels, found = result.labels, (result.method, result.reason, dict(result.settings))
     return FoundCells(labels, *found, measure_cells(labels, pixel_size_um=px))
 

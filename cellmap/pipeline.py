@@ -73,8 +73,10 @@ class AnalysisSettings:
         Overrides the file's calibration.
     channel, z, frame : int, optional
         The image plane (see :func:`cellmap.imageio.read_image`).
-    method : {"auto", "nuclei", "phase"}
-        Segmentation method.
+    method : {"auto", "nuclei", "phase", "phase-classical"}
+        Segmentation method (``phase``: the learned model).
+    model : str, optional
+        For ``phase`` and ``auto``: a model made by ``cellmap train``; default the shipped one for ``phase``.
     flow_angle_deg : float
         Flow direction, counterclockwise from the image's rightward axis as displayed.
     inflow : Inflow
@@ -101,6 +103,7 @@ class AnalysisSettings:
     z: int | None = None
     frame: int | None = None
     method: str = "auto"
+    model: str | None = None
     flow_angle_deg: float = 0.0
     inflow: Inflow = DEFAULT_INFLOW
     shape: str = "hemisphere"
@@ -165,13 +168,15 @@ def pair_data_request(settings: AnalysisSettings):
 # ----------------------------------------------------------------------------------------------------
 
 
-def find_cells(image, *, method: str, name: str = "the image"):
+def find_cells(image, *, method: str, name: str = "the image", model: str | None = None):
     """Segment ``image`` and measure its cells (:func:`cellmap.cells.find_cells`); none found is an error."""
     from cellmap.cells import find_cells as find
 
     if method not in SEGMENTED:
         raise AnalyzeError(f"method must be one of {', '.join(SEGMENTED)}, got {method!r}", parameters=("method",))
-    cells = find(image, method=method)
+    if model is not None and method not in ("auto", "phase"):
+        raise AnalyzeError(f"a model is for method phase or auto, not {method}", parameters=("model",))
+    cells = find(image, method=method, model=model)
     if len(cells.table) == 0:
         raise AnalyzeError(f"no cells found in {name} by {cells.method} ({cells.reason})")
     return cells
@@ -615,7 +620,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
     image = read_image(image_path, channel=settings.channel, z=settings.z, frame=settings.frame,
                        pixel_size_um=settings.pixel_size_um)
     clock.lap("read")
-    cells = find_cells(image, method=settings.method, name=Path(image_path).name)
+    cells = find_cells(image, method=settings.method, name=Path(image_path).name, model=settings.model)
     clock.lap("segment_measure")
     pair_data = find_pair_data(wanted, settings, say=say)
     warnings = [w for w in [pair_data_warning(pair_data)] if w]
