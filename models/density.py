@@ -250,6 +250,17 @@ class LocalDensity:
     at_border: np.ndarray
 
 
+def _layout_and_field(positions_um, bounds_um) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """Cell centres as a checked (n, 2) array and the field bounds as four floats (x0, y0, x1, y1)."""
+    pts = np.asarray(positions_um, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] == 0 or not np.all(np.isfinite(pts)):
+        raise ModelError(f"positions must be a non-empty (n, 2) array of finite µm, got shape {pts.shape}")
+    x0, y0, x1, y1 = (float(v) for v in bounds_um)
+    if not (x1 > x0 and y1 > y0):
+        raise ModelError(f"field bounds must be (x_min, y_min, x_max, y_max) with max > min, got {bounds_um!r}")
+    return pts, (x0, y0, x1, y1)
+
+
 def nearest_neighbour_density(positions_um, bounds_um, *, k: int = 4) -> LocalDensity:
     """Local density of every cell from its ``k`` nearest neighbours: 1 / d̄², d̄ their mean distance.
 
@@ -268,12 +279,7 @@ def nearest_neighbour_density(positions_um, bounds_um, *, k: int = 4) -> LocalDe
     """
     from scipy.spatial import cKDTree
 
-    pts = np.asarray(positions_um, dtype=float)
-    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] == 0 or not np.all(np.isfinite(pts)):
-        raise ModelError(f"positions must be a non-empty (n, 2) array of finite µm, got shape {pts.shape}")
-    x0, y0, x1, y1 = (float(v) for v in bounds_um)
-    if not (x1 > x0 and y1 > y0):
-        raise ModelError(f"field bounds must be (x_min, y_min, x_max, y_max) with max > min, got {bounds_um!r}")
+    pts, (x0, y0, x1, y1) = _layout_and_field(positions_um, bounds_um)
     n = pts.shape[0]
     if n <= k:
         area = np.full(n, (x1 - x0) * (y1 - y0) / n)
@@ -311,12 +317,7 @@ def local_density(positions_um, bounds_um) -> LocalDensity:
     """
     from scipy.spatial import Voronoi
 
-    pts = np.asarray(positions_um, dtype=float)
-    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] == 0 or not np.all(np.isfinite(pts)):
-        raise ModelError(f"positions must be a non-empty (n, 2) array of finite µm, got shape {pts.shape}")
-    x0, y0, x1, y1 = (float(v) for v in bounds_um)
-    if not (x1 > x0 and y1 > y0):
-        raise ModelError(f"field bounds must be (x_min, y_min, x_max, y_max) with max > min, got {bounds_um!r}")
+    pts, (x0, y0, x1, y1) = _layout_and_field(positions_um, bounds_um)
     tol = 1e-9 * max(x1 - x0, y1 - y0)
     if np.any(pts[:, 0] < x0 - tol) or np.any(pts[:, 0] > x1 + tol) or np.any(pts[:, 1] < y0 - tol) \
             or np.any(pts[:, 1] > y1 + tol):
