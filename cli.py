@@ -967,8 +967,12 @@ def _add_analyze_command(sub) -> None:
     an.add_argument("--cell-radius-um", type=_positive_float, metavar="R",
                     help="footprint radius of every cell (µm) for the dense-layer check")
     an.add_argument("--young-pa", type=_positive_float, default=10e3, metavar="E", help="Young's modulus (Pa)")
-    an.add_argument("--method", choices=["auto", "nuclei", "phase", "phase-classical"], default="auto",
-                    help="segmentation method (phase: the learned phase-contrast model)")
+    an.add_argument("--method", choices=["auto", "nuclei", "phase", "phase-classical", "labels", "points"],
+                    default="auto", help="segmentation method (phase: the learned phase-contrast model); labels/points "
+                    "take the cells of another tool from --import FILE")
+    an.add_argument("--import", dest="import_path", metavar="FILE",
+                    help="for --method labels: an instance label image (Cellpose, StarDist, Fiji, napari); "
+                    "for --method points: a CSV with x_um,y_um or x_px,y_px [,id, radius_um|radius_px]")
     an.add_argument("--model", metavar="MODEL",
                     help="for --method phase or auto: a model made by `cellmap train` (default: the shipped one)")
     an.add_argument("--rule", choices=["critical", "nearest", "product", "density"], default="critical",
@@ -996,7 +1000,7 @@ def _run_analyze(args) -> int:
 
     settings = AnalysisSettings(
         pixel_size_um=args.pixel_size_um, channel=args.channel, z=args.z, frame=args.frame, method=args.method,
-        model=args.model, flow_angle_deg=args.flow_angle_deg, inflow=_inflow_from_args(args), shape=args.shape,
+        import_path=args.import_path, model=args.model, flow_angle_deg=args.flow_angle_deg, inflow=_inflow_from_args(args), shape=args.shape,
         cell_radius_um=args.cell_radius_um, young_pa=args.young_pa, rule=args.rule, threshold=args.threshold,
         no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance, fidelity=args.fidelity,
         mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers)

@@ -66,18 +66,27 @@ def find_cells(image, *, method: str = "auto", import_path: str | os.PathLike | 
         table = import_points(import_path, pixel_size_um=px, image_shape=shape)
         labels = points_to_labels(table, image_shape=shape, pixel_size_um=px) if table["radius_um"].notna().any() \
             else None
-        return FoundCells(labels, "points", f"centroids imported from {Path(import_path).name}", {}, table)
+        return FoundCells(labels, "points", f"centroids imported from {Path(import_path).name}",
+                          _import_record(import_path), table)
     if method == "labels":
         from cellmap.importers import import_labels
 
         labels = import_labels(import_path, shape=shape)
-        found = ("labels", f"instance labels imported from {Path(import_path).name}", {})
+        found = ("labels", f"instance labels imported from {Path(import_path).name}", _import_record(import_path))
     else:
         from cellmap.segmentation import segment
 
         result = segment(image.data, method=method, pixel_size_um=px, model=model)
         labels, found = result.labels, (result.method, result.reason, dict(result.settings))
     return FoundCells(labels, *found, measure_cells(labels, pixel_size_um=px))
+
+
+def _import_record(import_path) -> dict[str, str]:
+    """The imported file and its SHA-256, so that a run records exactly which cells it was given."""
+    import hashlib
+
+    return {"import_path": str(Path(import_path).resolve()),
+            "import_sha256": hashlib.sha256(Path(import_path).read_bytes()).hexdigest()}
 
 
 def segment_table(image, cells: FoundCells, *, critical_radius_um: float | None = None,

@@ -73,8 +73,11 @@ class AnalysisSettings:
         Overrides the file's calibration.
     channel, z, frame : int, optional
         The image plane (see :func:`cellmap.imageio.read_image`).
-    method : {"auto", "nuclei", "phase", "phase-classical"}
-        Segmentation method (``phase``: the learned model).
+    method : {"auto", "nuclei", "phase", "phase-classical", "labels", "points"}
+        Segmentation method (``phase``: the learned model), or cells made elsewhere: ``labels`` (an instance
+        label image) and ``points`` (a centroid CSV), read from ``import_path``.
+    import_path : str, optional
+        The labels or points file of ``method="labels"`` / ``"points"`` (Cellpose, StarDist, Fiji, napari).
     model : str, optional
         For ``phase`` and ``auto``: a model made by ``cellmap train``; default the shipped one for ``phase``.
     flow_angle_deg : float
@@ -103,6 +106,7 @@ class AnalysisSettings:
     z: int | None = None
     frame: int | None = None
     method: str = "auto"
+    import_path: str | None = None
     model: str | None = None
     flow_angle_deg: float = 0.0
     inflow: Inflow = DEFAULT_INFLOW
@@ -125,6 +129,10 @@ class AnalysisSettings:
                                parameters=("rule",))
         if not isinstance(self.inflow, Inflow):
             raise AnalyzeError(f"inflow must be an Inflow, got {type(self.inflow).__name__}", parameters=("inflow",))
+        if (self.method in ("labels", "points")) != (self.import_path is not None):
+            raise AnalyzeError("method labels or points reads its cells from import_path, and import_path is only "
+                               f"for those (method {self.method}, import_path {self.import_path})",
+                               parameters=("method", "import_path"))
 
     @property
     def pair_shape(self) -> str:
@@ -168,15 +176,18 @@ def pair_data_request(settings: AnalysisSettings):
 # ----------------------------------------------------------------------------------------------------
 
 
-def find_cells(image, *, method: str, name: str = "the image", model: str | None = None):
-    """Segment ``image`` and measure its cells (:func:`cellmap.cells.find_cells`); none found is an error."""
-    from cellmap.cells import find_cells as find
+def find_cells(image, *, method: str, name: str = "the image", model: str | None = None,
+               import_path: str | None = None):
+    """Segment ``image`` and measure its cells, or import them (:func:`cellmap.cells.find_cells`); none found is
+    an error."""
+    from cellmap.cells import IMPORTED, find_cells as find
 
-    if method not in SEGMENTED:
-        raise AnalyzeError(f"method must be one of {', '.join(SEGMENTED)}, got {method!r}", parameters=("method",))
+    if method not in SEGMENTED + IMPORTED:
+        raise AnalyzeError(f"method must be one of {', '.join(SEGMENTED + IMPORTED)}, got {method!r}",
+                           parameters=("method",))
     if model is not None and method not in ("auto", "phase"):
         raise AnalyzeError(f"a model is for method phase or auto, not {method}", parameters=("model",))
-    cells = find(image, method=method, model=model)
+    cells = find(image, method=method, model=model, import_path=import_path)
     if len(cells.table) == 0:
         raise AnalyzeError(f"no cells found in {name} by {cells.method} ({cells.reason})")
     return cells
@@ -374,6 +385,10 @@ def footprints(cells, *, shape: str, cell_radius_um: float | None, method: str) 
         return Footprints(np.full(n, float(cell_radius_um)), "user (--cell-radius-um)")
     if shape == "auto":
         radii = cells["radius_um"].to_numpy(float)
+        if not np.isfinite(radii).all():
+            raise AnalyzeError("shape auto takes the footprints from the cells' radii, and the imported points have "
+                               "none (give radius_um or radius_px, cell_radius_um, or a shape preset)",
+                               parameters=("shape", "cell_radius_um"))
         if method == "nuclei":
             source = ("segmented outlines of nuclei (--shape auto): a nuclei image gives positions, not "
                       "footprints; the cells are larger than these radii (give --cell-radius-um)")
@@ -620,7 +635,8 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
     image = read_image(image_path, channel=settings.channel, z=settings.z, frame=settings.frame,
                        pixel_size_um=settings.pixel_size_um)
     clock.lap("read")
-    cells = find_cells(image, method=settings.method, name=Path(image_path).name, model=settings.model)
+    cells = find_cells(image, method=settings.method, name=Path(image_path).name, model=settings.model,
+                       import_path=settings.import_path)
     clock.lap("segment_measure")
     pair_data = find_pair_data(wanted, settings, say=say)
     warnings = [w for w in [pair_data_warning(pair_data)] if w]
