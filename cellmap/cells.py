@@ -120,14 +120,25 @@ def evaluate_cells(cells: FoundCells, ground_truth_path: str | os.PathLike) -> d
 
 
 def write_labels_tiff(path: str | os.PathLike, labels: np.ndarray, pixel_size_um: float) -> None:
-    """Labels as uint16 (or uint32 past 65535 cells) with the pixel size in the resolution tags (cm)."""
+    """Labels as an ImageJ TIFF that Fiji's own reader and napari open as they are, calibrated in µm.
+
+    ImageJ-style (one plane in strips, never tiles: ImageJ's reader refuses tiled files), deflate-compressed
+    (ImageJ reads it; label images shrink ~50x), the pixel size in µm both in the ImageJ calibration
+    (``unit=um``) and in the resolution tags (pixels per µm). ImageJ images are 8, 16 or 32-bit float:
+    uint16 up to 65535 cells, else float32, which holds every id up to 2**24 exactly (MorphoLibJ does the
+    same); more cells than that are an error.
+    """
     import tifffile
 
     from core.atomicio import atomic_path
 
-    dtype = np.uint16 if int(labels.max(initial=0)) <= np.iinfo(np.uint16).max else np.uint32
-    per_cm = 1e4 / pixel_size_um
+    top = int(labels.max(initial=0))
+    if top > 1 << 24:
+        raise ParameterError(f"{top} labels do not fit an ImageJ TIFF (at most 2**24 = 16777216 ids)",
+                             parameters=("labels",))
+    dtype = np.uint16 if top <= np.iinfo(np.uint16).max else np.float32
+    per_um = 1.0 / float(pixel_size_um)
     with atomic_path(path, suffix=".tif") as tmp:
-        # Deflate at level 1: label images shrink ~50x and every TIFF reader (Fiji too) opens it.
-        tifffile.imwrite(tmp, labels.astype(dtype), resolution=(per_cm, per_cm), resolutionunit="CENTIMETER",
-                         compression="zlib", compressionargs={"level": 1}, tile=(512, 512))
+        tifffile.imwrite(tmp, labels.astype(dtype), imagej=True, resolution=(per_um, per_um),
+                         metadata={"unit": "um", "axes": "YX"}, compression="zlib",
+                         compressionargs={"level": 1})

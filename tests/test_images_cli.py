@@ -57,18 +57,43 @@ def test_segment_labels_writes_table_sidecar_and_labels(scene, capsys):
     assert written.dtype == np.uint16 and written.shape == labels.shape
     np.testing.assert_array_equal(written > 0, labels > 0)
     back = read_image(out / "labels.tif")  # the pixel size travels with the labels
-    assert back.pixel_size_um == pytest.approx(PX) and back.pixel_size_source == "resolution-tags"
+    assert back.pixel_size_um == pytest.approx(PX) and back.pixel_size_source == "imagej"
     assert sorted(p.name for p in out.iterdir()) == ["cells.csv", "cells.csv.json", "labels.tif"]
 
 
-def test_labels_out_switches_to_uint32_past_65535_cells(tmp_path):
+def test_labels_out_switches_to_float32_past_65535_cells_and_reads_back_exactly(tmp_path):
     labels = np.arange(300 * 300, dtype=np.int32).reshape(300, 300)
     from cellmap.cells import write_labels_tiff
+    from cellmap.importers import import_labels
 
     write_labels_tiff(tmp_path / "many.tif", labels, 0.5)
     written = tifffile.imread(tmp_path / "many.tif")
-    assert written.dtype == np.uint32
+    assert written.dtype == np.float32  # ImageJ has no 32-bit integer images; float32 is exact to 2**24
     np.testing.assert_array_equal(written, labels)
+    np.testing.assert_array_equal(import_labels(tmp_path / "many.tif"), labels)  # 0..n-1 is already sequential
+
+
+def test_labels_out_is_an_imagej_tiff_calibrated_in_um(tmp_path):
+    from cellmap.cells import write_labels_tiff
+
+    labels = np.zeros((700, 600), dtype=np.int32)
+    labels[100:200, 50:80] = 3
+    labels[600:690, 500:590] = 70000 - 1
+    write_labels_tiff(tmp_path / "l.tif", labels[:, :], 0.645)
+    with tifffile.TiffFile(tmp_path / "l.tif") as tif:
+        page = tif.pages[0]
+        assert tif.is_imagej and tif.imagej_metadata["unit"] == "um"
+        assert not page.is_tiled and len(tif.pages) == 1  # ImageJ's own reader refuses tiled TIFFs
+        assert page.compression in (1, 8)  # none or Adobe deflate: both read by ImageJ
+        num, den = page.tags["XResolution"].value
+        assert num / den == pytest.approx(1 / 0.645)  # pixels per µm, as ImageJ writes them
+        num, den = page.tags["YResolution"].value
+        assert num / den == pytest.approx(1 / 0.645)
+        assert page.shape == labels.shape
+        np.testing.assert_array_equal(page.asarray(), labels)
+    with pytest.raises(ValueError, match="2\\*\\*24"):
+        write_labels_tiff(tmp_path / "huge.tif", np.full((2, 2), (1 << 24) + 1), 0.5)
+    assert not (tmp_path / "huge.tif").exists()
 
 
 def test_segment_points_and_evaluation_against_itself(scene, capsys):
