@@ -403,7 +403,8 @@ def _add_image_commands(sub, bench_sub) -> None:
                      "for --method points: a CSV with x_um,y_um or x_px,y_px [,id, radius_um|radius_px]")
     _add_plane_arguments(seg)
     seg.add_argument("-o", "--output", metavar="CELLS.csv",
-                     help="cell table to write (and CELLS.csv.json with its metadata)")
+                     help="cell table to write, CSV or (CELLS.parquet, needs pyarrow) Parquet, and CELLS.csv.json "
+                     "with its metadata")
     seg.add_argument("--labels-out", metavar="LABELS.tif",
                      help="write the instance labels as a uint16/uint32 TIFF of the image's shape")
     seg.add_argument("--evaluate", metavar="GT_LABELS",
@@ -552,6 +553,10 @@ def _run_segment(args) -> int:
 
     started = time.perf_counter()
     _check_output_folders(args.output, args.labels_out, args.output and args.output + ".json")
+    if args.output:
+        from cellmap.tables import table_format
+
+        table_format(args.output)  # CSV or Parquet by the name, or refused before any work
     image = read_image(args.image, channel=args.channel, z=args.z, frame=args.frame,
                        pixel_size_um=args.pixel_size_um)
     if args.model and args.method not in ("auto", "phase"):

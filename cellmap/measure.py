@@ -254,26 +254,33 @@ def check_labels(labels: np.ndarray) -> np.ndarray:
 
 
 def write_cells_csv(cells: pd.DataFrame, path: str | os.PathLike) -> Path:
-    """Write the table as CSV and its ``attrs`` as a JSON sidecar ``<path>.json``, both atomically.
+    """Write the table as CSV (or Parquet for a ``.parquet`` path: :mod:`cellmap.tables`) and its ``attrs`` as a
+    JSON sidecar ``<path>.json``, both atomically.
 
     Returns the sidecar's path.
     """
+    from cellmap.tables import table_format, write_table
+
     path = Path(path)
+    fmt = table_format(path)  # an unknown suffix is refused, never written as CSV under its name
     sidecar = path.with_name(path.name + ".json")
     with atomic_paths([path, sidecar]) as (tmp, tmp_sidecar):  # both or neither
-        cells.to_csv(tmp, index=False, float_format="%.8g")
+        write_table(cells, tmp, fmt=fmt)
         tmp_sidecar.write_text(json.dumps(to_jsonable(cells.attrs), indent=1, sort_keys=True) + "\n",
                                encoding="utf-8")
     return sidecar
 
 
 def read_cells_csv(path: str | os.PathLike) -> pd.DataFrame:
-    """Read a table written by :func:`write_cells_csv` (the sidecar, if present, fills ``attrs``)."""
+    """Read a table written by :func:`write_cells_csv`, CSV or Parquet (the sidecar, if present, fills
+    ``attrs``)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such cell table: {path}")
+    from cellmap.tables import read_table
+
     try:
-        cells = pd.read_csv(path)
+        cells = read_table(path)
     except (pd.errors.EmptyDataError, pd.errors.ParserError, UnicodeDecodeError) as exc:
         raise ValueError(f"cannot read the cell table {path.name}: {str(exc).splitlines()[0]}") from None
     missing = [c for c in ("id", "x_um", "y_um") if c not in cells.columns]

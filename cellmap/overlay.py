@@ -225,8 +225,24 @@ def save_figure(fig, path: str | os.PathLike, *, formats: Sequence[str] = FIGURE
 
 
 def figure_paths(path: str | os.PathLike, formats: Sequence[str] = FIGURE_FORMATS) -> list[Path]:
-    """The files :func:`save_figure` writes for ``path``: its stem with each format's suffix."""
+    """The files :func:`save_figure` writes for ``path``: its stem with each format's suffix.
+
+    A suffix that names another format (``x.tiff``, ``x.jpg``) is refused rather than written as ``x.tiff.png``.
+
+    Examples
+    --------
+    >>> [p.name for p in figure_paths("fig.png")]
+    ['fig.png', 'fig.svg', 'fig.pdf']
+    >>> figure_paths("fig.tiff")
+    Traceback (most recent call last):
+    ...
+    ValueError: figures are written as PNG, SVG and PDF (fig.png, fig.svg, fig.pdf); got fig.tiff
+    """
     path = Path(path)
+    suffix = path.suffix.lower().lstrip(".")
+    if suffix and suffix.isalpha() and suffix not in FIGURE_FORMATS:
+        names = ", ".join(f"{path.stem}.{fmt}" for fmt in FIGURE_FORMATS)
+        raise ValueError(f"figures are written as PNG, SVG and PDF ({names}); got {path.name}")
     stem = path.with_suffix("") if path.suffix.lower().lstrip(".") in FIGURE_FORMATS else path
     return [stem.with_name(f"{stem.name}.{fmt}") for fmt in formats]
 
