@@ -103,8 +103,8 @@ def _add_models_commands(sub, bench_sub) -> None:
     p.add_argument("--pair-map", required=True, metavar="MAP.csv",
                    help="pair map d_um,alpha_deg,psi_mis[,psi_sz_ap,psi_sz_bp] with MAP.json beside it")
     p.add_argument("--rule", choices=("product", "nearest", "critical"), default="critical",
-                   help="rule whose counted neighbours fill n_relevant/relevant_ids (all three psi columns are "
-                   "always written; default: critical)")
+                   help="the rule that must answer and whose counted neighbours fill n_relevant/relevant_ids "
+                   "(the other psi columns are written where the map can answer them; default: critical)")
     p.add_argument("--threshold", type=_positive_float, default=0.95,
                    help="psi threshold of the critical area (default 0.95)")
     p.add_argument("--flow-angle-deg", type=float, default=0.0,
@@ -117,9 +117,11 @@ def _add_models_commands(sub, bench_sub) -> None:
     p.add_argument("--cell-radius-um", type=_positive_float, default=None,
                    help="footprint radius of a cell alone (µm; default: the map's); cells whose neighbours are "
                    "closer get footprints limited by them (the crowded model)")
-    p.add_argument("-o", "--output", metavar="OUT.csv", help="write the table here (and OUT.json with the "
-                   "parameters); default: CSV on stdout")
+    p.add_argument("-o", "--output", metavar="OUT.csv", help="write the table here, CSV or (OUT.parquet) Parquet, "
+                   "and OUT.json with the parameters; default: CSV on stdout")
     p.add_argument("--json", action="store_true", help="print the rows as a JSON list on stdout")
+    p.add_argument("--links-out", metavar="LINKS.csv", help="also write the neighbours that counted for --rule, "
+                   "one row per pair: id_a,id_b,d_um,alpha_deg,psi_pair (for cellmap overlay --links)")
     p.add_argument("--critical-area-out", metavar="CRIT.csv", help="also write d_crit(alpha) of the map at the "
                    "threshold as alpha_deg,d_crit_um over 0..360 deg (for cellmap overlay --critical-areas)")
 
@@ -198,74 +200,74 @@ def _run_psi(args) -> int:
     from pathlib import Path
 
     import numpy as np
-    import pandas as pd
-
     from tqdm import tqdm
 
+    from cellmap.psi_table import layout_psi, links_table, psi_table
+    from cellmap.tables import table_format, write_table
     from core.atomicio import atomic_paths
-    from models import PairMap, influence
+    from models import PairMap
     from models.rules import INFLUENCE_STAGES
 
-    _check_output_folders(args.output, args.critical_area_out, _psi_params_path(args.output) if args.output else None)
+    _check_output_folders(args.output, args.critical_area_out, args.links_out,
+                          _psi_params_path(args.output) if args.output else None)
+    out_format = table_format(args.output) if args.output else "csv"
+    if args.links_out:
+        table_format(args.links_out)
     if not args.threshold <= 1:
         raise ValueError(f"--threshold must lie in (0, 1], got {args.threshold}")
     ids, positions = _models_read_cells(args.cells)
     pair_map = PairMap.load(args.pair_map)
     crit_text = _models_critical_area_csv(pair_map, args.threshold, args.measurand) if args.critical_area_out else None
-    extra = {}
-    r_map = pair_map.footprint_radius_um
-    if r_map is None or pair_map.d_min_um <= 2.0 * r_map:  # no size to scale by: the pair rules as calibrated
-        # a progress bar for layouts that take seconds; silent for small ones
-        with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
-                  disable=len(ids) < 50_000) as bar:
-            result = influence(positions, pair_map, flow_angle_deg=args.flow_angle_deg, threshold=args.threshold,
-                               measurand=args.measurand, neighbours_for=(args.rule,), first_shell=args.first_shell,
-                               progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
-        counted, psi_by_rule, state, notes = result.neighbours[args.rule], result.psi, result.state, result.notes
-    else:
-        from models.layer import layer_psi, layout_bounds
-
-        layer = layer_psi(positions, args.cell_radius_um or pair_map.footprint_radius_um, pair_map,
-                          bounds_um=layout_bounds(positions), rule=args.rule, flow_angle_deg=args.flow_angle_deg,
-                          threshold=args.threshold, measurand=args.measurand, also=("product", "nearest", "critical"))
-        counted, psi_by_rule, notes = layer.neighbours, layer.psi_by_rule, layer.notes
-        state = np.where(np.isfinite(layer.psi), np.where(layer.influenced, "influenced", "isolated"), "no-psi")
-        extra = {"psi_model": layer.psi_model, "footprint_radius_um": layer.footprint_radius_um,
-                 "density_per_mm2": layer.density_per_mm2, "density_at_border": layer.density_at_border,
-                 "psi_density": layer.psi_density}
-    id_text = np.array([str(v) for v in ids], dtype=object)
-    neighbour_text = id_text[counted.rows]
-    bounds = counted.indptr
-    table = pd.DataFrame({
-        "id": ids, "x_um": positions[:, 0], "y_um": positions[:, 1],
-        **{f"psi_{rule}": psi_by_rule[rule] for rule in ("product", "nearest", "critical")},
-        "n_relevant": np.diff(bounds),
-        "relevant_ids": [" ".join(neighbour_text[bounds[r]:bounds[r + 1]]) for r in range(len(ids))],
-        "state": state, **extra,
-    })
-    for note in notes:
+    # a progress bar for layouts that take seconds; silent for small ones
+    with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
+              disable=len(ids) < 50_000) as bar:
+        result = layout_psi(positions, pair_map, rule=args.rule, threshold=args.threshold,
+                            flow_angle_deg=args.flow_angle_deg, measurand=args.measurand, first_shell=args.first_shell,
+                            cell_radius_um=args.cell_radius_um,
+                            progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
+    table = psi_table(ids, positions, result)
+    answered = np.isfinite(table[f"psi_{args.rule}"].to_numpy(float))
+    if not answered.any():
+        raise ValueError(f"no cell got a ψ by the {args.rule} rule: " + "; ".join(result.notes or ("no notes",)))
+    for note in result.notes:
         print(f"cellmap psi: note: {note}", file=sys.stderr)
     files: dict = {}  # every output file, written together at the end or not at all
-    if args.output or not args.json:
-        text = table.to_csv(index=False, lineterminator="\n")  # floats round-trip exactly; NaN -> empty
-        if args.output:
-            params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
-                      "pair_map_metadata": pair_map.metadata(), "rule": args.rule, "threshold": args.threshold,
-                      "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
-                      "first_shell": args.first_shell, "cell_radius_um": args.cell_radius_um,
-                      "notes": list(notes)}
-            files[_psi_params_path(args.output)] = json.dumps(params, indent=2) + "\n"
-            files[Path(args.output)] = text
-        else:
-            sys.stdout.write(text)
+    if args.output:
+        params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
+                  "pair_map_metadata": pair_map.metadata(), "rule": args.rule, "threshold": args.threshold,
+                  "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
+                  "first_shell": args.first_shell, "cell_radius_um": args.cell_radius_um,
+                  "n_without_psi": int((~answered).sum()), "notes": list(result.notes)}
+        files[_psi_params_path(args.output)] = json.dumps(params, indent=2) + "\n"
+        files[Path(args.output)] = (out_format, table)
+    elif not args.json:
+        sys.stdout.write(table.to_csv(index=False, lineterminator="\n"))
+    if args.links_out:
+        links = links_table(ids, positions, result, pair_map, flow_angle_deg=args.flow_angle_deg,
+                            measurand=args.measurand)
+        files[Path(args.links_out)] = (table_format(args.links_out), links)
     if crit_text is not None:
         files[Path(args.critical_area_out)] = crit_text
     with atomic_paths(list(files)) as temps:
         for tmp, content in zip(temps, files.values()):
-            tmp.write_text(content, encoding="utf-8")
+            if isinstance(content, str):
+                tmp.write_text(content, encoding="utf-8")
+            elif content[0] == "csv":  # floats as repr: they read back exactly
+                content[1].to_csv(tmp, index=False, lineterminator="\n")
+            else:
+                frame = content[1]
+                if "relevant_ids" in frame:  # a real list column in Parquet
+                    frame = frame.assign(relevant_ids=[json.loads(v) for v in frame["relevant_ids"]])
+                write_table(frame, tmp, fmt=content[0])
     if args.json:
         records = table.astype(object).where(table.notna(), None).to_dict("records")
+        for record in records:
+            record["relevant_ids"] = json.loads(record["relevant_ids"])
         print(json.dumps(records, default=lambda v: v.item() if hasattr(v, "item") else str(v)))
+    n_missing = int((~answered).sum())
+    if n_missing:
+        print(f"cellmap psi: warning: {n_missing} of {len(answered)} cells have no ψ by the {args.rule} rule "
+              "(psi_model says why)", file=sys.stderr)
     return 0
 
 

@@ -34,7 +34,7 @@ import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
-from models.errors import LayoutError, ModelError
+from models.errors import CoverageError, LayoutError, ModelError
 from models.pair_map import PairMap
 
 RULES = ("product", "nearest", "critical")
@@ -676,10 +676,18 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     # product rule and critical area share one pass over the pairs within reach
     step("pairs")
     n_relevant = None
+    area = critical
+    if needs_pairs and area is None:
+        try:
+            area = critical_area(pair_map, threshold=threshold, measurand=measurand)
+        except CoverageError as exc:  # e.g. a map that has not reached the threshold: the other rules still answer
+            if "critical" in rules or "critical" in neighbours_for:
+                raise
+            notes.append(f"no critical area, so no n_relevant or influenced state: {exc}")
+            needs_pairs = "product" in rules
     if needs_pairs:
-        area = critical if critical is not None else critical_area(pair_map, threshold=threshold, measurand=measurand)
         # pairs at their own Re may reach further than the scene's critical area: visit all within the map
-        crit_radius = (pair_map.d_max_um if family is not None and scale is not None
+        crit_radius = (pair_map.d_max_um if area is None or (family is not None and scale is not None)
                        else min(pair_map.d_max_um, area.d_crit_max_um * 1.05)) * reach_factor
         radius = pair_map.d_max_um * reach_factor if "product" in rules else crit_radius
         pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
@@ -740,7 +748,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
                 nb_u["product"] = _csr(np.concatenate([cat(prod_nb["i_d"], i.dtype), cat(prod_nb["j_d"], j.dtype)]),
                                        np.concatenate([cat(prod_nb["j_f"], j.dtype), cat(prod_nb["i_b"], i.dtype)]),
                                        m)
-        n_relevant = rel_i + rel_j
+        n_relevant = rel_i + rel_j if area is not None else None
         if want_critical:
             i_r, j_r = cat(crit["i_r"], i.dtype), cat(crit["j_r"], j.dtype)
             if "critical" in rules:

@@ -12,7 +12,7 @@ import cli
 from models.pair_map import PairMap
 from models.rules import influence
 
-PSI_COLUMNS = "id,x_um,y_um,psi_product,psi_nearest,psi_critical,n_relevant,relevant_ids,state"
+PSI_COLUMNS = "id,x_um,y_um,psi_product,psi_nearest,psi_critical,n_relevant,relevant_ids,state,psi_model"
 
 
 def _full_map() -> PairMap:
@@ -47,8 +47,8 @@ def test_psi_writes_the_documented_table(files, capsys):
     assert [float(r["psi_critical"]) for r in rows] == ref.psi["critical"].tolist()
     ids = [7, 8, 9, 10]
     for r, row in enumerate(rows):
-        assert row["relevant_ids"].split() == [str(ids[k]) for k in ref.neighbours["critical"].of(r)]
-        assert int(row["n_relevant"]) == len(row["relevant_ids"].split())
+        assert json.loads(row["relevant_ids"]) == [ids[k] for k in ref.neighbours["critical"].of(r)]
+        assert int(row["n_relevant"]) == len(json.loads(row["relevant_ids"]))
     assert rows[3]["state"] == "isolated" and rows[0]["state"] == "influenced"
     params = json.loads((tmp / "out.json").read_text())
     assert params["rule"] == "critical" and params["pair_map_metadata"]["produced_by"] == "test values"
@@ -59,7 +59,7 @@ def test_psi_json_and_rule_choice(files, capsys):
     assert cli.main(["psi", str(cells), "--pair-map", str(pmap), "--rule", "nearest", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert list(rows[0]) == PSI_COLUMNS.split(",")
-    assert rows[0]["relevant_ids"] == "8"  # 9 hides behind 8 (inside the circle over 7-9)
+    assert rows[0]["relevant_ids"] == [8]  # 9 hides behind 8 (inside the circle over 7-9)
     assert rows[3]["psi_critical"] == 1.0
 
 
@@ -76,7 +76,7 @@ def test_psi_default_ids_and_csv_on_stdout(tmp_path, capsys):
     ("x_um,y_um\n0,0\n20,\n", "NaN or not a number in data row 2"),
     ("x_um,y_um\n0,0\n20,abc\n", "not a number"),
     ("id,x_um,y_um\n1,0,0\n1,20,0\n", "id 1 appears twice"),
-    ("x_um,y_um\n0,0\n3,0\n", "below the pair map's smallest calibrated distance"),
+    ("x_um,y_um\n0,0\n3,0\n", "closer than the pair map's smallest distance"),
     ("x_um,y_um\n", "no rows"),
 ])
 def test_psi_bad_cells_one_line_no_output(files, capsys, content, match):

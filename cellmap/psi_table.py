@@ -1,0 +1,209 @@
+"""``cellmap psi``: ψ of a cell layout given as a table, as ``analyze`` answers it, and the links behind it.
+
+:func:`layout_psi` gives every cell its ψ by the three pair rules where the map can answer them:
+
+* a map that records its footprint radius and reaches below two radii answers crowded cells by the crowded
+  model (:func:`models.layer.layer_psi`), as ``analyze`` does;
+* otherwise the pair rules as calibrated (:func:`models.rules.influence`); a cell with a neighbour closer than
+  the map's smallest distance gets no ψ (``psi_model = "none: ..."``) and its neighbours' ψ leave it out,
+  instead of the whole layout being refused;
+* a rule the map cannot answer (the critical area of a map that has not reached the threshold) leaves its
+  column empty with a note; only the rule asked for must answer.
+
+:func:`links_table` lists the neighbours that counted for the asked rule with their distance, angle and pair
+factor (``id_a,id_b,d_um,alpha_deg,psi_pair``), the format ``cellmap overlay --links`` reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from models.rules import RULES
+
+_CLOSE_RTOL = 1e-9  # as models.rules: a pair at the map's smallest distance (to rounding) is covered
+
+
+@dataclasses.dataclass(frozen=True)
+class LayoutPsi:
+    """ψ of a layout by each pair rule, which model answered each cell and the neighbours of the asked rule.
+
+    ``psi_by_rule[rule]`` is None for a rule the map cannot answer (said in ``notes``); ``state`` is None when
+    there is no critical area to tell influenced from isolated cells.
+    """
+
+    psi_by_rule: dict
+    psi_model: np.ndarray
+    state: np.ndarray | None
+    neighbours: object  # models.rules.Neighbours of the asked rule, rows of the input
+    pair_radius_um: np.ndarray | None  # footprint radii the pairs were read at (None: the map's own)
+    extra: dict
+    notes: tuple[str, ...]
+
+
+def layout_psi(positions_um: np.ndarray, pair_map, *, rule: str, threshold: float, flow_angle_deg: float,
+               measurand: str, first_shell: str = "gabriel", cell_radius_um: float | None = None,
+               progress: Callable[[str], None] | None = None) -> LayoutPsi:
+    """ψ of every cell at ``positions_um`` by each pair rule (see the module docstring)."""
+    from models import CoverageError, ModelError
+
+    if rule not in RULES:
+        raise ModelError(f"unknown rule {rule!r}; expected one of {', '.join(RULES)}")
+    r_map = pair_map.footprint_radius_um
+    notes: list[str] = []
+    if r_map is not None and pair_map.d_min_um > 2.0 * r_map:
+        try:
+            return _crowded_layout(positions_um, pair_map, rule=rule, threshold=threshold,
+                                   flow_angle_deg=flow_angle_deg, measurand=measurand,
+                                   cell_radius_um=cell_radius_um or r_map)
+        except (CoverageError, ModelError) as exc:
+            if "critical area" not in str(exc) or rule == "critical":
+                raise
+            notes.append(f"the crowded and density models need the critical area, which this map cannot give "
+                         f"({exc}); ψ by the pair rules as calibrated")
+    return _calibrated_layout(positions_um, pair_map, rule=rule, threshold=threshold, flow_angle_deg=flow_angle_deg,
+                              measurand=measurand, first_shell=first_shell, progress=progress, notes=notes)
+
+
+def _crowded_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, measurand, cell_radius_um):
+    from models.layer import layer_psi, layout_bounds
+
+    layer = layer_psi(positions_um, cell_radius_um, pair_map, bounds_um=layout_bounds(positions_um), rule=rule,
+                      flow_angle_deg=flow_angle_deg, threshold=threshold, measurand=measurand, also=RULES)
+    state = np.where(np.isfinite(layer.psi), np.where(layer.influenced, "influenced", "isolated"), "no-psi")
+    extra = {"footprint_radius_um": layer.footprint_radius_um, "density_per_mm2": layer.density_per_mm2,
+             "density_at_border": layer.density_at_border, "psi_density": layer.psi_density}
+    return LayoutPsi(psi_by_rule=dict(layer.psi_by_rule), psi_model=layer.psi_model, state=state,
+                     neighbours=layer.neighbours, pair_radius_um=layer.footprint_radius_um, extra=extra,
+                     notes=tuple(layer.notes))
+
+
+def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, measurand, first_shell, progress,
+                       notes: list[str]) -> LayoutPsi:
+    """The pair rules as calibrated, cells closer than the map's smallest distance flagged and left out."""
+    from scipy.spatial import cKDTree
+
+    from models import CoverageError, influence
+    from models.rules import Neighbours
+
+    pts = np.asarray(positions_um, dtype=float)
+    n = len(pts)
+    limit = pair_map.d_min_um * (1 - _CLOSE_RTOL)
+    tree = cKDTree(pts)
+    nearest = tree.query(pts, k=2)[0][:, 1] if n > 1 else np.full(n, np.inf)
+    # exact duplicates are merged by the rules (one cell, noted), so distance 0 is no "too close"
+    too_close = (nearest < limit) & (nearest > 0)
+    if np.any(nearest == 0) and too_close.any():
+        pairs = tree.query_pairs(limit, output_type="ndarray")
+        d = np.hypot(*(pts[pairs[:, 1]] - pts[pairs[:, 0]]).T)
+        too_close = np.zeros(n, dtype=bool)
+        too_close[pairs[d > 0].ravel()] = True
+    model = np.full(n, "pair-rules", dtype=object)
+    for i in np.flatnonzero(too_close):
+        model[i] = (f"none: a cell {nearest[i]:.3g} µm away, closer than the pair data's smallest distance "
+                    f"{pair_map.d_min_um:g} µm")
+    keep = np.flatnonzero(~too_close)
+    if too_close.any():
+        notes.append(f"{int(too_close.sum())} cell(s) have a neighbour closer than the pair map's smallest distance "
+                     f"{pair_map.d_min_um:g} µm: no ψ (psi_model says so), and their neighbours' ψ leaves them out")
+    psi_by_rule: dict = {r: None for r in RULES}
+    neighbours = Neighbours(indptr=np.zeros(n + 1, dtype=np.intp), rows=np.empty(0, dtype=np.intp))
+    state = None
+    if keep.size:
+        rules = RULES
+        try:
+            result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold, rules=rules,
+                               measurand=measurand, neighbours_for=(rule,), first_shell=first_shell,
+                               progress=progress)
+        except CoverageError as exc:
+            if rule == "critical":
+                raise
+            rules = tuple(r for r in RULES if r != "critical")
+            notes.append(f"psi_critical is not available: {exc}")
+            result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold, rules=rules,
+                               measurand=measurand, neighbours_for=(rule,), first_shell=first_shell)
+        notes += list(result.notes)
+        for r in rules:
+            column = np.full(n, np.nan)
+            column[keep] = result.psi[r]
+            psi_by_rule[r] = column
+        lists = result.neighbours[rule]
+        per_cell = np.zeros(n, dtype=np.intp)
+        per_cell[keep] = np.diff(lists.indptr)
+        indptr = np.zeros(n + 1, dtype=np.intp)
+        np.cumsum(per_cell, out=indptr[1:])
+        neighbours = Neighbours(indptr=indptr, rows=keep[lists.rows])
+        if result.influenced is not None:
+            state = np.full(n, "no-psi", dtype=object)
+            state[keep] = np.where(result.influenced, "influenced", "isolated")
+            state[keep[~np.isfinite(result.psi[rule])]] = "no-psi"
+    asked = psi_by_rule[rule]
+    if asked is not None:
+        unknown = np.flatnonzero(~np.isfinite(asked) & ~too_close)
+        model[unknown] = "none: a partner lies beyond the pair data, which have not reached psi = 1"
+    return LayoutPsi(psi_by_rule=psi_by_rule, psi_model=model.astype(str), state=state, neighbours=neighbours,
+                     pair_radius_um=None, extra={}, notes=tuple(notes))
+
+
+def psi_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi) -> pd.DataFrame:
+    """The table of ``cellmap psi``: one row per cell, ``relevant_ids`` a JSON list of the counted neighbours."""
+    id_values = list(ids)
+    bounds = result.neighbours.indptr
+    rows = result.neighbours.rows
+    relevant = [json.dumps([_plain(id_values[k]) for k in rows[bounds[r]:bounds[r + 1]]]) for r in range(len(ids))]
+    n = len(id_values)
+    columns = {"id": id_values, "x_um": positions_um[:, 0], "y_um": positions_um[:, 1]}
+    for r in RULES:
+        values = result.psi_by_rule.get(r)
+        columns[f"psi_{r}"] = np.full(n, np.nan) if values is None else values
+    columns.update({"n_relevant": np.diff(bounds), "relevant_ids": relevant,
+                    "state": result.state if result.state is not None else np.full(n, "", dtype=object),
+                    "psi_model": result.psi_model, **result.extra})
+    return pd.DataFrame(columns)
+
+
+def links_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi, pair_map, *, flow_angle_deg: float,
+                measurand: str) -> pd.DataFrame:
+    """One row per counted neighbour of the asked rule: ``id_a`` (the observed cell), ``id_b``, their distance
+    ``d_um``, the angle ``alpha_deg`` from a to b counterclockwise from the flow (0..360) and the pair factor
+    ``psi_pair`` a gets from b (NaN where the map cannot tell). ``cellmap overlay --links`` draws them."""
+    from models import CoverageError
+    from models.pair_map import fold_alpha_deg
+
+    bounds, rows = result.neighbours.indptr, result.neighbours.rows
+    a = np.repeat(np.arange(len(bounds) - 1), np.diff(bounds))
+    b = np.asarray(rows, dtype=np.intp)
+    delta = positions_um[b] - positions_um[a]
+    d_um = np.hypot(delta[:, 0], delta[:, 1])
+    alpha = np.mod(np.degrees(np.arctan2(delta[:, 1], delta[:, 0])) - flow_angle_deg, 360.0)
+    read_at = d_um
+    if result.pair_radius_um is not None:  # crowded cells: the pair read in units of its mean radius
+        r_pair = 0.5 * (result.pair_radius_um[a] + result.pair_radius_um[b])
+        read_at = d_um * float(pair_map.footprint_radius_um) / r_pair
+    folded = fold_alpha_deg(alpha)
+    try:
+        psi_pair = pair_map.evaluate_folded(read_at, folded, measurand, beyond="nan")
+    except CoverageError:  # some angle or distance outside the map (a 2D map, say): those links alone get NaN
+        psi_pair = np.array([_pair_or_nan(pair_map, dd, aa, measurand) for dd, aa in zip(read_at, folded)])
+    id_values = np.array([_plain(v) for v in ids], dtype=object)
+    return pd.DataFrame({"id_a": id_values[a], "id_b": id_values[b], "d_um": d_um, "alpha_deg": alpha,
+                         "psi_pair": psi_pair})
+
+
+def _pair_or_nan(pair_map, d_um: float, alpha_folded_deg: float, measurand: str) -> float:
+    from models import CoverageError
+
+    try:
+        return float(pair_map.evaluate_folded(np.array([d_um]), np.array([alpha_folded_deg]), measurand,
+                                              beyond="nan")[0])
+    except CoverageError:
+        return float("nan")
+
+
+def _plain(value):
+    """A table value as a JSON-able Python scalar (numpy ints and floats included)."""
+    return value.item() if hasattr(value, "item") else value
