@@ -846,9 +846,10 @@ def _add_pipeline_commands(sub, bench_sub) -> None:
     cache = add_command(sub, "cache", "list, show, clear or locate the cache of simulation results",
                         _run_cache)
     cache.add_argument("action", choices=["list", "show", "clear", "path"], help="what to do")
-    cache.add_argument("key", nargs="?", help="the entry to show (64 hex digits)")
+    cache.add_argument("key", nargs="?", help="the entry to show: its key or a unique prefix (6+ hex digits, as "
+                       "cache list shows)")
     cache.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
-    cache.add_argument("--json", action="store_true", help="print JSON")
+    cache.add_argument("--json", action="store_true", help="print JSON (list: the full record of every entry)")
     _add_calibrate_command(sub)
     _add_analyze_command(sub)
 
@@ -1048,19 +1049,25 @@ def _run_cache(args) -> int:
     elif args.action == "show":
         if not args.key:
             raise ValueError("cache show needs a KEY (see `cellmap cache list`)")
-        entry = cache.show(args.key)
+        entry = cache.show(cache.resolve_key(args.key))
         print(json.dumps({"key": entry.key, "schema_version": entry.schema_version,
                           "parameters": entry.parameters, "result": entry.result}, indent=1))
     else:
-        rows = [{"key": e.key, "schema_version": e.schema_version, "parameters": e.parameters}
-                for e in cache.entries()]
+        from cellmap.cache_table import entry_row, format_table
+
+        rows, table = [], []
+        for e in cache.entries():
+            info = e.path.stat()
+            rows.append({"key": e.key, "schema_version": e.schema_version, "parameters": e.parameters,
+                         "path": str(e.path), "size_bytes": info.st_size, "mtime_s": info.st_mtime})
+            table.append(entry_row(e.key, e.parameters, mtime_s=info.st_mtime, size_bytes=info.st_size))
         for _path, why in cache.problems:  # the others are listed; a bad file is named, not fatal
             print(f"cellmap cache: warning: {why}", file=sys.stderr)
-        if args.json:
+        if args.json:  # the full record of every entry
             print(json.dumps(rows))
         else:
-            for row in rows:
-                print(row["key"], json.dumps(row["parameters"], sort_keys=True))
+            for line in format_table(table).splitlines():
+                print(line)
     return 0
 
 
@@ -1109,7 +1116,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     previous_handlers = _end_cleanly_on_signals()
     try:
-        return int(handler(args) or 0)
+        code = int(handler(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the try, not at exit
+        return code
+    except BrokenPipeError:  # `cellmap cache list | head`: the reader has all it wanted
+        return _stdout_closed()
     except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the cleanup above has run (workers ended)
         return _interrupted(isinstance(exc, Terminated) or signal_received() == "SIGTERM")
     except Exception as exc:  # one clear line for every failure, the traceback only on request
@@ -1133,6 +1144,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_ERROR
     finally:
         _restore_signals(previous_handlers)
+
+
+def _stdout_closed() -> int:
+    """The reader of stdout went away: say nothing (as ``cat`` does), exit as if by SIGPIPE (128 + 13)."""
+    import os
+
+    try:  # later writes and the flush at exit go nowhere instead of raising again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+    return 141
 
 
 class Terminated(KeyboardInterrupt):

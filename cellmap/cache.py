@@ -217,6 +217,20 @@ class ResultCache:
             raise CacheError(f"no cache entry {key} in {self.root}")
         return _read_verified(path)
 
+    def resolve_key(self, key_or_prefix: str) -> str:
+        """The full key of a whole key or of a unique prefix of at least 6 hex digits (as ``cache list`` shows)."""
+        text = key_or_prefix.strip().lower()
+        if _is_key(text):
+            return text
+        if len(text) < 6 or any(c not in "0123456789abcdef" for c in text):
+            raise CacheError(f"not a cache key or key prefix (6 to 64 hex digits): {key_or_prefix!r}")
+        found = sorted(p.stem for p in (self.root / text[:2]).glob(f"{text}*.json") if _is_key(p.stem))
+        if not found:
+            raise CacheError(f"no cache entry starts with {text} in {self.root}")
+        if len(found) > 1:
+            raise CacheError(f"{len(found)} cache entries start with {text}; give more digits")
+        return found[0]
+
     def entries(self) -> Iterator[CacheEntry]:
         """Every intact entry, in key order; the files that are not are listed in :attr:`problems`."""
         self.problems = []

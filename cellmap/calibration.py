@@ -787,8 +787,13 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     distances = fits
     cache.check_writable()  # a read-only, missing or full cache is found before the first solve
     started = time.perf_counter()
-    bar = tqdm(total=1, desc=f"calibrate {spec.dim}D {spec.shape}", unit="point", disable=not progress,
-               file=sys.stderr, dynamic_ncols=True)
+    # one bar per stage, each with its total known when it starts (the sweep's is an upper bound: it stops
+    # once ψ has reached 1, and says so); never a total that grows
+    def stage_bar(desc: str, total: int):
+        return tqdm(total=total, desc=f"calibrate {spec.dim}D {spec.shape}: {desc}", unit="point",
+                    disable=not progress, file=sys.stderr, dynamic_ncols=True)
+
+    bar = stage_bar("distance sweep", 1 + len(distances) * len(sim_angles))
     points: dict[tuple[float, float], dict] = {}
     used: list[float] = []
     alpha_history: list[dict[str, Any]] = []
@@ -805,8 +810,6 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
             batch = max(1, workers if not scheduler else 4)
             while k < len(distances):
                 chunk = distances[k:k + batch]
-                bar.total += len(chunk) * len(sim_angles)
-                bar.refresh()
                 points.update(runner.run([(d, a) for d in chunk for a in sim_angles]))
                 for d in chunk:
                     if any((d, a) in runner.failed for a in sim_angles):
@@ -824,6 +827,9 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
             if len(used) < 2:
                 raise CalibrationError(f"fewer than two distances have data ({len(runner.failed)} points failed; "
                                        f"first: {_failure_text(runner.failed)})")
+            if reached_streak >= 2 and bar.n < bar.total:
+                bar.set_postfix_str(f"psi reached 1 at {used[-1]:g} µm: farther distances not needed")
+            bar.close()
             say(f"distances {used[0]:g}..{used[-1]:g} µm ({len(used)} nodes)"
                 f"{'; psi reached 1' if reached_streak >= 2 else ''}")
             # refine alpha by bisection while the coarser map mispredicts the midpoints
@@ -836,8 +842,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                                  produced_by="refinement", psi_reaches_one=False)
                 new_sim = sorted({a + step / 2 for a in sim_angles if a + step / 2 <= 90.0 + 1e-9})
                 new_sim = [a for a in new_sim if a not in sim_angles]
-                bar.total += len(used) * len(new_sim)
-                bar.refresh()
+                bar = runner.progress = stage_bar(f"alpha step {step / 2:g} deg", len(used) * len(new_sim))
                 points.update(runner.run([(d, a) for d in used for a in new_sim]))
                 sim_angles = sorted(sim_angles + new_sim)
                 used = [d for d in used if all((d, a) in points for a in sim_angles)]  # drop failed rows
@@ -850,6 +855,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
                 pred = coarse(np.repeat(used, len(mids)), np.tile(mids, len(used)))
                 err = float(np.max(np.abs(pred.reshape(len(used), len(mids)) - grids_new["psi_mis"][:, cols])))
                 alpha_history.append({"step_deg": step, "new_angles_deg": mids, "max_midpoint_error": err})
+                bar.close()
                 say(f"alpha step {step:g}° -> {step / 2:g}°: midpoints mispredicted by up to {err:.3g}")
                 if err <= tolerance:
                     break
