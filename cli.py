@@ -429,9 +429,12 @@ def _add_image_commands(sub, bench_sub) -> None:
                     help="flow direction, counterclockwise from the image's rightward axis as displayed "
                     "(default: the table's, else 0)")
     ov.add_argument("--style", choices=["fill", "outline"], default="fill", help="cell fills or outlines")
-    ov.add_argument("--cmap", default="viridis", help="matplotlib colour map (default viridis)")
-    ov.add_argument("--vmin", type=float, help="lower end of the colour scale")
-    ov.add_argument("--vmax", type=float, help="upper end of the colour scale")
+    ov.add_argument("--cmap", help="matplotlib colour map (default: coolwarm centred on 1 for psi columns, as "
+                    "analyze draws them, else viridis)")
+    ov.add_argument("--vmin", type=float, help="lower end of the colour scale (default: psi 0.5, or the column's "
+                    "minimum)")
+    ov.add_argument("--vmax", type=float, help="upper end of the colour scale (default: psi 1.1, or the column's "
+                    "maximum); psi ranges keep 1 at the centre of the map")
     ov.add_argument("--colorbar-label", help="colour bar label (default: the column with its unit)")
     ov.add_argument("--title", help="figure title")
     ov.add_argument("--scale-bar-um", type=_positive_float, help="scale bar length (default: a round fifth)")

@@ -4,7 +4,12 @@ The axes are drawn in the physical frame of SPEC §2 (µm, origin at the centre 
 up as displayed), so every overlay element (centroids, critical areas, links) is placed straight from the
 cell table, and an arrow at ``flow_angle_deg`` points the way the flow goes on the displayed image.
 The default colormap, viridis, is perceptually uniform, readable with colour-vision deficiency and,
-unlike cividis, has no grey that would vanish on a grey image.
+unlike cividis, has no grey that would vanish on a grey image. ψ columns get one rule everywhere (``analyze``
+and ``overlay``): the diverging ``coolwarm`` map (Moreland's, perceptually balanced, blue–red for colour-vision
+deficiency) centred on ψ = 1 over 0.5 to 1.1 unless the data reach further (:func:`psi_range`), so that
+shielded cells are blue, cells that feel more than an isolated one red, and every figure reads on the same
+scale. Cells without a value are hatched grey and named in the legend. Figures are saved with TrueType fonts in PDF (Type 42) and text as text in SVG, so
+that journals' editors can change them; the PNG is RGB (no alpha channel).
 """
 
 from __future__ import annotations
@@ -20,6 +25,17 @@ import pandas as pd
 from core.atomicio import atomic_path, atomic_paths
 
 DEFAULT_CMAP = "viridis"
+#: Diverging map of ψ, centred on 1 (see the module docstring).
+PSI_CMAP = "coolwarm"
+#: Default colour range of ψ (:func:`psi_range`), 1 at the centre of the map.
+PSI_RANGE = (0.5, 1.1)
+#: Colour of the cells without a value (NaN), named in the legend.
+NO_VALUE_GREY = (0.6, 0.6, 0.6, 1.0)
+#: Mathtext symbols of the measurands behind ψ.
+MEASURAND_SYMBOLS = {"psi_mis": r"$\psi_\mathrm{Mis}$", "psi_sz_ap": r"$\psi_{\sigma_{zz},\mathrm{AP}}$",
+                     "psi_sz_bp": r"$\psi_{\sigma_{zz},\mathrm{BP}}$"}
+#: Matplotlib settings of every saved figure: TrueType (Type 42) fonts in PDF, text as text in SVG.
+SAVE_RC = {"pdf.fonttype": 42, "ps.fonttype": 42, "svg.fonttype": "none"}
 FIGURE_FORMATS = ("png", "svg", "pdf")
 PNG_DPI = 300
 
@@ -32,9 +48,9 @@ _SUFFIX_UNITS = {
 def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFrame, *, column: str,
                  pixel_size_um: float, flow_angle_deg: float = 0.0, critical_radii_um=None,
                  critical_angles_deg: Sequence[float] | None = None, links=None, style: str = "fill",
-                 cmap: str = DEFAULT_CMAP, vmin: float | None = None, vmax: float | None = None,
+                 cmap: str | None = None, vmin: float | None = None, vmax: float | None = None,
                  colorbar_label: str | None = None, title: str | None = None,
-                 scale_bar_um: float | None = None, fill_alpha: float = 0.6,
+                 scale_bar_um: float | None = None, fill_alpha: float = 0.7,
                  width_in: float = 7.0, max_display_px: int = 2400, mark_uncertain: bool = True,
                  marks: Sequence[tuple[str, str]] = ()):
     """Draw the image with its cells coloured by ``cells[column]``.
@@ -63,7 +79,10 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
         Neighbour pairs, drawn as lines between centroids.
     style : {"fill", "outline"}
         Translucent fills or coloured outlines.
-    cmap, vmin, vmax : colour map name and range (default: the column's finite range).
+    cmap, vmin, vmax : colour map name and range
+        Default: for a ψ column (:func:`is_psi_column`) :data:`PSI_CMAP` over :func:`psi_range`; otherwise
+        :data:`DEFAULT_CMAP` over the column's finite range. For ψ, 1 stays the centre of the map whatever the
+        range (two linear halves).
     colorbar_label : str, optional
         Default: the column name with its unit from the suffix (``_um`` -> µm).
     title : str, optional
@@ -114,12 +133,22 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
 
     values = pd.to_numeric(cells[column], errors="coerce").to_numpy(float)
     finite = np.isfinite(values)
-    lo = float(np.min(values[finite])) if vmin is None and finite.any() else (vmin if vmin is not None else 0.0)
-    hi = float(np.max(values[finite])) if vmax is None and finite.any() else (vmax if vmax is not None else 1.0)
+    psi_column = is_psi_column(column)
+    if psi_column:
+        lo, hi = psi_range(values)
+        lo, hi = (lo if vmin is None else vmin), (hi if vmax is None else vmax)
+    else:
+        lo = float(np.min(values[finite])) if vmin is None and finite.any() else (vmin if vmin is not None else 0.0)
+        hi = float(np.max(values[finite])) if vmax is None and finite.any() else (vmax if vmax is not None else 1.0)
     if hi <= lo:
         lo, hi = lo - 0.5, hi + 0.5
-    norm = Normalize(lo, hi)
-    colormap = matplotlib.colormaps[cmap]
+    if psi_column and lo < 1.0 < hi:
+        from matplotlib.colors import TwoSlopeNorm
+
+        norm = TwoSlopeNorm(vcenter=1.0, vmin=lo, vmax=hi)
+    else:
+        norm = Normalize(lo, hi)
+    colormap = matplotlib.colormaps[cmap or (PSI_CMAP if psi_column else DEFAULT_CMAP)]
 
     colorbar_width_in = 1.1
     fig_height = width_in * height_um / width_um * (width_in - colorbar_width_in) / width_in
@@ -127,9 +156,12 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
     ax = fig.add_subplot()
     shown_image, shown_labels = _display_resolution(image, labels, max_display_px)
     grey = _stretch(shown_image)
+    # a ring of the image's contrast colour around every cell: dark-blue outlines stay visible on black
+    halo = (1.0, 1.0, 1.0) if float(np.median(grey)) < 0.5 else (0.0, 0.0, 0.0)
     if labels is not None:
         # One RGB image, blended here: cheaper to render and save than two layers colour-mapped by matplotlib.
-        layer = _label_layer(shown_labels, cells["id"].to_numpy(), values, colormap, norm, style, fill_alpha)
+        layer = _label_layer(shown_labels, cells["id"].to_numpy(), values, colormap, norm, style, fill_alpha,
+                             halo=halo)
         alpha = layer[..., 3:].astype(np.float32) / 255
         rgb = grey[..., None] * (1 - alpha) + layer[..., :3].astype(np.float32) / 255 * alpha
         ax.imshow(np.round(rgb * 255).astype(np.uint8), extent=extent, origin="upper", interpolation="nearest")
@@ -145,16 +177,21 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                 major = minor = 2 * radius if np.isfinite(radius) else 2 * px * 3
             angle = getattr(row, "orientation_deg", 0.0)
             patches.append(Ellipse((x, y), major, minor, angle=0.0 if not np.isfinite(angle) else angle))
-            colours.append(colormap(norm(value)) if np.isfinite(value) else (0.6, 0.6, 0.6, 1.0))
-        collection = PatchCollection(patches, match_original=False)
+            colours.append(colormap(norm(value)) if np.isfinite(value) else NO_VALUE_GREY)
+        ax.add_collection(PatchCollection(patches, facecolor="none", edgecolor=(*halo, 0.7), linewidth=2.0))
+        valued = [k for k, v in enumerate(values) if np.isfinite(v)]
+        collection = PatchCollection([patches[k] for k in valued], match_original=False)
         if style == "fill":
-            collection.set_facecolor([(*c[:3], fill_alpha) for c in colours])
-            collection.set_edgecolor(colours)
+            collection.set_facecolor([(*colours[k][:3], fill_alpha) for k in valued])
         else:
             collection.set_facecolor("none")
-            collection.set_edgecolor(colours)
+        collection.set_edgecolor([colours[k] for k in valued])
         collection.set_linewidth(0.8)
         ax.add_collection(collection)
+        if len(valued) < len(patches):  # no value: hatched grey, as in the legend
+            ax.add_collection(PatchCollection([patches[k] for k in range(len(patches)) if k not in set(valued)],
+                                              facecolor="none", edgecolor=NO_VALUE_GREY, hatch="////",
+                                              linewidth=0.8))
 
     if critical_radii_um is not None:
         if critical_angles_deg is None:
@@ -184,12 +221,19 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
     if mark_uncertain and "uncertain" in cells.columns:
         flagged = cells["uncertain"].astype(bool).to_numpy()
         if flagged.any():
+            # yellow: no colour of either map, so the crosses never read as a value
             ax.scatter(cells["x_um"].to_numpy()[flagged], cells["y_um"].to_numpy()[flagged], marker="x",
-                       s=14, linewidths=0.9, color="#ff4040", zorder=4,
+                       s=14, linewidths=0.9, color="#ffd400", zorder=4, path_effects=_outline(1.5),
                        label="uncertain (critical area past the border)")
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="lower left", fontsize=7, facecolor="black", edgecolor="none", framealpha=0.6,
-                  labelcolor="white")
+    handles, names = ax.get_legend_handles_labels()
+    if not finite.all():  # every mark in the legend, the cells without a value too
+        from matplotlib.patches import Patch
+
+        handles.append(Patch(facecolor="none", edgecolor=NO_VALUE_GREY, hatch="////"))
+        names.append("no ψ (see psi_model)" if psi_column else f"no {column}")
+    if handles:
+        ax.legend(handles, names, loc="lower left", fontsize=7, facecolor="black", edgecolor="none",
+                  framealpha=0.6, labelcolor="white")
 
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])
@@ -202,7 +246,10 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
 
     mappable = matplotlib.cm.ScalarMappable(norm=norm, cmap=colormap)
     bar = fig.colorbar(mappable, ax=ax, fraction=0.05, pad=0.02)
-    bar.set_label(colorbar_label if colorbar_label is not None else column_label(column))
+    bar.set_label(colorbar_label if colorbar_label is not None else
+                  psi_column_label(column, rule=cells.attrs.get("rule"),
+                                   measurand=cells.attrs.get("measurand", "psi_mis")) if psi_column
+                  else column_label(column))
     if title:
         ax.set_title(title)
     return fig
@@ -217,11 +264,35 @@ def save_figure(fig, path: str | os.PathLike, *, formats: Sequence[str] = FIGURE
     for fmt in formats:
         if fmt not in FIGURE_FORMATS:
             raise ValueError(f"unknown figure format {fmt!r}; expected one of {', '.join(FIGURE_FORMATS)}")
+    import matplotlib
+
     written = figure_paths(path, formats)
-    with atomic_paths(written) as temps:  # every format or none
+    with atomic_paths(written) as temps, matplotlib.rc_context(SAVE_RC):  # every format or none
         for fmt, tmp in zip(formats, temps):
-            fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_metadata(fmt))
+            if fmt == "png":
+                _save_png_rgb(fig, tmp, dpi)
+            else:
+                fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_metadata(fmt))
     return written
+
+
+def _save_png_rgb(fig, path: Path, dpi: int) -> None:
+    """The figure as an RGB PNG at ``dpi`` (matplotlib's PNG is RGBA; an opaque figure needs no alpha)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from PIL import Image, PngImagePlugin
+
+    original_dpi, original_canvas = fig.dpi, fig.canvas
+    canvas = FigureCanvasAgg(fig)
+    try:
+        fig.dpi = dpi
+        canvas.draw()
+        rgba = np.asarray(canvas.buffer_rgba())
+    finally:
+        fig.dpi = original_dpi
+        fig.set_canvas(original_canvas)
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", f"cellmap (matplotlib {__import__('matplotlib').__version__})")
+    Image.fromarray(rgba[..., :3]).save(path, format="png", dpi=(dpi, dpi), pnginfo=info)
 
 
 def figure_paths(path: str | os.PathLike, formats: Sequence[str] = FIGURE_FORMATS) -> list[Path]:
@@ -245,6 +316,49 @@ def figure_paths(path: str | os.PathLike, formats: Sequence[str] = FIGURE_FORMAT
         raise ValueError(f"figures are written as PNG, SVG and PDF ({names}); got {path.name}")
     stem = path.with_suffix("") if path.suffix.lower().lstrip(".") in FIGURE_FORMATS else path
     return [stem.with_name(f"{stem.name}.{fmt}") for fmt in formats]
+
+
+def is_psi_column(column: str) -> bool:
+    """Whether ``column`` holds ψ values (``psi``, ``psi_critical``, ``psi_density``, ...; not ``psi_model``).
+
+    >>> [is_psi_column(c) for c in ("psi", "psi_critical", "psi_model", "area_um2")]
+    [True, True, False, False]
+    """
+    return column == "psi" or (column.startswith("psi_") and column != "psi_model")
+
+
+def psi_range(values) -> tuple[float, float]:
+    """The colour range of ψ: :data:`PSI_RANGE` (0.5 to 1.1), widened to the next tenth where the data reach
+    further. 1 stays the centre of the diverging map (two linear halves, :class:`~matplotlib.colors.TwoSlopeNorm`):
+    shielding reaches far below 1, a front cell only a little above it, and one fixed range keeps the figures
+    of different images on one scale.
+
+    >>> psi_range([0.7, 0.98, 1.02])
+    (0.5, 1.1)
+    >>> psi_range([0.31, 1.16])
+    (0.3, 1.2)
+    """
+    lo, hi = PSI_RANGE
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size:
+        lo = min(lo, math.floor(round(float(v.min()) * 10, 9)) / 10)
+        hi = max(hi, math.ceil(round(float(v.max()) * 10, 9)) / 10)
+    return float(lo), float(hi)
+
+
+def psi_column_label(column: str, *, rule: str | None = None, measurand: str = "psi_mis") -> str:
+    r"""The colour-bar label of a ψ column, in mathtext: ``psi`` with ``rule="critical"`` ->
+    ``$\psi_\mathrm{Mis}$ (critical rule)``; ``psi_density`` -> ``... (density model)``.
+
+    >>> psi_column_label("psi_nearest")
+    '$\\psi_\\mathrm{Mis}$ (nearest rule)'
+    """
+    symbol = MEASURAND_SYMBOLS.get(measurand, "ψ")
+    which = column[len("psi_"):] if column.startswith("psi_") else (rule or "")
+    if which == "density":
+        return f"{symbol} (density model)"
+    return f"{symbol} ({which} rule)" if which else symbol
 
 
 def column_label(column: str) -> str:
@@ -298,14 +412,15 @@ def _stretch(image: np.ndarray) -> np.ndarray:
     return np.clip((data - lo) / (hi - lo), 0, 1)
 
 
-def _label_layer(labels, ids, values, colormap, norm, style, fill_alpha) -> np.ndarray:
-    """RGBA image: each cell's pixels (or a 2-pixel outline) in its value's colour; grey where NaN."""
+def _label_layer(labels, ids, values, colormap, norm, style, fill_alpha, halo=None) -> np.ndarray:
+    """RGBA image: each cell's pixels (or a 2-pixel outline) in its value's colour; grey where NaN; with
+    ``halo`` (RGB), the background pixels around every cell in that colour, so dark outlines show on black."""
     from skimage.segmentation import expand_labels, find_boundaries
 
     max_id = int(max(labels.max(initial=0), ids.max(initial=0)))
     lut = np.zeros((max_id + 1, 4), dtype=np.uint8)  # uint8 RGBA: a quarter of float32's memory
-    colours = colormap(norm(np.nan_to_num(values, nan=0.0)))
-    colours[~np.isfinite(values)] = (0.6, 0.6, 0.6, 1.0)
+    colours = colormap(norm(np.nan_to_num(values, nan=1.0)))
+    colours[~np.isfinite(values)] = NO_VALUE_GREY
     lut[ids.astype(np.int64)] = np.round(colours * 255).astype(np.uint8)
     lut[0] = 0
     in_table = np.zeros(max_id + 1, dtype=bool)
@@ -314,13 +429,36 @@ def _label_layer(labels, ids, values, colormap, norm, style, fill_alpha) -> np.n
         layer = lut[labels]
         known = in_table[labels]
         layer[..., 3] = np.where(known, round(255 * fill_alpha), 0)
+        gaps = _no_value_stripes(labels, ids, values, max_id)
+        if gaps is not None:  # no value: diagonal grey stripes, unmistakable for any colour of the map
+            layer[gaps, 3] = 0
         layer[find_boundaries(labels, mode="inner") & known, 3] = 255
+        if halo is not None:
+            ring = (labels == 0) & find_boundaries(labels, mode="outer")
+            layer[ring] = (*np.round(np.asarray(halo) * 255).astype(np.uint8), 140)
         return layer
     # Outlines two pixels wide (one inside, one outside each cell), so they stay visible when printed.
     grown = expand_labels(labels, distance=1)
     layer = lut[grown]
     layer[..., 3] = np.where(find_boundaries(labels, mode="thick") & in_table[grown], 255, 0)
+    gaps = _no_value_stripes(grown, ids, values, max_id)
+    if gaps is not None:  # no value: a dashed outline
+        layer[gaps, 3] = 0
+    if halo is not None:  # one more pixel outside the outline
+        ring = (grown == 0) & find_boundaries(grown, mode="outer")
+        layer[ring] = (*np.round(np.asarray(halo) * 255).astype(np.uint8), 180)
     return layer
+
+
+def _no_value_stripes(labels, ids, values, max_id: int):
+    """Pixels of the cells without a value that a diagonal stripe pattern leaves out (None: every cell has one)."""
+    missing_ids = ids[~np.isfinite(values)].astype(np.int64)
+    if not missing_ids.size:
+        return None
+    no_value = np.zeros(max_id + 1, dtype=bool)
+    no_value[missing_ids] = True
+    rows, cols = np.indices(labels.shape, sparse=True)
+    return no_value[labels] & (((rows + cols) // 3) % 2 == 1)
 
 
 def _add_scale_bar(ax, length_um, width_um, height_um, extent) -> None:
@@ -334,8 +472,7 @@ def _add_scale_bar(ax, length_um, width_um, height_um, extent) -> None:
                            linewidth=0.6, zorder=5))
     label = f"{length_um:g} µm"
     ax.text(x0 + length_um / 2, y0 + thickness + 0.01 * height_um, label, color="white", ha="center",
-            va="bottom", fontsize=9, zorder=5,
-            path_effects=_outline())
+            va="bottom", fontsize=9, zorder=5, bbox=_text_box())
 
 
 def _add_flow_arrow(ax, flow_angle_deg, width_um, height_um, extent) -> None:
@@ -349,13 +486,19 @@ def _add_flow_arrow(ax, flow_angle_deg, width_um, height_um, extent) -> None:
                             "path_effects": _outline()}, zorder=6)
     label_y = centre_y - abs(dy) / 2 - 0.02 * min(width_um, height_um)  # just below the arrow
     ax.text(centre_x, label_y, "flow", color="white", ha="center", va="top", fontsize=9,
-            zorder=6, path_effects=_outline())
+            zorder=6, bbox=_text_box())
 
 
-def _outline():
+def _text_box() -> dict:
+    """A dark box behind white labels: readable on any image, and the text stays text in SVG and PDF (a stroke
+    path effect would turn it into outlines)."""
+    return {"boxstyle": "round,pad=0.15", "facecolor": "black", "alpha": 0.55, "edgecolor": "none"}
+
+
+def _outline(linewidth: float = 2.0):
     from matplotlib import patheffects
 
-    return [patheffects.withStroke(linewidth=2.0, foreground="black")]
+    return [patheffects.withStroke(linewidth=linewidth, foreground="black")]
 
 
 def _metadata(fmt: str) -> dict:

@@ -724,7 +724,7 @@ def _import_plotting() -> None:
     # path (a private figure, no pyplot state)
     fig = Figure(figsize=(1, 1))
     FigureCanvasAgg(fig)
-    fig.text(0.5, 0.5, "ψ_Mis 50 µm 0.5 1.0 flow")
+    fig.text(0.5, 0.5, r"$\psi_\mathrm{Mis}$ ψ 50 µm 0.5 1.0 flow")  # mathtext too: the colour-bar label
     fig.canvas.draw()
 
 
@@ -736,11 +736,10 @@ def _write_overlay(image, labels, cells, px, flow_angle_deg, rule, folder: Path)
 
     from cellmap.overlay import plot_overlay, save_figure
 
+    # the colour rule, map and label of `cellmap overlay` for ψ columns (cellmap.overlay.psi_range)
     cells = cells.assign(crowded_model=cells["psi_model"] == "crowded")
     fig = plot_overlay(image, labels, cells, column="psi", pixel_size_um=px, flow_angle_deg=flow_angle_deg,
-                       vmin=min(0.5, float(np.nanmin(cells["psi"]))) if np.isfinite(cells["psi"]).any() else 0.5,
-                       vmax=1.0, colorbar_label=f"ψ_Mis ({rule} rule)",
-                       title=f"ψ per cell ({rule} rule); grey: no ψ (see psi_model)",
+                       title=f"ψ per cell ({rule} rule)",
                        marks=(("crowded_model", "crowded model (footprint limited by its neighbours)"),))
     _save_png_and_svg(fig, folder / "overlay.png", save_figure)
     plt.close(fig)
