@@ -16,6 +16,16 @@ from cellmap.overlay import column_label, nice_length, plot_overlay, save_figure
 PX = 0.5
 
 
+def _psi_colour(value, values):
+    """The colour of ψ ``value`` by the overlay's rule: coolwarm with 1 at its centre over psi_range."""
+    from matplotlib.colors import TwoSlopeNorm
+
+    from cellmap.overlay import PSI_CMAP, psi_range
+
+    norm = TwoSlopeNorm(1.0, *psi_range(values))
+    return np.array(matplotlib.colormaps[PSI_CMAP](norm(value))[:3])
+
+
 def _scene():
     """A 60 x 100 px image: cell 1 top-left (value 0), cell 2 bottom-right (value 1)."""
     rng = np.random.default_rng(1)
@@ -47,9 +57,8 @@ def test_fills_have_the_colour_of_their_value_where_the_cells_are():
     fig = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, fill_alpha=1.0)
     ax = fig.axes[0]
     rgb = _rendered(fig)
-    viridis = matplotlib.colormaps["viridis"]
     for _, cell in cells.iterrows():
-        expected = np.array(viridis(cell["psi_critical"])[:3])
+        expected = _psi_colour(cell["psi_critical"], cells["psi_critical"])
         seen = _pixel_at(fig, ax, cell["x_um"], cell["y_um"], rgb)
         assert np.abs(seen - expected).max() < 0.03, (cell["id"], seen, expected)
     # cell 1 lies in the upper part of the figure, as in the image (no rows-down mirror)
@@ -67,7 +76,7 @@ def test_outlines_leave_the_inside_grey_and_colour_the_edge():
     assert np.ptp(inside) < 0.02  # grey
     edge_x = (labels.nonzero()[1][labels[labels > 0] == 2].max()) * PX  # rightmost column of cell 2
     edge = _pixel_at(fig, ax, edge_x, cells["y_um"][1], rgb)
-    assert np.abs(edge - np.array(matplotlib.colormaps["viridis"](1.0)[:3])).max() < 0.05
+    assert np.abs(edge - _psi_colour(1.0, cells["psi_critical"])).max() < 0.05
 
 
 def test_scale_bar_has_its_stated_length_on_screen():
@@ -136,7 +145,7 @@ def test_without_labels_cells_are_ellipses_and_nan_is_grey():
     ax = fig.axes[0]
     rgb = _rendered(fig)
     grey = _pixel_at(fig, ax, cells["x_um"][1], cells["y_um"][1], rgb)
-    assert grey == pytest.approx([0.6, 0.6, 0.6], abs=0.03)
+    assert np.ptp(grey) < 0.03  # no colour: hatched grey over the grey image
     coloured = _pixel_at(fig, ax, cells["x_um"][0], cells["y_um"][0], rgb)
     assert np.ptp(coloured) > 0.1
 
@@ -190,7 +199,7 @@ def test_large_images_are_shown_resampled_with_cells_in_place():
     assert all(max(im.get_array().shape[:2]) <= 1000 for im in ax.get_images())
     rgb = _rendered(fig)
     for _, cell in cells.iterrows():
-        expected = np.array(matplotlib.colormaps["viridis"](cell["psi_critical"])[:3])
+        expected = _psi_colour(cell["psi_critical"], cells["psi_critical"])
         assert np.abs(_pixel_at(fig, ax, cell["x_um"], cell["y_um"], rgb) - expected).max() < 0.03
 
 
