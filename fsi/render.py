@@ -111,6 +111,17 @@ def scene_grids(solution):
 def render_scene(cells, fluid, *, dim: int, slice_y_um: float | None = None,
                  window_size: tuple[int, int] = (1400, 700)) -> np.ndarray:
     """Draw σ_zz on the cells and the fluid speed (a slice in 3D); return the RGB image array."""
+    plotter = scene_plotter(cells, fluid, dim=dim, slice_y_um=slice_y_um, window_size=window_size)
+    image = plotter.screenshot(return_img=True)
+    plotter.close()
+    return image
+
+
+def scene_plotter(cells, fluid, *, dim: int, slice_y_um: float | None = None,
+                  window_size: tuple[int, int] = (1400, 700)):
+    """The off-screen pyvista plotter of :func:`render_scene`: σ_zz (Pa) on the cells on a range symmetric about
+    0, the fluid speed (m/s) from 0, an x–y–z orientation triad (x the flow, z up), a scale bar in µm on the
+    substrate and colour bars with three significant digits."""
     import pyvista
     from vtkmodules.vtkCommonCore import vtkLogger
 
@@ -123,10 +134,15 @@ def render_scene(cells, fluid, *, dim: int, slice_y_um: float | None = None,
     # the footprint edges carry stress peaks: a robust symmetric range shows the rest of the cell
     limit = float(np.percentile(np.abs(cells.point_data["sigma_zz_pa"]), 98)) or 1.0
     stress = {"scalars": "sigma_zz_pa", "cmap": "coolwarm", "clim": (-limit, limit)}
-    speed_bar = {"title": "speed (m/s)", "vertical": True, "position_x": 0.88, "position_y": 0.1}
-    stress_bar = {"title": "sigma_zz (Pa)", "vertical": True, "position_x": 0.02, "position_y": 0.1}
+    # the speed is 0 on every wall: its bar starts at 0, not at a rounding residue such as 4.46e-21
+    top_speed = float(np.max(fluid.point_data["speed_m_s"])) or 1.0
+    speed = {"scalars": "speed_m_s", "cmap": "viridis", "clim": (0.0, top_speed)}
+    speed_bar = {"title": "speed (m/s)", "vertical": True, "position_x": 0.88, "position_y": 0.1, "fmt": "%.3g",
+                 "n_labels": 5}
+    stress_bar = {"title": "sigma_zz (Pa)", "vertical": True, "position_x": 0.02, "position_y": 0.1,
+                  "fmt": "%.3g", "n_labels": 5}
     if dim == 2:
-        plotter.add_mesh(fluid, scalars="speed_m_s", cmap="viridis", scalar_bar_args=speed_bar)
+        plotter.add_mesh(fluid, **speed, scalar_bar_args=speed_bar)
         plotter.add_mesh(cells, **stress, scalar_bar_args=stress_bar)
         plotter.view_xy()
         cx, cz = 0.5 * (bounds[0] + bounds[1]), 0.5 * (bounds[2] + bounds[3])
@@ -135,19 +151,40 @@ def render_scene(cells, fluid, *, dim: int, slice_y_um: float | None = None,
         plotter.camera.position = (cx, cz + 5.0, 2.0 * width)
         plotter.camera.parallel_projection = True
         plotter.camera.parallel_scale = 0.3 * width
+        bar_from, bar_axis = (bounds[0], bounds[2] - 3.0, 0.0), 0  # below the cells, along x
+        plotter.add_axes(xlabel="x (flow)", ylabel="z", zlabel="", line_width=3, viewport=_TRIAD_VIEWPORT)
     else:
         y = 0.5 * (bounds[2] + bounds[3]) if slice_y_um is None else slice_y_um
         section = fluid.slice(normal="y", origin=(0.5 * (bounds[0] + bounds[1]), y, 10.0))
-        plotter.add_mesh(section, scalars="speed_m_s", cmap="viridis", opacity=0.85, scalar_bar_args=speed_bar)
+        plotter.add_mesh(section, **speed, opacity=0.85, scalar_bar_args=speed_bar)
         plotter.add_mesh(cells, **stress, scalar_bar_args=stress_bar)
         cx, cy = 0.5 * (bounds[0] + bounds[1]), 0.5 * (bounds[2] + bounds[3])
         plotter.camera.focal_point = (cx, cy, 5.0)
         plotter.camera.position = (cx - 35.0, cy - 90.0, 55.0)
         plotter.camera.up = (0.0, 0.0, 1.0)
-    plotter.add_text("flow +x; lengths in um", font_size=10)
-    image = plotter.screenshot(return_img=True)
-    plotter.close()
-    return image
+        bar_from, bar_axis = (bounds[0], bounds[2] - 5.0, 0.0), 0  # on the substrate in front of the cells
+        plotter.add_axes(xlabel="x (flow)", ylabel="y", zlabel="z", line_width=3, viewport=_TRIAD_VIEWPORT)
+    length_um = _round_length(0.3 * (bounds[1] - bounds[0]))
+    bar_to = list(bar_from)
+    bar_to[bar_axis] += length_um
+    plotter.add_mesh(pyvista.Line(bar_from, bar_to), color="black", line_width=5, name="scale_bar")
+    label_at = list(bar_from)
+    label_at[bar_axis] += length_um / 2
+    label_at[1 if dim == 2 else 2] += 1.5  # just above the bar
+    plotter.add_point_labels([label_at], [f"{length_um:g} µm"],
+                             font_size=14, shape=None, show_points=False, always_visible=True, name="scale_bar_label")
+    plotter.add_text("flow along +x; lengths in µm", font_size=10)
+    return plotter
+
+
+#: Where the orientation triad goes (fractions of the window: x0, y0, x1, y1): beside the speed bar.
+_TRIAD_VIEWPORT = (0.7, 0.0, 0.87, 0.3)
+
+
+def _round_length(target_um: float) -> float:
+    """1, 2 or 5 × 10^k µm, the largest not above ``target_um`` (scale bars)."""
+    power = 10 ** np.floor(np.log10(max(target_um, 1e-9)))
+    return float(next(step * power for step in (5, 2, 1) if step * power <= target_um))
 
 
 def write_png(image: np.ndarray, path: str | os.PathLike) -> None:
