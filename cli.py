@@ -540,10 +540,23 @@ def _run_segmentation_bench(args) -> int:
     return 0
 
 
-def _add_plane_arguments(parser) -> None:
+def _frame_or_all(text: str):
+    if text == "all":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a frame index or all, got {text!r}") from None
+
+
+def _add_plane_arguments(parser, *, frame_all: bool = False) -> None:
     parser.add_argument("--channel", type=int, metavar="C", help="channel (or RGB sample) index, from 0")
     parser.add_argument("--z", type=int, metavar="Z", help="z-slice index, from 0")
-    parser.add_argument("--frame", type=int, metavar="T", help="time point (or page) index, from 0")
+    if frame_all:
+        parser.add_argument("--frame", type=_frame_or_all, metavar="T",
+                            help="time point (or page) index, from 0, or all: every frame of a time-lapse (a batch)")
+    else:
+        parser.add_argument("--frame", type=int, metavar="T", help="time point (or page) index, from 0")
     parser.add_argument("--pixel-size-um", type=float, metavar="U",
                         help="pixel size in µm; overrides the file's calibration")
 
@@ -968,8 +981,11 @@ def _run_calibrate(args) -> int:
 def _add_analyze_command(sub) -> None:
     an = add_command(sub, "analyze", "image -> cells -> psi per cell and effective stress: cells.csv, overlay.png, "
                      "overlay.svg, run.json", _run_analyze)
-    an.add_argument("image", metavar="IMAGE", help="TIFF (ImageJ, OME, MetaMorph), PNG or JPEG")
-    _add_plane_arguments(an)
+    an.add_argument("image", metavar="IMAGE", nargs="+",
+                    help="TIFF (ImageJ, OME, MetaMorph), PNG or JPEG; several images, folders or quoted globs make a "
+                    "batch: one subfolder per image in OUTDIR plus cells.csv (all cells, with image and frame "
+                    "columns), summary.csv and batch.json; images already done with the same settings are skipped")
+    _add_plane_arguments(an, frame_all=True)
     an.add_argument("--flow-angle-deg", type=float, default=0.0,
                     help="flow direction, counterclockwise from the image's rightward axis (default 0)")
     _add_flow_arguments(an)
@@ -996,7 +1012,10 @@ def _add_analyze_command(sub) -> None:
     an.add_argument("--fidelity", default="auto", help="rung for on-demand calibration (default auto)")
     an.add_argument("--mesh", help="mesh level for on-demand calibration (default coarse)")
     an.add_argument("--tolerance", type=_positive_float, default=0.01, help="allowed psi error (default 0.01)")
-    an.add_argument("--workers", type=_positive_int, metavar="N", help="local processes for on-demand calibration")
+    an.add_argument("--workers", type=_positive_int, metavar="N",
+                    help="local processes: images analysed in parallel in a batch, and points of an on-demand "
+                    "calibration")
+    an.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar over images")
     an.add_argument("--cache-dir", help="cache folder (default: $CELLMAP_CACHE_DIR or the user cache)")
     an.add_argument("-o", "--output", default="cellmap-out", metavar="OUTDIR",
                     help="output folder (default cellmap-out); replaced as a whole when it holds only cellmap's own "
@@ -1007,15 +1026,20 @@ def _add_analyze_command(sub) -> None:
 def _run_analyze(args) -> int:
     import json
 
+    from cellmap.batch import is_batch
     from cellmap.pipeline import AnalysisSettings, analyze
 
+    batch = is_batch(args.image, args.frame)
     settings = AnalysisSettings(
-        pixel_size_um=args.pixel_size_um, channel=args.channel, z=args.z, frame=args.frame, method=args.method,
+        pixel_size_um=args.pixel_size_um, channel=args.channel, z=args.z,
+        frame=None if batch else args.frame, method=args.method,
         import_path=args.import_path, model=args.model, flow_angle_deg=args.flow_angle_deg, inflow=_inflow_from_args(args), shape=args.shape,
         cell_radius_um=args.cell_radius_um, young_pa=args.young_pa, rule=args.rule, threshold=args.threshold,
         no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance, fidelity=args.fidelity,
         mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers)
-    summary = analyze(args.image, args.output, settings, argv=sys.argv)
+    if batch:
+        return _run_analyze_batch(args, settings)
+    summary = analyze(args.image[0], args.output, settings, argv=sys.argv)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -1032,6 +1056,27 @@ def _run_analyze(args) -> int:
               f"(isolated cell {summary['isolated_stress_pa']:.4g} Pa); {summary['timings']['total_s']:.2f} s")
         for path in summary["written"]:
             print(f"wrote {path}")
+    return 0
+
+
+def _run_analyze_batch(args, settings) -> int:
+    import json
+
+    from cellmap.batch import plan_batch, run_batch
+
+    items = plan_batch(args.image, frame=args.frame)
+    summary = run_batch(items, args.output, settings, workers=args.workers or 1, argv=sys.argv,
+                        progress=args.progress)
+    if args.json:
+        print(json.dumps(summary, default=str))
+    else:
+        print(f"{summary['n_images']} images: {summary['n_done_now']} analysed now, {summary['n_done_before']} "
+              f"done before, {summary['n_failed']} failed; {summary['n_cells']} cells; {summary['seconds']:.1f} s")
+        for path in summary["written"]:
+            print(f"wrote {path}")
+    if summary["n_failed"]:
+        raise ValueError(f"{summary['n_failed']} of {summary['n_images']} images failed (see summary.csv; "
+                         "rerun to retry them, the others are not redone)")
     return 0
 
 

@@ -574,6 +574,7 @@ def run_record(image_path, image, cells: FoundCells, pair_data: PairData, wanted
                       "interpolation_error": record.get("interpolation_error"),
                       "computed_points_now": pair_data.computed_points},
         "segmentation": {"method": cells.method, "reason": cells.reason, "settings": to_jsonable(cells.settings)},
+        "settings": to_jsonable(dataclasses.asdict(settings)),  # all that was asked (batches compare it to resume)
         "summary": summary,
         "versions": _versions(),
     }
