@@ -734,7 +734,7 @@ def _add_solver_commands(sub, bench_sub) -> None:
 
 def _add_validate_command(sub) -> None:
     """Register ``validate``: the public benchmarks of SPEC 8 against their reference values (issue 4 A)."""
-    from fsi.validation import BENCHMARKS, MESH_LEVEL_NAMES  # no dolfinx import: names only
+    from core.validation_names import BENCHMARKS, MESH_LEVEL_NAMES  # nothing of fsi: the solver is optional
 
     parser = add_command(sub, "validate", "run a public FSI benchmark and compare with its reference values",
                          _run_validate)
@@ -747,6 +747,9 @@ def _add_validate_command(sub) -> None:
 def _run_validate(args) -> int:
     import json
 
+    from core.extras import require
+
+    require("solver", "cellmap validate")
     import dolfinx_solver  # noqa: F401  (locates the MPI library before mpi4py loads it)
     from mpi4py import MPI
     from tqdm import tqdm
@@ -810,6 +813,11 @@ def _run_simulate(args) -> int:
     import json
     from pathlib import Path
 
+    from core.extras import require
+
+    require("solver", "cellmap simulate")
+    if args.render:
+        require("render", "cellmap simulate --render")
     from core.scene import CellShape, Fidelity, Material, MeshLevel, shape_preset
     from fsi.problem import Cell, Scene
     from fsi.scene import simulate, summary_table, write_outputs
@@ -840,6 +848,9 @@ def _run_simulate(args) -> int:
 
 
 def _run_bench_fsi(args) -> int:
+    from core.extras import require
+
+    require("solver", "cellmap bench fsi")
     from fsi.bench import run_fsi_bench
 
     dims = [int(d) for d in args.dims]
@@ -940,6 +951,11 @@ def _run_calibrate(args) -> int:
     from cellmap.fidelity import choose_rung
     from core.atomicio import check_output_target
 
+    from core.extras import require
+
+    require("solver", "cellmap calibrate")
+    if args.scheduler:
+        require("cluster", "cellmap calibrate --scheduler")
     _check_output_folders(args.output)
     if not str(args.output).lower().endswith(".csv"):
         raise ValueError(f"the pair map is written as MAP.csv, got {Path(args.output).name}")
@@ -1172,7 +1188,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: the cleanup above has run (workers ended)
         return _interrupted(isinstance(exc, Terminated) or signal_received() == "SIGTERM")
     except Exception as exc:  # one clear line for every failure, the traceback only on request
-        from fsi.parallel import abort_all_ranks, rank_label, world_size
+        if "mpi4py.MPI" in sys.modules:  # under mpiexec: name the rank, end the others
+            from fsi.parallel import abort_all_ranks, rank_label, world_size
+        else:  # serial: nothing of the (optional) solver package is needed to say what went wrong
+            abort_all_ranks, rank_label, world_size = (lambda code: None), (lambda: ""), (lambda: 1)
 
         if signal_received() and not getattr(args, "debug", False):
             # the interrupt arrived inside a C callback (a PETSc solve turns it into "error code 101")

@@ -318,6 +318,8 @@ def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], N
 
 def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[str], None]) -> PairData:
     """Calibrate the 3D map the scene needs through the cache, saying first what it costs."""
+    from core.extras import require
+
     from cellmap.cache import ResultCache
     from cellmap.calibration import calibrate, estimate_points
     from cellmap.fidelity import choose_rung
@@ -327,6 +329,9 @@ def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[st
     spec = dataclasses.replace(probe, fidelity=choice["rung"])
     cache = ResultCache(settings.cache_dir)
     need = estimate_points(spec, cache=cache)
+    if need["missing_at_most"]:  # a scene whose points are all cached needs no solver
+        require("solver", "calibrating pair data for this scene (no embedded map was made for it; --no-simulate "
+                          "takes the nearest one)")
     per_point = seconds_per_point(spec)
     flow = {"inflow_given": spec.inflow_given, "inflow_value": spec.inflow_value,
             "inflow_height_um": spec.inflow_height_um}

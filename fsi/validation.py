@@ -22,10 +22,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-BENCHMARKS = ("dfg-2d1", "dfg-3d1z", "turek-hron-csm1", "turek-hron-cfd1", "turek-hron-fsi1")
-"""Benchmark names accepted by :func:`run_benchmark` and ``cellmap validate``."""
-
-MESH_LEVEL_NAMES = ("coarse", "default", "fine")
+from core.validation_names import BENCHMARKS, MESH_LEVEL_NAMES  # noqa: F401  (known without the solver)
 
 # element sizes (m): at the bodies, far field, and inside the flag (Turek–Hron)
 MESH_LEVELS: dict[str, dict[str, dict[str, float]]] = {
