@@ -975,6 +975,13 @@ def _add_analyze_command(sub) -> None:
                     help="how pairs combine (default critical: the neighbourhood rule over the critical area; "
                     "density: the square-grid model at each cell's local density)")
     an.add_argument("--threshold", type=float, default=0.95, help="psi threshold of the critical area")
+    an.add_argument("--measurand", choices=["psi_mis", "psi_sz_ap", "psi_sz_bp", "psi_wall_shear_stress"],
+                    default="psi_mis", help="which stress psi is the ratio of, and the effective stress is: "
+                    "psi_mis the mean von Mises stress in the cell (default), psi_sz_ap / psi_sz_bp sigma_zz at the "
+                    "anterior / posterior contact point, psi_wall_shear_stress the fluid's wall shear stress on "
+                    "the cell")
+    an.add_argument("--stress-unit", choices=["pa", "dyn_cm2"], default="pa",
+                    help="unit of the stress columns (default pa; dyn_cm2: dyn/cm², 10 per Pa)")
     an.add_argument("--no-simulate", action="store_true",
                     help="never run the solver: the nearest calibrated data, with a warning how far off")
     an.add_argument("--pair-map", metavar="MAP.csv", help="a map from `cellmap calibrate` instead of the embedded")
@@ -998,7 +1005,7 @@ def _run_analyze(args) -> int:
         pixel_size_um=args.pixel_size_um, channel=args.channel, z=args.z, frame=args.frame, method=args.method,
         model=args.model, flow_angle_deg=args.flow_angle_deg, inflow=_inflow_from_args(args), shape=args.shape,
         cell_radius_um=args.cell_radius_um, young_pa=args.young_pa, rule=args.rule, threshold=args.threshold,
-        no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance, fidelity=args.fidelity,
+        measurand=args.measurand, stress_unit=args.stress_unit, no_simulate=args.no_simulate, pair_map_path=args.pair_map, tolerance=args.tolerance, fidelity=args.fidelity,
         mesh=args.mesh, cache_dir=args.cache_dir, workers=args.workers)
     summary = analyze(args.image, args.output, settings, argv=sys.argv)
     if args.json:
@@ -1007,14 +1014,15 @@ def _run_analyze(args) -> int:
         print(f"{summary['n_cells']} cells by {summary['method']}; pixel size {summary['pixel_size_um']:g} µm "
               f"({summary['pixel_size_source']}); footprints: {summary['footprint_source']}")
         med = summary["psi_median"]
-        stress = summary["effective_stress_median_pa"]
+        stress, unit = summary["effective_stress_median"], summary["stress"]["unit"]
         print(f"psi ({summary['rule']} rule): median {'n/a' if med is None else f'{med:.3f}'}; "
               f"{summary['n_influenced']} influenced, "
               f"{summary['n_isolated']} isolated, {summary['n_without_psi']} without psi, "
               f"{summary['n_uncertain_border']} uncertain at the border")
         print("answered by: " + ", ".join(f"{k} {v}" for k, v in summary["psi_models"].items()))
-        print(f"effective stress median {'n/a' if stress is None else f'{stress:.4g}'} Pa "
-              f"(isolated cell {summary['isolated_stress_pa']:.4g} Pa); {summary['timings']['total_s']:.2f} s")
+        print(f"effective {summary['stress']['kind'].replace('_', ' ')} median "
+              f"{'n/a' if stress is None else f'{stress:.4g}'} {unit} (isolated cell {summary['isolated_stress']:.4g} "
+              f"{unit}); {summary['timings']['total_s']:.2f} s")
         for path in summary["written"]:
             print(f"wrote {path}")
     return 0

@@ -70,7 +70,10 @@ MIN_ALPHA_STEP_DEG = 11.25
 #: Solver rungs from the cheapest to the top (SPEC §7).
 RUNG_ORDER = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way",
               "navier-stokes/neo-hookean/two-way")
-MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp")
+#: Measurands a pair point records. Points solved before ψ of the wall shear stress was recorded lack it (adding
+#: a field changes no stored value's meaning, so their schema version stands); a map built from any such point
+#: leaves it out.
+MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp", "psi_wall_shear_stress")
 
 
 class CalibrationError(ValueError):
@@ -313,8 +316,8 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
         "origin_shift_um": shift_um,
     }
     if d_um > 0:
-        out["psi_observed"] = {m: float(cells[0][m]) for m in MEASURANDS}  # at alpha_sim
-        out["psi_neighbour"] = {m: float(cells[1][m]) for m in MEASURANDS}  # at 180 - alpha_sim (folded)
+        out["psi_observed"] = {m: float(cells[0][m]) for m in MEASURANDS if m in cells[0]}  # at alpha_sim
+        out["psi_neighbour"] = {m: float(cells[1][m]) for m in MEASURANDS if m in cells[1]}  # at 180 - alpha_sim
     return out
 
 
@@ -662,12 +665,14 @@ def _psi_grid(points: Mapping[tuple[float, float], dict], distances: Sequence[fl
               sim_angles: Sequence[float]) -> tuple[np.ndarray, dict[str, np.ndarray], float]:
     """Map angles (0..180) and ψ grids per measurand from the points; also the worst mirror mismatch."""
     angles = sorted({a for s in sim_angles for a in (s, 180.0 - s)})
-    grids = {m: np.full((len(distances), len(angles)), np.nan) for m in MEASURANDS}
+    held = [m for m in MEASURANDS
+            if all(m in points[(d, s)]["psi_observed"] for d in distances for s in sim_angles)]
+    grids = {m: np.full((len(distances), len(angles)), np.nan) for m in held}
     mirror = 0.0
     for i, d in enumerate(distances):
         for s in sim_angles:
             res = points[(d, s)]
-            for m in MEASURANDS:
+            for m in held:
                 obs, nb = res["psi_observed"][m], res["psi_neighbour"][m]
                 if s == 90.0:  # both cells see the other at 90° (mirror): the same value twice
                     if m == "psi_mis":

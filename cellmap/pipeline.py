@@ -86,9 +86,14 @@ class AnalysisSettings:
     cell_radius_um : float, optional
         Footprint radius of every cell (µm) for the dense-layer check.
     young_pa : float
-    rule : {"critical", "nearest", "product"}
+    rule : {"critical", "nearest", "product", "density"}
     threshold : float
         ψ threshold of the critical area.
+    measurand : str
+        Which stress ψ is the ratio of (:data:`cellmap.stress.STRESS_KINDS`: ``psi_mis``, ``psi_sz_ap``,
+        ``psi_sz_bp``, ``psi_wall_shear_stress``); the effective stress is that stress.
+    stress_unit : {"pa", "dyn_cm2"}
+        Unit of the stress columns.
     no_simulate : bool
         Never run the solver: the nearest embedded map, with a warning that says how far off it is.
     pair_map_path : str, optional
@@ -111,6 +116,8 @@ class AnalysisSettings:
     young_pa: float = 10e3
     rule: str = "critical"
     threshold: float = 0.95
+    measurand: str = "psi_mis"
+    stress_unit: str = "pa"
     no_simulate: bool = False
     pair_map_path: str | None = None
     tolerance: float = 0.01
@@ -125,6 +132,10 @@ class AnalysisSettings:
                                parameters=("rule",))
         if not isinstance(self.inflow, Inflow):
             raise AnalyzeError(f"inflow must be an Inflow, got {type(self.inflow).__name__}", parameters=("inflow",))
+        from cellmap.stress import stress_kind, stress_unit
+
+        stress_kind(self.measurand)
+        stress_unit(self.stress_unit)
 
     @property
     def pair_shape(self) -> str:
@@ -284,13 +295,17 @@ def _distance(record, wanted) -> float:
 
 def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], None]) -> PairData:
     """The map for the scene: given, embedded (exact, or nearest with ``no_simulate``), or calibrated now."""
+    measurand = settings.measurand
     if settings.pair_map_path:
         pmap, record = load_calibrated_map(settings.pair_map_path)
+        if measurand not in pmap.psi:
+            raise AnalyzeError(f"the pair map holds no {measurand} (it holds {', '.join(pmap.measurands)})",
+                               parameters=("measurand",))
         return PairData(pmap, record, PairDataSource("given", settings.pair_map_path), mismatch(record, wanted))
     candidates = []
     for path in embedded_maps():
         pmap, record = load_calibrated_map(path)
-        if pmap.covers_full_circle:  # an image layout has pairs at every angle
+        if pmap.covers_full_circle and measurand in pmap.psi:  # an image layout has pairs at every angle
             candidates.append((path, pmap, record))
     exact = [c for c in candidates if not mismatch(c[2], wanted)]
     if exact:
@@ -298,8 +313,8 @@ def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], N
         return PairData(pmap, record, PairDataSource("embedded", str(path)))
     if settings.no_simulate:
         if not candidates:
-            raise AnalyzeError("no embedded full-circle pair map to fall back on with no_simulate",
-                               parameters=("no_simulate",))
+            raise AnalyzeError(f"no embedded full-circle pair map holding {measurand} to fall back on with "
+                               "no_simulate", parameters=("no_simulate", "measurand"))
         path, pmap, record = min(candidates, key=lambda c: _distance(c[2], wanted))
         return PairData(pmap, record, PairDataSource("embedded-nearest", str(path)), mismatch(record, wanted))
     return calibrate_for_scene(wanted, settings, say=say)
@@ -349,8 +364,9 @@ def pair_data_warning(pair_data: PairData) -> str | None:
     if not pair_data.mismatch:
         return None
     return ("pair data not made for this scene (" + "; ".join(pair_data.mismatch.values()) + "): ψ is the "
-            "nearest calibrated data, not this scene's, and the effective stress uses that map's "
-            "isolated-cell value at its own flow; run without --no-simulate to calibrate this scene")
+            "nearest calibrated data, not this scene's; the isolated-cell stress is that map's, carried to this "
+            "flow in proportion to the wall shear stress (exact in the Stokes limit); calibrate this scene for "
+            "its own")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -418,7 +434,7 @@ def scene_reynolds(wall_shear_stress_pa: float, radius_um):
 
 
 def compute_psi(xy_um: np.ndarray, radius_um: np.ndarray, pair_data: PairData, *, bounds_um, flow_angle_deg: float,
-                threshold: float, rule: str, wall_shear_stress_pa: float) -> PsiResult:
+                threshold: float, rule: str, wall_shear_stress_pa: float, measurand: str = "psi_mis") -> PsiResult:
     """ψ of every cell at ``xy_um``: the pair rules, crowded footprints where neighbours limit them, the
     density model, and for each cell which model answered (:func:`models.layer.layer_psi`)."""
     from models import CoverageError, ModelError
@@ -427,7 +443,7 @@ def compute_psi(xy_um: np.ndarray, radius_um: np.ndarray, pair_data: PairData, *
     pmap = pair_data.pair_map
     try:
         layer = layer_psi(xy_um, radius_um, pmap, bounds_um=bounds_um, rule=rule, flow_angle_deg=flow_angle_deg,
-                          threshold=threshold)
+                          threshold=threshold, measurand=measurand)
     except (CoverageError, ModelError) as exc:
         raise AnalyzeError(f"the pair data do not cover this layout: {exc}") from None
     n = len(xy_um)
@@ -467,15 +483,16 @@ def reynolds_note(result: PsiResult) -> str | None:
 
 
 def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pair_data: PairData, critical,
-               settings: AnalysisSettings):
-    """The output table: the measured cells with border flags, footprints, ψ, state and effective stress."""
+               settings: AnalysisSettings, wall_shear_stress_pa: float):
+    """The output table: the measured cells with border flags, footprints, ψ, state and effective stress (of
+    the settings' measurand, in the scene's flow of wall shear stress ``wall_shear_stress_pa``)."""
     from cellmap.measure import flag_uncertain
+    from cellmap.stress import isolated_stress_pa, stress_kind, stress_unit
 
     pmap = pair_data.pair_map
     crit_radius = critical.d_crit_max_um if math.isfinite(critical.d_crit_max_um) else pmap.d_max_um
     table = flag_uncertain(cells.table, image_shape=image.data.shape, pixel_size_um=image.pixel_size_um,
                            critical_radius_um=crit_radius)
-    iso = pair_data.record["isolated"]
     psi, rule, layer = result.psi, settings.rule, result.layer
     answered = result.answered
     table["footprint_radius_um"] = layer.footprint_radius_um
@@ -494,14 +511,18 @@ def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pa
     table["psi_density"] = layer.psi_density
     table["reynolds_cell"] = result.reynolds_cell
     table["reynolds_pair_data"] = result.reynolds_pair_data
-    table["effective_stress_pa"] = psi * iso["mises_mean_pa"]
-    table["isolated_stress_pa"] = iso["mises_mean_pa"]
+    kind, (factor, unit_text) = stress_kind(settings.measurand), stress_unit(settings.stress_unit)
+    iso_pa = isolated_stress_pa(pair_data.record, settings.measurand, wall_shear_stress_pa)
+    table[f"effective_{kind.name}_{settings.stress_unit}"] = psi * iso_pa * factor
+    table[f"isolated_{kind.name}_{settings.stress_unit}"] = iso_pa * factor
     table.attrs.update(image.metadata())
     table.attrs.update({"method": cells.method, "reason": cells.reason, "flow_angle_deg": settings.flow_angle_deg,
                         "rule": rule, "threshold": settings.threshold, "footprint_source": feet.source,
                         "pair_data": str(pair_data.source),
-                        "effective_stress": "psi x the isolated cell's mean von Mises stress on its wetted surface "
-                                            "(Pa), same flow",
+                        "measurand": settings.measurand,
+                        "effective_stress": f"psi x the isolated cell's {kind.description} ({unit_text}), in this "
+                                            "flow: the calibrated value carried in proportion to the wall shear "
+                                            "stress",
                         "crowded_model": f"footprints limited to the nearest-neighbour distance / {layer.contact_ratio:.4g} "
                                          "(the pair data's closest distance in units of radius), scaled preset shape; "
                                          "pairs read in units of their mean radius",
@@ -514,9 +535,15 @@ def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pa
 def summarize(image_path, image, cells: FoundCells, table, feet: Footprints, result: PsiResult,
               pair_data: PairData, settings: AnalysisSettings, warnings: Sequence[str]) -> dict[str, Any]:
     """The summary of ``run.json`` (and of ``cellmap analyze --json``)."""
+    from cellmap.stress import stress_kind, stress_unit
+
     psi, layer = result.psi, result.layer
     answered, influenced = result.answered, layer.influenced
     any_psi = bool(answered.any())
+    kind, (factor, unit_text) = stress_kind(settings.measurand), stress_unit(settings.stress_unit)
+    effective = table[f"effective_{kind.name}_{settings.stress_unit}"]
+    isolated = float(table[f"isolated_{kind.name}_{settings.stress_unit}"].iloc[0])
+    effective_median = float(np.nanmedian(effective)) if any_psi else None
     return {
         "image": str(image_path), "n_cells": int(len(table)), "method": cells.method, "method_reason": cells.reason,
         "pixel_size_um": image.pixel_size_um, "pixel_size_source": image.pixel_size_source,
@@ -528,8 +555,11 @@ def summarize(image_path, image, cells: FoundCells, table, feet: Footprints, res
         "n_influenced": int((influenced & answered).sum()), "n_isolated": int((~influenced & answered).sum()),
         "n_uncertain_border": int(table["uncertain"].sum()),
         "psi_median": float(np.nanmedian(psi)) if any_psi else None,
-        "effective_stress_median_pa": float(np.nanmedian(table["effective_stress_pa"])) if any_psi else None,
-        "isolated_stress_pa": pair_data.record["isolated"]["mises_mean_pa"], "warnings": list(warnings),
+        "measurand": settings.measurand,
+        "stress": {"kind": kind.name, "description": kind.description, "unit": unit_text},
+        "effective_stress_median": effective_median, "isolated_stress": isolated,
+        "effective_stress_median_pa": None if effective_median is None else effective_median / factor,
+        "isolated_stress_pa": isolated / factor, "warnings": list(warnings),
         "notes": list(result.notes),
     }
 
@@ -631,13 +661,14 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
     feet = footprints(cells.table, shape=settings.shape, cell_radius_um=settings.cell_radius_um,
                       method=cells.method)
     warnings += [feet.warning] if feet.warning else []
-    critical = critical_area(pair_data.pair_map, threshold=settings.threshold)
+    critical = critical_area(pair_data.pair_map, threshold=settings.threshold, measurand=settings.measurand)
     px = image.pixel_size_um
     n_rows, n_cols = image.data.shape[:2]
+    tau_pa = wanted.flow_record()["wall_shear_stress_pa"]
     result = compute_psi(cells.table[["x_um", "y_um"]].to_numpy(float), feet.radius_um, pair_data,
                          bounds_um=(-px / 2, -px / 2, (n_cols - 0.5) * px, (n_rows - 0.5) * px),
                          flow_angle_deg=settings.flow_angle_deg, threshold=settings.threshold, rule=settings.rule,
-                         wall_shear_stress_pa=wanted.flow_record()["wall_shear_stress_pa"])
+                         wall_shear_stress_pa=tau_pa, measurand=settings.measurand)
     clock.lap("psi")
     if not result.answered.any():
         raise AnalyzeError(f"no cell got a ψ ({'; '.join(f'{k}: {v}' for k, v in result.layer.counts().items())})")
@@ -651,7 +682,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
         warnings.append(note)
         say("warning: " + note)
 
-    table = cell_table(image, cells, feet, result, pair_data, critical, settings)
+    table = cell_table(image, cells, feet, result, pair_data, critical, settings, tau_pa)
     summary = summarize(image_path, image, cells, table, feet, result, pair_data, settings, warnings)
     run = run_record(image_path, image, cells, pair_data, wanted, settings, summary, argv)
     run["timings"] = write_analysis(out_dir, image, cells, table, settings, run, clock=clock,
@@ -680,7 +711,7 @@ def write_analysis(out_dir: Path, image, cells: FoundCells, table, settings: Ana
         clock.lap("table")
         before_overlay()
         _write_overlay(image.data, cells.labels, table, image.pixel_size_um, settings.flow_angle_deg, settings.rule,
-                       tmp)
+                       tmp, settings.measurand)
         clock.lap("overlay")
         timings = clock.total()
         record = dict(run) | {"timings": timings}
@@ -712,18 +743,19 @@ def _import_plotting() -> None:
     fig.canvas.draw()
 
 
-def _write_overlay(image, labels, cells, px, flow_angle_deg, rule, folder: Path) -> None:
+def _write_overlay(image, labels, cells, px, flow_angle_deg, rule, folder: Path, measurand: str = "psi_mis") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from cellmap.overlay import plot_overlay, save_figure
+    from cellmap.stress import stress_kind
 
     cells = cells.assign(crowded_model=cells["psi_model"] == "crowded")
     fig = plot_overlay(image, labels, cells, column="psi", pixel_size_um=px, flow_angle_deg=flow_angle_deg,
                        vmin=min(0.5, float(np.nanmin(cells["psi"]))) if np.isfinite(cells["psi"]).any() else 0.5,
-                       vmax=1.0, colorbar_label=f"ψ_Mis ({rule} rule)",
+                       vmax=1.0, colorbar_label=f"{stress_kind(measurand).symbol} ({rule} rule)",
                        title=f"ψ per cell ({rule} rule); grey: no ψ (see psi_model)",
                        marks=(("crowded_model", "crowded model (footprint limited by its neighbours)"),))
     _save_png_and_svg(fig, folder / "overlay.png", save_figure)

@@ -42,7 +42,7 @@ from scipy.interpolate import PchipInterpolator
 
 from models.errors import CoverageError, ModelError, PairMapFormatError
 
-MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp")
+MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp", "psi_wall_shear_stress")
 """Measurands a map may hold (SPEC §3); ``psi_mis`` is required and the default."""
 
 FORMAT_NAME = "cellmap-pair-map"

@@ -53,7 +53,9 @@ def test_analyze_writes_table_overlays_and_run_record(example_image, tmp_path):
     assert ok.any()
     assert (cells.loc[ok, "psi"] > 0).all() and (cells.loc[ok, "psi"] <= 1.05).all()
     iso = run["summary"]["isolated_stress_pa"]
-    np.testing.assert_allclose(cells.loc[ok, "effective_stress_pa"], cells.loc[ok, "psi"] * iso, rtol=1e-6)
+    assert run["summary"]["measurand"] == "psi_mis" and run["summary"]["stress"]["unit"] == "Pa"
+    np.testing.assert_allclose(cells.loc[ok, "effective_mises_stress_pa"], cells.loc[ok, "psi"] * iso, rtol=1e-6)
+    np.testing.assert_allclose(cells["isolated_mises_stress_pa"], iso, rtol=1e-6)
     # every cell says which model answered it; the example's two overlapping pairs are crowded, not blanks
     assert set(cells["psi_model"]) <= {"pair-rules", "crowded"} and (cells["psi_model"] == "crowded").sum() >= 2
     assert cells["psi"].notna().all() and summary["n_without_psi"] == 0
@@ -231,3 +233,38 @@ def test_compute_psi_answers_crowded_cells_and_leaves_overlaps_without_psi():
     # the crowded cells are smaller, so their Re is lower than the map's; the lone cell's is the map's
     assert (result.reynolds_cell[:2] < result.reynolds_pair_data[:2]).all()
     assert result.reynolds_cell[4] == pytest.approx(result.reynolds_pair_data[4])
+
+def test_the_effective_stress_follows_the_flow_and_the_measurand(example_image, tmp_path):
+    """The isolated stress is carried to the scene's flow in proportion to the wall shear stress; another
+    measurand gives its own ψ and its own stress, in Pa or dyn/cm²."""
+    runs = {}
+    for name, extra in {"default": [], "slow": ["--wall-shear-stress-pa", "1.5"],
+                        "ap": ["--measurand", "psi_sz_ap", "--stress-unit", "dyn_cm2"]}.items():
+        out = tmp_path / name
+        _run(["analyze", str(example_image), "--no-simulate", "-o", str(out), *extra], check=True)
+        runs[name] = (pd.read_csv(out / "cells.csv"), json.loads((out / "run.json").read_text()))
+    (base, base_run), (slow, slow_run), (ap, ap_run) = runs["default"], runs["slow"], runs["ap"]
+    tau = base_run["scene"]["flow"]["wall_shear_stress_pa"]
+    np.testing.assert_allclose(slow["psi"], base["psi"])  # the same map read at the same places
+    np.testing.assert_allclose(slow["isolated_mises_stress_pa"], base["isolated_mises_stress_pa"] * 1.5 / tau,
+                               rtol=1e-6)
+    np.testing.assert_allclose(slow["effective_mises_stress_pa"], base["effective_mises_stress_pa"] * 1.5 / tau,
+                               rtol=1e-6)
+    # ψ of σzz at the anterior point is not ψ_Mis, and its stress is σzz,AP of the isolated cell, in dyn/cm²
+    assert ap_run["summary"]["measurand"] == "psi_sz_ap" and ap_run["summary"]["stress"]["unit"] == "dyn/cm²"
+    assert not np.allclose(ap["psi"], base["psi"])
+    used = [p for p in embedded_maps() if p.name in base_run["pair_data"]["source"]]
+    record = load_calibrated_map(used[0])[1]
+    sz_ap_pa = record["isolated"]["sigma_zz_ap_pa"] * tau / record["flow"]["wall_shear_stress_pa"]
+    np.testing.assert_allclose(ap["isolated_sigma_zz_ap_dyn_cm2"], 10 * sz_ap_pa, rtol=1e-6)
+    np.testing.assert_allclose(ap["effective_sigma_zz_ap_dyn_cm2"], ap["psi"] * 10 * sz_ap_pa, rtol=1e-6)
+    assert "effective_mises_stress_pa" not in ap.columns
+
+
+def test_a_measurand_no_embedded_map_holds_is_refused_without_the_solver(example_image, tmp_path):
+    out = tmp_path / "o"
+    done = _run(["analyze", str(example_image), "--no-simulate", "--measurand", "psi_wall_shear_stress",
+                 "-o", str(out)])
+    assert done.returncode != 0 and not out.exists()
+    assert "psi_wall_shear_stress" in done.stderr and "--no-simulate" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
