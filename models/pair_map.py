@@ -14,8 +14,9 @@ the largest distance (per angle node).
 
 Interpolation
 -------------
-Along every node line the map is a monotonicity-preserving PCHIP interpolant (Fritsch–Carlson slopes as
-in :class:`scipy.interpolate.PchipInterpolator`): in ``d`` for each angle node, in ``alpha`` for each
+Along every node line the map is a monotonicity-preserving PCHIP interpolant (the Fritsch–Butland slopes
+of :class:`scipy.interpolate.PchipInterpolator`, computed by :func:`pchip_slopes` here: importing
+scipy.interpolate costs about a second of every warm ``cellmap analyze``): in ``d`` for each angle node, in ``alpha`` for each
 distance node, where the alpha slopes are taken on the mirrored, periodic extension of the data so they
 are exactly zero at 0° and 180°. Between node lines the surface is the C¹ bicubic Hermite patch with
 those node slopes (zero twist). The result is exact at the nodes, mirror-symmetric
@@ -38,7 +39,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 from models.errors import CoverageError, ModelError, PairMapFormatError
 
@@ -565,8 +565,43 @@ class _IntervalLocator:
         return i, (x - self.nodes[i]) * self.inv_width[i]
 
 
+def pchip_slopes(x: np.ndarray, y: np.ndarray, axis: int = 0) -> np.ndarray:
+    """The node slopes of the PCHIP interpolant of ``y`` over the strictly increasing nodes ``x`` along ``axis``.
+
+    The slopes of :class:`scipy.interpolate.PchipInterpolator` (Fritsch & Butland 1984; SciPy's
+    ``_find_derivatives``): zero where the secants change sign or one is zero, else their weighted harmonic
+    mean; one-sided three-point ends, limited to keep the shape. Two nodes give the secant at both.
+
+    >>> pchip_slopes(np.array([0.0, 1.0, 2.0]), np.array([0.0, 1.0, 0.0])).tolist()
+    [2.0, 0.0, -2.0]
+    """
+    y = np.moveaxis(np.asarray(y, dtype=float), axis, 0)
+    x = np.asarray(x, dtype=float)
+    shape = (-1,) + (1,) * (y.ndim - 1)
+    h = np.diff(x).reshape(shape)
+    m = np.diff(y, axis=0) / h
+    if x.size == 2:
+        return np.moveaxis(np.concatenate([m, m]), 0, axis)
+    slopes = np.empty_like(y)
+    h0, h1, m0, m1 = h[:-1], h[1:], m[:-1], m[1:]
+    w1, w2 = 2 * h1 + h0, h1 + 2 * h0
+    flat = (np.sign(m0) != np.sign(m1)) | (m0 == 0) | (m1 == 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        harmonic = (w1 + w2) / (w1 / m0 + w2 / m1)
+    slopes[1:-1] = np.where(flat, 0.0, harmonic)
+    slopes[0] = _pchip_end(h[0], h[1], m[0], m[1])
+    slopes[-1] = _pchip_end(h[-1], h[-2], m[-1], m[-2])
+    return np.moveaxis(slopes, 0, axis)
+
+
+def _pchip_end(h0, h1, m0, m1):
+    d = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+    d = np.where(np.sign(d) != np.sign(m0), 0.0, d)
+    return np.where((np.sign(m0) != np.sign(m1)) & (np.abs(d) > np.abs(3 * m0)), 3 * m0, d)
+
+
 def _node_slopes(d: np.ndarray, a: np.ndarray, values: np.ndarray, interval: bool):
-    slope_d = PchipInterpolator(d, values, axis=0).derivative()(d)
+    slope_d = pchip_slopes(d, values, axis=0)
     if not interval:
         return slope_d, np.zeros_like(values)
     ext_a, ext_v = a, values
@@ -576,7 +611,7 @@ def _node_slopes(d: np.ndarray, a: np.ndarray, values: np.ndarray, interval: boo
     if a[-1] == 180.0 and a.size > 1:  # mirror about 180°: psi(360 - alpha) = psi(alpha)
         ext_a = np.concatenate([ext_a, 360.0 - a[-2::-1]])
         ext_v = np.concatenate([ext_v, values[:, -2::-1]], axis=1)
-    slope_a = PchipInterpolator(ext_a, ext_v, axis=1).derivative()(a)
+    slope_a = pchip_slopes(ext_a, ext_v, axis=1)[:, np.searchsorted(ext_a, a)]
     slope_a[:, a == 0.0] = 0.0  # exactly zero by symmetry (PCHIP gives it up to rounding)
     slope_a[:, a == 180.0] = 0.0
     return slope_d, slope_a
@@ -629,4 +664,4 @@ def synthetic_pair_map(*, d_min_um: float = 10.0, d_max_um: float = 60.0, n_d: i
                    notes=f"1 - A(alpha) ((d_max - d)/(d_max - d_min))^2, A = {depth_ante}..{depth_post}")
 
 
-__all__ = ["MEASURANDS", "PairMap", "fold_alpha_deg", "sidecar_path", "synthetic_pair_map"]
+__all__ = ["MEASURANDS", "PairMap", "fold_alpha_deg", "pchip_slopes", "sidecar_path", "synthetic_pair_map"]

@@ -222,3 +222,23 @@ def test_vectorised_broadcasting():
     out = m(np.array([[20.0], [30.0]]), np.array([0.0, 90.0, 180.0]))
     assert out.shape == (2, 3)
     assert out[1, 2] == m(30.0, 180.0)
+
+
+def test_the_pchip_slopes_are_scipys():
+    """pair_map's own PCHIP slopes (no scipy.interpolate import on the warm path) equal SciPy's to rounding,
+    on steps, plateaus, sign changes, uneven nodes and two-node lines."""
+    from scipy.interpolate import PchipInterpolator
+
+    from models.pair_map import pchip_slopes
+
+    rng = np.random.default_rng(7)
+    for n in (2, 3, 5, 17):
+        x = np.cumsum(rng.uniform(0.2, 3.0, n))
+        y = rng.normal(size=(n, 6))
+        y[:, 1] = np.round(y[:, 1])  # plateaus: zero secants
+        y[:, 2] = np.sign(y[:, 2])  # steps
+        y[:, 3] = 1.0  # constant
+        y[:, 4] = np.linspace(0.6, 1.0, n)  # a straight line
+        expected = PchipInterpolator(x, y, axis=0).derivative()(x)
+        np.testing.assert_allclose(pchip_slopes(x, y, axis=0), expected, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(pchip_slopes(x, y.T, axis=1), expected.T, rtol=1e-12, atol=1e-12)
