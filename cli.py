@@ -223,10 +223,10 @@ def _run_psi(args) -> int:
                                progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
         counted, psi_by_rule, state, notes = result.neighbours[args.rule], result.psi, result.state, result.notes
     else:
-        from models.layer import layer_psi, layout_bounds
+        from models.layer import layer_psi
 
         layer = layer_psi(positions, args.cell_radius_um or pair_map.footprint_radius_um, pair_map,
-                          bounds_um=layout_bounds(positions), rule=args.rule, flow_angle_deg=args.flow_angle_deg,
+                          bounds_um=None, rule=args.rule, flow_angle_deg=args.flow_angle_deg,
                           threshold=args.threshold, measurand=args.measurand, also=("product", "nearest", "critical"))
         counted, psi_by_rule, notes = layer.neighbours, layer.psi_by_rule, layer.notes
         state = np.where(np.isfinite(layer.psi), np.where(layer.influenced, "influenced", "isolated"), "no-psi")

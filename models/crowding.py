@@ -63,7 +63,7 @@ class CrowdedFootprints:
 
 
 def crowded_footprints(positions_um, preset_radius_um, *, contact_ratio: float,
-                       min_radius_um: float = MIN_FOOTPRINT_RADIUS_UM) -> CrowdedFootprints:
+                       min_radius_um: float = MIN_FOOTPRINT_RADIUS_UM, nearest_um=None) -> CrowdedFootprints:
     """Clip every cell's footprint to what its nearest neighbour leaves it (see the module docstring).
 
     Parameters
@@ -76,6 +76,8 @@ def crowded_footprints(positions_um, preset_radius_um, *, contact_ratio: float,
         Smallest pair distance of the pair data in units of footprint radius (> 2: footprints apart).
     min_radius_um : float
         Smallest footprint a crowded cell is given; nearer neighbours are overlaps.
+    nearest_um : array (n,), optional
+        Each cell's nearest-neighbour distance, when the caller has it (found here otherwise).
 
     Examples
     --------
@@ -96,10 +98,14 @@ def crowded_footprints(positions_um, preset_radius_um, *, contact_ratio: float,
         raise ModelError(f"contact_ratio must be > 2 (footprints apart at the closest pair), got {contact_ratio!r}")
     if not (np.isfinite(min_radius_um) and min_radius_um > 0):
         raise ModelError(f"min_radius_um must be positive, got {min_radius_um!r}")
-    if n < 2:
+    if nearest_um is not None:
+        nearest = np.asarray(nearest_um, dtype=float)
+        if nearest.shape != (n,):
+            raise ModelError(f"nearest_um must hold one distance per cell ({n}), got shape {nearest.shape}")
+    elif n < 2:
         nearest = np.full(n, np.inf)
     else:
-        nearest = cKDTree(pts).query(pts, k=2)[0][:, 1]
+        nearest = cKDTree(pts).query(pts, k=2, workers=2)[0][:, 1]
     limit = nearest / contact_ratio
     overlapping = nearest < 2.0 * min_radius_um
     radius = np.minimum(preset, limit)

@@ -261,14 +261,15 @@ def _layout_and_field(positions_um, bounds_um) -> tuple[np.ndarray, tuple[float,
     return pts, (x0, y0, x1, y1)
 
 
-def nearest_neighbour_density(positions_um, bounds_um, *, k: int = 4) -> LocalDensity:
+def nearest_neighbour_density(positions_um, bounds_um, *, k: int = 4, neighbour_distances_um=None) -> LocalDensity:
     """Local density of every cell from its ``k`` nearest neighbours: 1 / d̄², d̄ their mean distance.
 
     It is the density of the square grid whose spacing is the mean distance of a cell's first ``k = 4``
     neighbours, the square-grid model's own reading of a layout (SPEC §5): exact on a square grid, local, and
     a KD-tree query (a million cells in about a second, where Voronoi regions take a minute). Cells nearer to
     the field's edge than their k-th neighbour are flagged: neighbours beyond the image are missing, so d̄ is
-    too large and the density too small there.
+    too large and the density too small there. ``neighbour_distances_um``: each cell's sorted distances to at
+    least its ``k`` nearest neighbours (itself left out), when the caller has them.
 
     Examples
     --------
@@ -284,7 +285,12 @@ def nearest_neighbour_density(positions_um, bounds_um, *, k: int = 4) -> LocalDe
     if n <= k:
         area = np.full(n, (x1 - x0) * (y1 - y0) / n)
         return LocalDensity(density_per_mm2=1e6 / area, area_um2=area, at_border=np.ones(n, dtype=bool))
-    dist = cKDTree(pts).query(pts, k=k + 1, workers=2)[0][:, 1:]
+    if neighbour_distances_um is not None:  # the caller's k nearest (sorted, without the cell itself)
+        dist = np.asarray(neighbour_distances_um, dtype=float)[:, :k]
+        if dist.shape != (n, k):
+            raise ModelError(f"neighbour_distances_um must be ({n}, >= {k}), got shape {np.shape(neighbour_distances_um)}")
+    else:
+        dist = cKDTree(pts).query(pts, k=k + 1, workers=2)[0][:, 1:]
     if np.any(dist[:, 0] <= 0):
         raise ModelError("two cells share one position: no spacing to read a density from (merge duplicates first)")
     mean = dist.mean(axis=1)

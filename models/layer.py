@@ -103,9 +103,10 @@ class LayerPsi:
         return {str(v): int(c) for v, c in zip(values, n)}
 
 
-def layout_bounds(positions_um) -> tuple[float, float, float, float]:
+def layout_bounds(positions_um, nearest_um=None) -> tuple[float, float, float, float]:
     """The field of a layout given without an image: its bounding box grown by half the median
     nearest-neighbour distance on every side (the cells' own share beyond the outermost centres).
+    ``nearest_um``: each cell's nearest-neighbour distance, when the caller has it.
 
     >>> layout_bounds([[0, 0], [10, 0], [0, 10], [10, 10]])
     (-5.0, -5.0, 15.0, 15.0)
@@ -113,7 +114,9 @@ def layout_bounds(positions_um) -> tuple[float, float, float, float]:
     from scipy.spatial import cKDTree
 
     pts = np.asarray(positions_um, dtype=float)
-    half = 0.5 * float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])) if len(pts) > 1 else 1.0
+    if len(pts) > 1 and nearest_um is None:
+        nearest_um = cKDTree(pts).query(pts, k=2, workers=2)[0][:, 1]
+    half = 0.5 * float(np.median(nearest_um)) if len(pts) > 1 else 1.0
     lo, hi = pts.min(axis=0) - half, pts.max(axis=0) + half
     return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
@@ -176,8 +179,8 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
         Footprint of each cell alone (µm).
     pair_map : PairMap or PairMapFamily
         Pair data with their ``footprint_radius_um``; a family is read at each pair's own Re.
-    bounds_um : (x_min, y_min, x_max, y_max)
-        The field of view (µm), for the local densities.
+    bounds_um : (x_min, y_min, x_max, y_max) or None
+        The field of view (µm), for the local densities; None: :func:`layout_bounds` of the layout.
     rule : {"critical", "nearest", "product", "density"}
         The rule of the main ``psi``.
     reynolds : float, optional
@@ -201,8 +204,13 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
                          "cells cannot be read from it")
     r_map = float(pair_map.footprint_radius_um)
     c = contact_ratio_of(pair_map.d_min_um, r_map)
-    feet = crowded_footprints(pts, preset_radius_um, contact_ratio=c, min_radius_um=min_radius_um)
     n = pts.shape[0]
+    # one search for the nearest neighbours of every cell serves the footprints, the densities and the field
+    knn = _nearest_four(pts, workers)
+    if bounds_um is None:
+        bounds_um = layout_bounds(pts, None if knn is None else knn[:, 0])
+    feet = crowded_footprints(pts, preset_radius_um, contact_ratio=c, min_radius_um=min_radius_um,
+                              nearest_um=None if knn is None else knn[:, 0])
     notes: list[str] = []
     pair_rule = "critical" if rule == "density" else rule
     rules = tuple(dict.fromkeys((pair_rule, *also)))
@@ -222,7 +230,8 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
         try:
             result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold,
                                rules=rules, measurand=measurand, neighbours_for=(pair_rule,),
-                               radii_um=feet.radius_um[keep], workers=workers, reynolds=reynolds)
+                               radii_um=feet.radius_um[keep], workers=workers, reynolds=reynolds,
+                               min_distance_um=2.0 * min_radius_um)  # nearer cells are overlaps, left out
         except CoverageError as exc:
             raise ModelError(f"the pair data do not cover this layout: {exc}") from None
         for r in rules:
@@ -251,7 +260,7 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
         if feet.overlapping.any():
             notes.append(f"{int(feet.overlapping.sum())} cell(s) overlap a neighbour (nearest closer than "
                          f"{2 * min_radius_um:g} µm): no ψ, and their neighbours' ψ leaves them out")
-    dens = nearest_neighbour_density(pts, bounds_um)
+    dens = nearest_neighbour_density(pts, bounds_um, neighbour_distances_um=knn)
     preset_for_grid = float(np.median(feet.preset_radius_um))
     psi_density = density_psi(dens.density_per_mm2, pair_map, preset_radius_um=preset_for_grid, threshold=threshold,
                               flow_angle_deg=flow_angle_deg, measurand=measurand, reynolds=reynolds)
@@ -268,6 +277,15 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
                     density_at_border=dens.at_border, reynolds_ratio=(feet.radius_um / r_map) ** 2, rule=rule,
                     contact_ratio=c, notes=tuple(notes), psi_by_rule=by_rule,
                     neighbours=neighbours)
+
+
+def _nearest_four(pts: np.ndarray, workers: int) -> np.ndarray | None:
+    """Distances (n, 4) of every cell's four nearest neighbours (None for layouts of five cells or fewer)."""
+    from scipy.spatial import cKDTree
+
+    if pts.ndim != 2 or pts.shape[0] <= 5 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
+        return None  # the functions it feeds check the layout and handle small ones themselves
+    return cKDTree(pts).query(pts, k=5, workers=max(1, workers))[0][:, 1:]
 
 
 __all__ = ["DENSITY_TABLE_RTOL", "LAYER_RULES", "LayerPsi", "density_psi", "layer_psi", "layout_bounds"]

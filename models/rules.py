@@ -47,6 +47,8 @@ _KNN_START, _KNN_MAX = 10, 160
 _KNN_CHUNK = 4096
 _KNN_SAMPLE = 2048
 _SECTORS = 32
+_REACH_BUCKET_DEG = 0.5
+_REACH_MARGIN = 0.05
 _SECTOR_MARGIN = 1e-9  # radians taken off every arc by the sector test (so that it never claims too much)
 
 
@@ -122,15 +124,18 @@ def _validate_positions(positions_um) -> np.ndarray:
     return pts
 
 
-def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2):
+def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2, apart: bool = False):
     """Representative row of each position (the first row with exactly that position), the KD-tree, and
     the first-shell neighbour lists of :func:`_knn_lists` when ``with_knn`` and no two positions are equal
     (else None).
 
     Nearest-neighbour lists show duplicates as well (a position's copy is listed at distance 0), so when
-    they are wanted anyway (the first shell) the pair search for duplicates is skipped.
+    they are wanted anyway (the first shell) the pair search for duplicates is skipped, as it is when the caller
+    knows that no two cells coincide (``apart``).
     """
     tree = cKDTree(pts)
+    if apart and not with_knn:
+        return np.arange(pts.shape[0]), tree, None
     if with_knn and pts.shape[0] > _KNN_START + 1:
         knn = _knn_lists(tree, pts, workers)
         if knn[0][:, 1].min() > 0.0:
@@ -142,13 +147,39 @@ def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2)
     return rep, tree, None
 
 
+class _Reach:
+    """How far a pair can be (in map units) and still be inside the critical area, per folded angle.
+
+    The critical distance d_crit(α) sampled by :func:`~models.critical.critical_area` (every 0.5°), as an
+    envelope: each bucket of width :data:`_REACH_BUCKET_DEG` takes the largest d_crit of the samples in and
+    next to it, plus :data:`_REACH_MARGIN`. A pair farther than this in both directions has ψ ≥ the threshold
+    both ways, so the critical rule and the influenced state need not evaluate it.
+    """
+
+    def __init__(self, area: CriticalArea) -> None:
+        alpha, d_crit = np.asarray(area.alpha_deg, float), np.asarray(area.d_crit_um, float)
+        n = int(np.ceil(180.0 / _REACH_BUCKET_DEG)) + 1
+        lo = np.arange(n) * _REACH_BUCKET_DEG
+        # the samples next to a bucket reach into it: widen each bucket by the largest sample spacing
+        pad = float(np.max(np.diff(alpha))) if alpha.size > 1 else 180.0
+        self.table = np.array([d_crit[(alpha >= a - pad) & (alpha <= a + _REACH_BUCKET_DEG + pad)].max()
+                               for a in lo]) * (1 + _REACH_MARGIN)
+
+    def __call__(self, folded_deg: np.ndarray) -> np.ndarray:
+        b = (folded_deg * (1.0 / _REACH_BUCKET_DEG)).astype(np.intp)
+        np.clip(b, 0, self.table.size - 1, out=b)
+        return self.table[b]
+
+
 class _PairEvaluator:
     """psi for both directions of undirected pairs (i, j), in chunks on a small thread pool."""
 
     def __init__(self, pts: np.ndarray, pair_map: PairMap, flow_angle_deg: float, measurand: str,
                  workers: int, radius_scale: np.ndarray | None = None, family=None,
-                 reynolds: float | None = None) -> None:
+                 reynolds: float | None = None, rows: np.ndarray | None = None) -> None:
         self.pts = pts
+        self.rows = rows  # input rows of pts, for messages
+        self.reach = None  # a _Reach: pairs beyond it in both directions are not evaluated (factor 1)
         self.map = pair_map
         self.radius_scale = radius_scale  # each cell's footprint radius over the map's, or None
         self.family = family  # a PairMapFamily read at each pair's own Re, or None
@@ -165,15 +196,40 @@ class _PairEvaluator:
         if self.radius_scale is not None:  # the map in units of the pair's mean footprint radius
             r_pair = 0.5 * (self.radius_scale[i] + self.radius_scale[j])
             d = d / r_pair
+            if d.size and d.min() < self.map.d_min_um * (1 - 1e-9):
+                self._too_close(i, j, d, r_pair)
         # direction from the observed cell i to its neighbour j against the flow, folded to 0..180° by
         # the mirror symmetry: atan2(|cross|, dot) is accurate at 0° and 180° (aligned rows)
         fx, fy = self.flow_unit
         folded = np.degrees(np.arctan2(np.abs(fx * dy - fy * dx), fx * dx + fy * dy))
         # seen from j, the neighbour i lies at alpha + 180°, whose folded angle is 180° - folded
+        near = None
+        if self.reach is not None:
+            near = (d <= self.reach(folded)) | (d <= self.reach(180.0 - folded))
+            d, folded = d[near], folded[near]
+            r_pair = None if r_pair is None else r_pair[near]
         if self.family is not None and r_pair is not None:  # Re ∝ r² at the scene's shear rate
-            return self.family.evaluate_both_directions(d, folded, self.reynolds * r_pair * r_pair, self.measurand,
-                                                        beyond=beyond)
-        return self.map.evaluate_both_directions(d, folded, self.measurand, beyond=beyond)
+            fwd, bwd = self.family.evaluate_both_directions(d, folded, self.reynolds * r_pair * r_pair,
+                                                            self.measurand, beyond=beyond)
+        else:
+            fwd, bwd = self.map.evaluate_both_directions(d, folded, self.measurand, beyond=beyond)
+        if near is None:
+            return fwd, bwd
+        all_fwd, all_bwd = np.ones(near.size), np.ones(near.size)
+        all_fwd[near], all_bwd[near] = fwd, bwd
+        return all_fwd, all_bwd
+
+    def _too_close(self, i, j, d_scaled, r_pair) -> None:
+        k = int(np.argmin(d_scaled))
+        a, b = int(i[k]), int(j[k])
+        rows = self.rows if self.rows is not None else np.arange(self.pts.shape[0])
+        r_um = float(self.map.footprint_radius_um)
+        raise LayoutError(f"cells in rows {rows[a]} and {rows[b]} are {float(np.hypot(*(self.pts[b] - self.pts[a]))):.4g} "
+                          f"µm apart with footprint radii {self.radius_scale[a] * r_um:.4g} and "
+                          f"{self.radius_scale[b] * r_um:.4g} µm: closer in units of radius than the pair map's "
+                          f"smallest distance ({self.map.d_min_um:g} µm at {r_um:g} µm, "
+                          f"{int((d_scaled < self.map.d_min_um * (1 - 1e-9)).sum())} such pairs in this part of the "
+                          "layout); the map never extrapolates")
 
     def stream(self, i: np.ndarray, j: np.ndarray, consume: Callable, beyond: str = "raise") -> None:
         """Evaluate the pairs chunk by chunk and hand each chunk to ``consume(sl, fwd, bwd)`` in pair order.
@@ -564,7 +620,8 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
               progress: Callable[[str], None] | None = None, state: bool = True,
-              radii_um=None, reynolds: float | None = None, critical: CriticalArea | None = None) -> InfluenceResult:
+              radii_um=None, reynolds: float | None = None, critical: CriticalArea | None = None,
+              min_distance_um: float | None = None) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -608,6 +665,9 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     critical : CriticalArea, optional
         The critical area of ``pair_map`` at ``threshold`` for ``measurand``, when the caller has it already
         (it is computed otherwise; not with a family of maps).
+    min_distance_um : float, optional
+        A lower bound of the distance between any two cells, when the caller knows one (µm): above 0 no two
+        cells coincide, so the search for duplicate positions is skipped.
 
     Examples
     --------
@@ -643,7 +703,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     # the first shell starts from nearest-neighbour lists: made at once, they also show duplicates and
     # the smallest distance
     with_knn = want_nearest and first_shell == "gabriel" and pts_in.shape[0] >= _KNN_FROM
-    rep, tree, knn = _merge_duplicates(pts_in, with_knn, workers)
+    rep, tree, knn = _merge_duplicates(pts_in, with_knn, workers, apart=bool(min_distance_um and min_distance_um > 0))
     unique_rows = np.flatnonzero(rep == np.arange(rep.size))
     if unique_rows.size < rep.size:
         notes.append(f"{rep.size - unique_rows.size} cell(s) share the exact position of another cell and were merged "
@@ -655,18 +715,21 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         tree = cKDTree(pts)
     scale = _radius_scale(radii_um, pair_map, rep.size)
     reach_factor = 1.0
+    needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
     if scale is None:
-        _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
-                            np.inf if knn is None else knn[2])
+        if min_distance_um is None or min_distance_um < pair_map.d_min_um * (1 - 1e-9):
+            _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
+                                np.inf if knn is None else knn[2])
     else:
         scale = scale[unique_rows]
         reach_factor = float(scale.max())
-        _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
-    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers, scale, family, reynolds)
+        if not needs_pairs:  # else the pass over the pairs within reach checks every close pair
+            _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
+    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers, scale, family, reynolds,
+                              rows=unique_rows)
     beyond_reach = "raise" if scale is None else "nan"  # scaled pairs found within reach may lie beyond the map
     psi_u: dict[str, np.ndarray] = {}
     nb_u: dict[str, Neighbours] = {}
-    needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
     edges = None
     if knn is not None and needs_pairs:
         # the first shell at once, so that its neighbour lists (11 per cell) do not outlive the pair pass
@@ -685,6 +748,8 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
         i, j = pairs[:, 0], pairs[:, 1]
         want_product = "product" in rules
+        if not want_product and family is None and pair_map.alpha_coverage == "interval":
+            evaluate.reach = _Reach(area)  # only pairs that can lie inside the critical area are evaluated
         want_product_nb = want_product and "product" in neighbours_for
         want_critical = "critical" in rules or "critical" in neighbours_for
         # one streamed pass; the accumulations below run in pair order, so they equal (bit for bit) the

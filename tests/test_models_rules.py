@@ -289,3 +289,25 @@ def test_nearest_without_state_skips_only_the_state():
     lean = influence(pts, m, rules=("nearest",), state=False)
     assert np.array_equal(full.psi["nearest"], lean.psi["nearest"])
     assert lean.n_relevant is None and lean.influenced is None and full.influenced.any()
+
+
+def test_the_critical_reach_skips_no_pair_inside_the_critical_area():
+    """With the product rule off, pairs beyond the critical distance d_crit(α) in both directions are not
+    evaluated; the critical rule, the counted neighbours and the state must be those of the full pass (the
+    product rule on evaluates every pair), for cells of the map's size and for crowded cells of their own."""
+    from importlib.resources import files
+
+    pm = PairMap.load(files("cellmap.data") / "pair_map_3d_hemisphere_default.csv")
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 600, (900, 2))
+    pts = pts[np.min(np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(len(pts)) * 1e9, axis=1) > 22]
+    for radii in (None, np.clip(rng.uniform(4, 12, len(pts)), None, 10.0)):
+        kw = dict(flow_angle_deg=30.0, neighbours_for=("critical",), radii_um=radii)
+        if radii is not None:  # keep every pair apart in units of radius
+            kw["radii_um"] = np.minimum(radii, 22 / 2.1)
+        fast = influence(pts, pm, rules=("critical",), **kw)
+        full = influence(pts, pm, rules=("critical", "product"), **kw)
+        np.testing.assert_array_equal(fast.psi["critical"], full.psi["critical"])
+        np.testing.assert_array_equal(fast.n_relevant, full.n_relevant)
+        np.testing.assert_array_equal(fast.neighbours["critical"].rows, full.neighbours["critical"].rows)
+        assert fast.influenced.any() and (~fast.influenced).any()
