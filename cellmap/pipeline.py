@@ -47,6 +47,8 @@ from cellmap.cells import SEGMENTED, FoundCells
 from core.scene import DEFAULT_INFLOW, Inflow, ParameterError
 
 DATA_DIR = Path(__file__).with_name("data")
+#: Embedded pair-map families over the cell Reynolds number (docs/benchmarks/family_embed.py makes them).
+FAMILY_DIR = DATA_DIR / "family"
 RULES = ("critical", "nearest", "product", "density")
 #: The files ``analyze`` writes into OUTDIR (the only ones it may replace there).
 OUTPUT_FILES = ("cells.csv", "cells.csv.json", "overlay.png", "overlay.svg", "run.json")
@@ -227,6 +229,19 @@ class PairDataSource:
 
 
 @dataclasses.dataclass(frozen=True)
+class FamilyData:
+    """An embedded family of pair maps over the cell Reynolds number with each member's calibration record."""
+
+    family: Any  # models.family.PairMapFamily, members in increasing Re
+    records: tuple[Mapping[str, Any], ...]
+    index: Mapping[str, Any]
+    path: str
+
+    def covers(self, reynolds: float) -> bool:
+        return self.family.reynolds[0] * (1 - 1e-9) <= reynolds <= self.family.reynolds[-1] * (1 + 1e-9)
+
+
+@dataclasses.dataclass(frozen=True)
 class PairData:
     """A calibrated pair map for the scene with its record (isolated-cell values, spec, command)."""
 
@@ -236,6 +251,28 @@ class PairData:
     #: How the map differs from the scene, ``{parameter: "map X vs scene Y"}`` (empty: made for it).
     mismatch: Mapping[str, str] = dataclasses.field(default_factory=dict)
     computed_points: int = 0
+    #: The family the map is a member of, read at each pair's own Re (None: the map alone).
+    family: FamilyData | None = None
+
+
+def embedded_family(map_path: str | os.PathLike, measurand: str) -> FamilyData | None:
+    """The embedded family the map at ``map_path`` belongs to, if one holds ``measurand`` (else None)."""
+    from models.family import PairMapFamily
+
+    map_path = Path(map_path).resolve()
+    for index_path in sorted(FAMILY_DIR.glob("family_*.json")):
+        index = json.loads(index_path.read_text(encoding="utf-8"))
+        paths = [(index_path.parent / m["map"]).resolve() for m in index["members"]]
+        if map_path not in paths or measurand not in index["measurands"]:
+            continue
+        loaded = [load_calibrated_map(p) for p in paths]
+        maps = [dataclasses.replace(pm, psi={k: v for k, v in pm.psi.items() if k in index["measurands"]})
+                for pm, _ in loaded]
+        family = PairMapFamily(members=tuple(maps), reynolds=tuple(float(m["reynolds"]) for m in index["members"]),
+                               outside="end-member")
+        order = np.argsort([float(m["reynolds"]) for m in index["members"]])
+        return FamilyData(family, tuple(loaded[i][1] for i in order), index, str(index_path))
+    return None
 
 
 def embedded_maps() -> list[Path]:
@@ -307,16 +344,25 @@ def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], N
         pmap, record = load_calibrated_map(path)
         if pmap.covers_full_circle and measurand in pmap.psi:  # an image layout has pairs at every angle
             candidates.append((path, pmap, record))
+    scene_tau = wanted.flow_record()["wall_shear_stress_pa"]
+    for path, pmap, record in candidates:  # a family of the map that covers the scene's Re answers its flow
+        family = embedded_family(path, measurand)
+        off = mismatch(record, wanted)
+        if family is not None and family.covers(float(scene_reynolds(scene_tau, pmap.footprint_radius_um))):
+            off.pop("velocity_mean_m_s", None)
+            if not off:
+                return PairData(pmap, record, PairDataSource("embedded", str(path)), family=family)
     exact = [c for c in candidates if not mismatch(c[2], wanted)]
     if exact:
         path, pmap, record = exact[0]
-        return PairData(pmap, record, PairDataSource("embedded", str(path)))
+        return PairData(pmap, record, PairDataSource("embedded", str(path)), family=embedded_family(path, measurand))
     if settings.no_simulate:
         if not candidates:
             raise AnalyzeError(f"no embedded full-circle pair map holding {measurand} to fall back on with "
                                "no_simulate", parameters=("no_simulate", "measurand"))
         path, pmap, record = min(candidates, key=lambda c: _distance(c[2], wanted))
-        return PairData(pmap, record, PairDataSource("embedded-nearest", str(path)), mismatch(record, wanted))
+        return PairData(pmap, record, PairDataSource("embedded-nearest", str(path)), mismatch(record, wanted),
+                        family=embedded_family(path, measurand))
     return calibrate_for_scene(wanted, settings, say=say)
 
 
@@ -441,9 +487,13 @@ def compute_psi(xy_um: np.ndarray, radius_um: np.ndarray, pair_data: PairData, *
     from models.layer import layer_psi
 
     pmap = pair_data.pair_map
+    r_map = float(pmap.footprint_radius_um)
+    re_scene = float(scene_reynolds(wall_shear_stress_pa, r_map))
+    family = pair_data.family.family if pair_data.family is not None else None
     try:
-        layer = layer_psi(xy_um, radius_um, pmap, bounds_um=bounds_um, rule=rule, flow_angle_deg=flow_angle_deg,
-                          threshold=threshold, measurand=measurand)
+        layer = layer_psi(xy_um, radius_um, pmap if family is None else family, bounds_um=bounds_um, rule=rule,
+                          flow_angle_deg=flow_angle_deg, threshold=threshold, measurand=measurand,
+                          reynolds=None if family is None else re_scene)
     except (CoverageError, ModelError) as exc:
         raise AnalyzeError(f"the pair data do not cover this layout: {exc}") from None
     n = len(xy_um)
@@ -454,11 +504,12 @@ def compute_psi(xy_um: np.ndarray, radius_um: np.ndarray, pair_data: PairData, *
         keep = np.flatnonzero(~layer.overlapping)
         tree = cKDTree(xy_um[layer.overlapping])
         unmodelled[keep] = np.array([len(h) for h in tree.query_ball_point(xy_um[keep], pmap.d_max_um)])
-    r_map = float(pmap.footprint_radius_um)
-    re_map = float(scene_reynolds(pair_data.record["flow"]["wall_shear_stress_pa"], r_map))
     re_cell = scene_reynolds(wall_shear_stress_pa, layer.footprint_radius_um)
-    # one map answers every size in units of radius, at its own Re
-    re_data = np.where(np.isfinite(layer.psi), re_map, np.nan)
+    if family is None:  # one map answers every size in units of radius, at its own Re
+        re_map = float(scene_reynolds(pair_data.record["flow"]["wall_shear_stress_pa"], r_map))
+        re_data = np.where(np.isfinite(layer.psi), re_map, np.nan)
+    else:  # each cell at its own Re, the end member's beyond the family
+        re_data = np.where(np.isfinite(layer.psi), family.covered(re_cell), np.nan)
     return PsiResult(layer=layer, reynolds_cell=re_cell, reynolds_pair_data=re_data, n_unmodelled=unmodelled,
                      notes=layer.notes)
 
@@ -487,7 +538,7 @@ def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pa
     """The output table: the measured cells with border flags, footprints, ψ, state and effective stress (of
     the settings' measurand, in the scene's flow of wall shear stress ``wall_shear_stress_pa``)."""
     from cellmap.measure import flag_uncertain
-    from cellmap.stress import isolated_stress_pa, stress_kind, stress_unit
+    from cellmap.stress import isolated_stress_in_family_pa, isolated_stress_pa, stress_kind, stress_unit
 
     pmap = pair_data.pair_map
     crit_radius = critical.d_crit_max_um if math.isfinite(critical.d_crit_max_um) else pmap.d_max_um
@@ -512,7 +563,11 @@ def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pa
     table["reynolds_cell"] = result.reynolds_cell
     table["reynolds_pair_data"] = result.reynolds_pair_data
     kind, (factor, unit_text) = stress_kind(settings.measurand), stress_unit(settings.stress_unit)
-    iso_pa = isolated_stress_pa(pair_data.record, settings.measurand, wall_shear_stress_pa)
+    if pair_data.family is None:
+        iso_pa = isolated_stress_pa(pair_data.record, settings.measurand, wall_shear_stress_pa)
+    else:  # each cell at the Re it was read at
+        iso_pa = isolated_stress_in_family_pa(pair_data.family.records, pair_data.family.family.reynolds,
+                                              settings.measurand, wall_shear_stress_pa, result.reynolds_pair_data)
     table[f"effective_{kind.name}_{settings.stress_unit}"] = psi * iso_pa * factor
     table[f"isolated_{kind.name}_{settings.stress_unit}"] = iso_pa * factor
     table.attrs.update(image.metadata())
@@ -542,7 +597,8 @@ def summarize(image_path, image, cells: FoundCells, table, feet: Footprints, res
     any_psi = bool(answered.any())
     kind, (factor, unit_text) = stress_kind(settings.measurand), stress_unit(settings.stress_unit)
     effective = table[f"effective_{kind.name}_{settings.stress_unit}"]
-    isolated = float(table[f"isolated_{kind.name}_{settings.stress_unit}"].iloc[0])
+    isolated = float(np.nanmedian(table[f"isolated_{kind.name}_{settings.stress_unit}"])) if any_psi else \
+        float(table[f"isolated_{kind.name}_{settings.stress_unit}"].iloc[0])
     effective_median = float(np.nanmedian(effective)) if any_psi else None
     return {
         "image": str(image_path), "n_cells": int(len(table)), "method": cells.method, "method_reason": cells.reason,
@@ -587,7 +643,13 @@ def run_record(image_path, image, cells: FoundCells, pair_data: PairData, wanted
                       "calibration_keys": record.get("point_keys"), "isolated_key": record.get("isolated_key"),
                       "physics_schema_version": record.get("physics_schema_version"),
                       "interpolation_error": record.get("interpolation_error"),
-                      "computed_points_now": pair_data.computed_points},
+                      "computed_points_now": pair_data.computed_points,
+                      "family": None if pair_data.family is None else {
+                          "index": Path(pair_data.family.path).name,
+                          "members": list(pair_data.family.index["members"]),
+                          "reynolds_range": [pair_data.family.family.reynolds[0], pair_data.family.family.reynolds[-1]],
+                          "read": "each pair at its own Re = ρ·γ̇·r_pair²/μ, linear in Re between the members; the "
+                                  "end member's beyond them (reynolds_pair_data says which)"}},
         "segmentation": {"method": cells.method, "reason": cells.reason, "settings": to_jsonable(cells.settings)},
         "summary": summary,
         "versions": _versions(),

@@ -96,4 +96,24 @@ def isolated_stress_pa(record: Mapping[str, Any], measurand: str, wall_shear_str
         record["flow"]["wall_shear_stress_pa"])
 
 
-__all__ = ["STRESS_KINDS", "STRESS_UNITS", "StressKind", "isolated_stress_pa", "stress_kind", "stress_unit"]
+def isolated_stress_in_family_pa(records, reynolds_members, measurand: str, wall_shear_stress_pa: float,
+                                 reynolds_cells):
+    """The isolated cell's stress for ``measurand`` at each cell's Re, from a family's member records.
+
+    The stress over the wall shear stress, σ/τ, depends on the cell Reynolds number only (for one shape):
+    linear in Re between the members (at the end member's value beyond them), times the scene's τ.
+
+    >>> recs = [{"isolated": {"mises_mean_pa": 10.0}, "flow": {"wall_shear_stress_pa": 1.0}},
+    ...         {"isolated": {"mises_mean_pa": 90.0}, "flow": {"wall_shear_stress_pa": 10.0}}]
+    >>> isolated_stress_in_family_pa(recs, [0.0, 3.0], "psi_mis", 2.0, [0.0, 1.5, 9.0]).tolist()
+    [20.0, 19.0, 18.0]
+    """
+    import numpy as np
+
+    per_tau = [isolated_stress_pa(r, measurand, 1.0) for r in records]
+    return np.interp(np.asarray(reynolds_cells, dtype=float), np.asarray(reynolds_members, dtype=float),
+                     per_tau) * wall_shear_stress_pa
+
+
+__all__ = ["STRESS_KINDS", "STRESS_UNITS", "StressKind", "isolated_stress_in_family_pa", "isolated_stress_pa",
+           "stress_kind", "stress_unit"]

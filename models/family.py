@@ -42,10 +42,14 @@ class PairMapFamily:
         Maps on one node grid with one ``footprint_radius_um``.
     reynolds : sequence of float
         The Re of each member (strictly increasing after sorting; 0 allowed once, for Stokes).
+    outside : {"raise", "end-member"}
+        A Re outside the members' range: :class:`~models.errors.CoverageError` (default), or read at the end
+        member nearest to it, for callers that say so per cell (``cellmap analyze``: ``reynolds_pair_data``).
     """
 
     members: tuple[PairMap, ...]
     reynolds: tuple[float, ...]
+    outside: str = "raise"
 
     def __post_init__(self) -> None:
         if len(self.members) != len(self.reynolds) or len(self.members) < 2:
@@ -63,8 +67,14 @@ class PairMapFamily:
                     and (m.alpha_coverage == "interval" or np.array_equal(m.alpha_deg, first.alpha_deg))):
                 raise ModelError("the maps of a family must share shape, measurands, angular coverage, footprint "
                                  "radius and smallest distance")
+        if self.outside not in ("raise", "end-member"):
+            raise ModelError(f"outside must be 'raise' or 'end-member', got {self.outside!r}")
         object.__setattr__(self, "members", members)
         object.__setattr__(self, "reynolds", tuple(float(v) for v in re))
+
+    def covered(self, reynolds) -> np.ndarray:
+        """The Re the family reads for ``reynolds``: itself inside the range, else the nearest end member's."""
+        return np.clip(np.asarray(reynolds, dtype=float), self.reynolds[0], self.reynolds[-1])
 
     @property
     def d_min_um(self) -> float:
@@ -116,6 +126,8 @@ class PairMapFamily:
         re = np.asarray(self.reynolds)
         x = np.asarray(reynolds, dtype=float)
         lo, hi = re[0], re[-1]
+        if self.outside == "end-member":
+            x = np.clip(x, lo, hi)
         if x.size and (x.min() < lo * (1 - 1e-9) or x.max() > hi * (1 + 1e-9)):
             bad = x.min() if x.min() < lo * (1 - 1e-9) else x.max()
             raise CoverageError(f"cell Reynolds number {bad:.4g} is outside the family's {lo:.4g}..{hi:.4g} "
@@ -172,9 +184,46 @@ def leave_one_out_errors(family: PairMapFamily, measurand: str = "psi_mis") -> l
     return out
 
 
+def corrected_member(coarse_member: PairMap, coarse_anchor: PairMap, fine_anchor: PairMap, *,
+                     produced_by: str) -> PairMap:
+    """A family member at the Re of ``coarse_member`` with the accuracy of ``fine_anchor``'s mesh.
+
+    The multi-fidelity correction: ψ_fine(Re) ≈ ψ_fine(Re₀) + ψ_coarse(Re) − ψ_coarse(Re₀), on the fine
+    anchor's nodes, with both coarse maps solved on one mesh level and the anchors at one Re₀. The mesh error
+    measured at Re₀ is taken as the same at Re, and the angle-interpolation error of the coarse maps cancels in
+    their difference. Measurands: those of all three maps.
+
+    >>> f = PairMap.from_ante_post([20, 60], [0.90, 1.0], [0.60, 1.0], psi_reaches_one=True, produced_by="f")
+    >>> c0 = PairMap.from_ante_post([20, 60], [0.88, 1.0], [0.55, 1.0], psi_reaches_one=True, produced_by="c0")
+    >>> c1 = PairMap.from_ante_post([20, 60], [0.86, 1.0], [0.65, 1.0], psi_reaches_one=True, produced_by="c1")
+    >>> corrected_member(c1, c0, f, produced_by="x").psi["psi_mis"][0].round(6).tolist()
+    [0.88, 0.7]
+    """
+    from models.pair_map import PSI_MAX
+
+    if not (coarse_member.footprint_radius_um == coarse_anchor.footprint_radius_um == fine_anchor.footprint_radius_um
+            and coarse_member.shape == coarse_anchor.shape == fine_anchor.shape):
+        raise ModelError("a corrected member needs three maps of one shape and footprint radius")
+    names = [m for m in fine_anchor.psi if m in coarse_member.psi and m in coarse_anchor.psi]
+    dd, aa = np.meshgrid(fine_anchor.d_um, fine_anchor.alpha_deg, indexing="ij")
+    psi = {}
+    for name in names:
+        shift = (coarse_member.evaluate_folded(dd.ravel(), aa.ravel(), name, beyond="nan")
+                 - coarse_anchor.evaluate_folded(dd.ravel(), aa.ravel(), name, beyond="nan")).reshape(dd.shape)
+        if not np.all(np.isfinite(shift)):
+            raise ModelError(f"the coarse maps do not cover the fine map's nodes for {name}")
+        psi[name] = np.clip(fine_anchor.psi[name] + shift, 1e-6, PSI_MAX)
+    reach = [bool(r and _reaches_one_at(coarse_member, a)) for r, a in
+             zip(fine_anchor.psi_reaches_one, fine_anchor.alpha_deg)]
+    return PairMap(d_um=fine_anchor.d_um.copy(), alpha_deg=fine_anchor.alpha_deg.copy(), psi=psi,
+                   psi_reaches_one=reach, alpha_coverage=fine_anchor.alpha_coverage, shape=fine_anchor.shape,
+                   footprint_radius_um=fine_anchor.footprint_radius_um, stiffness_pa=fine_anchor.stiffness_pa,
+                   flow=coarse_member.flow, produced_by=produced_by, notes=produced_by)
+
+
 def family_from(maps: Sequence[PairMap], reynolds: Sequence[float]) -> PairMapFamily:
     """:class:`PairMapFamily` from maps and their Re in any order."""
     return PairMapFamily(members=tuple(maps), reynolds=tuple(float(r) for r in reynolds))
 
 
-__all__ = ["PairMapFamily", "family_from", "leave_one_out_errors", "reynolds_shear"]
+__all__ = ["PairMapFamily", "corrected_member", "family_from", "leave_one_out_errors", "reynolds_shear"]

@@ -268,3 +268,39 @@ def test_a_measurand_no_embedded_map_holds_is_refused_without_the_solver(example
     assert done.returncode != 0 and not out.exists()
     assert "psi_wall_shear_stress" in done.stderr and "--no-simulate" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+def _embedded_family_present() -> bool:
+    from cellmap.pipeline import FAMILY_DIR
+
+    return any(FAMILY_DIR.glob("family_*.json"))
+
+
+@pytest.mark.skipif(not _embedded_family_present(), reason="no embedded pair-map family in this checkout")
+def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds_number(example_image, tmp_path):
+    """At 1 Pa no embedded map was made for the flow, yet the family answers every cell at its own Re (no
+    calibration, no warning about Re), and the isolated stress is the family's σ/τ at that Re times 1 Pa."""
+    out = tmp_path / "o"
+    done = _run(["analyze", str(example_image), "--no-simulate", "--wall-shear-stress-pa", "1", "-o", str(out)],
+                check=True)
+    cells = pd.read_csv(out / "cells.csv")
+    run = json.loads((out / "run.json").read_text())
+    family = run["pair_data"]["family"]
+    assert family and family["reynolds_range"][0] == 0.0
+    assert not run["pair_data"]["mismatch"] and "another cell Reynolds number" not in done.stderr
+    ok = cells["psi"].notna()
+    assert ok.all()
+    np.testing.assert_allclose(cells.loc[ok, "reynolds_pair_data"], cells.loc[ok, "reynolds_cell"], rtol=1e-6)
+    assert cells["reynolds_cell"].max() < 0.25  # 1 Pa on 10 µm cells: Re ≈ 0.2
+    # the isolated cell's σ/τ, linear in Re between the members' records, times the scene's 1 Pa
+    from cellmap.pipeline import FAMILY_DIR
+
+    index = json.loads((FAMILY_DIR / family["index"]).read_text())
+    per_tau = []
+    for m in sorted(index["members"], key=lambda m: m["reynolds"]):
+        record = load_calibrated_map(FAMILY_DIR / m["map"])[1]
+        per_tau.append(record["isolated"]["mises_mean_pa"] / record["flow"]["wall_shear_stress_pa"])
+    expected = np.interp(cells["reynolds_cell"], [m["reynolds"] for m in sorted(index["members"],
+                                                                                key=lambda m: m["reynolds"])], per_tau)
+    np.testing.assert_allclose(cells["isolated_mises_stress_pa"], expected * 1.0, rtol=1e-5)
+    assert per_tau[0] != pytest.approx(per_tau[-1], rel=1e-3)  # the members differ: the Re matters

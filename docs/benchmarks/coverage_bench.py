@@ -1,0 +1,81 @@
+"""How many cells get a ψ (issue 12's coverage goals): `cellmap analyze` on the shared images, as users run it.
+
+Configurations: the defaults, ``--cell-radius-um 25`` (a spread footprint), ``--wall-shear-stress-pa 1`` (a
+physiological flow) on the BBBC039 nuclei images, and ``--shape auto`` (each cell's own footprint) on the
+Usiigaci phase-contrast sets; all with ``--no-simulate`` (embedded pair data only: a cell the embedded data cannot
+answer counts as unanswered). Each run is ``cellmap.pipeline.analyze`` writing a real output folder. Writes
+``coverage_bench.csv`` (one row per image and configuration: cells, cells with ψ, the models that answered, the
+cells read at another Re than their own) here and prints the totals.
+
+Run from the project root: ``.venv/bin/python docs/benchmarks/coverage_bench.py``
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+sys.path.insert(0, str(ROOT))
+DATA = ROOT.parent / "shared" / "data"
+
+CONFIGS = {
+    "defaults": ("bbbc039", {}),
+    "cell-radius-um 25": ("bbbc039", {"cell_radius_um": 25.0}),
+    "wall-shear-stress-pa 1": ("bbbc039", {"inflow": ("wall-shear-stress", 1.0, None)}),
+    "usiigaci shape auto": ("usiigaci", {"shape": "auto"}),
+}
+
+
+def images(kind: str) -> list[Path]:
+    if kind == "bbbc039":
+        return sorted((DATA / "bbbc039" / "images").glob("*.tif"))
+    return sorted(p for p in (DATA / "usiigaci").glob("*/raw.tif"))
+
+
+def main() -> None:
+    import numpy as np
+    import pandas as pd
+
+    from cellmap.pipeline import AnalysisSettings, analyze
+    from core.scene import Inflow
+
+    if not DATA.exists():
+        raise SystemExit(f"the shared images are not at {DATA}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, (kind, over) in CONFIGS.items():
+            over = dict(over)
+            if "inflow" in over:
+                over["inflow"] = Inflow(*over["inflow"])
+            for k, image in enumerate(images(kind)):
+                out = Path(tmp) / f"{name.replace(' ', '_')}_{k}"
+                summary = analyze(image, out, AnalysisSettings(no_simulate=True, **over), say=lambda line: None)
+                cells = pd.read_csv(out / "cells.csv")
+                ratio = cells["reynolds_cell"] / cells["reynolds_pair_data"]
+                rows.append({"config": name, "image": f"{image.parent.name}/{image.name}", "n_cells": len(cells),
+                             "n_with_psi": int(cells["psi"].notna().sum()),
+                             "psi_models": json.dumps(summary["psi_models"], sort_keys=True),
+                             "n_read_at_other_re": int((np.abs(ratio - 1) > 1e-6).sum()),
+                             "reynolds_cell_max": float(cells["reynolds_cell"].max()),
+                             "family": (json.loads((out / "run.json").read_text())["pair_data"].get("family") or {})
+                             .get("index")})
+                print(rows[-1], file=sys.stderr)
+    with open(HERE / "coverage_bench.csv", "w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    for name in CONFIGS:
+        sel = [r for r in rows if r["config"] == name]
+        n, ok = sum(r["n_cells"] for r in sel), sum(r["n_with_psi"] for r in sel)
+        other = sum(r["n_read_at_other_re"] for r in sel)
+        print(f"{name}: {ok} of {n} cells with ψ ({100 * ok / n:.1f} %) on {len(sel)} images; "
+              f"{other} read at another Re than their own")
+
+
+if __name__ == "__main__":
+    main()
