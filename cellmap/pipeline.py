@@ -269,7 +269,7 @@ def embedded_family(map_path: str | os.PathLike, measurand: str) -> FamilyData |
         maps = [dataclasses.replace(pm, psi={k: v for k, v in pm.psi.items() if k in index["measurands"]})
                 for pm, _ in loaded]
         family = PairMapFamily(members=tuple(maps), reynolds=tuple(float(m["reynolds"]) for m in index["members"]),
-                               outside="end-member")
+                               outside="end-member", interpolation=index.get("interpolation", "re"))
         order = np.argsort([float(m["reynolds"]) for m in index["members"]])
         return FamilyData(family, tuple(loaded[i][1] for i in order), index, str(index_path))
     return None
@@ -567,7 +567,8 @@ def cell_table(image, cells: FoundCells, feet: Footprints, result: PsiResult, pa
         iso_pa = isolated_stress_pa(pair_data.record, settings.measurand, wall_shear_stress_pa)
     else:  # each cell at the Re it was read at
         iso_pa = isolated_stress_in_family_pa(pair_data.family.records, pair_data.family.family.reynolds,
-                                              settings.measurand, wall_shear_stress_pa, result.reynolds_pair_data)
+                                              settings.measurand, wall_shear_stress_pa, result.reynolds_pair_data,
+                                              interpolation=pair_data.family.family.interpolation)
     table[f"effective_{kind.name}_{settings.stress_unit}"] = psi * iso_pa * factor
     table[f"isolated_{kind.name}_{settings.stress_unit}"] = iso_pa * factor
     table.attrs.update(image.metadata())
@@ -648,8 +649,9 @@ def run_record(image_path, image, cells: FoundCells, pair_data: PairData, wanted
                           "index": Path(pair_data.family.path).name,
                           "members": list(pair_data.family.index["members"]),
                           "reynolds_range": [pair_data.family.family.reynolds[0], pair_data.family.family.reynolds[-1]],
-                          "read": "each pair at its own Re = ρ·γ̇·r_pair²/μ, linear in Re between the members; the "
-                                  "end member's beyond them (reynolds_pair_data says which)"}},
+                          "interpolation": pair_data.family.family.interpolation,
+                          "read": "each pair at its own Re = ρ·γ̇·r_pair²/μ, between the members; the end member's "
+                                  "beyond them (reynolds_pair_data says which)"}},
         "segmentation": {"method": cells.method, "reason": cells.reason, "settings": to_jsonable(cells.settings)},
         "summary": summary,
         "versions": _versions(),

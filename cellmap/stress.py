@@ -97,11 +97,12 @@ def isolated_stress_pa(record: Mapping[str, Any], measurand: str, wall_shear_str
 
 
 def isolated_stress_in_family_pa(records, reynolds_members, measurand: str, wall_shear_stress_pa: float,
-                                 reynolds_cells):
+                                 reynolds_cells, *, interpolation: str = "re"):
     """The isolated cell's stress for ``measurand`` at each cell's Re, from a family's member records.
 
     The stress over the wall shear stress, σ/τ, depends on the cell Reynolds number only (for one shape):
-    linear in Re between the members (at the end member's value beyond them), times the scene's τ.
+    linear between the members in Re, or in ln(1 + Re) (``interpolation="log1p_re"``, as the family's ψ), at
+    the end member's value beyond them, times the scene's τ.
 
     >>> recs = [{"isolated": {"mises_mean_pa": 10.0}, "flow": {"wall_shear_stress_pa": 1.0}},
     ...         {"isolated": {"mises_mean_pa": 90.0}, "flow": {"wall_shear_stress_pa": 10.0}}]
@@ -111,8 +112,10 @@ def isolated_stress_in_family_pa(records, reynolds_members, measurand: str, wall
     import numpy as np
 
     per_tau = [isolated_stress_pa(r, measurand, 1.0) for r in records]
-    return np.interp(np.asarray(reynolds_cells, dtype=float), np.asarray(reynolds_members, dtype=float),
-                     per_tau) * wall_shear_stress_pa
+    x, nodes = np.asarray(reynolds_cells, dtype=float), np.asarray(reynolds_members, dtype=float)
+    if interpolation == "log1p_re":
+        x, nodes = np.log1p(x), np.log1p(nodes)
+    return np.interp(x, nodes, per_tau) * wall_shear_stress_pa
 
 
 __all__ = ["STRESS_KINDS", "STRESS_UNITS", "StressKind", "isolated_stress_in_family_pa", "isolated_stress_pa",

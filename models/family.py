@@ -45,11 +45,16 @@ class PairMapFamily:
     outside : {"raise", "end-member"}
         A Re outside the members' range: :class:`~models.errors.CoverageError` (default), or read at the end
         member nearest to it, for callers that say so per cell (``cellmap analyze``: ``reynolds_pair_data``).
+    interpolation : {"re", "log1p_re"}
+        ψ is linear between members in Re (default) or in ln(1 + Re). ψ changes fastest at small Re (the
+        inertia of the flow around a cell grows like an Oseen correction), and on the 2D family of
+        docs/benchmarks/family.md ln(1 + Re) halves the error of a family of few members.
     """
 
     members: tuple[PairMap, ...]
     reynolds: tuple[float, ...]
     outside: str = "raise"
+    interpolation: str = "re"
 
     def __post_init__(self) -> None:
         if len(self.members) != len(self.reynolds) or len(self.members) < 2:
@@ -69,6 +74,8 @@ class PairMapFamily:
                                  "radius and smallest distance")
         if self.outside not in ("raise", "end-member"):
             raise ModelError(f"outside must be 'raise' or 'end-member', got {self.outside!r}")
+        if self.interpolation not in ("re", "log1p_re"):
+            raise ModelError(f"interpolation must be 're' or 'log1p_re', got {self.interpolation!r}")
         object.__setattr__(self, "members", members)
         object.__setattr__(self, "reynolds", tuple(float(v) for v in re))
 
@@ -133,6 +140,8 @@ class PairMapFamily:
             raise CoverageError(f"cell Reynolds number {bad:.4g} is outside the family's {lo:.4g}..{hi:.4g} "
                                 "(the family never extrapolates in Re)")
         k = np.clip(np.searchsorted(re, x, side="right") - 1, 0, re.size - 2)
+        if self.interpolation == "log1p_re":
+            re, x = np.log1p(re), np.log1p(x)
         t = np.clip((x - re[k]) / (re[k + 1] - re[k]), 0.0, 1.0)
         return k, t
 
@@ -172,7 +181,7 @@ def leave_one_out_errors(family: PairMapFamily, measurand: str = "psi_mis") -> l
     """
     out = []
     for i in range(1, len(family.members) - 1):
-        rest = PairMapFamily(members=family.members[:i] + family.members[i + 1:],
+        rest = PairMapFamily(interpolation=family.interpolation, members=family.members[:i] + family.members[i + 1:],
                              reynolds=family.reynolds[:i] + family.reynolds[i + 1:])
         member = family.members[i]
         dd, aa = np.meshgrid(member.d_um, member.alpha_deg, indexing="ij")

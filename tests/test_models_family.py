@@ -6,7 +6,7 @@ import pytest
 from models.errors import CoverageError, ModelError
 from models.family import family_from, leave_one_out_errors, reynolds_shear
 from models.layer import layer_psi
-from models.pair_map import synthetic_pair_map
+from models.pair_map import PairMap, synthetic_pair_map
 from models.rules import influence
 
 
@@ -73,3 +73,19 @@ def test_reynolds_shear_is_quadratic_in_size_and_linear_in_stress():
     base = reynolds_shear(1.0, 10.0, density_kg_m3=993.3, viscosity_pa_s=0.6913e-3)
     assert reynolds_shear(1.0, 20.0, density_kg_m3=993.3, viscosity_pa_s=0.6913e-3) == pytest.approx(4 * base)
     assert reynolds_shear(3.0, 10.0, density_kg_m3=993.3, viscosity_pa_s=0.6913e-3) == pytest.approx(3 * base)
+
+
+def test_a_family_can_interpolate_in_log1p_of_re():
+    from models.family import PairMapFamily
+
+    lo = PairMap.from_ante_post([20, 60], [0.80, 1.0], [0.80, 1.0], psi_reaches_one=True, produced_by="lo")
+    hi = PairMap.from_ante_post([20, 60], [0.92, 1.0], [0.60, 1.0], psi_reaches_one=True, produced_by="hi")
+    fam = PairMapFamily(members=(lo, hi), reynolds=(0.0, 3.0), interpolation="log1p_re")
+    w = np.log1p(0.5) / np.log1p(3.0)
+    fwd, bwd = fam.evaluate_both_directions(np.array([20.0]), np.array([0.0]), np.array([0.5]))
+    assert fwd[0] == pytest.approx(0.80 + w * 0.12) and bwd[0] == pytest.approx(0.80 - w * 0.20)
+    linear = PairMapFamily(members=(lo, hi), reynolds=(0.0, 3.0))
+    assert linear.evaluate_both_directions(np.array([20.0]), np.array([0.0]), np.array([0.5]))[0][0] == \
+        pytest.approx(0.80 + 0.12 / 6)
+    with pytest.raises(ModelError):
+        PairMapFamily(members=(lo, hi), reynolds=(0.0, 3.0), interpolation="cubic")

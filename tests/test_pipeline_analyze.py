@@ -300,7 +300,10 @@ def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds
     for m in sorted(index["members"], key=lambda m: m["reynolds"]):
         record = load_calibrated_map(FAMILY_DIR / m["map"])[1]
         per_tau.append(record["isolated"]["mises_mean_pa"] / record["flow"]["wall_shear_stress_pa"])
-    expected = np.interp(cells["reynolds_cell"], [m["reynolds"] for m in sorted(index["members"],
-                                                                                key=lambda m: m["reynolds"])], per_tau)
+    nodes = np.array([m["reynolds"] for m in sorted(index["members"], key=lambda m: m["reynolds"])])
+    x = cells["reynolds_cell"].to_numpy()
+    if index.get("interpolation") == "log1p_re":
+        x, nodes = np.log1p(x), np.log1p(nodes)
+    expected = np.interp(x, nodes, per_tau)
     np.testing.assert_allclose(cells["isolated_mises_stress_pa"], expected * 1.0, rtol=1e-5)
     assert per_tau[0] != pytest.approx(per_tau[-1], rel=1e-3)  # the members differ: the Re matters

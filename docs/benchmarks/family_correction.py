@@ -7,8 +7,8 @@ largest |Δψ| over the distance nodes (α = 0° and 180°) of
 
 - the coarse map alone against the direct default-mesh map (the error without correction),
 - the corrected member against it (the error of the correction),
-- a two-member family (the corrected Stokes member and the anchor, linear in Re) against it at the Re between
-  them (the error of a family with only those two members, what the 3D family has).
+- a two-member family (the corrected Stokes member and the anchor) against it at the Re between them, linear
+  in Re and linear in ln(1 + Re) (the error of a family with only those two members, what the 3D family has).
 
 Writes ``family_correction_2d.csv`` and ``family_correction_2d.png`` here. Run from the project root:
 ``.venv/bin/python docs/benchmarks/family_correction.py --fine docs/benchmarks/family_2d_hemisphere
@@ -51,6 +51,8 @@ def main() -> None:
     corrected = {re: corrected_member(coarse[re], coarse[ANCHOR_RE], fine[ANCHOR_RE], produced_by="test")
                  for re in MEMBERS if re != ANCHOR_RE}
     two = PairMapFamily(members=(corrected[0.0], fine[ANCHOR_RE]), reynolds=(0.0, ANCHOR_RE))
+    two_log = PairMapFamily(members=(corrected[0.0], fine[ANCHOR_RE]), reynolds=(0.0, ANCHOR_RE),
+                            interpolation="log1p_re")
     rows = []
     for re in MEMBERS:
         if re == ANCHOR_RE:
@@ -60,6 +62,7 @@ def main() -> None:
                "coarse_error_max": float(np.nanmax(np.abs(_curves(coarse[re], d) - truth))),
                "corrected_error_max": float(np.nanmax(np.abs(_curves(corrected[re], d) - truth))),
                "two_member_family_error_max": float(np.nanmax(np.abs(_curves(two.at(re), d) - truth))),
+               "two_member_family_log1p_error_max": float(np.nanmax(np.abs(_curves(two_log.at(re), d) - truth))),
                "corrected_error_at_21um": float(np.nanmax(np.abs(_curves(corrected[re], d[:1]) - truth[:, :1])))}
         rows.append(row)
         print(", ".join(f"{k} {v:.4g}" for k, v in row.items()))
@@ -79,10 +82,10 @@ def main() -> None:
             ax.plot(d, c[0], color=f"C{k}", marker="o", ms=3, label=f"{label}, ante")
             ax.plot(d, c[1], color=f"C{k}", marker="s", ms=3, ls="--", label=f"{label}, post")
         if re != 0.0:
-            c = _curves(two.at(re), d)
-            ax.plot(d, c[0], color="C3", lw=1, label="two-member family, ante")
-            ax.plot(d, c[1], color="C3", lw=1, ls="--", label="two-member family, post")
-        ax.set(xlabel="d (µm)", title=f"2D, Re {re:g}: the member from the coarse mesh, corrected at Re {ANCHOR_RE}")
+            c = _curves(two_log.at(re), d)
+            ax.plot(d, c[0], color="C3", lw=1, label="two-member family (ln(1+Re)), ante")
+            ax.plot(d, c[1], color="C3", lw=1, ls="--", label="two-member family (ln(1+Re)), post")
+        ax.set(xlabel="d (µm)", title=f"2D, Re {re:g} (correction anchored at Re {ANCHOR_RE})")
     axes[0].set_ylabel("ψ_Mis")
     axes[1].legend(fontsize=7)
     fig.savefig(HERE / "family_correction_2d.png", dpi=120)

@@ -98,6 +98,7 @@ def main(argv=None) -> None:
              "footprint_radius_um": r_um, "members": sorted(members, key=lambda m: m["reynolds"]),
              "measurands": sorted(set.intersection(*(set(PairMap.load(args.out_dir / m["map"]).psi)
                                                      for m in members))),
+             "interpolation": "log1p_re",  # ψ linear in ln(1 + Re) between members: docs/benchmarks/family.md
              "command": "docs/benchmarks/family_embed.py " + " ".join(argv or sys.argv[1:]), "inputs_sha256": inputs}
     out = args.out_dir / f"family_3d_{fine.shape}.json"
     write_text_atomic(out, json.dumps(index, indent=1) + "\n")
