@@ -33,7 +33,8 @@ PSI_RANGE = (0.5, 1.1)
 NO_VALUE_GREY = (0.6, 0.6, 0.6, 1.0)
 #: Mathtext symbols of the measurands behind ψ.
 MEASURAND_SYMBOLS = {"psi_mis": r"$\psi_\mathrm{Mis}$", "psi_sz_ap": r"$\psi_{\sigma_{zz},\mathrm{AP}}$",
-                     "psi_sz_bp": r"$\psi_{\sigma_{zz},\mathrm{BP}}$"}
+                     "psi_sz_bp": r"$\psi_{\sigma_{zz},\mathrm{BP}}$",
+                     "psi_wall_shear_stress": r"$\psi_\mathrm{WSS}$"}
 #: Matplotlib settings of every saved figure: TrueType (Type 42) fonts in PDF, text as text in SVG.
 SAVE_RC = {"pdf.fonttype": 42, "ps.fonttype": 42, "svg.fonttype": "none"}
 FIGURE_FORMATS = ("png", "svg", "pdf")

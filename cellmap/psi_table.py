@@ -70,9 +70,9 @@ def layout_psi(positions_um: np.ndarray, pair_map, *, rule: str, threshold: floa
 
 
 def _crowded_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, measurand, cell_radius_um):
-    from models.layer import layer_psi, layout_bounds
+    from models.layer import layer_psi
 
-    layer = layer_psi(positions_um, cell_radius_um, pair_map, bounds_um=layout_bounds(positions_um), rule=rule,
+    layer = layer_psi(positions_um, cell_radius_um, pair_map, bounds_um=None, rule=rule,
                       flow_angle_deg=flow_angle_deg, threshold=threshold, measurand=measurand, also=RULES)
     state = np.where(np.isfinite(layer.psi), np.where(layer.influenced, "influenced", "isolated"), "no-psi")
     extra = {"footprint_radius_um": layer.footprint_radius_um, "density_per_mm2": layer.density_per_mm2,
