@@ -114,7 +114,8 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
     from matplotlib.collections import LineCollection, PatchCollection
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
-    from matplotlib.patches import Ellipse, Polygon
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Ellipse, Patch, Polygon
 
     image = np.asarray(image)
     if image.ndim != 2:
@@ -194,6 +195,7 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                                               facecolor="none", edgecolor=NO_VALUE_GREY, hatch="////",
                                               linewidth=0.8))
 
+    legend_proxies: list = []  # (handle, label) of the marks drawn as collections
     if critical_radii_um is not None:
         if critical_angles_deg is None:
             raise ValueError("critical_radii_um needs critical_angles_deg (the α of each sample)")
@@ -203,7 +205,9 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                                         angles_deg=critical_angles_deg, flow_angle_deg=flow_angle_deg)
         polygons = [Polygon(np.column_stack([a, b]), closed=True) for a, b in zip(vx, vy)]
         ax.add_collection(PatchCollection(polygons, facecolor="none", edgecolor="#ffffff", linewidth=0.6,
-                                          linestyle=(0, (3, 2)), alpha=0.8, label="critical area"))
+                                          linestyle=(0, (3, 2)), alpha=0.8))
+        legend_proxies.append((Patch(facecolor="none", edgecolor="#ffffff", linestyle=(0, (3, 2)), linewidth=0.6),
+                               "critical area"))  # a proxy: matplotlib < 3.9 has no legend entry of a collection
 
     if links is not None:
         position = {int(i): (x, y) for i, x, y in zip(cells["id"], cells["x_um"], cells["y_um"])}
@@ -212,7 +216,8 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
             if int(a) not in position or int(b) not in position:
                 raise KeyError(f"link ({a}, {b}) names a cell id not in the table")
             segments.append([position[int(a)], position[int(b)]])
-        ax.add_collection(LineCollection(segments, colors="#ff7f0e", linewidths=0.9, label="neighbour link"))
+        ax.add_collection(LineCollection(segments, colors="#ff7f0e", linewidths=0.9))
+        legend_proxies.append((Line2D([], [], color="#ff7f0e", linewidth=0.9), "neighbour link"))
 
     for column_name, label in marks:
         marked = cells[column_name].astype(bool).to_numpy()
@@ -227,9 +232,9 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
                        s=14, linewidths=0.9, color="#ffd400", zorder=4, path_effects=_outline(1.5),
                        label="uncertain (critical area past the border)")
     handles, names = ax.get_legend_handles_labels()
+    handles = [h for h, _ in legend_proxies] + handles  # in the order drawn: areas, links, then the marks
+    names = [n for _, n in legend_proxies] + names
     if not finite.all():  # every mark in the legend, the cells without a value too
-        from matplotlib.patches import Patch
-
         handles.append(Patch(facecolor="none", edgecolor=NO_VALUE_GREY, hatch="////"))
         names.append("no ψ (see psi_model)" if psi_column else f"no {column}")
     if handles:

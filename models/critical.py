@@ -15,6 +15,9 @@ import numpy as np
 from models.errors import CoverageError, ModelError
 from models.pair_map import PairMap, fold_alpha_deg
 
+#: numpy >= 2 names it trapezoid; 1.26 (napari and Cellpose environments) only has trapz
+_trapezoid = getattr(np, "trapezoid", None) or np.trapz
+
 DEFAULT_THRESHOLD = 0.95
 """The source study's suggested threshold for critical distances (0.95 ± 0.03)."""
 
@@ -120,7 +123,7 @@ def critical_area(pair_map: PairMap, *, threshold: float = DEFAULT_THRESHOLD, me
     area = None
     if pair_map.covers_full_circle:
         # mirror symmetry: the full circle is twice the half circle 0..180°
-        area = float(2 * 0.5 * np.trapezoid(d_crit**2, np.radians(alpha)))
+        area = float(2 * 0.5 * _trapezoid(d_crit**2, np.radians(alpha)))
     return CriticalArea(threshold=threshold, alpha_deg=alpha, d_crit_um=d_crit, area_um2=area,
                         d_crit_max_um=float(d_crit.max()))
 
