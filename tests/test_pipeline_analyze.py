@@ -54,8 +54,15 @@ def test_analyze_writes_table_overlays_and_run_record(example_image, tmp_path):
     assert (cells.loc[ok, "psi"] > 0).all() and (cells.loc[ok, "psi"] <= 1.05).all()
     iso = run["summary"]["isolated_stress_pa"]
     assert run["summary"]["measurand"] == "psi_mis" and run["summary"]["stress"]["unit"] == "Pa"
-    np.testing.assert_allclose(cells.loc[ok, "effective_mises_stress_pa"], cells.loc[ok, "psi"] * iso, rtol=1e-6)
-    np.testing.assert_allclose(cells["isolated_mises_stress_pa"], iso, rtol=1e-6)
+    np.testing.assert_allclose(cells.loc[ok, "effective_mises_stress_pa"],
+                               cells.loc[ok, "psi"] * cells.loc[ok, "isolated_mises_stress_pa"], rtol=1e-5)
+    # cells of the map's own size at the map's flow: the map's isolated stress; smaller (crowded) cells have
+    # their own Re, and with it their own σ/τ
+    own = ok & (cells["footprint_radius_um"] == 10)
+    used = [p for p in embedded_maps() if p.name in run["pair_data"]["source"]]
+    np.testing.assert_allclose(cells.loc[own, "isolated_mises_stress_pa"],
+                               load_calibrated_map(used[0])[1]["isolated"]["mises_mean_pa"], rtol=1e-5)
+    assert iso == pytest.approx(float(cells["isolated_mises_stress_pa"].median()))
     # every cell says which model answered it; the example's two overlapping pairs are crowded, not blanks
     assert set(cells["psi_model"]) <= {"pair-rules", "crowded"} and (cells["psi_model"] == "crowded").sum() >= 2
     assert cells["psi"].notna().all() and summary["n_without_psi"] == 0
@@ -79,8 +86,9 @@ def test_the_warm_path_never_imports_dolfinx(example_image, tmp_path):
 
 
 def test_a_scene_the_map_was_not_made_for_warns_how_far_off(example_image, tmp_path):
+    """A flow beyond the embedded data (2 m/s mean: Re about 11 at 10 µm, above the family's 3.08)."""
     out = tmp_path / "o"
-    done = _run(["analyze", str(example_image), "--no-simulate", "--velocity-mean-m-s", "0.05", "-o", str(out)],
+    done = _run(["analyze", str(example_image), "--no-simulate", "--velocity-mean-m-s", "2", "-o", str(out)],
                 check=True)
     assert "warning: pair data not made for this scene" in done.stderr and "m/s" in done.stderr
     run = json.loads((out / "run.json").read_text())
@@ -134,8 +142,9 @@ def test_analyze_a_bbbc039_image(shared_data, tmp_path):
 
 
 def test_a_cold_scene_says_what_it_must_compute_and_how_long_before_it_starts(example_image, tmp_path):
+    # 0.5 m/s at 10 µm: Re 7.7 at 10 µm, beyond the embedded family (0-3.08)
     proc = subprocess.Popen([sys.executable, "-m", "cli", "analyze", str(example_image), "--velocity-at-height-m-s",
-                             "0.1", "--cache-dir", str(tmp_path / "cache"), "--workers", "1", "-o",
+                             "0.5", "--cache-dir", str(tmp_path / "cache"), "--workers", "1", "-o",
                              str(tmp_path / "o")], cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                             text=True)
     try:
@@ -197,8 +206,14 @@ def test_find_pair_data_takes_the_embedded_map_made_for_the_scene_or_the_nearest
 
     exact = find_pair_data(pair_data_request(AnalysisSettings()), AnalysisSettings(), say=print)
     assert exact.source.kind == "embedded" and exact.mismatch == {} and exact.computed_points == 0
+    # a flow in the family's range of Re: the family answers it, nothing off
     slow = AnalysisSettings(inflow=Inflow("mean", 0.05), no_simulate=True)
-    nearest = find_pair_data(pair_data_request(slow), slow, say=print)
+    covered = find_pair_data(pair_data_request(slow), slow, say=print)
+    if _embedded_family_present():
+        assert covered.source.kind == "embedded" and covered.mismatch == {} and covered.family is not None
+    # beyond it (2 m/s mean: Re about 11 at 10 µm): the nearest map, and how far off
+    fast = AnalysisSettings(inflow=Inflow("mean", 2.0), no_simulate=True)
+    nearest = find_pair_data(pair_data_request(fast), fast, say=print)
     assert nearest.source.kind == "embedded-nearest" and set(nearest.mismatch) == {"velocity_mean_m_s"}
 
 
@@ -235,17 +250,22 @@ def test_compute_psi_answers_crowded_cells_and_leaves_overlaps_without_psi():
     assert result.reynolds_cell[4] == pytest.approx(result.reynolds_pair_data[4])
 
 def test_the_effective_stress_follows_the_flow_and_the_measurand(example_image, tmp_path):
-    """The isolated stress is carried to the scene's flow in proportion to the wall shear stress; another
-    measurand gives its own ψ and its own stress, in Pa or dyn/cm²."""
+    """A map given alone is read as calibrated, its isolated stress carried to the scene's flow in proportion to
+    the wall shear stress; another measurand gives its own ψ and its own stress, in Pa or dyn/cm²."""
+    the_map = [p for p in embedded_maps() if "3d_hemisphere_default" in p.name][0]
+    record = load_calibrated_map(the_map)[1]
     runs = {}
     for name, extra in {"default": [], "slow": ["--wall-shear-stress-pa", "1.5"],
                         "ap": ["--measurand", "psi_sz_ap", "--stress-unit", "dyn_cm2"]}.items():
         out = tmp_path / name
-        _run(["analyze", str(example_image), "--no-simulate", "-o", str(out), *extra], check=True)
+        _run(["analyze", str(example_image), "--no-simulate", "--pair-map", str(the_map), "-o", str(out), *extra],
+             check=True)
         runs[name] = (pd.read_csv(out / "cells.csv"), json.loads((out / "run.json").read_text()))
     (base, base_run), (slow, slow_run), (ap, ap_run) = runs["default"], runs["slow"], runs["ap"]
+    assert base_run["pair_data"]["family"] is None  # a given map is read alone
     tau = base_run["scene"]["flow"]["wall_shear_stress_pa"]
     np.testing.assert_allclose(slow["psi"], base["psi"])  # the same map read at the same places
+    np.testing.assert_allclose(base["isolated_mises_stress_pa"], record["isolated"]["mises_mean_pa"], rtol=1e-6)
     np.testing.assert_allclose(slow["isolated_mises_stress_pa"], base["isolated_mises_stress_pa"] * 1.5 / tau,
                                rtol=1e-6)
     np.testing.assert_allclose(slow["effective_mises_stress_pa"], base["effective_mises_stress_pa"] * 1.5 / tau,
@@ -253,11 +273,10 @@ def test_the_effective_stress_follows_the_flow_and_the_measurand(example_image, 
     # ψ of σzz at the anterior point is not ψ_Mis, and its stress is σzz,AP of the isolated cell, in dyn/cm²
     assert ap_run["summary"]["measurand"] == "psi_sz_ap" and ap_run["summary"]["stress"]["unit"] == "dyn/cm²"
     assert not np.allclose(ap["psi"], base["psi"])
-    used = [p for p in embedded_maps() if p.name in base_run["pair_data"]["source"]]
-    record = load_calibrated_map(used[0])[1]
-    sz_ap_pa = record["isolated"]["sigma_zz_ap_pa"] * tau / record["flow"]["wall_shear_stress_pa"]
-    np.testing.assert_allclose(ap["isolated_sigma_zz_ap_dyn_cm2"], 10 * sz_ap_pa, rtol=1e-6)
-    np.testing.assert_allclose(ap["effective_sigma_zz_ap_dyn_cm2"], ap["psi"] * 10 * sz_ap_pa, rtol=1e-6)
+    np.testing.assert_allclose(ap["isolated_sigma_zz_ap_dyn_cm2"], 10 * record["isolated"]["sigma_zz_ap_pa"],
+                               rtol=1e-6)
+    np.testing.assert_allclose(ap["effective_sigma_zz_ap_dyn_cm2"], ap["psi"] * ap["isolated_sigma_zz_ap_dyn_cm2"],
+                               rtol=1e-6)
     assert "effective_mises_stress_pa" not in ap.columns
 
 

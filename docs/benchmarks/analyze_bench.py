@@ -2,7 +2,7 @@
 
 Warm: the embedded default map answers (``--no-simulate``, nothing to compute); each repeat is a fresh
 ``cellmap analyze`` process on a BBBC039 image, as a user runs it. Cold: a flow no map or cache entry has
-(0.1 m/s at 10 µm, an empty cache folder), without ``--no-simulate``: the run must calibrate, and the
+(0.5 m/s at 10 µm: Re 7.7, beyond the embedded family; an empty cache folder), without ``--no-simulate``: the run must calibrate, and the
 benchmark records how soon it says what it must compute and how long that will take, then stops it (the
 full 3D calibration is the calibration benchmark's business).
 
@@ -50,7 +50,7 @@ def cold_run(image: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         proc = subprocess.Popen([sys.executable, "-m", "cli", "analyze", str(image), "--velocity-at-height-m-s",
-                                 "0.1", "--height-um", "10", "--cache-dir", f"{tmp}/cache", "--workers", "1",
+                                 "0.5", "--height-um", "10", "--cache-dir", f"{tmp}/cache", "--workers", "1",
                                  "-o", f"{tmp}/out"], cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                 text=True)
         line = ""
