@@ -150,20 +150,22 @@ def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2,
 class _Reach:
     """How far a pair can be (in map units) and still be inside the critical area, per folded angle.
 
-    The critical distance d_crit(α) sampled by :func:`~models.critical.critical_area` (every 0.5°), as an
-    envelope: each bucket of width :data:`_REACH_BUCKET_DEG` takes the largest d_crit of the samples in and
+    The critical distance d_crit(α) sampled by :func:`~models.critical.critical_area` (every 0.5°; the largest
+    of several areas), as an envelope: each bucket of width :data:`_REACH_BUCKET_DEG` takes the largest d_crit of the samples in and
     next to it, plus :data:`_REACH_MARGIN`. A pair farther than this in both directions has ψ ≥ the threshold
     both ways, so the critical rule and the influenced state need not evaluate it.
     """
 
-    def __init__(self, area: CriticalArea) -> None:
-        alpha, d_crit = np.asarray(area.alpha_deg, float), np.asarray(area.d_crit_um, float)
+    def __init__(self, areas: Sequence[CriticalArea]) -> None:
         n = int(np.ceil(180.0 / _REACH_BUCKET_DEG)) + 1
         lo = np.arange(n) * _REACH_BUCKET_DEG
-        # the samples next to a bucket reach into it: widen each bucket by the largest sample spacing
-        pad = float(np.max(np.diff(alpha))) if alpha.size > 1 else 180.0
-        self.table = np.array([d_crit[(alpha >= a - pad) & (alpha <= a + _REACH_BUCKET_DEG + pad)].max()
-                               for a in lo]) * (1 + _REACH_MARGIN)
+        self.table = np.zeros(n)
+        for area in areas:  # the envelope of several areas (a family's members)
+            alpha, d_crit = np.asarray(area.alpha_deg, float), np.asarray(area.d_crit_um, float)
+            # the samples next to a bucket reach into it: widen each bucket by the largest sample spacing
+            pad = float(np.max(np.diff(alpha))) if alpha.size > 1 else 180.0
+            table = np.array([d_crit[(alpha >= a - pad) & (alpha <= a + _REACH_BUCKET_DEG + pad)].max() for a in lo])
+            self.table = np.maximum(self.table, table * (1 + _REACH_MARGIN))
 
     def __call__(self, folded_deg: np.ndarray) -> np.ndarray:
         b = (folded_deg * (1.0 / _REACH_BUCKET_DEG)).astype(np.intp)
@@ -741,15 +743,17 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     n_relevant = None
     if needs_pairs:
         area = critical if critical is not None else critical_area(pair_map, threshold=threshold, measurand=measurand)
-        # pairs at their own Re may reach further than the scene's critical area: visit all within the map
-        crit_radius = (pair_map.d_max_um if family is not None and scale is not None
-                       else min(pair_map.d_max_um, area.d_crit_max_um * 1.05)) * reach_factor
+        # pairs at their own Re have the critical area of their own Re: between the members' areas (ψ at any Re
+        # of the family lies between two members' ψ, so it is below the threshold only where one of them is)
+        areas = [area] if family is None or scale is None else \
+            [critical_area(member, threshold=threshold, measurand=measurand) for member in family.members]
+        crit_radius = min(pair_map.d_max_um, max(a.d_crit_max_um for a in areas) * 1.05) * reach_factor
         radius = pair_map.d_max_um * reach_factor if "product" in rules else crit_radius
         pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
         i, j = pairs[:, 0], pairs[:, 1]
         want_product = "product" in rules
-        if not want_product and family is None and pair_map.alpha_coverage == "interval":
-            evaluate.reach = _Reach(area)  # only pairs that can lie inside the critical area are evaluated
+        if not want_product and pair_map.alpha_coverage == "interval":
+            evaluate.reach = _Reach(areas)  # only pairs that can lie inside the critical area are evaluated
         want_product_nb = want_product and "product" in neighbours_for
         want_critical = "critical" in rules or "critical" in neighbours_for
         # one streamed pass; the accumulations below run in pair order, so they equal (bit for bit) the

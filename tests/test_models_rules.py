@@ -311,3 +311,28 @@ def test_the_critical_reach_skips_no_pair_inside_the_critical_area():
         np.testing.assert_array_equal(fast.n_relevant, full.n_relevant)
         np.testing.assert_array_equal(fast.neighbours["critical"].rows, full.neighbours["critical"].rows)
         assert fast.influenced.any() and (~fast.influenced).any()
+
+
+def test_the_critical_reach_of_a_family_skips_no_pair_inside_any_members_area():
+    """A family read at each pair's own Re: the envelope of the members' critical areas bounds the pairs
+    evaluated; the result equals the full pass."""
+    from importlib.resources import files
+
+    from models.family import PairMapFamily
+
+    fine = PairMap.load(files("cellmap.data") / "pair_map_3d_hemisphere_default.csv")
+    stokes = PairMap.load(files("cellmap.data") / "family" / "pair_map_3d_hemisphere_re0.csv")
+    family = PairMapFamily(members=(stokes, fine), reynolds=(0.0, 3.079), interpolation="log1p_re")
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 500, (700, 2))
+    nearest = np.sort(np.linalg.norm(pts[:, None] - pts[None], axis=-1), axis=1)[:, 1]
+    pts, nearest = pts[nearest > 6], nearest[nearest > 6]
+    nearest = np.sort(np.linalg.norm(pts[:, None] - pts[None], axis=-1), axis=1)[:, 1]
+    radii = np.minimum(10.0, nearest / 2.1)
+    kw = dict(neighbours_for=("critical",), radii_um=radii, reynolds=1.2)
+    fast = influence(pts, family, rules=("critical",), **kw)
+    full = influence(pts, family, rules=("critical", "product"), **kw)
+    np.testing.assert_array_equal(fast.psi["critical"], full.psi["critical"])
+    np.testing.assert_array_equal(fast.n_relevant, full.n_relevant)
+    np.testing.assert_array_equal(fast.neighbours["critical"].rows, full.neighbours["critical"].rows)
+    assert fast.influenced.any()
