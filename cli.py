@@ -867,14 +867,6 @@ def _inflow_from_args(args):
                                  wall_shear_stress_pa=args.wall_shear_stress_pa, height_um=args.height_um)
 
 
-def _calibration_spec(inflow, **fields):
-    """A :class:`cellmap.calibration.CalibrationSpec` for ``inflow`` and the other ``fields``."""
-    from cellmap.calibration import CalibrationSpec
-
-    return CalibrationSpec(inflow_given=inflow.given, inflow_value=inflow.value, inflow_height_um=inflow.height_um,
-                           **fields)
-
-
 def _add_calibrate_command(sub) -> None:
     cal = add_command(sub, "calibrate", "sweep the pair map psi(d, alpha) with the embedded solver (cached, "
                       "resumable)", _run_calibrate)
@@ -912,7 +904,7 @@ def _run_calibrate(args) -> int:
 
     from core.atomicio import check_output_target
     from cellmap.cache import ResultCache
-    from cellmap.calibration import calibrate, calibration_output_paths, check_options
+    from cellmap.calibration import CalibrationSpec, calibrate, calibration_output_paths, check_options
     from cellmap.fidelity import choose_rung
     from core.atomicio import check_output_target
 
@@ -925,7 +917,7 @@ def _run_calibrate(args) -> int:
                   distances_um=args.distances_um)
     cache = ResultCache(args.cache_dir)
     inflow = _inflow_from_args(args)
-    probe = _calibration_spec(inflow, dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh)
+    probe = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, inflow=inflow, mesh=args.mesh)
     choice = choose_rung(probe, tolerance=args.tolerance, requested=args.fidelity)
     spec = dataclasses.replace(probe, fidelity=choice["rung"])
     print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from cellmap.cache import ResultCache
+from core.scene import DEFAULT_INFLOW, Inflow, from_mapping
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
 #: measurands or the meaning of a result field change (not when unrelated code does). Stokes 2: forces and
@@ -92,39 +93,61 @@ class CalibrationSpec:
     shape : str
         A shape preset of :func:`core.scene.shape_preset`.
     young_pa : float
-    inflow_given : {"mean", "at-height", "wall-shear-stress"}
-    inflow_value : float
-        m/s for the velocities, Pa for the wall shear stress.
-    inflow_height_um : float or None
-        Only for ``"at-height"``.
+    inflow : core.scene.Inflow
+        The load as given (default :data:`core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm).
     fidelity : str
         A rung name ``FLOW/SOLID/COUPLING`` (see :class:`core.scene.Fidelity`).
     mesh : str
         A mesh level name of :data:`core.scene.MESH_LEVELS`.
     poisson_ratio : float
+
+    Examples
+    --------
+    >>> from core.scene import Inflow
+    >>> spec = CalibrationSpec(dim=2, inflow=Inflow("mean", 0.05))
+    >>> CalibrationSpec.from_dict(spec.to_dict()) == spec
+    True
+    >>> CalibrationSpec.from_dict({"dim": 2, "inflow_given": "mean", "inflow_value": 0.05,
+    ...                            "inflow_height_um": None}) == spec  # the layout of older records
+    True
     """
 
     dim: int
     shape: str = "hemisphere"
     young_pa: float = 10e3
-    inflow_given: str = "at-height"
-    inflow_value: float = 0.2
-    inflow_height_um: float | None = 10.0
+    inflow: Inflow = DEFAULT_INFLOW
     fidelity: str = "navier-stokes/linear/one-way"
     mesh: str = "default"
     poisson_ratio: float = 0.49
 
     def __post_init__(self) -> None:
-        from core.scene import Fidelity, Inflow, MeshLevel, shape_preset
+        from core.scene import Fidelity, MeshLevel, shape_preset
 
         if self.dim not in (2, 3):
             raise CalibrationError(f"dim must be 2 or 3, got {self.dim!r}")
+        if not isinstance(self.inflow, Inflow):
+            raise CalibrationError(f"inflow must be a core.scene.Inflow, got {type(self.inflow).__name__}")
         object.__setattr__(self, "fidelity", Fidelity.parse(self.fidelity).name)
         object.__setattr__(self, "shape", shape_preset(self.shape).name)
-        Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
         MeshLevel.named(self.mesh, self.dim)
         if not (math.isfinite(self.young_pa) and self.young_pa > 0):
             raise CalibrationError(f"young_pa must be > 0, got {self.young_pa!r}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> CalibrationSpec:
+        """The spec of :meth:`to_dict`, or of the flat layout older records hold (``inflow_given``,
+        ``inflow_value``, ``inflow_height_um``: the embedded maps' records)."""
+        fields = dict(data)
+        if "inflow_given" in fields:
+            fields["inflow"] = {"given": fields.pop("inflow_given"), "value": fields.pop("inflow_value"),
+                                "height_um": fields.pop("inflow_height_um", None)}
+        if isinstance(fields.get("inflow"), Mapping):
+            fields["inflow"] = Inflow.from_dict(fields["inflow"])
+        return from_mapping(cls, fields)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON types, ``inflow`` as a mapping; :meth:`from_dict` reads it back."""
+        return dataclasses.asdict(self)
 
     # the physical problem -----------------------------------------------------------------------
 
@@ -132,11 +155,6 @@ class CalibrationSpec:
         from core.scene import shape_preset
 
         return shape_preset(self.shape)
-
-    def inflow(self):
-        from core.scene import Inflow
-
-        return Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
 
     def flow_box(self):
         """The flow box of every point's scene (the default :class:`core.scene.FlowBox`)."""
@@ -151,13 +169,13 @@ class CalibrationSpec:
         return Fluid()
 
     def velocity_mean_m_s(self) -> float:
-        return self.inflow().mean_velocity_m_s(self.flow_box(), self.fluid())
+        return self.inflow.mean_velocity_m_s(self.flow_box(), self.fluid())
 
     def flow_record(self) -> dict[str, Any]:
         """The flow as given and converted (SI, units in the keys)."""
         from core.scene import flow_record
 
-        return flow_record(self.inflow(), self.flow_box(), self.fluid(), cell_height_um=self.cell_shape().height_um)
+        return flow_record(self.inflow, self.flow_box(), self.fluid(), cell_height_um=self.cell_shape().height_um)
 
     def min_distance_um(self) -> float:
         """Closest centre distance of the sweep: footprints :data:`CLOSEST_GAP_UM` apart."""
@@ -176,7 +194,7 @@ class CalibrationSpec:
 
     def scene(self, d_um: float, alpha_sim_deg: float, *, load_scale: float = 1.0):
         """The pair scene: observed cell at (0, 0), neighbour at d along α_sim (box-centred)."""
-        from core.scene import Fidelity, Inflow, Material, MeshLevel
+        from core.scene import Fidelity, Material, MeshLevel
         from fsi.problem import Cell, Scene  # pure Python
 
         shape = self.cell_shape()
@@ -186,7 +204,7 @@ class CalibrationSpec:
         ny = 0.0 if self.dim == 2 or alpha_sim_deg in (0.0, 180.0) else d_um * math.sin(a)
         cells = (Cell(0.0, 0.0, shape), Cell(nx, ny, shape)) if d_um > 0 else (Cell(0.0, 0.0, shape),)
         invariance = load_invariance(self.fidelity)
-        inflow = self.inflow()
+        inflow = self.inflow
         if invariance["velocity"]:
             inflow = Inflow("mean", REFERENCE_VELOCITY_MEAN_M_S)
         young = REFERENCE_YOUNG_PA if invariance["young"] else self.young_pa
@@ -221,9 +239,6 @@ class CalibrationSpec:
         else:
             params["young_pa"] = scene.material.young_pa
         return params
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 def load_invariance(fidelity: str) -> dict[str, Any]:
@@ -355,7 +370,7 @@ def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: floa
 
 
 def _compute_point(spec_dict, d_um, alpha_sim_deg, cache_root, mpi_processes):
-    spec = CalibrationSpec(**spec_dict)
+    spec = CalibrationSpec.from_dict(spec_dict)
     cache = ResultCache(cache_root)
     params = spec.point_parameters(d_um, alpha_sim_deg)
     schema = physics_schema_version(spec.fidelity)
@@ -419,7 +434,7 @@ def _mpi_point_main(argv: Sequence[str]) -> int:
     try:
         from mpi4py import MPI
 
-        spec = CalibrationSpec(**json.loads(spec_json))
+        spec = CalibrationSpec.from_dict(json.loads(spec_json))
         d_um, alpha_sim_deg = float(d_text), float(alpha_text)
         result = solve_point(spec, d_um, alpha_sim_deg)
         result["mpi_processes"] = MPI.COMM_WORLD.size

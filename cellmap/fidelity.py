@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from cellmap.calibration import RUNG_ORDER, CalibrationSpec, compute_point
+from core.scene import Inflow
 
 ERROR_TABLE = Path(__file__).with_name("data") / "fidelity_errors.csv"
 TOP_RUNG = RUNG_ORDER[-1]
@@ -126,8 +127,8 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mes
     bar = tqdm(total=len(jobs) * len(TABLE_GAPS_UM), desc="fidelity table", unit="point", disable=not progress)
     try:
         for v, e, rung in jobs:
-            spec = CalibrationSpec(dim=dim, shape=shape, young_pa=e, inflow_given="at-height", inflow_value=v,
-                                   inflow_height_um=10.0, fidelity=rung, mesh=mesh)
+            spec = CalibrationSpec(dim=dim, shape=shape, young_pa=e, inflow=Inflow("at-height", v, 10.0),
+                                   fidelity=rung, mesh=mesh)
             for gap in TABLE_GAPS_UM:
                 d = 2 * spec.cell_shape().max_radius_um + gap
                 res = compute_point(spec.to_dict(), d, 0.0, str(cache.root))["result"]
@@ -138,7 +139,8 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mes
         bar.close()
     rows = []
     for v, e in loads:
-        spec = CalibrationSpec(dim=dim, shape=shape, young_pa=e, inflow_value=v, fidelity=TOP_RUNG, mesh=mesh)
+        spec = CalibrationSpec(dim=dim, shape=shape, young_pa=e, inflow=Inflow("at-height", v, 10.0), fidelity=TOP_RUNG,
+                               mesh=mesh)
         load = scene_load(spec)
         for rung in RUNG_ORDER:
             err, top_min = 0.0, math.inf

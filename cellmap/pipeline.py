@@ -158,9 +158,7 @@ def pair_data_request(settings: AnalysisSettings):
     shape and the flow)."""
     from cellmap.calibration import CalibrationSpec
 
-    inflow = settings.inflow
-    return CalibrationSpec(dim=3, shape=settings.pair_shape, young_pa=settings.young_pa, inflow_given=inflow.given,
-                           inflow_value=inflow.value, inflow_height_um=inflow.height_um)
+    return CalibrationSpec(dim=3, shape=settings.pair_shape, young_pa=settings.young_pa, inflow=settings.inflow)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -317,8 +315,8 @@ def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[st
     cache = ResultCache(settings.cache_dir)
     need = estimate_points(spec, cache=cache)
     per_point = seconds_per_point(spec)
-    flow = {"inflow_given": spec.inflow_given, "inflow_value": spec.inflow_value,
-            "inflow_height_um": spec.inflow_height_um}
+    flow = {"inflow_given": spec.inflow.given, "inflow_value": spec.inflow.value,
+            "inflow_height_um": spec.inflow.height_um}
     say(f"no pair data for this scene ({', '.join(f'{k}={v}' for k, v in flow.items() if v is not None)}, "
         f"{spec.shape}, E {spec.young_pa:g} Pa): calibrating 3D {choice['rung']} on the "
         f"{spec.mesh} mesh; at least {need['missing_at_most']} of {need['points_at_most']} points to compute, "

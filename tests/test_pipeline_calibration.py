@@ -14,6 +14,7 @@ import pytest
 from cellmap.cache import ResultCache
 from cellmap.calibration import (PHYSICS_SCHEMA_VERSION, CalibrationError, CalibrationSpec, calibrate,
                                  load_invariance, solve_point, wetted_measure_um)
+from core.scene import Inflow
 from fsi.parallel import find_mpiexec
 from models.pair_map import PairMap
 
@@ -22,8 +23,8 @@ DATA = ROOT / "cellmap" / "data"
 
 
 def _spec(**kw):
-    base = dict(dim=2, shape="hemisphere", young_pa=10e3, inflow_given="mean", inflow_value=0.05,
-                inflow_height_um=None, fidelity="navier-stokes/linear/one-way", mesh="coarsest")
+    base = dict(dim=2, shape="hemisphere", young_pa=10e3, inflow=Inflow("mean", 0.05),
+                fidelity="navier-stokes/linear/one-way", mesh="coarsest")
     return CalibrationSpec(**(base | kw))
 
 
@@ -37,11 +38,11 @@ def test_load_invariance_follows_the_physics_of_each_rung():
 
 
 def test_cache_key_drops_only_what_psi_does_not_depend_on():
-    stokes_a = _spec(fidelity="stokes/linear/one-way", inflow_value=0.01, young_pa=1e3)
-    stokes_b = _spec(fidelity="stokes/linear/one-way", inflow_value=0.2, young_pa=40e3)
+    stokes_a = _spec(fidelity="stokes/linear/one-way", inflow=Inflow("mean", 0.01), young_pa=1e3)
+    stokes_b = _spec(fidelity="stokes/linear/one-way", inflow=Inflow("mean", 0.2), young_pa=40e3)
     assert stokes_a.point_parameters(25.0, 0.0) == stokes_b.point_parameters(25.0, 0.0)
     assert "normalised" in stokes_a.point_parameters(25.0, 0.0)["inflow"]
-    ns_a, ns_b = _spec(inflow_value=0.01), _spec(inflow_value=0.2)
+    ns_a, ns_b = _spec(inflow=Inflow("mean", 0.01)), _spec(inflow=Inflow("mean", 0.2))
     assert ns_a.point_parameters(25.0, 0.0) != ns_b.point_parameters(25.0, 0.0)
     assert _spec(young_pa=1e3).point_parameters(25.0, 0.0) == _spec(young_pa=40e3).point_parameters(25.0, 0.0)
     nh_a = _spec(fidelity="ns/nh/one-way", young_pa=1e3)
@@ -79,13 +80,50 @@ def test_cache_keys_of_the_embedded_maps_are_those_of_the_current_scene_types(na
     from cellmap.cache import cache_key
 
     record = json.loads((DATA / f"{name}.calibration.json").read_text(encoding="utf-8"))
-    spec = CalibrationSpec(**record["spec"])
+    spec = CalibrationSpec.from_dict(record["spec"])
     recomputed = {}
     for point in record["point_keys"]:
         d, a = (float(v) for v in point.split(","))
         recomputed[point] = cache_key(spec.point_parameters(d, a), schema_version=record["physics_schema_version"])
     assert recomputed == record["point_keys"]
     assert recomputed["0,0"] == record["isolated_key"]
+
+
+#: Keys of points computed and cached before CalibrationSpec held an Inflow (main at 71c64fe): the 3D Stokes
+#: family in /work/family/cache (0.02 m/s at 10 µm, coarse) and a 2D Navier–Stokes point given by its wall shear
+#: stress. A layout change of the key would silently orphan every cached point: it must fail here, loudly.
+PINNED_KEYS = [
+    (dict(dim=3, mesh="coarse", fidelity="stokes/linear/one-way", inflow=Inflow("at-height", 0.02, 10.0)), (26.0, 0.0),
+     "2afa4bb07e46f5bbbde1783a0f1f4ace6acf78cbbdb162a15ddff8e1e3d22e87"),
+    (dict(dim=3, mesh="coarse", fidelity="stokes/linear/one-way", inflow=Inflow("at-height", 0.02, 10.0)), (0.0, 0.0),
+     "8dd1a246559456a5c1fb0c0ee30e29f7c1f654eee2ef34a0f0020be422d80b65"),
+    (dict(dim=2, mesh="coarsest", young_pa=5e3, inflow=Inflow("wall-shear-stress", 1.5)), (25.0, 0.0),
+     "5df728efc877a8e9abcb875bcd83ce3305a9c840fc2f88afad1ff7e56fa8f8a1"),
+]
+
+
+@pytest.mark.parametrize("fields, point, key", PINNED_KEYS)
+def test_the_cache_key_of_a_point_is_pinned_to_its_literal_value(fields, point, key):
+    from cellmap.cache import cache_key
+    from cellmap.calibration import physics_schema_version
+
+    spec = CalibrationSpec(**fields)
+    assert cache_key(spec.point_parameters(*point), schema_version=physics_schema_version(spec.fidelity)) == key
+    again = CalibrationSpec.from_dict(json.loads(json.dumps(spec.to_dict())))  # as a worker or a record reads it
+    assert cache_key(again.point_parameters(*point), schema_version=physics_schema_version(spec.fidelity)) == key
+
+
+def test_a_spec_reads_back_from_the_old_flat_record_layout_and_the_new_one():
+    old = {"dim": 3, "fidelity": "navier-stokes/linear/one-way", "inflow_given": "at-height", "inflow_height_um": 10.0,
+           "inflow_value": 0.2, "mesh": "default", "poisson_ratio": 0.49, "shape": "hemisphere", "young_pa": 10000.0}
+    spec = CalibrationSpec.from_dict(old)
+    assert spec == CalibrationSpec(dim=3) and spec.inflow == Inflow("at-height", 0.2, 10.0)
+    assert CalibrationSpec.from_dict(spec.to_dict()) == spec
+    assert spec.to_dict()["inflow"] == {"given": "at-height", "value": 0.2, "height_um": 10.0}
+    with pytest.raises(CalibrationError, match="inflow must be a core.scene.Inflow"):
+        CalibrationSpec(dim=2, inflow="0.2 m/s")
+    with pytest.raises(ValueError, match="unknown key"):
+        CalibrationSpec.from_dict(old | {"inflow_velocity": 1.0})
 
 
 def test_wetted_measure_of_the_hemisphere_is_exact():
@@ -206,7 +244,7 @@ def test_the_embedded_2d_map_is_reproduced_by_the_solver():
     record = json.loads((DATA / "pair_map_2d_hemisphere_aligned.calibration.json").read_text())
     assert record["command"].startswith("cellmap calibrate --dim 2")
     pmap = PairMap.load(csv)
-    spec = CalibrationSpec(**record["spec"])
+    spec = CalibrationSpec.from_dict(record["spec"])
     tolerance = record["tolerance"]
     for d in (pmap.d_um[0], pmap.d_um[3]):
         point = solve_point(spec, float(d), 0.0)
@@ -232,7 +270,7 @@ def test_a_point_of_the_embedded_3d_map_is_reproduced_by_the_current_solver():
     stem = DATA / "pair_map_3d_hemisphere_default"
     record = json.loads(stem.with_suffix(".calibration.json").read_text())
     pmap = PairMap.load(stem.with_suffix(".csv"))
-    point = solve_point(CalibrationSpec(**record["spec"]), 26.0, 0.0)
+    point = solve_point(CalibrationSpec.from_dict(record["spec"]), 26.0, 0.0)
     assert point["psi_observed"]["psi_mis"] == pytest.approx(float(pmap(26.0, 0.0)), abs=record["tolerance"])
     assert point["psi_neighbour"]["psi_mis"] == pytest.approx(float(pmap(26.0, 180.0)), abs=record["tolerance"])
 

@@ -3,11 +3,12 @@
 import pytest
 
 from cellmap.calibration import CalibrationSpec
+from core.scene import Inflow
 from cellmap.fidelity import TOP_RUNG, choose_rung, read_error_table
 
 
 def _spec(v, e, dim=2):
-    return CalibrationSpec(dim=dim, young_pa=e, inflow_given="at-height", inflow_value=v, inflow_height_um=10.0)
+    return CalibrationSpec(dim=dim, young_pa=e, inflow=Inflow("at-height", v, 10.0))
 
 
 def test_the_measured_table_shows_the_physics_of_the_ladder():

@@ -177,9 +177,10 @@ def test_an_unwritable_entry_says_cache(tmp_path, monkeypatch):
 def test_a_calibration_recomputes_a_corrupt_and_a_mis_keyed_point_and_gives_the_same_map(tmp_path):
     """The solver on the 2D coarsest mesh: damaged entries are recomputed, never used."""
     from cellmap.calibration import CalibrationSpec, calibrate
+    from core.scene import Inflow
 
-    spec = CalibrationSpec(dim=2, inflow_given="mean", inflow_value=0.05, inflow_height_um=None,
-                           fidelity="navier-stokes/linear/one-way", mesh="coarsest")
+    spec = CalibrationSpec(dim=2, inflow=Inflow("mean", 0.05), fidelity="navier-stokes/linear/one-way",
+                           mesh="coarsest")
     reports = []
     cache = ResultCache(tmp_path, report=reports.append)
     first = calibrate(spec, distances_um=[21.0, 34.0, 42.0], workers=1, cache=cache, progress=False)

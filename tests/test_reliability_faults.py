@@ -25,6 +25,7 @@ import pytest
 
 from cellmap.cache import ResultCache, cache_key
 from cellmap.calibration import CalibrationSpec, calibrate
+from core.scene import Inflow
 from models.pair_map import PairMap
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,8 +35,8 @@ SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGKILL)
 
 
 def _spec() -> CalibrationSpec:
-    return CalibrationSpec(dim=2, inflow_given="mean", inflow_value=0.05, inflow_height_um=None,
-                           fidelity="navier-stokes/linear/one-way", mesh="coarsest")
+    return CalibrationSpec(dim=2, inflow=Inflow("mean", 0.05), fidelity="navier-stokes/linear/one-way",
+                           mesh="coarsest")
 
 
 def _command(cache: Path, out: Path, distances: str = DISTANCES, workers: int = 2) -> list[str]:
