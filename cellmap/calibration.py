@@ -508,6 +508,9 @@ class PointRunner:
         """
         results: dict[tuple[float, float], dict] = {}
         missing = []
+        if self.progress is not None:  # the bar's total grows with every batch the sweep asks for
+            self.progress.total += len(points)
+            self.progress.refresh()
         for d, a in points:
             params = self.spec.point_parameters(d, a)
             entry = self.cache.get(params, schema_version=physics_schema_version(self.spec.fidelity))
@@ -732,11 +735,240 @@ def _leave_one_out_error_d(distances: np.ndarray, psi: np.ndarray) -> float:
     return worst
 
 
+@dataclasses.dataclass(frozen=True)
+class SweepPlan:
+    """Where a sweep may go: the distances in visiting order and the simulated angles to start from."""
+
+    distances_um: tuple[float, ...]
+    sim_angles_deg: tuple[float, ...]
+    refine_alpha: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class DistanceSweep:
+    """The outward walk in d: the solved points, the distances with data at every angle, whether ψ reached 1."""
+
+    points: Mapping[tuple[float, float], dict]
+    distances_um: tuple[float, ...]
+    reached_one: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class AngleRefinement:
+    """The α bisection: all solved points, the distances and simulated angles of the map, one record per step."""
+
+    points: Mapping[tuple[float, float], dict]
+    distances_um: tuple[float, ...]
+    sim_angles_deg: tuple[float, ...]
+    history: tuple[dict[str, Any], ...]
+
+    @property
+    def max_midpoint_error(self) -> float | None:
+        return self.history[-1]["max_midpoint_error"] if self.history else None
+
+
+@dataclasses.dataclass(frozen=True)
+class MapGrids:
+    """ψ grids per kept measurand over (distance, map angle), and the measurands left out with the reason."""
+
+    angles_deg: np.ndarray
+    psi: dict[str, np.ndarray]
+    mirror_mismatch_90deg: float
+    unresolved: dict[str, float]
+    dropped: tuple[str, ...]
+    psi_reaches_one: tuple[bool, ...]
+
+
+def plan_sweep(spec: CalibrationSpec, distances_um: Sequence[float] | None,
+               angles_deg: Sequence[float] | None) -> SweepPlan:
+    """Check the requested distances and angles against the spec; the distances that fit the flow box."""
+    d_min = spec.min_distance_um()
+    if distances_um is None:
+        distances = default_distances_um(spec)
+    else:
+        distances = sorted(float(d) for d in distances_um)
+        if not distances:
+            raise CalibrationError("no distances given; expected at least two, e.g. --distances-um 21,30")
+        if not all(math.isfinite(d) for d in distances):
+            raise CalibrationError(f"distances must be finite numbers in µm, got {distances}")
+        repeated = sorted({d for d in distances if distances.count(d) > 1})
+        if repeated:
+            raise CalibrationError(f"distance {repeated[0]:g} µm is listed twice; expected distinct distances")
+        if distances[0] < d_min - 1e-9:
+            raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
+                                   f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
+    if spec.dim == 2:
+        if angles_deg is not None and sorted(set(float(a) for a in angles_deg)) != [0.0, 180.0]:
+            raise CalibrationError("a 2D calibration is the x–z section: its angles are 0° and 180° only")
+        sim_angles, refine = [0.0], False
+    elif angles_deg is not None:
+        wanted = sorted(set(float(a) for a in angles_deg))
+        if wanted[0] != 0.0 or wanted[-1] != 180.0 or any(not 0 <= a <= 180 for a in wanted):
+            raise CalibrationError(f"3D map angles must lie in [0, 180] and include 0 and 180, got {wanted}")
+        sim_angles, refine = sorted({min(a, 180.0 - a) for a in wanted}), False
+    else:
+        sim_angles, refine = [0.0, 90.0], True
+    fits = [d for d in distances if all(d <= spec.max_distance_um(a) + 1e-9 for a in sim_angles)]
+    if len(fits) < 2:
+        raise CalibrationError(f"fewer than two of the distances fit the 200 µm flow box for {spec.shape} cells "
+                               f"(largest {spec.max_distance_um(0):g} µm)")
+    return SweepPlan(tuple(fits), tuple(sim_angles), refine)
+
+
+def isolated_reference(runner: PointRunner) -> dict:
+    """The solved isolated-cell point (d = 0): without it no pair point can be normalised."""
+    point = runner.run([(0.0, 0.0)]).get((0.0, 0.0))
+    if point is None:
+        raise CalibrationError(f"the isolated-cell reference run failed, so no pair point can be "
+                               f"normalised: {runner.failed[(0.0, 0.0)]}")
+    return point
+
+
+def sweep_distances(runner: PointRunner, plan: SweepPlan, *, tolerance: float, batch: int) -> DistanceSweep:
+    """Walk outwards in d, ``batch`` distances at a time at the plan's angles, until ψ_Mis has been within
+    ``tolerance`` of 1 at every angle at two consecutive distances (and at least three have data)."""
+    distances, sim_angles = plan.distances_um, plan.sim_angles_deg
+    points: dict[tuple[float, float], dict] = {}
+    used: list[float] = []
+    streak = 0
+
+    def done() -> bool:
+        return streak >= 2 and len(used) >= 3
+
+    k = 0
+    while k < len(distances) and not done():
+        chunk = distances[k:k + batch]
+        points.update(runner.run([(d, a) for d in chunk for a in sim_angles]))
+        for d in chunk:
+            if any((d, a) in runner.failed for a in sim_angles):
+                streak = 0  # no data here: the walk goes on outwards
+                continue
+            used.append(d)
+            _, grids, _ = _psi_grid(points, [d], sim_angles)
+            streak = streak + 1 if bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance)) else 0
+            if done():
+                break
+        k += len(chunk)
+    if len(used) < 2:
+        raise CalibrationError(f"fewer than two distances have data ({len(runner.failed)} points failed; "
+                               f"first: {_failure_text(runner.failed)})")
+    return DistanceSweep(points, tuple(used), streak >= 2)
+
+
+def refine_angles(runner: PointRunner, sweep: DistanceSweep, plan: SweepPlan, *, tolerance: float,
+                  say: Callable[[str], None]) -> AngleRefinement:
+    """Bisect every α interval while the map of the coarser angles mispredicts the new midpoints by more than
+    ``tolerance``, down to :data:`MIN_ALPHA_STEP_DEG` (only when the plan refines; else the sweep as it is)."""
+    from models.pair_map import PairMap
+
+    points, used, sim_angles = dict(sweep.points), list(sweep.distances_um), list(plan.sim_angles_deg)
+    history: list[dict[str, Any]] = []
+    while plan.refine_alpha:
+        angles, grids, _ = _psi_grid(points, used, sim_angles)
+        step = float(np.min(np.diff(angles)))
+        if step / 2 < MIN_ALPHA_STEP_DEG - 1e-9:
+            break
+        coarse = PairMap(d_um=np.array(used), alpha_deg=angles, psi={"psi_mis": grids["psi_mis"]},
+                         produced_by="refinement", psi_reaches_one=False)
+        new_sim = sorted({a + step / 2 for a in sim_angles if a + step / 2 <= 90.0 + 1e-9})
+        new_sim = [a for a in new_sim if a not in sim_angles]
+        points.update(runner.run([(d, a) for d in used for a in new_sim]))
+        sim_angles = sorted(sim_angles + new_sim)
+        used = [d for d in used if all((d, a) in points for a in sim_angles)]  # drop failed rows
+        if len(used) < 2:
+            raise CalibrationError(f"fewer than two distances have data at every angle "
+                                   f"({_failure_text(runner.failed)})")
+        angles_new, grids_new, _ = _psi_grid(points, used, sim_angles)
+        mids = [a for a in angles_new if a not in angles]
+        cols = [list(angles_new).index(a) for a in mids]
+        pred = coarse(np.repeat(used, len(mids)), np.tile(mids, len(used)))
+        err = float(np.max(np.abs(pred.reshape(len(used), len(mids)) - grids_new["psi_mis"][:, cols])))
+        history.append({"step_deg": step, "new_angles_deg": mids, "max_midpoint_error": err})
+        say(f"alpha step {step:g}° -> {step / 2:g}°: midpoints mispredicted by up to {err:.3g}")
+        if err <= tolerance:
+            break
+    return AngleRefinement(points, tuple(used), tuple(sim_angles), tuple(history))
+
+
+def map_grids(points: Mapping[tuple[float, float], dict], distances_um: Sequence[float],
+              sim_angles_deg: Sequence[float], *, dim: int, tolerance: float) -> MapGrids:
+    """The map's ψ grids, without the measurands the mesh does not resolve or that change sign."""
+    angles, grids, mirror = _psi_grid(points, distances_um, sim_angles_deg)
+    unresolved = _unresolved_point_measurands(grids, dim, tolerance)
+    for m in unresolved:
+        del grids[m]
+    reach = tuple(bool(abs(grids["psi_mis"][-1, j] - 1.0) <= min(tolerance, 0.02)
+                       and all(abs(grids[m][-1, j] - 1.0) <= 0.02 or not grids[m][-1, j] > 0 for m in grids))
+                  for j in range(len(angles)))
+    dropped = tuple(m for m in grids if m != "psi_mis" and not np.all(np.isfinite(grids[m]) & (grids[m] > 0)))
+    for m in dropped:  # a stress that changes sign between the runs has no meaningful ratio
+        del grids[m]
+    return MapGrids(angles, grids, mirror, unresolved, dropped, reach)
+
+
+def isolated_values(spec: CalibrationSpec, isolated_point: Mapping[str, Any]) -> dict[str, float]:
+    """The isolated cell's measurands at the spec's load and stiffness, and its mean von Mises stress (Pa).
+
+    A load- or E-invariant point was solved at the reference load or E: its stresses are linear in the load
+    and its displacement inversely proportional to E, so they are scaled to the spec's.
+    """
+    invariance = load_invariance(spec.fidelity)
+    isolated = dict(isolated_point["isolated"])
+    scale_v = spec.velocity_mean_m_s() / isolated_point["load"]["velocity_mean_m_s"]
+    if invariance["velocity"]:  # stresses linear in the load: scale the reference run to this flow
+        for key in ("mises_surface_integral", "sigma_zz_ap_pa", "sigma_zz_bp_pa", "wall_shear_stress_mean_pa",
+                    "displacement_max_m"):
+            isolated[key] *= scale_v
+    if invariance["young"]:
+        isolated["displacement_max_m"] *= isolated_point["load"]["young_pa"] / spec.young_pa
+    measure = wetted_measure_um(spec.cell_shape(), spec.dim)
+    isolated["mises_mean_pa"] = isolated["mises_surface_integral"] / (measure * 1e-6 ** (spec.dim - 1))
+    isolated["wetted_measure_um" + ("2" if spec.dim == 3 else "")] = measure
+    return isolated
+
+
+def _map_notes(spec: CalibrationSpec, grids: MapGrids, *, num_distances: int, loo: float | None,
+               alpha_err: float | None, tolerance: float, failed: Sequence[Mapping[str, Any]]) -> str:
+    """The map's notes: its size, its interpolation error estimates, and what it lacks and why."""
+    notes = (f"cellmap calibrate: {num_distances} distances x {len(grids.angles_deg)} angles; interpolation error "
+             f"estimate: leave-one-out in d {loo if loo is None else round(loo, 4)}, alpha midpoints "
+             f"{alpha_err if alpha_err is None else round(alpha_err, 4)}; tolerance {tolerance}")
+    why = load_invariance(spec.fidelity)["why"]
+    if why:
+        notes += "; " + why
+    if failed:
+        notes += ("; NO DATA at " + ", ".join(f"d = {f['d_um']:g} um, alpha_sim {f['alpha_sim_deg']:g} deg "
+                                              f"({f['reason']})" for f in failed)
+                  + ": the solver failed there, those distances are not nodes (interpolated across, or outside "
+                    "the map when at its ends)")
+    if grids.unresolved:
+        notes += (f"; left out {', '.join(grids.unresolved)}: at the largest distance, where psi_Mis is within the "
+                  f"tolerance of 1, they still deviate from 1 by up to "
+                  f"{max(grids.unresolved.values()):.3g} (sigma_zz 1 nm above the contact line is a singular point "
+                  "value: its ratio is mesh noise, not physics)")
+    if grids.dropped:
+        notes += f"; left out {', '.join(grids.dropped)} (not positive everywhere)"
+    return notes
+
+
+def _runner_record(runner: PointRunner) -> dict[str, Any]:
+    """What the point runner did: computed, cached, duplicated and failed points, solver time, point keys."""
+    failed = [{"d_um": d, "alpha_sim_deg": a, "reason": why} for (d, a), why in sorted(runner.failed.items())]
+    return {"computed": len(runner.computed), "from_cache": len(runner.from_cache),
+            "duplicated": len(runner.duplicated), "failed_points": failed,
+            "computed_keys": list(runner.computed),
+            "solver_wall_time_s_per_point": (float(np.median(runner.wall_times_s)) if runner.wall_times_s else None),
+            "point_keys": {f"{d:g},{a:g}": key for (d, a), key in sorted(runner.keys.items())}}
+
+
 def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = None,
               angles_deg: Sequence[float] | None = None, tolerance: float = 0.01, workers: int | None = None,
               scheduler: str | None = None, cache: ResultCache | None = None, progress: bool = True,
               log: Callable[[str], None] | None = None, mpi_processes: int = 1) -> Calibration:
     """Sweep (d, α) adaptively and return the pair map with its isolated-cell values and record.
+
+    Steps: :func:`plan_sweep` → :func:`isolated_reference` → :func:`sweep_distances` → :func:`refine_angles`
+    → :func:`map_grids` and :func:`isolated_values` → the map and its record.
 
     Parameters
     ----------
@@ -769,177 +1001,52 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     say = log or (lambda line: None)
     cache = cache or ResultCache()
     workers = workers or (os.cpu_count() or 1)
-    d_min = spec.min_distance_um()
-    if distances_um is None:
-        distances = default_distances_um(spec)
-    else:
-        distances = sorted(float(d) for d in distances_um)
-        if not distances:
-            raise CalibrationError("no distances given; expected at least two, e.g. --distances-um 21,30")
-        if not all(math.isfinite(d) for d in distances):
-            raise CalibrationError(f"distances must be finite numbers in µm, got {distances}")
-        repeated = sorted({d for d in distances if distances.count(d) > 1})
-        if repeated:
-            raise CalibrationError(f"distance {repeated[0]:g} µm is listed twice; expected distinct distances")
-        if distances[0] < d_min - 1e-9:
-            raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
-                                   f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
-    if spec.dim == 2:
-        if angles_deg is not None and sorted(set(float(a) for a in angles_deg)) != [0.0, 180.0]:
-            raise CalibrationError("a 2D calibration is the x–z section: its angles are 0° and 180° only")
-        sim_angles, refine = [0.0], False
-    elif angles_deg is not None:
-        wanted = sorted(set(float(a) for a in angles_deg))
-        if wanted[0] != 0.0 or wanted[-1] != 180.0 or any(not 0 <= a <= 180 for a in wanted):
-            raise CalibrationError(f"3D map angles must lie in [0, 180] and include 0 and 180, got {wanted}")
-        sim_angles, refine = sorted({min(a, 180.0 - a) for a in wanted}), False
-    else:
-        sim_angles, refine = [0.0, 90.0], True
-    fits = [d for d in distances if all(d <= spec.max_distance_um(a) + 1e-9 for a in sim_angles)]
-    if len(fits) < 2:
-        raise CalibrationError(f"fewer than two of the distances fit the 200 µm flow box for {spec.shape} cells "
-                               f"(largest {spec.max_distance_um(0):g} µm)")
-    distances = fits
+    plan = plan_sweep(spec, distances_um, angles_deg)
     cache.check_writable()  # a read-only, missing or full cache is found before the first solve
     started = time.perf_counter()
-    bar = tqdm(total=1, desc=f"calibrate {spec.dim}D {spec.shape}", unit="point", disable=not progress,
+    bar = tqdm(total=0, desc=f"calibrate {spec.dim}D {spec.shape}", unit="point", disable=not progress,
                file=sys.stderr, dynamic_ncols=True)
-    points: dict[tuple[float, float], dict] = {}
-    used: list[float] = []
-    alpha_history: list[dict[str, Any]] = []
     try:
         with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=bar,
                          mpi_processes=mpi_processes) as runner:
-            isolated_point = runner.run([(0.0, 0.0)]).get((0.0, 0.0))
-            if isolated_point is None:
-                raise CalibrationError(f"the isolated-cell reference run failed, so no pair point can be "
-                                       f"normalised: {runner.failed[(0.0, 0.0)]}")
-            # sweep d outwards, a batch of `workers` distances at a time, at the current angles
-            k = 0
-            reached_streak = 0
-            batch = max(1, workers if not scheduler else 4)
-            while k < len(distances):
-                chunk = distances[k:k + batch]
-                bar.total += len(chunk) * len(sim_angles)
-                bar.refresh()
-                points.update(runner.run([(d, a) for d in chunk for a in sim_angles]))
-                for d in chunk:
-                    if any((d, a) in runner.failed for a in sim_angles):
-                        reached_streak = 0  # no data here: the walk goes on outwards
-                        continue
-                    used.append(d)
-                    _, grids, _ = _psi_grid(points, [d], sim_angles)
-                    reached = bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance))
-                    reached_streak = reached_streak + 1 if reached else 0
-                    if reached_streak >= 2 and len(used) >= 3:
-                        break
-                k += len(chunk)
-                if reached_streak >= 2 and len(used) >= 3:
-                    break
-            if len(used) < 2:
-                raise CalibrationError(f"fewer than two distances have data ({len(runner.failed)} points failed; "
-                                       f"first: {_failure_text(runner.failed)})")
-            say(f"distances {used[0]:g}..{used[-1]:g} µm ({len(used)} nodes)"
-                f"{'; psi reached 1' if reached_streak >= 2 else ''}")
-            # refine alpha by bisection while the coarser map mispredicts the midpoints
-            while refine:
-                angles, grids, _ = _psi_grid(points, used, sim_angles)
-                step = float(np.min(np.diff(angles)))
-                if step / 2 < MIN_ALPHA_STEP_DEG - 1e-9:
-                    break
-                coarse = PairMap(d_um=np.array(used), alpha_deg=angles, psi={"psi_mis": grids["psi_mis"]},
-                                 produced_by="refinement", psi_reaches_one=False)
-                new_sim = sorted({a + step / 2 for a in sim_angles if a + step / 2 <= 90.0 + 1e-9})
-                new_sim = [a for a in new_sim if a not in sim_angles]
-                bar.total += len(used) * len(new_sim)
-                bar.refresh()
-                points.update(runner.run([(d, a) for d in used for a in new_sim]))
-                sim_angles = sorted(sim_angles + new_sim)
-                used = [d for d in used if all((d, a) in points for a in sim_angles)]  # drop failed rows
-                if len(used) < 2:
-                    raise CalibrationError(f"fewer than two distances have data at every angle "
-                                           f"({_failure_text(runner.failed)})")
-                angles_new, grids_new, _ = _psi_grid(points, used, sim_angles)
-                mids = [a for a in angles_new if a not in angles]
-                cols = [list(angles_new).index(a) for a in mids]
-                pred = coarse(np.repeat(used, len(mids)), np.tile(mids, len(used)))
-                err = float(np.max(np.abs(pred.reshape(len(used), len(mids)) - grids_new["psi_mis"][:, cols])))
-                alpha_history.append({"step_deg": step, "new_angles_deg": mids, "max_midpoint_error": err})
-                say(f"alpha step {step:g}° -> {step / 2:g}°: midpoints mispredicted by up to {err:.3g}")
-                if err <= tolerance:
-                    break
-            failed = [{"d_um": d, "alpha_sim_deg": a, "reason": why} for (d, a), why in sorted(runner.failed.items())]
-            for f in failed:
+            isolated_point = isolated_reference(runner)
+            sweep = sweep_distances(runner, plan, tolerance=tolerance, batch=max(1, workers if not scheduler else 4))
+            say(f"distances {sweep.distances_um[0]:g}..{sweep.distances_um[-1]:g} µm ({len(sweep.distances_um)} "
+                f"nodes){'; psi reached 1' if sweep.reached_one else ''}")
+            refined = refine_angles(runner, sweep, plan, tolerance=tolerance, say=say)
+            stats = _runner_record(runner)
+            for f in stats["failed_points"]:
                 say(f"warning: point d = {f['d_um']:g} µm, alpha_sim = {f['alpha_sim_deg']:g} deg failed "
                     f"({f['reason']}); the map has no node there")
-            stats = {"computed": len(runner.computed), "from_cache": len(runner.from_cache),
-                     "duplicated": len(runner.duplicated), "failed_points": failed,
-                     "computed_keys": list(runner.computed),
-                     "solver_wall_time_s_per_point": (float(np.median(runner.wall_times_s))
-                                                      if runner.wall_times_s else None),
-                     "point_keys": {f"{d:g},{a:g}": key for (d, a), key in sorted(runner.keys.items())}}
     finally:
         bar.close()
-    angles, grids, mirror = _psi_grid(points, used, sim_angles)
-    unresolved = _unresolved_point_measurands(grids, spec.dim, tolerance)
-    for m in unresolved:
-        del grids[m]
-    reach = [bool(abs(grids["psi_mis"][-1, j] - 1.0) <= min(tolerance, 0.02)
-                  and all(abs(grids[m][-1, j] - 1.0) <= 0.02 or not grids[m][-1, j] > 0 for m in grids))
-             for j in range(len(angles))]
-    loo = _leave_one_out_error_d(np.array(used), grids["psi_mis"]) if len(used) >= 3 else None
-    alpha_err = alpha_history[-1]["max_midpoint_error"] if alpha_history else None
+    used, sim_angles = list(refined.distances_um), list(refined.sim_angles_deg)
+    grids = map_grids(refined.points, used, sim_angles, dim=spec.dim, tolerance=tolerance)
+    loo = _leave_one_out_error_d(np.array(used), grids.psi["psi_mis"]) if len(used) >= 3 else None
+    alpha_err = refined.max_midpoint_error
     flow = spec.flow_record()
-    invariance = load_invariance(spec.fidelity)
     shape = spec.cell_shape()
-    isolated = dict(isolated_point["isolated"])
-    scale_v = flow["velocity_mean_m_s"] / isolated_point["load"]["velocity_mean_m_s"]
-    if invariance["velocity"]:  # stresses linear in the load: scale the reference run to this flow
-        for key in ("mises_surface_integral", "sigma_zz_ap_pa", "sigma_zz_bp_pa", "wall_shear_stress_mean_pa",
-                    "displacement_max_m"):
-            isolated[key] *= scale_v
-    if invariance["young"]:
-        isolated["displacement_max_m"] *= isolated_point["load"]["young_pa"] / spec.young_pa
-    measure = wetted_measure_um(shape, spec.dim)
-    isolated["mises_mean_pa"] = isolated["mises_surface_integral"] / (measure * 1e-6 ** (spec.dim - 1))
-    isolated["wetted_measure_um" + ("2" if spec.dim == 3 else "")] = measure
-    notes = (f"cellmap calibrate: {len(used)} distances x {len(angles)} angles; interpolation error estimate: "
-             f"leave-one-out in d {loo if loo is None else round(loo, 4)}, alpha midpoints "
-             f"{alpha_err if alpha_err is None else round(alpha_err, 4)}; tolerance {tolerance}")
-    if invariance["why"]:
-        notes += "; " + invariance["why"]
-    if stats["failed_points"]:
-        notes += ("; NO DATA at " + ", ".join(f"d = {f['d_um']:g} um, alpha_sim {f['alpha_sim_deg']:g} deg "
-                                              f"({f['reason']})" for f in stats["failed_points"])
-                  + ": the solver failed there, those distances are not nodes (interpolated across, or outside "
-                    "the map when at its ends)")
-    if unresolved:
-        notes += (f"; left out {', '.join(unresolved)}: at the largest distance, where psi_Mis is within the "
-                  f"tolerance of 1, they still deviate from 1 by up to "
-                  f"{max(unresolved.values()):.3g} (sigma_zz 1 nm above the contact line is a singular point "
-                  "value: its ratio is mesh noise, not physics)")
-    dropped = [m for m in grids if m != "psi_mis" and not np.all(np.isfinite(grids[m]) & (grids[m] > 0))]
-    for m in dropped:  # a stress that changes sign between the runs has no meaningful ratio
-        del grids[m]
-    if dropped:
-        notes += f"; left out {', '.join(dropped)} (not positive everywhere)"
+    schema = physics_schema_version(spec.fidelity)
     pair_map = PairMap(
-        d_um=np.array(used), alpha_deg=angles, psi=grids, psi_reaches_one=tuple(reach),
+        d_um=np.array(used), alpha_deg=grids.angles_deg, psi=grids.psi, psi_reaches_one=grids.psi_reaches_one,
         alpha_coverage="nodes" if spec.dim == 2 else "interval",
-        produced_by=f"cellmap calibrate ({spec.dim}D, {spec.fidelity}, mesh {spec.mesh}, physics "
-                    f"{physics_schema_version(spec.fidelity)})",
+        produced_by=f"cellmap calibrate ({spec.dim}D, {spec.fidelity}, mesh {spec.mesh}, physics {schema})",
         shape=spec.shape, flow={k: v for k, v in flow.items() if v is not None}, stiffness_pa=spec.young_pa,
-        footprint_radius_um=shape.footprint_radius_um, notes=notes)
+        footprint_radius_um=shape.footprint_radius_um,
+        notes=_map_notes(spec, grids, num_distances=len(used), loo=loo, alpha_err=alpha_err, tolerance=tolerance,
+                         failed=stats["failed_points"]))
     record = {
-        "unresolved_measurands": unresolved,
-        "spec": spec.to_dict(), "flow": flow, "tolerance": tolerance, "physics_schema_version": physics_schema_version(spec.fidelity),
-        "distances_um": used, "angles_deg": angles.tolist(), "sim_angles_deg": sim_angles,
-        "interpolation_error": {"leave_one_out_d": loo, "alpha_midpoints": alpha_err, "alpha_history": alpha_history},
-        "mirror_mismatch_90deg": mirror if 90.0 in sim_angles else None,
-        "psi_reaches_one": reach, "load_invariance": invariance, "isolated_key": runner.keys.get((0.0, 0.0)),
-        "wall_time_s": time.perf_counter() - started, "scheduler": scheduler, "workers": workers, "mpi_processes": mpi_processes, **stats,
+        "unresolved_measurands": grids.unresolved,
+        "spec": spec.to_dict(), "flow": flow, "tolerance": tolerance, "physics_schema_version": schema,
+        "distances_um": used, "angles_deg": grids.angles_deg.tolist(), "sim_angles_deg": sim_angles,
+        "interpolation_error": {"leave_one_out_d": loo, "alpha_midpoints": alpha_err,
+                                "alpha_history": list(refined.history)},
+        "mirror_mismatch_90deg": grids.mirror_mismatch_90deg if 90.0 in sim_angles else None,
+        "psi_reaches_one": list(grids.psi_reaches_one), "load_invariance": load_invariance(spec.fidelity),
+        "isolated_key": runner.keys.get((0.0, 0.0)), "wall_time_s": time.perf_counter() - started,
+        "scheduler": scheduler, "workers": workers, "mpi_processes": mpi_processes, **stats,
     }
-    return Calibration(pair_map, isolated, record)
+    return Calibration(pair_map, isolated_values(spec, isolated_point), record)
 
 
 def check_options(*, dim: int, mesh: str | None, fidelity: str, tolerance: float,
