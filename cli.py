@@ -783,27 +783,27 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
                        help="meshes per convergence level: the pair moved by less than an element (default 3)")
 
 
+def _scene_from_args(args):
+    """The :class:`fsi.problem.Scene` of the ``simulate`` flags."""
+    from core.scene import Fidelity, Material, MeshLevel, shape_from_arguments
+    from fsi.problem import Cell, Scene
+
+    shape = shape_from_arguments(args.shape, cell_footprint_radius_um=args.cell_footprint_radius_um,
+                                 cell_height_um=args.cell_height_um)
+    return Scene(cells=tuple(Cell(x, y, shape) for x, y in args.cells), dim=args.dim, inflow=_inflow_from_args(args),
+                 material=Material(args.young_pa, args.poisson_ratio), fidelity=Fidelity.parse(args.fidelity),
+                 mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um,
+                 reference_mesh=args.reference_mesh)
+
+
 def _run_simulate(args) -> int:
+    """scene from the flags → output targets checked → solve (scene, references, ψ) → fields → table or JSON."""
     import json
     from pathlib import Path
 
-    from core.scene import CellShape, Fidelity, Material, MeshLevel, shape_preset
-    from fsi.problem import Cell, Scene
     from fsi.scene import simulate, summary_table, write_outputs
 
-    if args.shape == "custom":
-        if args.cell_footprint_radius_um is None or args.cell_height_um is None:
-            raise ValueError("--shape custom needs --cell-footprint-radius-um and --cell-height-um")
-        shape = CellShape(args.cell_footprint_radius_um, args.cell_height_um)
-    elif args.cell_footprint_radius_um is not None or args.cell_height_um is not None:
-        raise ValueError("--cell-footprint-radius-um and --cell-height-um apply only to --shape custom")
-    else:
-        shape = shape_preset(args.shape)
-    inflow = _inflow_from_args(args)
-    scene = Scene(cells=tuple(Cell(x, y, shape) for x, y in args.cells), dim=args.dim, inflow=inflow,
-                  material=Material(args.young_pa, args.poisson_ratio), fidelity=Fidelity.parse(args.fidelity),
-                  mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um,
-                  reference_mesh=args.reference_mesh)
+    scene = _scene_from_args(args)
     if args.render and not Path(args.render).resolve().parent.is_dir():
         raise FileNotFoundError(f"--render folder does not exist: {Path(args.render).resolve().parent}")
     result = simulate(scene, keep_fields=bool(args.vtk or args.render))

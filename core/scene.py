@@ -205,6 +205,28 @@ def shape_preset(name: str) -> CellShape:
     raise ProblemError(f"unknown shape {name!r}; expected one of {list(SHAPE_PRESETS)} or a custom cap")
 
 
+def shape_from_arguments(shape: str, *, cell_footprint_radius_um: float | None = None,
+                         cell_height_um: float | None = None) -> CellShape:
+    """A preset by name, or with ``shape="custom"`` the cap of the given footprint radius and height (µm).
+
+    Examples
+    --------
+    >>> shape_from_arguments("hemisphere").height_um
+    10.0
+    >>> shape_from_arguments("custom", cell_footprint_radius_um=12.0, cell_height_um=4.0).name
+    'custom'
+    """
+    sizes = ("cell_footprint_radius_um", "cell_height_um")
+    if shape == "custom":
+        if cell_footprint_radius_um is None or cell_height_um is None:
+            raise ParameterError("shape custom needs cell_footprint_radius_um and cell_height_um",
+                                 parameters=("shape", *sizes))
+        return CellShape(cell_footprint_radius_um, cell_height_um)
+    if cell_footprint_radius_um is not None or cell_height_um is not None:
+        raise ParameterError("cell_footprint_radius_um and cell_height_um apply only to shape custom",
+                             parameters=("shape", *sizes))
+    return shape_preset(shape)
+
 
 # ----------------------------------------------------------------------------------------------------
 # box, fluid, flow, material

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -303,11 +304,58 @@ def psi_table(scene: Scene, solution: SceneSolution, references: list[SceneSolut
     return rows
 
 
+@dataclasses.dataclass(frozen=True)
+class References:
+    """The single-cell reference solution of every cell of a scene (ψ's denominators).
+
+    ``per_cell[i]`` is the reference of cell ``i``; ``solved`` the distinct scenes that were solved for them
+    (none for a lone cell, which is its own reference).
+    """
+
+    per_cell: tuple[SceneSolution, ...]
+    solved: tuple[SceneSolution, ...]
+
+    @property
+    def wall_time_s(self) -> float:
+        return float(sum(r.run["wall_time_s"] for r in self.solved))
+
+
+def solve_references(scene: Scene, main: SceneSolution, *, comm=None,
+                     done: Callable[[], None] = lambda: None) -> References:
+    """Solve the reference scene of each cell (:meth:`fsi.problem.Scene.reference_scene`), identical ones once.
+
+    A lone cell is its own reference: ``main`` is returned for it and nothing is solved. ``done`` is called
+    after each cell's reference.
+    """
+    if len(scene.cells) == 1:
+        return References((main,), ())
+    solved: dict[Scene, SceneSolution] = {}
+    per_cell = []
+    for i in range(len(scene.cells)):
+        ref_scene = scene.reference_scene(i)
+        if ref_scene not in solved:
+            solved[ref_scene] = solve_scene(ref_scene, comm=comm)
+        per_cell.append(solved[ref_scene])
+        done()
+    return References(tuple(per_cell), tuple(solved.values()))
+
+
+def run_record(scene: Scene, main: SceneSolution, references: References, *, started: float) -> dict[str, Any]:
+    """The ``run`` part of a :func:`simulate` result: the main run's facts, the wall times, the parameters."""
+    run = dict(main.run)
+    run["pair_wall_time_s"] = main.run["wall_time_s"]
+    run["reference_wall_time_s"] = references.wall_time_s
+    run["wall_time_s"] = time.perf_counter() - started
+    run["parameters"] = _parameters(scene)
+    return run
+
+
 def simulate(scene: Scene, *, keep_fields: bool = False, progress: bool = True, comm=None) -> dict[str, Any]:
     """Solve a scene and the single-cell reference run of each cell; every measurand and ψ per cell.
 
-    The reference of cell ``i`` is the same scene with only that cell, at the same box position, the
-    same flow, rung and mesh level. Identical references (a lone cell) are solved once.
+    Steps: :func:`solve_scene` → :func:`solve_references` → :func:`psi_table` and :func:`run_record`. The
+    reference of cell ``i`` is the same scene with only that cell, at the same box position, the same flow,
+    rung and mesh level. Identical references (a lone cell) are solved once.
 
     Returns
     -------
@@ -320,31 +368,16 @@ def simulate(scene: Scene, *, keep_fields: bool = False, progress: bool = True, 
 
     comm = MPI.COMM_WORLD if comm is None else comm
     started = time.perf_counter()
-    need_refs = len(scene.cells) > 1
-    bar = tqdm(total=1 + (len(scene.cells) if need_refs else 0), desc="simulate", unit="run",
-               disable=not progress or comm.rank != 0, leave=False)
+    runs = 1 + (len(scene.cells) if len(scene.cells) > 1 else 0)
+    bar = tqdm(total=runs, desc="simulate", unit="run", disable=not progress or comm.rank != 0, leave=False)
     try:
         main = solve_scene(scene, keep_fields=keep_fields, comm=comm)
         bar.update()
-        references: list[SceneSolution] = []
-        solved: dict[Scene, SceneSolution] = {}
-        for i in range(len(scene.cells)):
-            if not need_refs:
-                references.append(main)
-                continue
-            ref_scene = scene.reference_scene(i)
-            if ref_scene not in solved:
-                solved[ref_scene] = solve_scene(ref_scene, comm=comm)
-            references.append(solved[ref_scene])
-            bar.update()
+        references = solve_references(scene, main, comm=comm, done=bar.update)
     finally:
         bar.close()
-    run = dict(main.run)
-    run["pair_wall_time_s"] = main.run["wall_time_s"]
-    run["reference_wall_time_s"] = float(sum(r.run["wall_time_s"] for r in solved.values())) if need_refs else 0.0
-    run["wall_time_s"] = time.perf_counter() - started
-    run["parameters"] = _parameters(scene)
-    result: dict[str, Any] = {"cells": psi_table(scene, main, references), "run": run}
+    result: dict[str, Any] = {"cells": psi_table(scene, main, list(references.per_cell)),
+                              "run": run_record(scene, main, references, started=started)}
     if keep_fields:
         result["_solution"] = main
     return result
