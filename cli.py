@@ -906,7 +906,6 @@ def _run_calibrate(args) -> int:
     from cellmap.cache import ResultCache
     from cellmap.calibration import CalibrationSpec, calibrate, calibration_output_paths, check_options
     from cellmap.fidelity import choose_rung
-    from core.atomicio import check_output_target
 
     _check_output_folders(args.output)
     if not str(args.output).lower().endswith(".csv"):

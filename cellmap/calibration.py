@@ -192,7 +192,7 @@ class CalibrationSpec:
             limits.append((box.width_um - 2 * (r + 5.0)) / abs(math.sin(a)))
         return min(limits)
 
-    def scene(self, d_um: float, alpha_sim_deg: float, *, load_scale: float = 1.0):
+    def scene(self, d_um: float, alpha_sim_deg: float):
         """The pair scene: observed cell at (0, 0), neighbour at d along α_sim (box-centred)."""
         from core.scene import Fidelity, Material, MeshLevel
         from fsi.problem import Cell, Scene  # pure Python

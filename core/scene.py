@@ -368,7 +368,12 @@ def flow_record(inflow: Inflow, box: FlowBox, fluid: Fluid, *, cell_height_um: f
 
 @dataclasses.dataclass(frozen=True)
 class Material:
-    """The cell material: Young's modulus and Poisson ratio (quasi-incompressible by default)."""
+    """The cell material: Young's modulus and Poisson ratio (quasi-incompressible by default).
+
+    The solver's :class:`fsi.solid.SolidMaterial` is this material with a constitutive model and a mass
+    density; the moduli below serve both (λ and K are infinite at ν = 0.5, which only the solver's mixed
+    models accept).
+    """
 
     young_pa: float = 10e3
     poisson_ratio: float = 0.49
@@ -385,10 +390,14 @@ class Material:
     @property
     def lame_lambda_pa(self) -> float:
         nu = self.poisson_ratio
+        if nu == 0.5:
+            return math.inf
         return self.young_pa * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
 
     @property
     def bulk_modulus_pa(self) -> float:
+        if self.poisson_ratio == 0.5:
+            return math.inf
         return self.young_pa / (3.0 * (1.0 - 2.0 * self.poisson_ratio))
 
 

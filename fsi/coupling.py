@@ -5,18 +5,15 @@ configuration (cut from one mesh, e.g. :func:`fsi.validation_geometry.submesh`).
 non-matching interpolation in the reference configuration, so the transfer operators are built once:
 
 - fluid → solid: the consistent nodal reactions of the fluid momentum residual on the interface
-  (:class:`InterfaceLoad`), matched to the solid's interface dofs and applied as a reference traction. (The
-  alternative :func:`transfer_fluid_stress`, pointwise DG1 stress interpolation, is simpler but a few per
-  cent less accurate on the Turek–Hron flag.)
+  (:class:`InterfaceLoad`), matched to the solid's interface dofs and applied as a reference traction
+  (pointwise interpolation of the fluid stress, the simpler alternative, was a few per cent less accurate on
+  the Turek–Hron flag).
 - solid → fluid: the solid displacement on the interface is the Dirichlet value of the mesh extension, a
   harmonic extension stiffened in small cells (coefficient 1/|det J| of the reference cell) that moves
   ``mesh.geometry.x`` of the fluid mesh in place (steady ALE: the flow is solved on the deformed domain).
 
 Public API
 ----------
-``transfer_fluid_stress(flow, solid_mesh, *, target=None, interpolation_data=None, cells=None) -> Function``
-    Fluid stress (Pa) as a DG1 tensor on ``solid_mesh`` (the fluid mesh must be in its reference position,
-    or pass the stress through :class:`SteadyFsi` which handles that).
 ``InterfaceLoad(flow_problem, fluid_facet_tags, fluid_interface_tags, solid_space, solid_facet_tags,
 solid_interface_tags)``
     ``.update()`` -> the reference traction Function on the solid (Pa) from the current flow state;
@@ -50,7 +47,7 @@ from dolfinx.fem.petsc import LinearProblem
 from mpi4py import MPI
 
 from fsi.errors import InvertedElementError, SolverDivergedError
-from fsi.fluid import FlowProblem, FlowSolution, _as_tags, fluid_stress
+from fsi.fluid import FlowProblem, FlowSolution, _as_tags
 from fsi.solid import SolidMaterial, SolidProblem, SolidSolution
 
 _EXTENSION_OPTIONS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps",
@@ -94,31 +91,6 @@ def check_mesh_orientation(msh: dmesh.Mesh, reference_signs: np.ndarray, what: s
         raise InvertedElementError(f"{what}: the moved mesh has inverted cells; expected a smaller "
                                    "displacement or a finer mesh near the interface", num_inverted=inverted,
                                    step=step)
-
-
-def transfer_fluid_stress(flow: FlowSolution, solid_mesh: dmesh.Mesh, *, target: fem.Function | None = None,
-                          interpolation_data=None, cells: np.ndarray | None = None,
-                          stress: fem.Function | None = None) -> fem.Function:
-    """Fluid Cauchy stress (Pa) interpolated onto a DG1 tensor space of ``solid_mesh``.
-
-    Only the values on the solid cells touching the fluid matter (the load is a facet integral); pass
-    ``cells`` (solid cells on the interface) and a cached ``interpolation_data`` to make repeated transfers
-    cheap. ``stress`` is a precomputed :func:`fsi.fluid.fluid_stress`.
-    """
-    sigma = fluid_stress(flow) if stress is None else stress
-    if target is None:
-        gdim = solid_mesh.geometry.dim
-        target = fem.Function(fem.functionspace(solid_mesh, ("Discontinuous Lagrange", 1, (gdim, gdim))),
-                              name="fluid_stress_pa")
-    if cells is None:
-        cells = np.arange(solid_mesh.topology.index_map(solid_mesh.topology.dim).size_local, dtype=np.int32)
-    if interpolation_data is None:
-        interpolation_data = fem.create_interpolation_data(target.function_space, sigma.function_space, cells,
-                                                           padding=1e-10)
-    target.x.array[:] = 0.0
-    target.interpolate_nonmatching(sigma, cells, interpolation_data)
-    target.x.scatter_forward()
-    return target
 
 
 class InterfaceLoad:
@@ -292,9 +264,9 @@ class SteadyFsi:
         # fluid and solid problems (built once; re-solved with warm starts)
         self.flow_problem = FlowProblem(fluid_mesh, fluid_facet_tags, **flow_options)
         gdim = solid_mesh.geometry.dim
-        from fsi.solid import _displacement_space
+        from fsi.solid import displacement_space
 
-        solid_V = _displacement_space(solid_mesh)
+        solid_V = displacement_space(solid_mesh)
         self.load = InterfaceLoad(self.flow_problem, fluid_facet_tags, self.fluid_interface_tags, solid_V,
                                   solid_facet_tags, self.solid_interface_tags)
         self.solid_problem = SolidProblem(solid_mesh, solid_facet_tags, material, clamped_tags=clamped_tags,
@@ -370,9 +342,6 @@ class SteadyFsi:
         x[self._node_of_dof, :gdim] = self.x_reference[self._node_of_dof, :gdim] + moved[:, :gdim]
         check_mesh_orientation(self.fluid_mesh, self.reference_signs, "steady FSI mesh extension", step=step)
 
-    def _load_solid(self, flow: FlowSolution) -> None:
-        self.load.update()  # nodal reactions on the deformed fluid mesh -> reference traction on the solid
-
     def solve(self, *, rtol: float = 1e-5, max_iterations: int = 50, initial_relaxation: float = 1.0,
               load_steps: int = 1, progress=None) -> FsiSolution:
         """Iterate fluid → solid → mesh until the relative interface-displacement change is below ``rtol``.
@@ -395,7 +364,7 @@ class SteadyFsi:
             if iteration > 1:
                 self.move_fluid_mesh(relaxed, step=iteration)
             flow = self.flow_problem.solve()
-            self._load_solid(flow)
+            self.load.update()  # nodal reactions on the deformed fluid mesh -> reference traction on the solid
             solid = self.solid_problem.solve(load_steps=load_steps if iteration == 1 else 1)
             residual = solid.u.x.array - relaxed.x.array
             norm = np.sqrt(comm.allreduce(float(residual @ residual), op=MPI.SUM))

@@ -19,8 +19,8 @@ free_slip_tags=(), outlet_tag=None, stokes=False, petsc_options=None)``
     ``method="volume"`` is the Babuška–Miller volume integral of the residual (most accurate on no-slip
     bodies), ``"surface"`` the direct traction integral ``-∫ σ n ds``.
 ``fluid_stress(flow) -> Function``
-    Cauchy stress ``σ = μ(∇u + ∇uᵀ) − p I`` (Pa) interpolated exactly into a DG1 tensor space; the load
-    for a solid (see :mod:`fsi.coupling`) and a field for point evaluation.
+    Cauchy stress ``σ = μ(∇u + ∇uᵀ) − p I`` (Pa) interpolated exactly into a DG1 tensor space, for point
+    evaluation and surface integrals (the load on a solid is :class:`fsi.coupling.InterfaceLoad`).
 ``wall_shear_stress(flow, facet_tags, tags) -> float``
     Mean magnitude of the tangential traction over the facets ``tags`` (Pa).
 ``evaluate_at_points(function, points) -> np.ndarray``
@@ -328,7 +328,6 @@ class FlowProblem:
         rho = fem.Constant(mesh, default_scalar_type(self.density_kg_m3))
         mu = fem.Constant(mesh, default_scalar_type(self.viscosity_pa_s))
         residual = (mu * ufl.inner(ufl.grad(u), ufl.grad(v)) - p * ufl.div(v) - q * ufl.div(u)) * ufl.dx
-        self._stokes_residual = residual
         self._residual = residual + self.convection_factor * rho * ufl.inner(ufl.grad(u) * u, v) * ufl.dx
         options = dict(DEFAULT_PETSC_OPTIONS)
         options.update(petsc_options or {})

@@ -17,6 +17,7 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import math
@@ -271,6 +272,30 @@ def _size_fields(gmsh, scene: Scene, cells: tuple[Cell, ...], body_surfaces: lis
         gmsh.option.setNumber(option, 0)
 
 
+@contextlib.contextmanager
+def gmsh_session(model_name: str = "cellmap"):
+    """A quiet gmsh session holding one new model (``gmsh.model`` is yielded); the only way cellmap runs gmsh.
+
+    gmsh is initialised here unless it already runs; a session started here is finalised at the end (so no
+    option outlives it), inside a running one only the model is removed.
+    """
+    import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache)
+    import gmsh
+
+    started_here = not gmsh.isInitialized()
+    if started_here:
+        gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add(model_name)
+        yield gmsh.model
+    finally:
+        if started_here:
+            gmsh.finalize()
+        elif gmsh.model.list():
+            gmsh.model.remove()
+
+
 def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
     """Mesh the flow box with the scene's cells (µm) and read it into dolfinx.
 
@@ -300,13 +325,8 @@ def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
     dim = scene.dim
     box = scene.box
     started = time.perf_counter()
-    initialized_here = not gmsh.isInitialized()
-    if initialized_here:
-        gmsh.initialize(interruptible=False)
     num_elements = 0
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("cellmap-scene")
+    with gmsh_session("cellmap-scene"):
         if comm.rank == 0:
             occ = gmsh.model.occ
             if dim == 2:
@@ -338,14 +358,10 @@ def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
             gmsh.option.setNumber("Mesh.Algorithm", 6)
             gmsh.option.setNumber("Mesh.Algorithm3D", 1)
             gmsh.model.mesh.generate(dim)
-            types, tags, _ = gmsh.model.mesh.getElements(dim)
+            _, tags, _ = gmsh.model.mesh.getElements(dim)
             num_elements = int(sum(len(t) for t in tags))
         num_elements = comm.bcast(num_elements, root=0)
         data = gmshio.model_to_mesh(gmsh.model, comm, 0, gdim=dim)
-    finally:
-        gmsh.model.remove() if gmsh.model.list() else None
-        if initialized_here:
-            gmsh.finalize()
     mesh_time = time.perf_counter() - started
     solid_cells = tuple(cells[i] for i in scene.solid_indices)
     return CellMesh(data.mesh, data.cell_tags, data.facet_tags, solid_cells, dim, num_elements, mesh_time)

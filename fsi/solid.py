@@ -15,17 +15,17 @@ so every stress is a 3×3 tensor whose ``[2, 2]`` component is the out-of-plane 
 Public API
 ----------
 ``SolidMaterial(model, young_pa, poisson_ratio, density_kg_m3=0.0)``
-    Frozen, validated; ``shear_modulus_pa``, ``lame_lambda_pa``, ``bulk_modulus_pa`` (inf at ν = 0.5).
-``SolidProblem(mesh, facet_tags, material, *, clamped_tags, gravity_m_s2=None, fluid_stress=None,
-load_tags=(), traction=None, petsc_options=None)``
+    A :class:`core.scene.Material` with a model and a density; frozen, validated; ``shear_modulus_pa``,
+    ``lame_lambda_pa``, ``bulk_modulus_pa`` (inf at ν = 0.5).
+``SolidProblem(mesh, facet_tags, material, *, clamped_tags, gravity_m_s2=None, load_tags=(),
+reference_traction=None, traction=None, pressure=None, symmetry_tags=(), petsc_options=None)``
     ``clamped_tags``: bonded (u = 0) facets. ``gravity_m_s2``: body acceleration vector (dead load
-    ρ g per reference volume). ``fluid_stress``: a Cauchy stress tensor Function (Pa) defined on this solid
-    mesh (see :func:`fsi.coupling.transfer_fluid_stress`), applied on ``load_tags`` as the follower load
-    ``J σ_f F⁻ᵀ N`` (``σ_f N`` for ``"linear"``). ``reference_traction``: a vector Function on this mesh (Pa per reference area, e.g.
-    :class:`fsi.coupling.InterfaceLoad`), applied on ``load_tags`` as a dead load (the consistent fluid
-    load; preferred). ``traction``: ``{tag: vector}`` constant dead tractions (Pa). ``pressure``: ``{tag: Pa}`` normal pressure
-    (follower for the nonlinear models). ``symmetry_tags``: roller walls, u·n = 0 on axis-aligned planes.
-    ``.solve(load_steps=1)`` -> :class:`SolidSolution`; call again after changing ``fluid_stress`` values.
+    ρ g per reference volume). ``reference_traction``: a vector Function on this mesh (Pa per reference
+    area, e.g. :class:`fsi.coupling.InterfaceLoad`), applied on ``load_tags`` as a dead load (the consistent
+    fluid load). ``traction``: ``{tag: vector}`` constant dead tractions (Pa). ``pressure``: ``{tag: Pa}``
+    normal pressure (follower for the nonlinear models). ``symmetry_tags``: roller walls, u·n = 0 on
+    axis-aligned planes. ``.solve(load_steps=1)`` -> :class:`SolidSolution`; call again after changing the
+    values of ``reference_traction``.
 ``solve_solid(mesh, facet_tags, material, *, load_steps=1, **same keywords) -> SolidSolution``
 ``SolidSolution(u, p, material, newton_iterations, num_dofs, wall_time_s)``
 ``cauchy_stress(solution)``, ``von_mises(solution)``: UFL expressions (Pa) for forms.
@@ -52,6 +52,7 @@ from dolfinx import default_scalar_type, fem, mesh as dmesh
 from dolfinx.fem.petsc import NonlinearProblem
 from mpi4py import MPI
 
+from core.scene import Material
 from fsi.errors import SolverDivergedError
 from fsi.fluid import _as_tags, _facets_of, check_converged, solve_with_lagged_factors, wall_normal_axis
 
@@ -81,9 +82,11 @@ LU at every iteration."""
 _problem_counter = itertools.count()
 
 
-@dataclass(frozen=True)
-class SolidMaterial:
-    """Elastic material.
+@dataclass(frozen=True, init=False)
+class SolidMaterial(Material):
+    """A :class:`core.scene.Material` with the constitutive model the solver uses and a mass density.
+
+    The moduli (``shear_modulus_pa``, ``lame_lambda_pa``, ``bulk_modulus_pa``) are the material's.
 
     Attributes
     ----------
@@ -96,10 +99,15 @@ class SolidMaterial:
         Mass density (for gravity), >= 0.
     """
 
-    model: str
-    young_pa: float
-    poisson_ratio: float
+    model: str = "linear"
     density_kg_m3: float = 0.0
+
+    def __init__(self, model: str, young_pa: float, poisson_ratio: float, density_kg_m3: float = 0.0):
+        # the model first, as the solver's callers write it; the fields are the material's plus two
+        for name, value in (("model", model), ("young_pa", young_pa), ("poisson_ratio", poisson_ratio),
+                            ("density_kg_m3", density_kg_m3)):
+            object.__setattr__(self, name, value)
+        self.__post_init__()
 
     def __post_init__(self):
         if self.model not in MODELS:
@@ -112,22 +120,6 @@ class SolidMaterial:
                              f"{self.model}, got {self.poisson_ratio}")
         if self.density_kg_m3 < 0:
             raise ValueError(f"density_kg_m3 must be >= 0, got {self.density_kg_m3}")
-
-    @property
-    def shear_modulus_pa(self) -> float:
-        return self.young_pa / (2 * (1 + self.poisson_ratio))
-
-    @property
-    def lame_lambda_pa(self) -> float:
-        if self.poisson_ratio == 0.5:
-            return math.inf
-        return self.young_pa * self.poisson_ratio / ((1 + self.poisson_ratio) * (1 - 2 * self.poisson_ratio))
-
-    @property
-    def bulk_modulus_pa(self) -> float:
-        if self.poisson_ratio == 0.5:
-            return math.inf
-        return self.young_pa / (3 * (1 - 2 * self.poisson_ratio))
 
     @property
     def mixed(self) -> bool:
@@ -251,14 +243,9 @@ def max_displacement_m(solution: SolidSolution) -> float:
     return float(solution.u.function_space.mesh.comm.allreduce(local, op=MPI.MAX))
 
 
-def _displacement_space(msh: dmesh.Mesh) -> fem.FunctionSpace:
+def displacement_space(msh: dmesh.Mesh) -> fem.FunctionSpace:
     """The P2 vector space of solid displacements (and of reference tractions) on ``msh``."""
     return fem.functionspace(msh, ("Lagrange", 2, (msh.geometry.dim,)))
-
-
-def displacement_space(msh: dmesh.Mesh) -> fem.FunctionSpace:
-    """Public alias: the P2 vector space for displacements and reference tractions on a solid mesh."""
-    return _displacement_space(msh)
 
 
 class SolidProblem:
@@ -266,7 +253,7 @@ class SolidProblem:
 
     def __init__(self, mesh: dmesh.Mesh, facet_tags: dmesh.MeshTags, material: SolidMaterial, *,
                  clamped_tags: Sequence[int] = (), gravity_m_s2: Sequence[float] | None = None,
-                 fluid_stress: fem.Function | None = None, load_tags: Sequence[int] = (),
+                 load_tags: Sequence[int] = (),
                  reference_traction: fem.Function | None = None,
                  traction: dict[int, Sequence[float]] | None = None, pressure: dict[int, float] | None = None,
                  symmetry_tags: Sequence[int] = (), petsc_options: dict | None = None):
@@ -334,17 +321,6 @@ class SolidProblem:
         if gravity_m_s2 is not None:
             g = fem.Constant(mesh, np.asarray(gravity_m_s2, dtype=default_scalar_type)[:gdim])
             residual -= self.load_factor * material.density_kg_m3 * ufl.dot(g, v) * ufl.dx
-        if fluid_stress is not None:
-            N = ufl.FacetNormal(mesh)
-            sigma_f = fluid_stress
-            if material.model == "linear":
-                load = ufl.dot(sigma_f, N)
-            else:
-                F2 = ufl.Identity(gdim) + ufl.grad(u)
-                load = ufl.det(F2) * ufl.dot(sigma_f, ufl.dot(ufl.inv(F2).T, N))
-            for tag in _as_tags(load_tags):
-                _facets_of(facet_tags, tag)
-                residual -= self.load_factor * ufl.dot(load, v) * ds(tag)
         if reference_traction is not None:
             for tag in _as_tags(load_tags):
                 _facets_of(facet_tags, tag)

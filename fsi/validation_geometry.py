@@ -24,6 +24,7 @@ from dolfinx.io import gmsh as gmshio
 from mpi4py import MPI
 
 from fsi.errors import MeshError
+from fsi.geometry import gmsh_session
 
 
 class DfgTag(IntEnum):
@@ -56,22 +57,6 @@ class TaggedMesh:
     mesh: dmesh.Mesh
     cell_tags: dmesh.MeshTags
     facet_tags: dmesh.MeshTags
-
-
-class _Gmsh:
-    """Context manager around one gmsh session (initialised quietly, always finalised)."""
-
-    def __enter__(self):
-        if gmsh.isInitialized():
-            gmsh.finalize()
-        gmsh.initialize(interruptible=False)
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("cellmap")
-        return gmsh.model
-
-    def __exit__(self, *exc):
-        gmsh.finalize()
-        return False
 
 
 def _size_field(model, curves_or_surfaces: list[int], dim: int, size_body: float, size_far: float,
@@ -130,7 +115,7 @@ def dfg_2d_mesh(size_body_m: float, size_far_m: float, *, geometry_order: int = 
                 grading_distance_m: float = 0.6, comm: MPI.Comm = MPI.COMM_WORLD) -> TaggedMesh:
     """Mesh of the DFG 2D-1 channel (tags :class:`DfgTag`)."""
     length, height, cx, cy, radius = 2.2, 0.41, 0.2, 0.2, 0.05
-    with _Gmsh() as model:
+    with gmsh_session() as model:
         if comm.rank == 0:
             occ = model.occ
             channel = occ.addRectangle(0, 0, 0, length, height)
@@ -157,7 +142,7 @@ def dfg_3d_mesh(size_body_m: float, size_far_m: float, *, geometry_order: int = 
                 grading_distance_m: float = 0.5, comm: MPI.Comm = MPI.COMM_WORLD) -> TaggedMesh:
     """Mesh of the DFG 3D-1Z channel (tags :class:`DfgTag`)."""
     length, height, cx, cy, radius = 2.5, 0.41, 0.5, 0.2, 0.05
-    with _Gmsh() as model:
+    with gmsh_session() as model:
         if comm.rank == 0:
             occ = model.occ
             box = occ.addBox(0, 0, 0, length, height, height)
@@ -198,7 +183,7 @@ def turek_hron_meshes(size_body_m: float, size_far_m: float, *, size_solid_m: fl
     flag_end, flag_low, flag_high = 0.6, 0.19, 0.21
     size_solid_m = size_body_m if size_solid_m is None else size_solid_m
     result: list[TaggedMesh | None] = [None, None]
-    with _Gmsh() as model:
+    with gmsh_session() as model:
         if comm.rank == 0:
             occ = model.occ
             channel = occ.addRectangle(0, 0, 0, length, height)

@@ -15,7 +15,8 @@ from scipy import integrate, optimize
 from fsi.fluid import evaluate_at_points
 from fsi.solid import (SolidMaterial, SolidProblem, max_displacement_m, solve_solid, stress_function,
                        volume_change)
-from fsi.validation_geometry import _Gmsh, _to_dolfinx
+from fsi.geometry import gmsh_session
+from fsi.validation_geometry import _to_dolfinx
 
 INNER_M, OUTER_M = 1.0, 2.0
 INNER, OUTER, X0, Y0 = 1, 2, 3, 4
@@ -24,7 +25,7 @@ INNER, OUTER, X0, Y0 = 1, 2, 3, 4
 def quarter_annulus(size_m: float):
     import gmsh
 
-    with _Gmsh() as model:
+    with gmsh_session() as model:
         occ = model.occ
         outer = occ.addDisk(0, 0, 0, OUTER_M, OUTER_M)
         inner = occ.addDisk(0, 0, 0, INNER_M, INNER_M)
