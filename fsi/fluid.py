@@ -1,7 +1,14 @@
 """Steady incompressible Navier–Stokes (Taylor–Hood P2–P1), Stokes as its creeping limit.
 
 The solver knows nothing about the problem it solves: it takes a dolfinx mesh, its facet tags and which
-tag plays which role. Everything is SI.
+tag plays which role.
+
+Units: the forms hold in any consistent system of units. Keywords and field names give the SI units
+(``density_kg_m3``, ``velocity_m_s``), and SI is what the public benchmarks (:mod:`fsi.validation`) and the
+tests use. A caller in another consistent system passes its values in that system and reads the names in
+its units: :mod:`fsi.scene` solves cell scenes in the µm system (lengths µm, velocities µm/s, viscosity
+Pa·s, density Pa·s²/µm² = kg/m³ × 1e-12, stresses Pa; see there why), renames the fields it hands out
+(``velocity_um_s``) and converts every reported number back to SI.
 
 Public API
 ----------

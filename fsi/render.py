@@ -3,7 +3,8 @@
 :func:`scene_grids` turns the solution into pyvista grids (computation); :func:`render_scene` draws the
 grids (σ_zz on the cells, the velocity magnitude on the fluid: the whole section in 2D, the x–z slice
 through the cells in 3D) and returns the image as an array; :func:`write_png` saves it atomically.
-Coordinates are shown in µm, σ_zz in Pa, the velocity in m/s.
+Coordinates are shown in µm (the mesh unit of :mod:`fsi.scene`), σ_zz in Pa, the velocity in m/s: the
+scene's fields in µm/s and µm are converted to SI here.
 """
 
 from __future__ import annotations

@@ -5,10 +5,12 @@ undeformed cells (:mod:`fsi.fluid`) → the fluid traction loads the cells on th
 their footprints (:mod:`fsi.solid`; two-way coupling via :mod:`fsi.coupling`) → measurands per cell → ψ from
 single-cell reference runs of each cell at its own position, same flow, same mesh level.
 
-Units: the solver runs in a scaled system, lengths in µm, velocities in µm/s, stresses in Pa, viscosity in
-Pa·s and density in Pa·s²/µm² (= kg/m³ × 1e-12). Element sizes are then of order one and the residuals of
-order the physical loads, which keeps MUMPS and the Newton tolerances well conditioned. Every result
-leaves this module in SI with the unit in its key.
+Units: the solver runs in a scaled system, lengths in µm, velocities in µm/s, displacements in µm, stresses
+in Pa, viscosity in Pa·s and density in Pa·s²/µm² (= kg/m³ × 1e-12, passed as the solvers' ``density_kg_m3``,
+whose names give SI units: see :mod:`fsi.fluid`). Element sizes are then of order one and the residuals of
+order the physical loads, which keeps MUMPS and the Newton tolerances well conditioned. Every number
+leaves this module in SI with the unit in its key; the fields of a :class:`SceneSolution` are named in the
+scaled units (``velocity_um_s``, ``displacement_um``; :mod:`fsi.render` writes them in SI).
 
 Examples
 --------
@@ -259,6 +261,7 @@ def solve_scene(scene: Scene, *, keep_fields: bool = False, comm=None) -> SceneS
         flow, solid = coupled.flow, coupled.solid
         flow_time, solid_time = coupled.wall_time_s, 0.0
         coupling_iterations = coupled.coupling_iterations
+    flow.u.name, solid.u.name = "velocity_um_s", "displacement_um"  # the solvers name them in SI
     fluid_rows = flow_measurands(scene, cell_mesh, flow, fluid_sub)
     solid_rows = solid_measurands(scene, cell_mesh, solid_sub, solid)
     measurands = [f | s for f, s in zip(fluid_rows, solid_rows)]

@@ -12,6 +12,9 @@ Models (:class:`SolidMaterial` ``model``):
 In 2D the mesh is a section in plane strain: the deformation gradient is embedded in 3×3 with ``F₃₃ = 1``,
 so every stress is a 3×3 tensor whose ``[2, 2]`` component is the out-of-plane normal stress.
 
+Units as in :mod:`fsi.fluid`: any consistent system, names in SI. In the µm system of :mod:`fsi.scene` the
+displacement is in µm (that module names it ``displacement_um``) and stresses stay in Pa.
+
 Public API
 ----------
 ``SolidMaterial(model, young_pa, poisson_ratio, density_kg_m3=0.0)``
