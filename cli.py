@@ -8,6 +8,7 @@ Errors are one line on stderr and a non-zero exit; ``--debug`` shows the traceba
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Callable, Sequence
 
@@ -69,6 +70,32 @@ def add_command(sub, name: str, help_text: str, handler, **kwargs) -> argparse.A
     parser = sub.add_parser(name, help=help_text, description=help_text, parents=[common], **kwargs)
     parser.set_defaults(handler=handler, command_parser=parser)
     return parser
+
+
+@contextlib.contextmanager
+def progress_bar(desc: str, unit: str, *, enabled: bool = True, leave: bool = True, **tqdm_options):
+    """A tqdm bar on stderr behind the :class:`core.progress.Progress` protocol: the one place cellmap draws
+    progress (libraries only report it). Yields the callable ``progress(done, total, what)``; ``total`` 0 is
+    an unknown amount of work, ``what`` other than ``unit`` is shown after the bar."""
+    from tqdm import tqdm
+
+    if not enabled:
+        yield lambda done, total, what: None
+        return
+    with tqdm(total=None, desc=desc, unit=unit, file=sys.stderr, leave=leave, dynamic_ncols=True,
+              **tqdm_options) as bar:
+        def progress(done: int, total: int, what: str) -> None:
+            before = bar.n
+            grown = bool(total) and total != bar.total
+            if grown:
+                bar.total = total
+            if what != unit:
+                bar.set_postfix_str(what, refresh=False)
+            bar.update(done - before)
+            if grown or done == before:  # update() redraws only when the count moved
+                bar.refresh()
+
+        yield progress
 
 
 #: Library parameters that a command offers under a flag of another name.
@@ -196,11 +223,10 @@ def _models_read_cells(path):
 def _run_psi(args) -> int:
     import json
     from pathlib import Path
+    import itertools
 
     import numpy as np
     import pandas as pd
-
-    from tqdm import tqdm
 
     from core.atomicio import atomic_paths
     from models import PairMap, influence
@@ -216,11 +242,12 @@ def _run_psi(args) -> int:
     r_map = pair_map.footprint_radius_um
     if r_map is None or pair_map.d_min_um <= 2.0 * r_map:  # no size to scale by: the pair rules as calibrated
         # a progress bar for layouts that take seconds; silent for small ones
-        with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
-                  disable=len(ids) < 50_000) as bar:
+        with progress_bar("cellmap psi", "stage", enabled=len(ids) >= 50_000) as progress:
+            stages = itertools.count(1)  # influence names each of its stages as it passes it
             result = influence(positions, pair_map, flow_angle_deg=args.flow_angle_deg, threshold=args.threshold,
                                measurand=args.measurand, neighbours_for=(args.rule,), first_shell=args.first_shell,
-                               progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
+                               progress=lambda stage: progress(min(next(stages), INFLUENCE_STAGES),
+                                                               INFLUENCE_STAGES, stage))
         counted, psi_by_rule, state, notes = result.neighbours[args.rule], result.psi, result.state, result.notes
     else:
         from models.layer import layer_psi, layout_bounds
@@ -375,7 +402,9 @@ def _run_bench_psi(args) -> int:
         raise ValueError(f"--max-cells must be at least 1000, got {args.max_cells:g}")
     if args.repeats < 1:
         raise ValueError(f"--repeats must be at least 1, got {args.repeats}")
-    summary = run_benchmark(out_dir=args.out_dir, max_cells=int(args.max_cells), repeats=args.repeats)
+    with progress_bar("bench psi", "run") as progress:
+        summary = run_benchmark(out_dir=args.out_dir, max_cells=int(args.max_cells), repeats=args.repeats,
+                                progress=progress)
     for line in summary:
         print(line)
     return 0
@@ -726,13 +755,12 @@ def _run_validate(args) -> int:
 
     import dolfinx_solver  # noqa: F401  (locates the MPI library before mpi4py loads it)
     from mpi4py import MPI
-    from tqdm import tqdm
 
     from fsi.validation import run_benchmark
 
-    with tqdm(desc=f"validate {args.name}", bar_format="{desc}: {elapsed} {postfix}", file=sys.stderr,
-              disable=MPI.COMM_WORLD.rank != 0, leave=False) as bar:
-        result = run_benchmark(args.name, mesh=args.mesh, progress=lambda stage: bar.set_postfix_str(stage))
+    with progress_bar(f"validate {args.name}", "stage", bar_format="{desc}: {elapsed} {postfix}",
+                      enabled=MPI.COMM_WORLD.rank == 0, leave=False) as progress:
+        result = run_benchmark(args.name, mesh=args.mesh, progress=progress)
     if MPI.COMM_WORLD.rank != 0:
         return 0
     print(json.dumps(result.to_dict(), indent=2) if args.json else result.to_text())
@@ -920,10 +948,11 @@ def _run_calibrate(args) -> int:
     choice = choose_rung(probe, tolerance=args.tolerance, requested=args.fidelity)
     spec = dataclasses.replace(probe, fidelity=choice["rung"])
     print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)
-    result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg, tolerance=args.tolerance,
-                       workers=args.workers, scheduler=args.scheduler, cache=cache,
-                       progress=args.progress, log=lambda line: print(line, file=sys.stderr),
-                       mpi_processes=args.mpi_processes)
+    with progress_bar(f"calibrate {spec.dim}D {spec.shape}", "point", enabled=args.progress) as progress:
+        result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg,
+                           tolerance=args.tolerance, workers=args.workers, scheduler=args.scheduler, cache=cache,
+                           progress=progress, log=lambda line: print(line, file=sys.stderr),
+                           mpi_processes=args.mpi_processes)
     result.record["rung_choice"] = choice
     command = "cellmap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     written = [str(p) for p in result.save(args.output, command=command)]

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from cellmap.cache import ResultCache
+from core.progress import Progress, report
 from core.scene import DEFAULT_INFLOW, Inflow, from_mapping
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
@@ -307,14 +308,14 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
     started = time.perf_counter()
     shift_um = 0.0
     try:
-        result = simulate(scene, progress=False)
+        result = simulate(scene)
     except IndexError:
         # gmsh's OCC intersection of a cell body with its bounding box fails at a few exact positions
         # (e.g. a 3D cell centred at y = 87 µm): the same pair 0.01 µm aside meshes, and ψ cannot tell
         shift_um = 0.01
         placed = scene.placed_cells()
         scene = dataclasses.replace(scene, origin_um=(placed[0].x_um + shift_um, placed[0].y_um + shift_um))
-        result = simulate(scene, progress=False)
+        result = simulate(scene)
     finally:
         _restore_python_sigterm()
     cells = result["cells"]
@@ -471,17 +472,19 @@ class PointRunner:
         Local processes (1: in this process).
     scheduler : str, optional
         Address of a Dask distributed scheduler (``tcp://host:8786``); overrides ``workers``.
-    progress : tqdm bar or None
+    progress : core.progress.Progress, optional
+        Told of every finished point (done, total points asked for so far, ``"point"``).
     mpi_processes : int
         MPI ranks per point (> 1: every point is solved under ``mpiexec -n``).
     """
 
     def __init__(self, spec: CalibrationSpec, cache: ResultCache, *, workers: int = 1,
-                 scheduler: str | None = None, progress=None, mpi_processes: int = 1):
+                 scheduler: str | None = None, progress: Progress | None = None, mpi_processes: int = 1):
         self.spec, self.cache, self.workers, self.scheduler = spec, cache, max(1, int(workers)), scheduler
         self.mpi_processes = max(1, int(mpi_processes))
         self.progress = progress
         self.computed: list[str] = []
+        self.done = self.total = 0
         self.from_cache: list[str] = []
         self.duplicated: list[str] = []
         self.failed: dict[tuple[float, float], str] = {}
@@ -508,9 +511,8 @@ class PointRunner:
         """
         results: dict[tuple[float, float], dict] = {}
         missing = []
-        if self.progress is not None:  # the bar's total grows with every batch the sweep asks for
-            self.progress.total += len(points)
-            self.progress.refresh()
+        self.total += len(points)  # the total grows with every batch the sweep asks for
+        report(self.progress, self.done, self.total, "point")
         for d, a in points:
             params = self.spec.point_parameters(d, a)
             entry = self.cache.get(params, schema_version=physics_schema_version(self.spec.fidelity))
@@ -538,8 +540,8 @@ class PointRunner:
         return results
 
     def _tick(self) -> None:
-        if self.progress is not None:
-            self.progress.update(1)
+        self.done += 1
+        report(self.progress, self.done, self.total, "point")
 
     def _compute(self, missing: list[tuple[float, float]]) -> Iterable[tuple[tuple[float, float], dict]]:
         if not missing:
@@ -575,19 +577,15 @@ def _pool_worker_init(parent_pid: int) -> None:
     """Start of a pool worker: it leaves Ctrl-C to the parent and never outlives it.
 
     SIGINT is ignored (the terminal sends it to every process of the group; the parent ends the workers
-    itself, so no worker prints a traceback), and tqdm gets a thread lock (below). The worker ends when its parent does, even by SIGKILL:
-    ``PR_SET_PDEATHSIG`` on Linux, and everywhere a watchdog thread that notices the parent is gone.
+    itself, so no worker prints a traceback). The worker ends when its parent does, even by SIGKILL:
+    ``PR_SET_PDEATHSIG`` on Linux, and everywhere a watchdog thread that notices the parent is gone. A
+    worker draws no progress bar (only the front end does), so it never makes tqdm's multiprocessing lock,
+    whose semaphore a killed worker could not unregister.
     """
     import signal
     import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # tqdm's default lock is a multiprocessing semaphore registered with the parent's resource tracker; a
-    # worker ended by its parent cannot unregister it, and the tracker then warns of a "leaked semaphore".
-    # A worker draws no bar: a thread lock will do.
-    from tqdm import tqdm
-
-    tqdm.set_lock(threading.RLock())
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -963,7 +961,7 @@ def _runner_record(runner: PointRunner) -> dict[str, Any]:
 
 def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = None,
               angles_deg: Sequence[float] | None = None, tolerance: float = 0.01, workers: int | None = None,
-              scheduler: str | None = None, cache: ResultCache | None = None, progress: bool = True,
+              scheduler: str | None = None, cache: ResultCache | None = None, progress: Progress | None = None,
               log: Callable[[str], None] | None = None, mpi_processes: int = 1) -> Calibration:
     """Sweep (d, α) adaptively and return the pair map with its isolated-cell values and record.
 
@@ -985,15 +983,14 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     scheduler : str, optional
         Dask scheduler address.
     cache : ResultCache, optional
-    progress : bool
-        tqdm bar on stderr with the time left.
+    progress : core.progress.Progress, optional
+        Told of every finished point: (done, points asked for so far, ``"point"``); the total grows as the
+        sweep goes outwards and refines.
     log : callable, optional
         Receives one line per stage.
     mpi_processes : int
         MPI ranks per point: each missing point runs under ``mpiexec -n mpi_processes`` (large 3D cases).
     """
-    from tqdm import tqdm
-
     from models.pair_map import PairMap
 
     if not 0 < tolerance < 0.5:
@@ -1004,22 +1001,17 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     plan = plan_sweep(spec, distances_um, angles_deg)
     cache.check_writable()  # a read-only, missing or full cache is found before the first solve
     started = time.perf_counter()
-    bar = tqdm(total=0, desc=f"calibrate {spec.dim}D {spec.shape}", unit="point", disable=not progress,
-               file=sys.stderr, dynamic_ncols=True)
-    try:
-        with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=bar,
-                         mpi_processes=mpi_processes) as runner:
-            isolated_point = isolated_reference(runner)
-            sweep = sweep_distances(runner, plan, tolerance=tolerance, batch=max(1, workers if not scheduler else 4))
-            say(f"distances {sweep.distances_um[0]:g}..{sweep.distances_um[-1]:g} µm ({len(sweep.distances_um)} "
-                f"nodes){'; psi reached 1' if sweep.reached_one else ''}")
-            refined = refine_angles(runner, sweep, plan, tolerance=tolerance, say=say)
-            stats = _runner_record(runner)
-            for f in stats["failed_points"]:
-                say(f"warning: point d = {f['d_um']:g} µm, alpha_sim = {f['alpha_sim_deg']:g} deg failed "
-                    f"({f['reason']}); the map has no node there")
-    finally:
-        bar.close()
+    with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=progress,
+                     mpi_processes=mpi_processes) as runner:
+        isolated_point = isolated_reference(runner)
+        sweep = sweep_distances(runner, plan, tolerance=tolerance, batch=max(1, workers if not scheduler else 4))
+        say(f"distances {sweep.distances_um[0]:g}..{sweep.distances_um[-1]:g} µm ({len(sweep.distances_um)} "
+            f"nodes){'; psi reached 1' if sweep.reached_one else ''}")
+        refined = refine_angles(runner, sweep, plan, tolerance=tolerance, say=say)
+        stats = _runner_record(runner)
+        for f in stats["failed_points"]:
+            say(f"warning: point d = {f['d_um']:g} µm, alpha_sim = {f['alpha_sim_deg']:g} deg failed "
+                f"({f['reason']}); the map has no node there")
     used, sim_angles = list(refined.distances_um), list(refined.sim_angles_deg)
     grids = map_grids(refined.points, used, sim_angles, dim=spec.dim, tolerance=tolerance)
     loo = _leave_one_out_error_d(np.array(used), grids.psi["psi_mis"]) if len(used) >= 3 else None

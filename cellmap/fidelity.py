@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from cellmap.calibration import RUNG_ORDER, CalibrationSpec, compute_point
+from core.progress import Progress, report
 from core.scene import Inflow
 
 ERROR_TABLE = Path(__file__).with_name("data") / "fidelity_errors.csv"
@@ -109,13 +110,13 @@ def choose_rung(spec: CalibrationSpec, *, tolerance: float = 0.01, requested: st
 
 
 def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mesh: str = "default",
-                        shape: str = "hemisphere", cache=None, progress: bool = True) -> list[dict[str, Any]]:
+                        shape: str = "hemisphere", cache=None, progress: Progress | None = None
+                        ) -> list[dict[str, Any]]:
     """Solve aligned pairs at every rung and load of the table and write the errors against the top rung.
 
-    Every point goes through the cache, so the table's points also serve later calibrations.
+    Every point goes through the cache, so the table's points also serve later calibrations. ``progress``
+    (:class:`core.progress.Progress`) is told of every finished point.
     """
-    from tqdm import tqdm
-
     from core.atomicio import write_text_atomic
     from cellmap.cache import ResultCache
 
@@ -124,19 +125,16 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mes
     jobs = [(v, e, rung) for v, e in loads for rung in RUNG_ORDER]
     results: dict[tuple, dict] = {}
     times: dict[tuple, list[float]] = {}
-    bar = tqdm(total=len(jobs) * len(TABLE_GAPS_UM), desc="fidelity table", unit="point", disable=not progress)
-    try:
-        for v, e, rung in jobs:
-            spec = CalibrationSpec(dim=dim, shape=shape, young_pa=e, inflow=Inflow("at-height", v, 10.0),
-                                   fidelity=rung, mesh=mesh)
-            for gap in TABLE_GAPS_UM:
-                d = 2 * spec.cell_shape().max_radius_um + gap
-                res = compute_point(spec.to_dict(), d, 0.0, str(cache.root))["result"]
-                results[(v, e, rung, gap)] = res
-                times.setdefault((v, e, rung), []).append(res["wall_time_s"])  # the solver's, even when cached
-                bar.update()
-    finally:
-        bar.close()
+    total = len(jobs) * len(TABLE_GAPS_UM)
+    for v, e, rung in jobs:
+        spec = CalibrationSpec(dim=dim, shape=shape, young_pa=e, inflow=Inflow("at-height", v, 10.0),
+                               fidelity=rung, mesh=mesh)
+        for gap in TABLE_GAPS_UM:
+            d = 2 * spec.cell_shape().max_radius_um + gap
+            res = compute_point(spec.to_dict(), d, 0.0, str(cache.root))["result"]
+            results[(v, e, rung, gap)] = res
+            times.setdefault((v, e, rung), []).append(res["wall_time_s"])  # the solver's, even when cached
+            report(progress, len(results), total, "point")
     rows = []
     for v, e in loads:
         spec = CalibrationSpec(dim=dim, shape=shape, young_pa=e, inflow=Inflow("at-height", v, 10.0), fidelity=TOP_RUNG,
@@ -162,4 +160,5 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mes
 if __name__ == "__main__":  # python -m cellmap.fidelity [OUT.csv]: remeasure the table
     import sys
 
-    measure_error_table(sys.argv[1] if len(sys.argv) > 1 else ERROR_TABLE)
+    measure_error_table(sys.argv[1] if len(sys.argv) > 1 else ERROR_TABLE,
+                        progress=lambda done, total, what: print(f"{done}/{total} {what}s", file=sys.stderr))

@@ -303,6 +303,18 @@ def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], N
     return calibrate_for_scene(wanted, settings, say=say)
 
 
+def points_said(say: Callable[[str], None]):
+    """A :class:`core.progress.Progress` that says one line per finished point of a calibration."""
+    last = [0]
+
+    def progress(done: int, total: int, what: str) -> None:
+        if done > last[0]:
+            last[0] = done
+            say(f"calibration: {done} of {total} {what}s done")
+
+    return progress
+
+
 def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[str], None]) -> PairData:
     """Calibrate the 3D map the scene needs through the cache, saying first what it costs."""
     from cellmap.cache import ResultCache
@@ -323,7 +335,8 @@ def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[st
         f"about {need['missing_at_most'] * per_point / 60:.0f} min at {per_point:.0f} s per point "
         f"(plus any angle refinement); finished points are cached. Use --no-simulate to use the nearest "
         f"embedded map instead.")
-    result = calibrate(spec, tolerance=settings.tolerance, workers=settings.workers, cache=cache, log=say)
+    result = calibrate(spec, tolerance=settings.tolerance, workers=settings.workers, cache=cache, log=say,
+                       progress=points_said(say))
     record = dict(result.record) | {"isolated": result.isolated, "rung_choice": choice}
     return PairData(result.pair_map, record, PairDataSource("calibrated"), computed_points=result.record["computed"])
 

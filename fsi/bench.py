@@ -106,7 +106,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
         solve_scene(scene)  # load the compiled forms and warm the caches before timing
     started = time.perf_counter()
     if spec.get("psi", True):
-        result = simulate(scene, progress=False)
+        result = simulate(scene)
         run = result["run"]
         cells = result["cells"]
         out = {"psi_mis_ante": cells[0]["psi_mis"], "psi_mis_post": cells[1]["psi_mis"],

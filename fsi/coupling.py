@@ -46,6 +46,7 @@ from dolfinx import fem, mesh as dmesh
 from dolfinx.fem.petsc import LinearProblem
 from mpi4py import MPI
 
+from core.progress import Progress, report
 from fsi.errors import InvertedElementError, SolverDivergedError
 from fsi.fluid import FlowProblem, FlowSolution, _as_tags
 from fsi.solid import SolidMaterial, SolidProblem, SolidSolution
@@ -343,8 +344,11 @@ class SteadyFsi:
         check_mesh_orientation(self.fluid_mesh, self.reference_signs, "steady FSI mesh extension", step=step)
 
     def solve(self, *, rtol: float = 1e-5, max_iterations: int = 50, initial_relaxation: float = 1.0,
-              load_steps: int = 1, progress=None) -> FsiSolution:
+              load_steps: int = 1, progress: Progress | None = None) -> FsiSolution:
         """Iterate fluid → solid → mesh until the relative interface-displacement change is below ``rtol``.
+
+        ``progress`` (:class:`core.progress.Progress`) is told of each iteration: (iteration,
+        ``max_iterations``, ``"relative change 1.2e-03"``).
 
         Raises
         ------
@@ -371,8 +375,7 @@ class SteadyFsi:
             scale = np.sqrt(comm.allreduce(float(solid.u.x.array @ solid.u.x.array), op=MPI.SUM))
             relative = norm / max(scale, 1e-300)
             history.append(relative)
-            if progress is not None:
-                progress(iteration, relative)
+            report(progress, iteration, max_iterations, f"relative change {relative:.2e}")
             if relative < rtol:
                 return FsiSolution(flow=flow, solid=solid, coupling_iterations=iteration,
                                    residual_history=history, num_dofs=self.num_dofs,

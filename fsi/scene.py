@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from core.progress import Progress, report
 from fsi.geometry import CellMesh, Tag, build_cell_mesh
 from fsi.problem import Cell, Scene
 
@@ -353,12 +354,14 @@ def run_record(scene: Scene, main: SceneSolution, references: References, *, sta
     return run
 
 
-def simulate(scene: Scene, *, keep_fields: bool = False, progress: bool = True, comm=None) -> dict[str, Any]:
+def simulate(scene: Scene, *, keep_fields: bool = False, progress: Progress | None = None,
+             comm=None) -> dict[str, Any]:
     """Solve a scene and the single-cell reference run of each cell; every measurand and ψ per cell.
 
     Steps: :func:`solve_scene` → :func:`solve_references` → :func:`psi_table` and :func:`run_record`. The
     reference of cell ``i`` is the same scene with only that cell, at the same box position, the same flow,
-    rung and mesh level. Identical references (a lone cell) are solved once.
+    rung and mesh level. Identical references (a lone cell) are solved once. ``progress``
+    (:class:`core.progress.Progress`) is told of every finished run (the scene, then each reference).
 
     Returns
     -------
@@ -367,18 +370,18 @@ def simulate(scene: Scene, *, keep_fields: bool = False, progress: bool = True, 
         "run": {...}}`` (JSON-ready; the fields under the key ``"_solution"`` when ``keep_fields``).
     """
     from mpi4py import MPI
-    from tqdm import tqdm
 
     comm = MPI.COMM_WORLD if comm is None else comm
     started = time.perf_counter()
     runs = 1 + (len(scene.cells) if len(scene.cells) > 1 else 0)
-    bar = tqdm(total=runs, desc="simulate", unit="run", disable=not progress or comm.rank != 0, leave=False)
-    try:
-        main = solve_scene(scene, keep_fields=keep_fields, comm=comm)
-        bar.update()
-        references = solve_references(scene, main, comm=comm, done=bar.update)
-    finally:
-        bar.close()
+    finished = iter(range(1, runs + 1))
+
+    def done() -> None:
+        report(progress, next(finished), runs, "run")
+
+    main = solve_scene(scene, keep_fields=keep_fields, comm=comm)
+    done()
+    references = solve_references(scene, main, comm=comm, done=done)
     result: dict[str, Any] = {"cells": psi_table(scene, main, list(references.per_cell)),
                               "run": run_record(scene, main, references, started=started)}
     if keep_fields:

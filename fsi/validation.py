@@ -16,11 +16,14 @@ point evaluation through the bounding-box tree.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+
+from core.progress import Progress, report
 
 BENCHMARKS = ("dfg-2d1", "dfg-3d1z", "turek-hron-csm1", "turek-hron-cfd1", "turek-hron-fsi1")
 """Benchmark names accepted by :func:`run_benchmark` and ``cellmap validate``."""
@@ -244,8 +247,8 @@ def _turek_hron_fsi1(mesh: str, progress) -> ValidationResult:
                         flow_options=_turek_hron_flow_options(TurekHronTag), material=_turek_hron_material(),
                         clamped_tags=[TurekHronTag.CLAMP], fluid_interface_tags=[TurekHronTag.INTERFACE],
                         solid_interface_tags=[TurekHronTag.INTERFACE])
-    solution = coupled.solve(rtol=1e-5, progress=lambda i, change: progress(
-        f"coupling iteration {i} done, relative change {change:.2e}"))
+    solution = coupled.solve(rtol=1e-5, progress=lambda i, _, change: progress(
+        f"coupling iteration {i} done, {change}"))
     force = surface_force(solution.flow, fluid.facet_tags, [TurekHronTag.CYLINDER, TurekHronTag.INTERFACE])
     u_a = evaluate_at_points(solution.solid.u, np.array([[*TUREK_HRON_POINT_A, 0.0]]))[0]
     quantities = (
@@ -264,7 +267,7 @@ _RUNNERS = {"dfg-2d1": _dfg_2d1, "dfg-3d1z": _dfg_3d1z, "turek-hron-csm1": _ture
             "turek-hron-cfd1": _turek_hron_cfd1, "turek-hron-fsi1": _turek_hron_fsi1}
 
 
-def run_benchmark(name: str, mesh: str = "default", progress=None) -> ValidationResult:
+def run_benchmark(name: str, mesh: str = "default", progress: Progress | None = None) -> ValidationResult:
     """Run one benchmark at a mesh level and compare with its reference values.
 
     Parameters
@@ -272,8 +275,9 @@ def run_benchmark(name: str, mesh: str = "default", progress=None) -> Validation
     name : str
         One of :data:`BENCHMARKS`.
     mesh : {"coarse", "default", "fine"}
-    progress : callable, optional
-        Called with a short description of each stage as it starts (meshing, solving, coupling steps).
+    progress : core.progress.Progress, optional
+        Told of each stage as it starts: (stages finished, 0 as the number of stages is not known ahead,
+        a short description: meshing, solving, coupling steps).
 
     Returns
     -------
@@ -282,7 +286,8 @@ def run_benchmark(name: str, mesh: str = "default", progress=None) -> Validation
     """
     if name not in _RUNNERS:
         raise ValueError(f"unknown benchmark {name!r}; expected one of {', '.join(BENCHMARKS)}")
-    result = _RUNNERS[name](mesh, progress or (lambda stage: None))
+    stages = itertools.count()
+    result = _RUNNERS[name](mesh, lambda stage: report(progress, next(stages), 0, stage))
     if not all(math.isfinite(q.value) for q in result.quantities):
         raise RuntimeError(f"{name}: a computed quantity is not finite: {result.quantities}")
     return result

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core.progress import Progress, report
+
 RULES = ("product", "nearest", "critical", "all")
 """Benchmarked runs: each rule alone (``nearest`` without the critical-area state, which it does not need;
 product and critical get the state from the same pass) and ``all``: the three rules, the state and the
@@ -122,10 +124,11 @@ def plot_benchmark(rows: list[dict]):
 
 
 def run_benchmark(*, out_dir: str | os.PathLike = "bench-out/psi", max_cells: int = 1_000_000,
-                  repeats: int = 3) -> list[str]:
-    """Measure every rule at every size up to ``max_cells``; write CSV, PNG and JSON; return summary lines."""
-    from tqdm import tqdm
+                  repeats: int = 3, progress: Progress | None = None) -> list[str]:
+    """Measure every rule at every size up to ``max_cells``; write CSV, PNG and JSON; return summary lines.
 
+    ``progress`` (:class:`core.progress.Progress`) is told of every finished run (one size and rule).
+    """
     from core.atomicio import atomic_path, write_text_atomic
 
     out = Path(out_dir)
@@ -135,13 +138,15 @@ def run_benchmark(*, out_dir: str | os.PathLike = "bench-out/psi", max_cells: in
     runs = [(n, rule) for n in sizes for rule in RULES]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(__file__).resolve().parents[2]),
                                                       os.environ.get("PYTHONPATH", "")]))
-    for n, rule in tqdm(runs, desc="bench psi", unit="run", file=sys.stderr):
+    for k, (n, rule) in enumerate(runs):
+        report(progress, k, len(runs), f"{n} cells, {rule}")
         proc = subprocess.run([sys.executable, "-m", "cellmap.bench.psi", "--child", str(n), rule, str(repeats)],
                               capture_output=True, text=True, env=env)
         if proc.returncode != 0:
             raise RuntimeError(f"benchmark run n={n} rule={rule} failed: "
                                f"{(proc.stderr.strip().splitlines() or ['no output'])[-1]}")
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    report(progress, len(runs), len(runs), "done")
     lines = ["n_cells  rule      wall_s  cpu_s  peak_MB"]
     lines += [f"{r['n_cells']:>8d} {r['rule']:<9s} {r['wall_s_median']:7.3f} {r['cpu_s_median']:6.2f} "
               f"{r['peak_rss_mb']:8.0f}" for r in rows]
