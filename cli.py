@@ -99,7 +99,8 @@ def progress_bar(desc: str, unit: str, *, enabled: bool = True, leave: bool = Tr
 
 
 #: Library parameters that a command offers under a flag of another name.
-FLAG_OF_PARAMETER = {"pair_map_path": "pair_map", "ground_truth_path": "evaluate"}
+FLAG_OF_PARAMETER = {"pair_map_path": "pair_map", "ground_truth_path": "evaluate", "root": "cache_dir",
+                     "render_path": "render", "vtk_dir": "vtk"}
 
 
 def _in_flag_terms(message: str, exc: Exception, command_parser: argparse.ArgumentParser | None) -> str:
@@ -113,7 +114,8 @@ def _in_flag_terms(message: str, exc: Exception, command_parser: argparse.Argume
     for name in parameters:
         flag = flags.get(FLAG_OF_PARAMETER.get(name, name))
         if flag:
-            message = re.sub(rf"(?<![\w-]){re.escape(name)}(?![\w-])", flag, message)
+            # a word of its own, never part of a path or a name (a cache under /root stays /root)
+            message = re.sub(rf"(?<![\w\-/.$]){re.escape(name)}(?![\w\-/])", flag, message)
     return message
 
 
@@ -221,9 +223,9 @@ def _models_read_cells(path):
 
 
 def _run_psi(args) -> int:
+    import itertools
     import json
     from pathlib import Path
-    import itertools
 
     import numpy as np
     import pandas as pd
@@ -834,10 +836,11 @@ def _run_simulate(args) -> int:
     scene = _scene_from_args(args)
     if args.render and not Path(args.render).resolve().parent.is_dir():
         raise FileNotFoundError(f"--render folder does not exist: {Path(args.render).resolve().parent}")
-    result = simulate(scene, keep_fields=bool(args.vtk or args.render))
-    write_outputs(result, vtk_dir=args.vtk, render_path=args.render)
     from mpi4py import MPI
 
+    with progress_bar("simulate", "run", enabled=MPI.COMM_WORLD.rank == 0, leave=False) as progress:
+        result = simulate(scene, keep_fields=bool(args.vtk or args.render), progress=progress)
+    write_outputs(result, vtk_dir=args.vtk, render_path=args.render)
     if MPI.COMM_WORLD.rank == 0:
         result.pop("_solution", None)
         print(json.dumps(result, indent=2) if args.json else summary_table(result))

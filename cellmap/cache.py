@@ -28,13 +28,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from core.atomicio import current_umask, write_text_atomic
+from core.scene import ParameterError
 
 CACHE_ENV_VAR = "CELLMAP_CACHE_DIR"
 _SIGNIFICANT_DIGITS = 12
 
 
-class CacheError(ValueError):
-    """A cache entry or key that is not what it should be."""
+class CacheError(ParameterError):
+    """A cache folder, entry or key that is not what it should be (a folder's error names ``root``)."""
 
 
 def default_cache_dir() -> Path:
@@ -110,8 +111,8 @@ class ResultCache:
 
     def __init__(self, root: str | os.PathLike | None = None, *, report: Callable[[str], None] | None = None):
         if root is not None and str(root).strip() == "":
-            raise CacheError("the cache folder is an empty path; expected a folder (--cache-dir DIR or "
-                             f"${CACHE_ENV_VAR})")
+            raise CacheError(f"the cache folder is an empty path; expected a folder as root (or ${CACHE_ENV_VAR})",
+                             parameters=("root",))
         self.explicit = root is not None
         self.root = Path(root).expanduser() if root is not None else default_cache_dir()
         self.report = report or _report_on_stderr
@@ -132,7 +133,7 @@ class ResultCache:
         """
         root = self.root
         if root.exists() and not root.is_dir():
-            raise CacheError(f"the cache folder {root} is a file; expected a folder (--cache-dir DIR)")
+            raise CacheError(f"the cache folder {root} is a file; expected a folder as root", parameters=("root",))
         if not root.exists():
             if self.explicit and not root.parent.is_dir():
                 raise CacheError(f"the cache folder {root} does not exist and neither does its parent "
@@ -145,7 +146,7 @@ class ResultCache:
             fd, probe = tempfile.mkstemp(prefix=".cellmap-write-probe.", dir=root)
         except OSError as exc:
             raise CacheError(f"the cache folder {root} is not writable ({exc.strerror or exc}); give a "
-                             "writable one with --cache-dir") from None
+                             "writable one as root", parameters=("root",)) from None
         try:
             # an entry is a few kB: a probe of that size proves there is room for one
             _write_all(fd, b"\0" * _PROBE_BYTES)
@@ -153,7 +154,8 @@ class ResultCache:
         except OSError as exc:
             full = exc.errno in (errno.ENOSPC, errno.EDQUOT)
             raise CacheError(f"the cache folder {root} is {'full' if full else 'not writable'} "
-                             f"({exc.strerror or exc}); free space or give another with --cache-dir") from None
+                             f"({exc.strerror or exc}); free space or give another as root",
+                             parameters=("root",)) from None
         finally:
             os.close(fd)
             Path(probe).unlink(missing_ok=True)

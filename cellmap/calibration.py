@@ -41,7 +41,7 @@ import numpy as np
 
 from cellmap.cache import ResultCache
 from core.progress import Progress, report
-from core.scene import DEFAULT_INFLOW, Inflow, from_mapping
+from core.scene import DEFAULT_INFLOW, Inflow, ParameterError, from_mapping
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
 #: measurands or the meaning of a result field change (not when unrelated code does). Stokes 2: forces and
@@ -75,8 +75,8 @@ RUNG_ORDER = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-s
 MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp")
 
 
-class CalibrationError(ValueError):
-    """A calibration request that cannot be carried out as asked."""
+class CalibrationError(ParameterError):
+    """A calibration request that cannot be carried out as asked (naming the parameters in ``parameters``)."""
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -483,8 +483,8 @@ class PointRunner:
         self.spec, self.cache, self.workers, self.scheduler = spec, cache, max(1, int(workers)), scheduler
         self.mpi_processes = max(1, int(mpi_processes))
         self.progress = progress
-        self.computed: list[str] = []
         self.done = self.total = 0
+        self.computed: list[str] = []
         self.from_cache: list[str] = []
         self.duplicated: list[str] = []
         self.failed: dict[tuple[float, float], str] = {}
@@ -786,30 +786,36 @@ def plan_sweep(spec: CalibrationSpec, distances_um: Sequence[float] | None,
     else:
         distances = sorted(float(d) for d in distances_um)
         if not distances:
-            raise CalibrationError("no distances given; expected at least two, e.g. --distances-um 21,30")
+            raise CalibrationError("distances_um is empty; expected at least two distances (µm)",
+                                   parameters=("distances_um",))
         if not all(math.isfinite(d) for d in distances):
-            raise CalibrationError(f"distances must be finite numbers in µm, got {distances}")
+            raise CalibrationError(f"distances_um must be finite numbers in µm, got {distances}",
+                                   parameters=("distances_um",))
         repeated = sorted({d for d in distances if distances.count(d) > 1})
         if repeated:
-            raise CalibrationError(f"distance {repeated[0]:g} µm is listed twice; expected distinct distances")
+            raise CalibrationError(f"distances_um lists {repeated[0]:g} µm twice; expected distinct distances",
+                                   parameters=("distances_um",))
         if distances[0] < d_min - 1e-9:
-            raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
-                                   f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
+            raise CalibrationError(f"distance {distances[0]:g} µm of distances_um is closer than the sweep allows "
+                                   f"for {spec.shape} cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)",
+                                   parameters=("distances_um",))
     if spec.dim == 2:
         if angles_deg is not None and sorted(set(float(a) for a in angles_deg)) != [0.0, 180.0]:
-            raise CalibrationError("a 2D calibration is the x–z section: its angles are 0° and 180° only")
+            raise CalibrationError("a 2D calibration is the x–z section: its angles_deg are 0° and 180° only",
+                                   parameters=("angles_deg",))
         sim_angles, refine = [0.0], False
     elif angles_deg is not None:
         wanted = sorted(set(float(a) for a in angles_deg))
         if wanted[0] != 0.0 or wanted[-1] != 180.0 or any(not 0 <= a <= 180 for a in wanted):
-            raise CalibrationError(f"3D map angles must lie in [0, 180] and include 0 and 180, got {wanted}")
+            raise CalibrationError(f"angles_deg of a 3D map must lie in [0, 180] and include 0 and 180, got {wanted}",
+                                   parameters=("angles_deg",))
         sim_angles, refine = sorted({min(a, 180.0 - a) for a in wanted}), False
     else:
         sim_angles, refine = [0.0, 90.0], True
     fits = [d for d in distances if all(d <= spec.max_distance_um(a) + 1e-9 for a in sim_angles)]
     if len(fits) < 2:
-        raise CalibrationError(f"fewer than two of the distances fit the 200 µm flow box for {spec.shape} cells "
-                               f"(largest {spec.max_distance_um(0):g} µm)")
+        raise CalibrationError(f"fewer than two of distances_um fit the 200 µm flow box for {spec.shape} cells "
+                               f"(largest {spec.max_distance_um(0):g} µm)", parameters=("distances_um",))
     return SweepPlan(tuple(fits), tuple(sim_angles), refine)
 
 
@@ -994,7 +1000,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     from models.pair_map import PairMap
 
     if not 0 < tolerance < 0.5:
-        raise CalibrationError(f"tolerance must lie in (0, 0.5), got {tolerance}")
+        raise CalibrationError(f"tolerance must lie in (0, 0.5), got {tolerance}", parameters=("tolerance",))
     say = log or (lambda line: None)
     cache = cache or ResultCache()
     workers = workers or (os.cpu_count() or 1)
@@ -1045,28 +1051,35 @@ def check_options(*, dim: int, mesh: str | None, fidelity: str, tolerance: float
                   distances_um: Sequence[float] | None = None) -> None:
     """Check calibration options before any work (also where a calibration may only be needed later).
 
-    One :class:`CalibrationError` naming the option, what it was and what is expected.
+    One :class:`CalibrationError` naming the parameter (in the message and in ``parameters``), what it was
+    and what is expected.
     """
     from core.scene import MESH_LEVELS, Fidelity, ProblemError
 
     if mesh is not None and mesh not in MESH_LEVELS[dim]:
-        raise CalibrationError(f"--mesh {mesh!r} is not a mesh level; expected one of {', '.join(MESH_LEVELS[dim])}")
+        raise CalibrationError(f"mesh {mesh!r} is not a level; expected one of {', '.join(MESH_LEVELS[dim])}",
+                               parameters=("mesh",))
     if fidelity != "auto":
         try:
             Fidelity.parse(fidelity)
         except ProblemError as exc:
-            raise CalibrationError(f"--fidelity {fidelity!r}: {exc}; or auto") from None
+            why = str(exc).removeprefix("fidelity ")  # "fidelity must read ...": the parameter is named once
+            raise CalibrationError(f"fidelity {fidelity!r}: {why}; or auto", parameters=("fidelity",)) from None
     if not (isinstance(tolerance, (int, float)) and 0 < tolerance < 0.5):
-        raise CalibrationError(f"--tolerance must lie in (0, 0.5) (an allowed error of psi), got {tolerance!r}")
+        raise CalibrationError(f"tolerance must lie in (0, 0.5) (an allowed error of psi), got {tolerance!r}",
+                               parameters=("tolerance",))
     if distances_um is not None:
+        D = ("distances_um",)
         values = [float(d) for d in distances_um]
         if len(values) < 2:
-            raise CalibrationError(f"--distances-um needs at least two distances, got {values}")
+            raise CalibrationError(f"distances_um needs at least two distances, got {values}", parameters=D)
         if not all(math.isfinite(d) and d > 0 for d in values):
-            raise CalibrationError(f"--distances-um must be positive finite distances in µm, got {values}")
+            raise CalibrationError(f"distances_um must be positive finite distances in µm, got {values}",
+                                   parameters=D)
         repeated = sorted({d for d in values if values.count(d) > 1})
         if repeated:
-            raise CalibrationError(f"--distances-um lists {repeated[0]:g} µm twice; expected distinct distances")
+            raise CalibrationError(f"distances_um lists {repeated[0]:g} µm twice; expected distinct distances",
+                                   parameters=D)
 
 
 def _failure_text(failed: Mapping[tuple[float, float], str]) -> str:

@@ -84,7 +84,7 @@ def choose_rung(spec: CalibrationSpec, *, tolerance: float = 0.01, requested: st
     load = scene_load(spec)
     if requested != "auto":
         rung = Fidelity.parse(requested).name
-        return {"rung": rung, "why": f"asked for with --fidelity {requested}", "estimated_error": None,
+        return {"rung": rung, "why": f"asked for as fidelity {requested}", "estimated_error": None,
                 "load": load, "table": None}
     rows = table if table is not None else read_error_table()
     rows = [r for r in rows if int(r["dim"]) == spec.dim] or rows  # a 3D scene falls back on the 2D table

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from core.progress import Progress, report
+from core.scene import ParameterError
 from fsi.geometry import CellMesh, Tag, build_cell_mesh
 from fsi.problem import Cell, Scene
 
@@ -423,7 +424,8 @@ def write_outputs(result: dict[str, Any], *, vtk_dir=None, render_path=None) -> 
         from pathlib import Path
 
         if solution.cell_mesh.mesh.comm.size > 1:
-            raise ValueError("--render runs in one process (pyvista sees only the local part); use --vtk")
+            raise ParameterError("render_path works in one process (pyvista sees only the local part); use vtk_dir",
+                                 parameters=("render_path", "vtk_dir"))
         if not Path(render_path).parent.exists():
             raise FileNotFoundError(f"output folder does not exist: {Path(render_path).parent}")
     if vtk_dir:

@@ -40,3 +40,37 @@ def test_unknown_subcommand_is_one_line_usage_error():
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1
     assert "invalid choice" in proc.stderr
+
+
+def _command_parser(name):
+    return next(child for path, _, child in SUBCOMMANDS if path == (name,))
+
+
+def test_library_errors_name_parameters_and_the_cli_says_them_as_flags():
+    from cellmap.cache import CacheError, ResultCache
+    from cellmap.calibration import CalibrationError, check_options
+    from core.scene import ParameterError, shape_from_arguments
+
+    calibrate = _command_parser("calibrate")
+    cases = [(lambda: check_options(dim=2, mesh="bogus", fidelity="auto", tolerance=0.01), CalibrationError,
+              "--mesh 'bogus' is not a level"),
+             (lambda: check_options(dim=2, mesh=None, fidelity="auto", tolerance=0.01, distances_um=[21.0, 21.0]),
+              CalibrationError, "--distances-um lists 21 µm twice"),
+             (lambda: ResultCache(""), CacheError, "expected a folder as --cache-dir (or $CELLMAP_CACHE_DIR)")]
+    for call, kind, said in cases:
+        with pytest.raises(kind) as caught:
+            call()
+        assert "--" not in str(caught.value), "a library message names no flag"
+        assert said in cli._in_flag_terms(str(caught.value), caught.value, calibrate)
+    with pytest.raises(ParameterError) as caught:
+        shape_from_arguments("custom", cell_height_um=3.0)
+    assert cli._in_flag_terms(str(caught.value), caught.value, _command_parser("simulate")) == (
+        "--shape custom needs --cell-footprint-radius-um and --cell-height-um")
+
+
+def test_a_parameter_name_inside_a_path_is_left_alone():
+    from cellmap.cache import CacheError
+
+    exc = CacheError("the cache folder /root/cache/root.d is a file; expected a folder as root", parameters=("root",))
+    assert cli._in_flag_terms(str(exc), exc, _command_parser("calibrate")) == (
+        "the cache folder /root/cache/root.d is a file; expected a folder as --cache-dir")
