@@ -1167,12 +1167,35 @@ def signal_received() -> str | None:
     return _SIGNALS_RECEIVED[-1] if _SIGNALS_RECEIVED else None
 
 
+#: Seconds after which a signal that arrived inside a finalizer is raised again (see :func:`_on_signal`).
+_RETRY_S = 0.05
+
+
 def _on_signal(signum, frame) -> None:
+    """Raise the signal as an exception in the main thread, but never inside a ``__del__``.
+
+    Python ignores (prints and drops) an exception raised in a finalizer: a Ctrl-C that lands while PETSc objects
+    are collected would be lost and the command run on. Such a signal is kept and raised again from a short
+    timer (SIGALRM) once the finalizer has returned.
+    """
     import signal
 
-    name = signal.Signals(signum).name
-    _SIGNALS_RECEIVED.append(name)
+    name = signal.Signals(signum).name if signum != signal.SIGALRM else _SIGNALS_RECEIVED[-1]
+    if signum != signal.SIGALRM:
+        _SIGNALS_RECEIVED.append(name)
+    if _in_finalizer(frame):
+        signal.signal(signal.SIGALRM, _on_signal)
+        signal.setitimer(signal.ITIMER_REAL, _RETRY_S)
+        return
     raise Terminated() if name == "SIGTERM" else KeyboardInterrupt()
+
+
+def _in_finalizer(frame) -> bool:
+    while frame is not None:
+        if frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
 
 
 def _end_cleanly_on_signals():
@@ -1197,6 +1220,9 @@ def _restore_signals(previous) -> None:
 
     for sig, handler in (previous or {}).items():
         signal.signal(sig, handler)
+    if previous and signal.getsignal(signal.SIGALRM) is _on_signal:  # a retry of a signal kept in a finalizer
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
 
 
 def _interrupted(terminated: bool) -> int:

@@ -250,3 +250,30 @@ def test_an_interrupt_wrapped_by_a_c_callback_still_reads_as_an_interrupt(tmp_pa
     assert cli.main(["cache", "list", "--cache-dir", str(tmp_path)]) == code
     assert capsys.readouterr().err.strip().splitlines() == [line]
     assert signal.getsignal(signal.SIGTERM) is not cli._on_signal  # handlers restored after the command
+
+
+@pytest.mark.parametrize("sig, code, line", [(signal.SIGTERM, 143, "cellmap: terminated"),
+                                             (signal.SIGINT, 130, "cellmap: interrupted")])
+def test_an_interrupt_that_lands_in_a_finalizer_is_not_lost(tmp_path, capsys, monkeypatch, sig, code, line):
+    """Python drops an exception raised inside __del__ (PETSc objects collected mid-solve): the signal is kept
+    and raised again once the finalizer has returned, so the command still ends as interrupted, at once."""
+    import cli
+    from cellmap.cache import ResultCache as Cache
+
+    class Finalized:
+        def __del__(self):
+            os.kill(os.getpid(), sig)
+            time.sleep(0.01)  # the handler runs here, inside the finalizer
+
+    def entries_collecting_garbage(self):
+        obj = Finalized()
+        del obj
+        time.sleep(5)  # the kept signal is raised here, from its retry timer
+        yield from ()
+
+    monkeypatch.setattr(Cache, "entries", entries_collecting_garbage)
+    started = time.monotonic()
+    assert cli.main(["cache", "list", "--cache-dir", str(tmp_path)]) == code
+    assert time.monotonic() - started < 4
+    assert capsys.readouterr().err.strip().splitlines() == [line]
+    assert signal.getsignal(signal.SIGALRM) is not cli._on_signal
