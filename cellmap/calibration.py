@@ -40,6 +40,8 @@ from typing import Any
 import numpy as np
 
 from cellmap.cache import ResultCache
+from core.progress import Progress, report
+from core.scene import DEFAULT_INFLOW, Inflow, ParameterError, from_mapping
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
 #: measurands or the meaning of a result field change (not when unrelated code does). Stokes 2: forces and
@@ -76,8 +78,8 @@ RUNG_ORDER = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-s
 MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp", "psi_wall_shear_stress")
 
 
-class CalibrationError(ValueError):
-    """A calibration request that cannot be carried out as asked."""
+class CalibrationError(ParameterError):
+    """A calibration request that cannot be carried out as asked (naming the parameters in ``parameters``)."""
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -95,39 +97,61 @@ class CalibrationSpec:
     shape : str
         A shape preset of :func:`core.scene.shape_preset`.
     young_pa : float
-    inflow_given : {"mean", "at-height", "wall-shear-stress"}
-    inflow_value : float
-        m/s for the velocities, Pa for the wall shear stress.
-    inflow_height_um : float or None
-        Only for ``"at-height"``.
+    inflow : core.scene.Inflow
+        The load as given (default :data:`core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm).
     fidelity : str
         A rung name ``FLOW/SOLID/COUPLING`` (see :class:`core.scene.Fidelity`).
     mesh : str
         A mesh level name of :data:`core.scene.MESH_LEVELS`.
     poisson_ratio : float
+
+    Examples
+    --------
+    >>> from core.scene import Inflow
+    >>> spec = CalibrationSpec(dim=2, inflow=Inflow("mean", 0.05))
+    >>> CalibrationSpec.from_dict(spec.to_dict()) == spec
+    True
+    >>> CalibrationSpec.from_dict({"dim": 2, "inflow_given": "mean", "inflow_value": 0.05,
+    ...                            "inflow_height_um": None}) == spec  # the layout of older records
+    True
     """
 
     dim: int
     shape: str = "hemisphere"
     young_pa: float = 10e3
-    inflow_given: str = "at-height"
-    inflow_value: float = 0.2
-    inflow_height_um: float | None = 10.0
+    inflow: Inflow = DEFAULT_INFLOW
     fidelity: str = "navier-stokes/linear/one-way"
     mesh: str = "default"
     poisson_ratio: float = 0.49
 
     def __post_init__(self) -> None:
-        from core.scene import Fidelity, Inflow, MeshLevel, shape_preset
+        from core.scene import Fidelity, MeshLevel, shape_preset
 
         if self.dim not in (2, 3):
             raise CalibrationError(f"dim must be 2 or 3, got {self.dim!r}")
+        if not isinstance(self.inflow, Inflow):
+            raise CalibrationError(f"inflow must be a core.scene.Inflow, got {type(self.inflow).__name__}")
         object.__setattr__(self, "fidelity", Fidelity.parse(self.fidelity).name)
         object.__setattr__(self, "shape", shape_preset(self.shape).name)
-        Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
         MeshLevel.named(self.mesh, self.dim)
         if not (math.isfinite(self.young_pa) and self.young_pa > 0):
             raise CalibrationError(f"young_pa must be > 0, got {self.young_pa!r}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> CalibrationSpec:
+        """The spec of :meth:`to_dict`, or of the flat layout older records hold (``inflow_given``,
+        ``inflow_value``, ``inflow_height_um``: the embedded maps' records)."""
+        fields = dict(data)
+        if "inflow_given" in fields:
+            fields["inflow"] = {"given": fields.pop("inflow_given"), "value": fields.pop("inflow_value"),
+                                "height_um": fields.pop("inflow_height_um", None)}
+        if isinstance(fields.get("inflow"), Mapping):
+            fields["inflow"] = Inflow.from_dict(fields["inflow"])
+        return from_mapping(cls, fields)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON types, ``inflow`` as a mapping; :meth:`from_dict` reads it back."""
+        return dataclasses.asdict(self)
 
     # the physical problem -----------------------------------------------------------------------
 
@@ -135,11 +159,6 @@ class CalibrationSpec:
         from core.scene import shape_preset
 
         return shape_preset(self.shape)
-
-    def inflow(self):
-        from core.scene import Inflow
-
-        return Inflow(self.inflow_given, self.inflow_value, self.inflow_height_um)
 
     def flow_box(self):
         """The flow box of every point's scene (the default :class:`core.scene.FlowBox`)."""
@@ -154,13 +173,13 @@ class CalibrationSpec:
         return Fluid()
 
     def velocity_mean_m_s(self) -> float:
-        return self.inflow().mean_velocity_m_s(self.flow_box(), self.fluid())
+        return self.inflow.mean_velocity_m_s(self.flow_box(), self.fluid())
 
     def flow_record(self) -> dict[str, Any]:
         """The flow as given and converted (SI, units in the keys)."""
         from core.scene import flow_record
 
-        return flow_record(self.inflow(), self.flow_box(), self.fluid(), cell_height_um=self.cell_shape().height_um)
+        return flow_record(self.inflow, self.flow_box(), self.fluid(), cell_height_um=self.cell_shape().height_um)
 
     def min_distance_um(self) -> float:
         """Closest centre distance of the sweep: footprints :data:`CLOSEST_GAP_UM` apart."""
@@ -177,9 +196,9 @@ class CalibrationSpec:
             limits.append((box.width_um - 2 * (r + 5.0)) / abs(math.sin(a)))
         return min(limits)
 
-    def scene(self, d_um: float, alpha_sim_deg: float, *, load_scale: float = 1.0):
+    def scene(self, d_um: float, alpha_sim_deg: float):
         """The pair scene: observed cell at (0, 0), neighbour at d along α_sim (box-centred)."""
-        from core.scene import Fidelity, Inflow, Material, MeshLevel
+        from core.scene import Fidelity, Material, MeshLevel
         from fsi.problem import Cell, Scene  # pure Python
 
         shape = self.cell_shape()
@@ -189,7 +208,7 @@ class CalibrationSpec:
         ny = 0.0 if self.dim == 2 or alpha_sim_deg in (0.0, 180.0) else d_um * math.sin(a)
         cells = (Cell(0.0, 0.0, shape), Cell(nx, ny, shape)) if d_um > 0 else (Cell(0.0, 0.0, shape),)
         invariance = load_invariance(self.fidelity)
-        inflow = self.inflow()
+        inflow = self.inflow
         if invariance["velocity"]:
             inflow = Inflow("mean", REFERENCE_VELOCITY_MEAN_M_S)
         young = REFERENCE_YOUNG_PA if invariance["young"] else self.young_pa
@@ -224,9 +243,6 @@ class CalibrationSpec:
         else:
             params["young_pa"] = scene.material.young_pa
         return params
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
 
 def load_invariance(fidelity: str) -> dict[str, Any]:
@@ -295,14 +311,14 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
     started = time.perf_counter()
     shift_um = 0.0
     try:
-        result = simulate(scene, progress=False)
+        result = simulate(scene)
     except IndexError:
         # gmsh's OCC intersection of a cell body with its bounding box fails at a few exact positions
         # (e.g. a 3D cell centred at y = 87 µm): the same pair 0.01 µm aside meshes, and ψ cannot tell
         shift_um = 0.01
         placed = scene.placed_cells()
         scene = dataclasses.replace(scene, origin_um=(placed[0].x_um + shift_um, placed[0].y_um + shift_um))
-        result = simulate(scene, progress=False)
+        result = simulate(scene)
     finally:
         _restore_python_sigterm()
     cells = result["cells"]
@@ -358,7 +374,7 @@ def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: floa
 
 
 def _compute_point(spec_dict, d_um, alpha_sim_deg, cache_root, mpi_processes):
-    spec = CalibrationSpec(**spec_dict)
+    spec = CalibrationSpec.from_dict(spec_dict)
     cache = ResultCache(cache_root)
     params = spec.point_parameters(d_um, alpha_sim_deg)
     schema = physics_schema_version(spec.fidelity)
@@ -422,7 +438,7 @@ def _mpi_point_main(argv: Sequence[str]) -> int:
     try:
         from mpi4py import MPI
 
-        spec = CalibrationSpec(**json.loads(spec_json))
+        spec = CalibrationSpec.from_dict(json.loads(spec_json))
         d_um, alpha_sim_deg = float(d_text), float(alpha_text)
         result = solve_point(spec, d_um, alpha_sim_deg)
         result["mpi_processes"] = MPI.COMM_WORLD.size
@@ -459,16 +475,18 @@ class PointRunner:
         Local processes (1: in this process).
     scheduler : str, optional
         Address of a Dask distributed scheduler (``tcp://host:8786``); overrides ``workers``.
-    progress : tqdm bar or None
+    progress : core.progress.Progress, optional
+        Told of every finished point (done, total points asked for so far, ``"point"``).
     mpi_processes : int
         MPI ranks per point (> 1: every point is solved under ``mpiexec -n``).
     """
 
     def __init__(self, spec: CalibrationSpec, cache: ResultCache, *, workers: int = 1,
-                 scheduler: str | None = None, progress=None, mpi_processes: int = 1):
+                 scheduler: str | None = None, progress: Progress | None = None, mpi_processes: int = 1):
         self.spec, self.cache, self.workers, self.scheduler = spec, cache, max(1, int(workers)), scheduler
         self.mpi_processes = max(1, int(mpi_processes))
         self.progress = progress
+        self.done = self.total = 0
         self.computed: list[str] = []
         self.from_cache: list[str] = []
         self.duplicated: list[str] = []
@@ -496,6 +514,8 @@ class PointRunner:
         """
         results: dict[tuple[float, float], dict] = {}
         missing = []
+        self.total += len(points)  # the total grows with every batch the sweep asks for
+        report(self.progress, self.done, self.total, "point")
         for d, a in points:
             params = self.spec.point_parameters(d, a)
             entry = self.cache.get(params, schema_version=physics_schema_version(self.spec.fidelity))
@@ -523,8 +543,8 @@ class PointRunner:
         return results
 
     def _tick(self) -> None:
-        if self.progress is not None:
-            self.progress.update(1)
+        self.done += 1
+        report(self.progress, self.done, self.total, "point")
 
     def _compute(self, missing: list[tuple[float, float]]) -> Iterable[tuple[tuple[float, float], dict]]:
         if not missing:
@@ -560,19 +580,15 @@ def _pool_worker_init(parent_pid: int) -> None:
     """Start of a pool worker: it leaves Ctrl-C to the parent and never outlives it.
 
     SIGINT is ignored (the terminal sends it to every process of the group; the parent ends the workers
-    itself, so no worker prints a traceback), and tqdm gets a thread lock (below). The worker ends when its parent does, even by SIGKILL:
-    ``PR_SET_PDEATHSIG`` on Linux, and everywhere a watchdog thread that notices the parent is gone.
+    itself, so no worker prints a traceback). The worker ends when its parent does, even by SIGKILL:
+    ``PR_SET_PDEATHSIG`` on Linux, and everywhere a watchdog thread that notices the parent is gone. A
+    worker draws no progress bar (only the front end does), so it never makes tqdm's multiprocessing lock,
+    whose semaphore a killed worker could not unregister.
     """
     import signal
     import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # tqdm's default lock is a multiprocessing semaphore registered with the parent's resource tracker; a
-    # worker ended by its parent cannot unregister it, and the tracker then warns of a "leaked semaphore".
-    # A worker draws no bar: a thread lock will do.
-    from tqdm import tqdm
-
-    tqdm.set_lock(threading.RLock())
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -722,11 +738,246 @@ def _leave_one_out_error_d(distances: np.ndarray, psi: np.ndarray) -> float:
     return worst
 
 
+@dataclasses.dataclass(frozen=True)
+class SweepPlan:
+    """Where a sweep may go: the distances in visiting order and the simulated angles to start from."""
+
+    distances_um: tuple[float, ...]
+    sim_angles_deg: tuple[float, ...]
+    refine_alpha: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class DistanceSweep:
+    """The outward walk in d: the solved points, the distances with data at every angle, whether ψ reached 1."""
+
+    points: Mapping[tuple[float, float], dict]
+    distances_um: tuple[float, ...]
+    reached_one: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class AngleRefinement:
+    """The α bisection: all solved points, the distances and simulated angles of the map, one record per step."""
+
+    points: Mapping[tuple[float, float], dict]
+    distances_um: tuple[float, ...]
+    sim_angles_deg: tuple[float, ...]
+    history: tuple[dict[str, Any], ...]
+
+    @property
+    def max_midpoint_error(self) -> float | None:
+        return self.history[-1]["max_midpoint_error"] if self.history else None
+
+
+@dataclasses.dataclass(frozen=True)
+class MapGrids:
+    """ψ grids per kept measurand over (distance, map angle), and the measurands left out with the reason."""
+
+    angles_deg: np.ndarray
+    psi: dict[str, np.ndarray]
+    mirror_mismatch_90deg: float
+    unresolved: dict[str, float]
+    dropped: tuple[str, ...]
+    psi_reaches_one: tuple[bool, ...]
+
+
+def plan_sweep(spec: CalibrationSpec, distances_um: Sequence[float] | None,
+               angles_deg: Sequence[float] | None) -> SweepPlan:
+    """Check the requested distances and angles against the spec; the distances that fit the flow box."""
+    d_min = spec.min_distance_um()
+    if distances_um is None:
+        distances = default_distances_um(spec)
+    else:
+        distances = sorted(float(d) for d in distances_um)
+        if not distances:
+            raise CalibrationError("distances_um is empty; expected at least two distances (µm)",
+                                   parameters=("distances_um",))
+        if not all(math.isfinite(d) for d in distances):
+            raise CalibrationError(f"distances_um must be finite numbers in µm, got {distances}",
+                                   parameters=("distances_um",))
+        repeated = sorted({d for d in distances if distances.count(d) > 1})
+        if repeated:
+            raise CalibrationError(f"distances_um lists {repeated[0]:g} µm twice; expected distinct distances",
+                                   parameters=("distances_um",))
+        if distances[0] < d_min - 1e-9:
+            raise CalibrationError(f"distance {distances[0]:g} µm of distances_um is closer than the sweep allows "
+                                   f"for {spec.shape} cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)",
+                                   parameters=("distances_um",))
+    if spec.dim == 2:
+        if angles_deg is not None and sorted(set(float(a) for a in angles_deg)) != [0.0, 180.0]:
+            raise CalibrationError("a 2D calibration is the x–z section: its angles_deg are 0° and 180° only",
+                                   parameters=("angles_deg",))
+        sim_angles, refine = [0.0], False
+    elif angles_deg is not None:
+        wanted = sorted(set(float(a) for a in angles_deg))
+        if wanted[0] != 0.0 or wanted[-1] != 180.0 or any(not 0 <= a <= 180 for a in wanted):
+            raise CalibrationError(f"angles_deg of a 3D map must lie in [0, 180] and include 0 and 180, got {wanted}",
+                                   parameters=("angles_deg",))
+        sim_angles, refine = sorted({min(a, 180.0 - a) for a in wanted}), False
+    else:
+        sim_angles, refine = [0.0, 90.0], True
+    fits = [d for d in distances if all(d <= spec.max_distance_um(a) + 1e-9 for a in sim_angles)]
+    if len(fits) < 2:
+        raise CalibrationError(f"fewer than two of distances_um fit the 200 µm flow box for {spec.shape} cells "
+                               f"(largest {spec.max_distance_um(0):g} µm)", parameters=("distances_um",))
+    return SweepPlan(tuple(fits), tuple(sim_angles), refine)
+
+
+def isolated_reference(runner: PointRunner) -> dict:
+    """The solved isolated-cell point (d = 0): without it no pair point can be normalised."""
+    point = runner.run([(0.0, 0.0)]).get((0.0, 0.0))
+    if point is None:
+        raise CalibrationError(f"the isolated-cell reference run failed, so no pair point can be "
+                               f"normalised: {runner.failed[(0.0, 0.0)]}")
+    return point
+
+
+def sweep_distances(runner: PointRunner, plan: SweepPlan, *, tolerance: float, batch: int) -> DistanceSweep:
+    """Walk outwards in d, ``batch`` distances at a time at the plan's angles, until ψ_Mis has been within
+    ``tolerance`` of 1 at every angle at two consecutive distances (and at least three have data)."""
+    distances, sim_angles = plan.distances_um, plan.sim_angles_deg
+    points: dict[tuple[float, float], dict] = {}
+    used: list[float] = []
+    streak = 0
+
+    def done() -> bool:
+        return streak >= 2 and len(used) >= 3
+
+    k = 0
+    while k < len(distances) and not done():
+        chunk = distances[k:k + batch]
+        points.update(runner.run([(d, a) for d in chunk for a in sim_angles]))
+        for d in chunk:
+            if any((d, a) in runner.failed for a in sim_angles):
+                streak = 0  # no data here: the walk goes on outwards
+                continue
+            used.append(d)
+            _, grids, _ = _psi_grid(points, [d], sim_angles)
+            streak = streak + 1 if bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance)) else 0
+            if done():
+                break
+        k += len(chunk)
+    if len(used) < 2:
+        raise CalibrationError(f"fewer than two distances have data ({len(runner.failed)} points failed; "
+                               f"first: {_failure_text(runner.failed)})")
+    return DistanceSweep(points, tuple(used), streak >= 2)
+
+
+def refine_angles(runner: PointRunner, sweep: DistanceSweep, plan: SweepPlan, *, tolerance: float,
+                  say: Callable[[str], None]) -> AngleRefinement:
+    """Bisect every α interval while the map of the coarser angles mispredicts the new midpoints by more than
+    ``tolerance``, down to :data:`MIN_ALPHA_STEP_DEG` (only when the plan refines; else the sweep as it is)."""
+    from models.pair_map import PairMap
+
+    points, used, sim_angles = dict(sweep.points), list(sweep.distances_um), list(plan.sim_angles_deg)
+    history: list[dict[str, Any]] = []
+    while plan.refine_alpha:
+        angles, grids, _ = _psi_grid(points, used, sim_angles)
+        step = float(np.min(np.diff(angles)))
+        if step / 2 < MIN_ALPHA_STEP_DEG - 1e-9:
+            break
+        coarse = PairMap(d_um=np.array(used), alpha_deg=angles, psi={"psi_mis": grids["psi_mis"]},
+                         produced_by="refinement", psi_reaches_one=False)
+        new_sim = sorted({a + step / 2 for a in sim_angles if a + step / 2 <= 90.0 + 1e-9})
+        new_sim = [a for a in new_sim if a not in sim_angles]
+        points.update(runner.run([(d, a) for d in used for a in new_sim]))
+        sim_angles = sorted(sim_angles + new_sim)
+        used = [d for d in used if all((d, a) in points for a in sim_angles)]  # drop failed rows
+        if len(used) < 2:
+            raise CalibrationError(f"fewer than two distances have data at every angle "
+                                   f"({_failure_text(runner.failed)})")
+        angles_new, grids_new, _ = _psi_grid(points, used, sim_angles)
+        mids = [a for a in angles_new if a not in angles]
+        cols = [list(angles_new).index(a) for a in mids]
+        pred = coarse(np.repeat(used, len(mids)), np.tile(mids, len(used)))
+        err = float(np.max(np.abs(pred.reshape(len(used), len(mids)) - grids_new["psi_mis"][:, cols])))
+        history.append({"step_deg": step, "new_angles_deg": mids, "max_midpoint_error": err})
+        say(f"alpha step {step:g}° -> {step / 2:g}°: midpoints mispredicted by up to {err:.3g}")
+        if err <= tolerance:
+            break
+    return AngleRefinement(points, tuple(used), tuple(sim_angles), tuple(history))
+
+
+def map_grids(points: Mapping[tuple[float, float], dict], distances_um: Sequence[float],
+              sim_angles_deg: Sequence[float], *, dim: int, tolerance: float) -> MapGrids:
+    """The map's ψ grids, without the measurands the mesh does not resolve or that change sign."""
+    angles, grids, mirror = _psi_grid(points, distances_um, sim_angles_deg)
+    unresolved = _unresolved_point_measurands(grids, dim, tolerance)
+    for m in unresolved:
+        del grids[m]
+    reach = tuple(bool(abs(grids["psi_mis"][-1, j] - 1.0) <= min(tolerance, 0.02)
+                       and all(abs(grids[m][-1, j] - 1.0) <= 0.02 or not grids[m][-1, j] > 0 for m in grids))
+                  for j in range(len(angles)))
+    dropped = tuple(m for m in grids if m != "psi_mis" and not np.all(np.isfinite(grids[m]) & (grids[m] > 0)))
+    for m in dropped:  # a stress that changes sign between the runs has no meaningful ratio
+        del grids[m]
+    return MapGrids(angles, grids, mirror, unresolved, dropped, reach)
+
+
+def isolated_values(spec: CalibrationSpec, isolated_point: Mapping[str, Any]) -> dict[str, float]:
+    """The isolated cell's measurands at the spec's load and stiffness, and its mean von Mises stress (Pa).
+
+    A load- or E-invariant point was solved at the reference load or E: its stresses are linear in the load
+    and its displacement inversely proportional to E, so they are scaled to the spec's.
+    """
+    invariance = load_invariance(spec.fidelity)
+    isolated = dict(isolated_point["isolated"])
+    scale_v = spec.velocity_mean_m_s() / isolated_point["load"]["velocity_mean_m_s"]
+    if invariance["velocity"]:  # stresses linear in the load: scale the reference run to this flow
+        for key in ("mises_surface_integral", "sigma_zz_ap_pa", "sigma_zz_bp_pa", "wall_shear_stress_mean_pa",
+                    "displacement_max_m"):
+            isolated[key] *= scale_v
+    if invariance["young"]:
+        isolated["displacement_max_m"] *= isolated_point["load"]["young_pa"] / spec.young_pa
+    measure = wetted_measure_um(spec.cell_shape(), spec.dim)
+    isolated["mises_mean_pa"] = isolated["mises_surface_integral"] / (measure * 1e-6 ** (spec.dim - 1))
+    isolated["wetted_measure_um" + ("2" if spec.dim == 3 else "")] = measure
+    return isolated
+
+
+def _map_notes(spec: CalibrationSpec, grids: MapGrids, *, num_distances: int, loo: float | None,
+               alpha_err: float | None, tolerance: float, failed: Sequence[Mapping[str, Any]]) -> str:
+    """The map's notes: its size, its interpolation error estimates, and what it lacks and why."""
+    notes = (f"cellmap calibrate: {num_distances} distances x {len(grids.angles_deg)} angles; interpolation error "
+             f"estimate: leave-one-out in d {loo if loo is None else round(loo, 4)}, alpha midpoints "
+             f"{alpha_err if alpha_err is None else round(alpha_err, 4)}; tolerance {tolerance}")
+    why = load_invariance(spec.fidelity)["why"]
+    if why:
+        notes += "; " + why
+    if failed:
+        notes += ("; NO DATA at " + ", ".join(f"d = {f['d_um']:g} um, alpha_sim {f['alpha_sim_deg']:g} deg "
+                                              f"({f['reason']})" for f in failed)
+                  + ": the solver failed there, those distances are not nodes (interpolated across, or outside "
+                    "the map when at its ends)")
+    if grids.unresolved:
+        notes += (f"; left out {', '.join(grids.unresolved)}: at the largest distance, where psi_Mis is within the "
+                  f"tolerance of 1, they still deviate from 1 by up to "
+                  f"{max(grids.unresolved.values()):.3g} (sigma_zz 1 nm above the contact line is a singular point "
+                  "value: its ratio is mesh noise, not physics)")
+    if grids.dropped:
+        notes += f"; left out {', '.join(grids.dropped)} (not positive everywhere)"
+    return notes
+
+
+def _runner_record(runner: PointRunner) -> dict[str, Any]:
+    """What the point runner did: computed, cached, duplicated and failed points, solver time, point keys."""
+    failed = [{"d_um": d, "alpha_sim_deg": a, "reason": why} for (d, a), why in sorted(runner.failed.items())]
+    return {"computed": len(runner.computed), "from_cache": len(runner.from_cache),
+            "duplicated": len(runner.duplicated), "failed_points": failed,
+            "computed_keys": list(runner.computed),
+            "solver_wall_time_s_per_point": (float(np.median(runner.wall_times_s)) if runner.wall_times_s else None),
+            "point_keys": {f"{d:g},{a:g}": key for (d, a), key in sorted(runner.keys.items())}}
+
+
 def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = None,
               angles_deg: Sequence[float] | None = None, tolerance: float = 0.01, workers: int | None = None,
-              scheduler: str | None = None, cache: ResultCache | None = None, progress: bool = True,
+              scheduler: str | None = None, cache: ResultCache | None = None, progress: Progress | None = None,
               log: Callable[[str], None] | None = None, mpi_processes: int = 1) -> Calibration:
     """Sweep (d, α) adaptively and return the pair map with its isolated-cell values and record.
+
+    Steps: :func:`plan_sweep` → :func:`isolated_reference` → :func:`sweep_distances` → :func:`refine_angles`
+    → :func:`map_grids` and :func:`isolated_values` → the map and its record.
 
     Parameters
     ----------
@@ -743,227 +994,97 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     scheduler : str, optional
         Dask scheduler address.
     cache : ResultCache, optional
-    progress : bool
-        tqdm bar on stderr with the time left.
+    progress : core.progress.Progress, optional
+        Told of every finished point: (done, points asked for so far, ``"point"``); the total grows as the
+        sweep goes outwards and refines.
     log : callable, optional
         Receives one line per stage.
     mpi_processes : int
         MPI ranks per point: each missing point runs under ``mpiexec -n mpi_processes`` (large 3D cases).
     """
-    from tqdm import tqdm
-
     from models.pair_map import PairMap
 
     if not 0 < tolerance < 0.5:
-        raise CalibrationError(f"tolerance must lie in (0, 0.5), got {tolerance}")
+        raise CalibrationError(f"tolerance must lie in (0, 0.5), got {tolerance}", parameters=("tolerance",))
     say = log or (lambda line: None)
     cache = cache or ResultCache()
     workers = workers or (os.cpu_count() or 1)
-    d_min = spec.min_distance_um()
-    if distances_um is None:
-        distances = default_distances_um(spec)
-    else:
-        distances = sorted(float(d) for d in distances_um)
-        if not distances:
-            raise CalibrationError("no distances given; expected at least two, e.g. --distances-um 21,30")
-        if not all(math.isfinite(d) for d in distances):
-            raise CalibrationError(f"distances must be finite numbers in µm, got {distances}")
-        repeated = sorted({d for d in distances if distances.count(d) > 1})
-        if repeated:
-            raise CalibrationError(f"distance {repeated[0]:g} µm is listed twice; expected distinct distances")
-        if distances[0] < d_min - 1e-9:
-            raise CalibrationError(f"distance {distances[0]:g} µm is closer than the sweep allows for {spec.shape} "
-                                   f"cells ({d_min:g} µm: footprints {CLOSEST_GAP_UM:g} µm apart)")
-    if spec.dim == 2:
-        if angles_deg is not None and sorted(set(float(a) for a in angles_deg)) != [0.0, 180.0]:
-            raise CalibrationError("a 2D calibration is the x–z section: its angles are 0° and 180° only")
-        sim_angles, refine = [0.0], False
-    elif angles_deg is not None:
-        wanted = sorted(set(float(a) for a in angles_deg))
-        if wanted[0] != 0.0 or wanted[-1] != 180.0 or any(not 0 <= a <= 180 for a in wanted):
-            raise CalibrationError(f"3D map angles must lie in [0, 180] and include 0 and 180, got {wanted}")
-        sim_angles, refine = sorted({min(a, 180.0 - a) for a in wanted}), False
-    else:
-        sim_angles, refine = [0.0, 90.0], True
-    fits = [d for d in distances if all(d <= spec.max_distance_um(a) + 1e-9 for a in sim_angles)]
-    if len(fits) < 2:
-        raise CalibrationError(f"fewer than two of the distances fit the 200 µm flow box for {spec.shape} cells "
-                               f"(largest {spec.max_distance_um(0):g} µm)")
-    distances = fits
+    plan = plan_sweep(spec, distances_um, angles_deg)
     cache.check_writable()  # a read-only, missing or full cache is found before the first solve
     started = time.perf_counter()
-    # one bar per stage, each with its total known when it starts (the sweep's is an upper bound: it stops
-    # once ψ has reached 1, and says so); never a total that grows
-    def stage_bar(desc: str, total: int):
-        return tqdm(total=total, desc=f"calibrate {spec.dim}D {spec.shape}: {desc}", unit="point",
-                    disable=not progress, file=sys.stderr, dynamic_ncols=True)
-
-    bar = stage_bar("distance sweep", 1 + len(distances) * len(sim_angles))
-    points: dict[tuple[float, float], dict] = {}
-    used: list[float] = []
-    alpha_history: list[dict[str, Any]] = []
-    try:
-        with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=bar,
-                         mpi_processes=mpi_processes) as runner:
-            isolated_point = runner.run([(0.0, 0.0)]).get((0.0, 0.0))
-            if isolated_point is None:
-                raise CalibrationError(f"the isolated-cell reference run failed, so no pair point can be "
-                                       f"normalised: {runner.failed[(0.0, 0.0)]}")
-            # sweep d outwards, a batch of `workers` distances at a time, at the current angles
-            k = 0
-            reached_streak = 0
-            batch = max(1, workers if not scheduler else 4)
-            while k < len(distances):
-                chunk = distances[k:k + batch]
-                points.update(runner.run([(d, a) for d in chunk for a in sim_angles]))
-                for d in chunk:
-                    if any((d, a) in runner.failed for a in sim_angles):
-                        reached_streak = 0  # no data here: the walk goes on outwards
-                        continue
-                    used.append(d)
-                    _, grids, _ = _psi_grid(points, [d], sim_angles)
-                    reached = bool(np.all(np.abs(grids["psi_mis"] - 1.0) <= tolerance))
-                    reached_streak = reached_streak + 1 if reached else 0
-                    if reached_streak >= 2 and len(used) >= 3:
-                        break
-                k += len(chunk)
-                if reached_streak >= 2 and len(used) >= 3:
-                    break
-            if len(used) < 2:
-                raise CalibrationError(f"fewer than two distances have data ({len(runner.failed)} points failed; "
-                                       f"first: {_failure_text(runner.failed)})")
-            if reached_streak >= 2 and bar.n < bar.total:
-                bar.set_postfix_str(f"psi reached 1 at {used[-1]:g} µm: farther distances not needed")
-            bar.close()
-            say(f"distances {used[0]:g}..{used[-1]:g} µm ({len(used)} nodes)"
-                f"{'; psi reached 1' if reached_streak >= 2 else ''}")
-            # refine alpha by bisection while the coarser map mispredicts the midpoints
-            while refine:
-                angles, grids, _ = _psi_grid(points, used, sim_angles)
-                step = float(np.min(np.diff(angles)))
-                if step / 2 < MIN_ALPHA_STEP_DEG - 1e-9:
-                    break
-                coarse = PairMap(d_um=np.array(used), alpha_deg=angles, psi={"psi_mis": grids["psi_mis"]},
-                                 produced_by="refinement", psi_reaches_one=False)
-                new_sim = sorted({a + step / 2 for a in sim_angles if a + step / 2 <= 90.0 + 1e-9})
-                new_sim = [a for a in new_sim if a not in sim_angles]
-                bar = runner.progress = stage_bar(f"alpha step {step / 2:g} deg", len(used) * len(new_sim))
-                points.update(runner.run([(d, a) for d in used for a in new_sim]))
-                sim_angles = sorted(sim_angles + new_sim)
-                used = [d for d in used if all((d, a) in points for a in sim_angles)]  # drop failed rows
-                if len(used) < 2:
-                    raise CalibrationError(f"fewer than two distances have data at every angle "
-                                           f"({_failure_text(runner.failed)})")
-                angles_new, grids_new, _ = _psi_grid(points, used, sim_angles)
-                mids = [a for a in angles_new if a not in angles]
-                cols = [list(angles_new).index(a) for a in mids]
-                pred = coarse(np.repeat(used, len(mids)), np.tile(mids, len(used)))
-                err = float(np.max(np.abs(pred.reshape(len(used), len(mids)) - grids_new["psi_mis"][:, cols])))
-                alpha_history.append({"step_deg": step, "new_angles_deg": mids, "max_midpoint_error": err})
-                bar.close()
-                say(f"alpha step {step:g}° -> {step / 2:g}°: midpoints mispredicted by up to {err:.3g}")
-                if err <= tolerance:
-                    break
-            failed = [{"d_um": d, "alpha_sim_deg": a, "reason": why} for (d, a), why in sorted(runner.failed.items())]
-            for f in failed:
-                say(f"warning: point d = {f['d_um']:g} µm, alpha_sim = {f['alpha_sim_deg']:g} deg failed "
-                    f"({f['reason']}); the map has no node there")
-            stats = {"computed": len(runner.computed), "from_cache": len(runner.from_cache),
-                     "duplicated": len(runner.duplicated), "failed_points": failed,
-                     "computed_keys": list(runner.computed),
-                     "solver_wall_time_s_per_point": (float(np.median(runner.wall_times_s))
-                                                      if runner.wall_times_s else None),
-                     "point_keys": {f"{d:g},{a:g}": key for (d, a), key in sorted(runner.keys.items())}}
-    finally:
-        bar.close()
-    angles, grids, mirror = _psi_grid(points, used, sim_angles)
-    unresolved = _unresolved_point_measurands(grids, spec.dim, tolerance)
-    for m in unresolved:
-        del grids[m]
-    reach = [bool(abs(grids["psi_mis"][-1, j] - 1.0) <= min(tolerance, 0.02)
-                  and all(abs(grids[m][-1, j] - 1.0) <= 0.02 or not grids[m][-1, j] > 0 for m in grids))
-             for j in range(len(angles))]
-    loo = _leave_one_out_error_d(np.array(used), grids["psi_mis"]) if len(used) >= 3 else None
-    alpha_err = alpha_history[-1]["max_midpoint_error"] if alpha_history else None
+    with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=progress,
+                     mpi_processes=mpi_processes) as runner:
+        isolated_point = isolated_reference(runner)
+        sweep = sweep_distances(runner, plan, tolerance=tolerance, batch=max(1, workers if not scheduler else 4))
+        say(f"distances {sweep.distances_um[0]:g}..{sweep.distances_um[-1]:g} µm ({len(sweep.distances_um)} "
+            f"nodes){'; psi reached 1' if sweep.reached_one else ''}")
+        refined = refine_angles(runner, sweep, plan, tolerance=tolerance, say=say)
+        stats = _runner_record(runner)
+        for f in stats["failed_points"]:
+            say(f"warning: point d = {f['d_um']:g} µm, alpha_sim = {f['alpha_sim_deg']:g} deg failed "
+                f"({f['reason']}); the map has no node there")
+    used, sim_angles = list(refined.distances_um), list(refined.sim_angles_deg)
+    grids = map_grids(refined.points, used, sim_angles, dim=spec.dim, tolerance=tolerance)
+    loo = _leave_one_out_error_d(np.array(used), grids.psi["psi_mis"]) if len(used) >= 3 else None
+    alpha_err = refined.max_midpoint_error
     flow = spec.flow_record()
-    invariance = load_invariance(spec.fidelity)
     shape = spec.cell_shape()
-    isolated = dict(isolated_point["isolated"])
-    scale_v = flow["velocity_mean_m_s"] / isolated_point["load"]["velocity_mean_m_s"]
-    if invariance["velocity"]:  # stresses linear in the load: scale the reference run to this flow
-        for key in ("mises_surface_integral", "sigma_zz_ap_pa", "sigma_zz_bp_pa", "wall_shear_stress_mean_pa",
-                    "displacement_max_m"):
-            isolated[key] *= scale_v
-    if invariance["young"]:
-        isolated["displacement_max_m"] *= isolated_point["load"]["young_pa"] / spec.young_pa
-    measure = wetted_measure_um(shape, spec.dim)
-    isolated["mises_mean_pa"] = isolated["mises_surface_integral"] / (measure * 1e-6 ** (spec.dim - 1))
-    isolated["wetted_measure_um" + ("2" if spec.dim == 3 else "")] = measure
-    notes = (f"cellmap calibrate: {len(used)} distances x {len(angles)} angles; interpolation error estimate: "
-             f"leave-one-out in d {loo if loo is None else round(loo, 4)}, alpha midpoints "
-             f"{alpha_err if alpha_err is None else round(alpha_err, 4)}; tolerance {tolerance}")
-    if invariance["why"]:
-        notes += "; " + invariance["why"]
-    if stats["failed_points"]:
-        notes += ("; NO DATA at " + ", ".join(f"d = {f['d_um']:g} um, alpha_sim {f['alpha_sim_deg']:g} deg "
-                                              f"({f['reason']})" for f in stats["failed_points"])
-                  + ": the solver failed there, those distances are not nodes (interpolated across, or outside "
-                    "the map when at its ends)")
-    if unresolved:
-        notes += (f"; left out {', '.join(unresolved)}: at the largest distance, where psi_Mis is within the "
-                  f"tolerance of 1, they still deviate from 1 by up to "
-                  f"{max(unresolved.values()):.3g} (sigma_zz 1 nm above the contact line is a singular point "
-                  "value: its ratio is mesh noise, not physics)")
-    dropped = [m for m in grids if m != "psi_mis" and not np.all(np.isfinite(grids[m]) & (grids[m] > 0))]
-    for m in dropped:  # a stress that changes sign between the runs has no meaningful ratio
-        del grids[m]
-    if dropped:
-        notes += f"; left out {', '.join(dropped)} (not positive everywhere)"
+    schema = physics_schema_version(spec.fidelity)
     pair_map = PairMap(
-        d_um=np.array(used), alpha_deg=angles, psi=grids, psi_reaches_one=tuple(reach),
+        d_um=np.array(used), alpha_deg=grids.angles_deg, psi=grids.psi, psi_reaches_one=grids.psi_reaches_one,
         alpha_coverage="nodes" if spec.dim == 2 else "interval",
-        produced_by=f"cellmap calibrate ({spec.dim}D, {spec.fidelity}, mesh {spec.mesh}, physics "
-                    f"{physics_schema_version(spec.fidelity)})",
+        produced_by=f"cellmap calibrate ({spec.dim}D, {spec.fidelity}, mesh {spec.mesh}, physics {schema})",
         shape=spec.shape, flow={k: v for k, v in flow.items() if v is not None}, stiffness_pa=spec.young_pa,
-        footprint_radius_um=shape.footprint_radius_um, notes=notes)
+        footprint_radius_um=shape.footprint_radius_um,
+        notes=_map_notes(spec, grids, num_distances=len(used), loo=loo, alpha_err=alpha_err, tolerance=tolerance,
+                         failed=stats["failed_points"]))
     record = {
-        "unresolved_measurands": unresolved,
-        "spec": spec.to_dict(), "flow": flow, "tolerance": tolerance, "physics_schema_version": physics_schema_version(spec.fidelity),
-        "distances_um": used, "angles_deg": angles.tolist(), "sim_angles_deg": sim_angles,
-        "interpolation_error": {"leave_one_out_d": loo, "alpha_midpoints": alpha_err, "alpha_history": alpha_history},
-        "mirror_mismatch_90deg": mirror if 90.0 in sim_angles else None,
-        "psi_reaches_one": reach, "load_invariance": invariance, "isolated_key": runner.keys.get((0.0, 0.0)),
-        "wall_time_s": time.perf_counter() - started, "scheduler": scheduler, "workers": workers, "mpi_processes": mpi_processes, **stats,
+        "unresolved_measurands": grids.unresolved,
+        "spec": spec.to_dict(), "flow": flow, "tolerance": tolerance, "physics_schema_version": schema,
+        "distances_um": used, "angles_deg": grids.angles_deg.tolist(), "sim_angles_deg": sim_angles,
+        "interpolation_error": {"leave_one_out_d": loo, "alpha_midpoints": alpha_err,
+                                "alpha_history": list(refined.history)},
+        "mirror_mismatch_90deg": grids.mirror_mismatch_90deg if 90.0 in sim_angles else None,
+        "psi_reaches_one": list(grids.psi_reaches_one), "load_invariance": load_invariance(spec.fidelity),
+        "isolated_key": runner.keys.get((0.0, 0.0)), "wall_time_s": time.perf_counter() - started,
+        "scheduler": scheduler, "workers": workers, "mpi_processes": mpi_processes, **stats,
     }
-    return Calibration(pair_map, isolated, record)
+    return Calibration(pair_map, isolated_values(spec, isolated_point), record)
 
 
 def check_options(*, dim: int, mesh: str | None, fidelity: str, tolerance: float,
                   distances_um: Sequence[float] | None = None) -> None:
     """Check calibration options before any work (also where a calibration may only be needed later).
 
-    One :class:`CalibrationError` naming the option, what it was and what is expected.
+    One :class:`CalibrationError` naming the parameter (in the message and in ``parameters``), what it was
+    and what is expected.
     """
     from core.scene import MESH_LEVELS, Fidelity, ProblemError
 
     if mesh is not None and mesh not in MESH_LEVELS[dim]:
-        raise CalibrationError(f"--mesh {mesh!r} is not a mesh level; expected one of {', '.join(MESH_LEVELS[dim])}")
+        raise CalibrationError(f"mesh {mesh!r} is not a level; expected one of {', '.join(MESH_LEVELS[dim])}",
+                               parameters=("mesh",))
     if fidelity != "auto":
         try:
             Fidelity.parse(fidelity)
         except ProblemError as exc:
-            raise CalibrationError(f"--fidelity {fidelity!r}: {exc}; or auto") from None
+            why = str(exc).removeprefix("fidelity ")  # "fidelity must read ...": the parameter is named once
+            raise CalibrationError(f"fidelity {fidelity!r}: {why}; or auto", parameters=("fidelity",)) from None
     if not (isinstance(tolerance, (int, float)) and 0 < tolerance < 0.5):
-        raise CalibrationError(f"--tolerance must lie in (0, 0.5) (an allowed error of psi), got {tolerance!r}")
+        raise CalibrationError(f"tolerance must lie in (0, 0.5) (an allowed error of psi), got {tolerance!r}",
+                               parameters=("tolerance",))
     if distances_um is not None:
+        D = ("distances_um",)
         values = [float(d) for d in distances_um]
         if len(values) < 2:
-            raise CalibrationError(f"--distances-um needs at least two distances, got {values}")
+            raise CalibrationError(f"distances_um needs at least two distances, got {values}", parameters=D)
         if not all(math.isfinite(d) and d > 0 for d in values):
-            raise CalibrationError(f"--distances-um must be positive finite distances in µm, got {values}")
+            raise CalibrationError(f"distances_um must be positive finite distances in µm, got {values}",
+                                   parameters=D)
         repeated = sorted({d for d in values if values.count(d) > 1})
         if repeated:
-            raise CalibrationError(f"--distances-um lists {repeated[0]:g} µm twice; expected distinct distances")
+            raise CalibrationError(f"distances_um lists {repeated[0]:g} µm twice; expected distinct distances",
+                                   parameters=D)
 
 
 def _failure_text(failed: Mapping[tuple[float, float], str]) -> str:

@@ -179,9 +179,7 @@ def pair_data_request(settings: AnalysisSettings):
     shape and the flow)."""
     from cellmap.calibration import CalibrationSpec
 
-    inflow = settings.inflow
-    return CalibrationSpec(dim=3, shape=settings.pair_shape, young_pa=settings.young_pa, inflow_given=inflow.given,
-                           inflow_value=inflow.value, inflow_height_um=inflow.height_um)
+    return CalibrationSpec(dim=3, shape=settings.pair_shape, young_pa=settings.young_pa, inflow=settings.inflow)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -377,6 +375,18 @@ def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], N
     return calibrate_for_scene(wanted, settings, say=say)
 
 
+def points_said(say: Callable[[str], None]):
+    """A :class:`core.progress.Progress` that says one line per finished point of a calibration."""
+    last = [0]
+
+    def progress(done: int, total: int, what: str) -> None:
+        if done > last[0]:
+            last[0] = done
+            say(f"calibration: {done} of {total} {what}s done")
+
+    return progress
+
+
 def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[str], None]) -> PairData:
     """Calibrate the 3D map the scene needs through the cache, saying first what it costs."""
     from core.extras import require
@@ -394,15 +404,16 @@ def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[st
         require("solver", "calibrating pair data for this scene (no embedded map was made for it; --no-simulate "
                           "takes the nearest one)")
     per_point = seconds_per_point(spec)
-    flow = {"inflow_given": spec.inflow_given, "inflow_value": spec.inflow_value,
-            "inflow_height_um": spec.inflow_height_um}
+    flow = {"inflow_given": spec.inflow.given, "inflow_value": spec.inflow.value,
+            "inflow_height_um": spec.inflow.height_um}
     say(f"no pair data for this scene ({', '.join(f'{k}={v}' for k, v in flow.items() if v is not None)}, "
         f"{spec.shape}, E {spec.young_pa:g} Pa): calibrating 3D {choice['rung']} on the "
         f"{spec.mesh} mesh; at least {need['missing_at_most']} of {need['points_at_most']} points to compute, "
         f"about {need['missing_at_most'] * per_point / 60:.0f} min at {per_point:.0f} s per point "
         f"(plus any angle refinement); finished points are cached. Use --no-simulate to use the nearest "
         f"embedded map instead.")
-    result = calibrate(spec, tolerance=settings.tolerance, workers=settings.workers, cache=cache, log=say)
+    result = calibrate(spec, tolerance=settings.tolerance, workers=settings.workers, cache=cache, log=say,
+                       progress=points_said(say))
     record = dict(result.record) | {"isolated": result.isolated, "rung_choice": choice}
     return PairData(result.pair_map, record, PairDataSource("calibrated"), computed_points=result.record["computed"])
 

@@ -205,6 +205,28 @@ def shape_preset(name: str) -> CellShape:
     raise ProblemError(f"unknown shape {name!r}; expected one of {list(SHAPE_PRESETS)} or a custom cap")
 
 
+def shape_from_arguments(shape: str, *, cell_footprint_radius_um: float | None = None,
+                         cell_height_um: float | None = None) -> CellShape:
+    """A preset by name, or with ``shape="custom"`` the cap of the given footprint radius and height (µm).
+
+    Examples
+    --------
+    >>> shape_from_arguments("hemisphere").height_um
+    10.0
+    >>> shape_from_arguments("custom", cell_footprint_radius_um=12.0, cell_height_um=4.0).name
+    'custom'
+    """
+    sizes = ("cell_footprint_radius_um", "cell_height_um")
+    if shape == "custom":
+        if cell_footprint_radius_um is None or cell_height_um is None:
+            raise ParameterError("shape custom needs cell_footprint_radius_um and cell_height_um",
+                                 parameters=("shape", *sizes))
+        return CellShape(cell_footprint_radius_um, cell_height_um)
+    if cell_footprint_radius_um is not None or cell_height_um is not None:
+        raise ParameterError("cell_footprint_radius_um and cell_height_um apply only to shape custom",
+                             parameters=("shape", *sizes))
+    return shape_preset(shape)
+
 
 # ----------------------------------------------------------------------------------------------------
 # box, fluid, flow, material
@@ -346,7 +368,12 @@ def flow_record(inflow: Inflow, box: FlowBox, fluid: Fluid, *, cell_height_um: f
 
 @dataclasses.dataclass(frozen=True)
 class Material:
-    """The cell material: Young's modulus and Poisson ratio (quasi-incompressible by default)."""
+    """The cell material: Young's modulus and Poisson ratio (quasi-incompressible by default).
+
+    The solver's :class:`fsi.solid.SolidMaterial` is this material with a constitutive model and a mass
+    density; the moduli below serve both (λ and K are infinite at ν = 0.5, which only the solver's mixed
+    models accept).
+    """
 
     young_pa: float = 10e3
     poisson_ratio: float = 0.49
@@ -363,10 +390,14 @@ class Material:
     @property
     def lame_lambda_pa(self) -> float:
         nu = self.poisson_ratio
+        if nu == 0.5:
+            return math.inf
         return self.young_pa * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
 
     @property
     def bulk_modulus_pa(self) -> float:
+        if self.poisson_ratio == 0.5:
+            return math.inf
         return self.young_pa / (3.0 * (1.0 - 2.0 * self.poisson_ratio))
 
 

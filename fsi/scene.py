@@ -5,10 +5,12 @@ undeformed cells (:mod:`fsi.fluid`) → the fluid traction loads the cells on th
 their footprints (:mod:`fsi.solid`; two-way coupling via :mod:`fsi.coupling`) → measurands per cell → ψ from
 single-cell reference runs of each cell at its own position, same flow, same mesh level.
 
-Units: the solver runs in a scaled system, lengths in µm, velocities in µm/s, stresses in Pa, viscosity in
-Pa·s and density in Pa·s²/µm² (= kg/m³ × 1e-12). Element sizes are then of order one and the residuals of
-order the physical loads, which keeps MUMPS and the Newton tolerances well conditioned. Every result
-leaves this module in SI with the unit in its key.
+Units: the solver runs in a scaled system, lengths in µm, velocities in µm/s, displacements in µm, stresses
+in Pa, viscosity in Pa·s and density in Pa·s²/µm² (= kg/m³ × 1e-12, passed as the solvers' ``density_kg_m3``,
+whose names give SI units: see :mod:`fsi.fluid`). Element sizes are then of order one and the residuals of
+order the physical loads, which keeps MUMPS and the Newton tolerances well conditioned. Every number
+leaves this module in SI with the unit in its key; the fields of a :class:`SceneSolution` are named in the
+scaled units (``velocity_um_s``, ``displacement_um``; :mod:`fsi.render` writes them in SI).
 
 Examples
 --------
@@ -23,10 +25,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from core.progress import Progress, report
+from core.scene import ParameterError
 from fsi.geometry import CellMesh, Tag, build_cell_mesh
 from fsi.problem import Cell, Scene
 
@@ -258,6 +263,7 @@ def solve_scene(scene: Scene, *, keep_fields: bool = False, comm=None) -> SceneS
         flow, solid = coupled.flow, coupled.solid
         flow_time, solid_time = coupled.wall_time_s, 0.0
         coupling_iterations = coupled.coupling_iterations
+    flow.u.name, solid.u.name = "velocity_um_s", "displacement_um"  # the solvers name them in SI
     fluid_rows = flow_measurands(scene, cell_mesh, flow, fluid_sub)
     solid_rows = solid_measurands(scene, cell_mesh, solid_sub, solid)
     measurands = [f | s for f, s in zip(fluid_rows, solid_rows)]
@@ -303,11 +309,60 @@ def psi_table(scene: Scene, solution: SceneSolution, references: list[SceneSolut
     return rows
 
 
-def simulate(scene: Scene, *, keep_fields: bool = False, progress: bool = True, comm=None) -> dict[str, Any]:
+@dataclasses.dataclass(frozen=True)
+class References:
+    """The single-cell reference solution of every cell of a scene (ψ's denominators).
+
+    ``per_cell[i]`` is the reference of cell ``i``; ``solved`` the distinct scenes that were solved for them
+    (none for a lone cell, which is its own reference).
+    """
+
+    per_cell: tuple[SceneSolution, ...]
+    solved: tuple[SceneSolution, ...]
+
+    @property
+    def wall_time_s(self) -> float:
+        return float(sum(r.run["wall_time_s"] for r in self.solved))
+
+
+def solve_references(scene: Scene, main: SceneSolution, *, comm=None,
+                     done: Callable[[], None] = lambda: None) -> References:
+    """Solve the reference scene of each cell (:meth:`fsi.problem.Scene.reference_scene`), identical ones once.
+
+    A lone cell is its own reference: ``main`` is returned for it and nothing is solved. ``done`` is called
+    after each cell's reference.
+    """
+    if len(scene.cells) == 1:
+        return References((main,), ())
+    solved: dict[Scene, SceneSolution] = {}
+    per_cell = []
+    for i in range(len(scene.cells)):
+        ref_scene = scene.reference_scene(i)
+        if ref_scene not in solved:
+            solved[ref_scene] = solve_scene(ref_scene, comm=comm)
+        per_cell.append(solved[ref_scene])
+        done()
+    return References(tuple(per_cell), tuple(solved.values()))
+
+
+def run_record(scene: Scene, main: SceneSolution, references: References, *, started: float) -> dict[str, Any]:
+    """The ``run`` part of a :func:`simulate` result: the main run's facts, the wall times, the parameters."""
+    run = dict(main.run)
+    run["pair_wall_time_s"] = main.run["wall_time_s"]
+    run["reference_wall_time_s"] = references.wall_time_s
+    run["wall_time_s"] = time.perf_counter() - started
+    run["parameters"] = _parameters(scene)
+    return run
+
+
+def simulate(scene: Scene, *, keep_fields: bool = False, progress: Progress | None = None,
+             comm=None) -> dict[str, Any]:
     """Solve a scene and the single-cell reference run of each cell; every measurand and ψ per cell.
 
-    The reference of cell ``i`` is the same scene with only that cell, at the same box position, the
-    same flow, rung and mesh level. Identical references (a lone cell) are solved once.
+    Steps: :func:`solve_scene` → :func:`solve_references` → :func:`psi_table` and :func:`run_record`. The
+    reference of cell ``i`` is the same scene with only that cell, at the same box position, the same flow,
+    rung and mesh level. Identical references (a lone cell) are solved once. ``progress``
+    (:class:`core.progress.Progress`) is told of every finished run (the scene, then each reference).
 
     Returns
     -------
@@ -316,35 +371,20 @@ def simulate(scene: Scene, *, keep_fields: bool = False, progress: bool = True, 
         "run": {...}}`` (JSON-ready; the fields under the key ``"_solution"`` when ``keep_fields``).
     """
     from mpi4py import MPI
-    from tqdm import tqdm
 
     comm = MPI.COMM_WORLD if comm is None else comm
     started = time.perf_counter()
-    need_refs = len(scene.cells) > 1
-    bar = tqdm(total=1 + (len(scene.cells) if need_refs else 0), desc="simulate", unit="run",
-               disable=not progress or comm.rank != 0, leave=False)
-    try:
-        main = solve_scene(scene, keep_fields=keep_fields, comm=comm)
-        bar.update()
-        references: list[SceneSolution] = []
-        solved: dict[Scene, SceneSolution] = {}
-        for i in range(len(scene.cells)):
-            if not need_refs:
-                references.append(main)
-                continue
-            ref_scene = scene.reference_scene(i)
-            if ref_scene not in solved:
-                solved[ref_scene] = solve_scene(ref_scene, comm=comm)
-            references.append(solved[ref_scene])
-            bar.update()
-    finally:
-        bar.close()
-    run = dict(main.run)
-    run["pair_wall_time_s"] = main.run["wall_time_s"]
-    run["reference_wall_time_s"] = float(sum(r.run["wall_time_s"] for r in solved.values())) if need_refs else 0.0
-    run["wall_time_s"] = time.perf_counter() - started
-    run["parameters"] = _parameters(scene)
-    result: dict[str, Any] = {"cells": psi_table(scene, main, references), "run": run}
+    runs = 1 + (len(scene.cells) if len(scene.cells) > 1 else 0)
+    finished = iter(range(1, runs + 1))
+
+    def done() -> None:
+        report(progress, next(finished), runs, "run")
+
+    main = solve_scene(scene, keep_fields=keep_fields, comm=comm)
+    done()
+    references = solve_references(scene, main, comm=comm, done=done)
+    result: dict[str, Any] = {"cells": psi_table(scene, main, list(references.per_cell)),
+                              "run": run_record(scene, main, references, started=started)}
     if keep_fields:
         result["_solution"] = main
     return result
@@ -384,7 +424,8 @@ def write_outputs(result: dict[str, Any], *, vtk_dir=None, render_path=None) -> 
         from pathlib import Path
 
         if solution.cell_mesh.mesh.comm.size > 1:
-            raise ValueError("--render runs in one process (pyvista sees only the local part); use --vtk")
+            raise ParameterError("render_path works in one process (pyvista sees only the local part); use vtk_dir",
+                                 parameters=("render_path", "vtk_dir"))
         if not Path(render_path).parent.exists():
             raise FileNotFoundError(f"output folder does not exist: {Path(render_path).parent}")
     if vtk_dir:

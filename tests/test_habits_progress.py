@@ -1,7 +1,6 @@
-"""Progress and terminal habits: bars with a known total, pipe-safe output, a readable `cache list`."""
+"""Terminal habits: pipe-safe output and a readable `cache list`."""
 
 import json
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,23 +18,13 @@ def _cli(*args, **kw):
 
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory):
-    """A small real 2D calibration (4 distances on the coarsest mesh), its cache and what its bar printed."""
+    """A small real 2D calibration (4 distances on the coarsest mesh) and its cache."""
     folder = tmp_path_factory.mktemp("cal")
     done = _cli("calibrate", "--dim", "2", "--mesh", "coarsest", "--fidelity", "stokes/linear/one-way",
                 "--distances-um", "21,30,45,70", "--workers", "1", "--cache-dir", folder / "cache",
                 "-o", folder / "map.csv")
     assert done.returncode == 0, done.stderr
     return folder, done.stderr
-
-
-@pytest.mark.slow
-def test_calibrate_bar_has_a_fixed_total(calibrated):
-    _, stderr = calibrated
-    counts = [(int(n), int(total)) for n, total in re.findall(r"distance sweep:.*?\|\s*(\d+)/(\d+) \[", stderr)]
-    assert counts, stderr
-    assert {total for _, total in counts} == {5}  # the isolated cell + 4 distances, known from the start
-    assert all(n <= total for n, total in counts) and counts[-1][0] == 5
-    assert stderr.count("100%") <= 2  # reached once (tqdm may redraw the final state when it closes)
 
 
 @pytest.mark.slow
