@@ -452,9 +452,15 @@ def _add_train_command(sub) -> None:
                     help="pixel size of every image in µm (default: each file's calibration)")
     tr.add_argument("-o", "--output", required=True, metavar="MODEL",
                     help="model file to write (MODEL.json beside it records the command, data hashes, metrics)")
-    tr.add_argument("--seed", type=int, default=0, help="seed of the pixel sample and the forest (default 0)")
-    tr.add_argument("--trees", type=_positive_int, help="number of trees (default 24)")
-    tr.add_argument("--samples-per-image", type=_positive_int, help="training pixels per image (default 6000)")
+    tr.add_argument("--kind", choices=["unet", "forest"], default="unet",
+                    help="unet: the small network that cellmap ships (ONNX; training needs torch, pip install "
+                    "'cellmap[train]'); forest: a pixel classifier on multi-scale features (default unet)")
+    tr.add_argument("--seed", type=int, default=0, help="seed of the sample, the augmentation and the weights "
+                    "(default 0)")
+    tr.add_argument("--steps", type=_positive_int, help="unet: training steps (default 1000)")
+    tr.add_argument("--trees", type=_positive_int, help="forest: number of trees (default 24)")
+    tr.add_argument("--samples-per-image", type=_positive_int, help="forest: training pixels per image "
+                    "(default 6000)")
     tr.add_argument("--jobs", type=_positive_int, default=1, help="threads for training (default 1)")
     tr.add_argument("--channel", type=int, metavar="C", help="channel (or RGB sample) index, from 0")
     tr.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -466,14 +472,16 @@ def _run_train(args) -> int:
     from cellmap.training import train_from_files
 
     # The command as parsed (canonical flags), so that the sidecar can be replayed as is.
-    argv = ["cellmap", "train", *args.images, "--labels", *args.labels, "-o", args.output, "--seed", str(args.seed)]
-    for flag, value in (("--pixel-size-um", args.pixel_size_um), ("--trees", args.trees),
+    argv = ["cellmap", "train", *args.images, "--labels", *args.labels, "-o", args.output, "--kind", args.kind,
+            "--seed", str(args.seed), "--jobs", str(args.jobs)]
+    for flag, value in (("--pixel-size-um", args.pixel_size_um), ("--steps", args.steps), ("--trees", args.trees),
                         ("--samples-per-image", args.samples_per_image), ("--channel", args.channel)):
         if value is not None:
             argv += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
     summary = train_from_files(args.images, args.labels, args.output, pixel_size_um=args.pixel_size_um,
-                               seed=args.seed, trees=args.trees, samples_per_image=args.samples_per_image,
-                               jobs=args.jobs, channel=args.channel, argv=argv)
+                               seed=args.seed, kind=args.kind, trees=args.trees, steps=args.steps,
+                               samples_per_image=args.samples_per_image, jobs=args.jobs, channel=args.channel,
+                               argv=argv, progress=_train_progress())
     if args.json:
         print(json.dumps(summary))
     else:
@@ -484,6 +492,22 @@ def _run_train(args) -> int:
         for path in summary["written"]:
             print(f"wrote {path}")
     return 0
+
+
+def _train_progress():
+    """A progress bar over the network's training steps (stderr), with the running loss."""
+    from tqdm import tqdm
+
+    state = {}
+
+    def update(step: int, steps: int, loss: float) -> None:
+        bar = state.setdefault("bar", tqdm(total=steps, desc="cellmap train", unit="step", file=sys.stderr))
+        bar.n = step
+        bar.set_postfix(loss=f"{loss:.4f}")
+        if step >= steps:
+            bar.close()
+
+    return update
 
 
 def _add_segmentation_bench(bench_sub) -> None:
@@ -507,6 +531,9 @@ def _add_segmentation_bench(bench_sub) -> None:
                        "(on usiigaci-train)")
     bench.add_argument("--learned-only", action="store_true",
                        help="only the learning curve, cross-validation and held-out result of the learned model")
+    bench.add_argument("--learned-fits", metavar="NAMES",
+                       help="with --learned-only: train just these fits (comma-separated: fold0..fold4, curve3, "
+                       "curve10) into OUT_DIR/fits and stop; a later --learned-only run reuses them")
     bench.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -515,8 +542,11 @@ def _run_segmentation_bench(args) -> int:
 
     from cellmap.bench.segmentation import run, run_learned
 
+    if args.learned_fits and not args.learned_only:
+        raise ValueError("--learned-fits goes with --learned-only")
     if args.learned_only:
-        summary = run_learned(args.data_dir, args.out_dir)
+        only = {name.strip() for name in args.learned_fits.split(",") if name.strip()} if args.learned_fits else None
+        summary = run_learned(args.data_dir, args.out_dir, only=only)
     else:
         summary = run(args.data_dir, args.out_dir, repeats=args.repeats, large=args.large,
                       stability=args.stability, learned=args.learned)

@@ -25,7 +25,7 @@ class PointsTableError(ValueError):
     """A centroid table that lacks coordinates or holds invalid values."""
 
 
-def import_labels(source, *, shape: tuple[int, int] | None = None) -> np.ndarray:
+def import_labels(source, *, shape: tuple[int, int] | None = None, one_region_per_label: bool = True) -> np.ndarray:
     """Read or check an instance label image and relabel it sequentially 1..n (0 = background).
 
     Parameters
@@ -34,6 +34,9 @@ def import_labels(source, *, shape: tuple[int, int] | None = None) -> np.ndarray
         A label image file (TIFF, PNG, ``.npy``) or an array.
     shape : (n_rows, n_cols), optional
         The shape of the image it belongs to; a different shape is an error.
+    one_region_per_label : bool
+        Refuse a label id on two separate regions (its centroid would lie in empty space). Training masks
+        (``cellmap train``) pass False: hand outlines often leave a stray pixel of a cell's id beside it.
 
     Returns
     -------
@@ -69,10 +72,10 @@ def import_labels(source, *, shape: tuple[int, int] | None = None) -> np.ndarray
         raise LabelImageError(f"{name}: expected integer instance labels, got dtype {array.dtype}")
     if array.size and array.min() < 0:
         raise LabelImageError(f"{name}: expected labels >= 0 (0 = background), got {array.min()}")
-    return _relabel_sequential(array, name)
+    return _relabel_sequential(array, name, check_regions=one_region_per_label)
 
 
-def _relabel_sequential(array: np.ndarray, name: str) -> np.ndarray:
+def _relabel_sequential(array: np.ndarray, name: str, *, check_regions: bool = True) -> np.ndarray:
     """Ids 1..n in the order of the original values; linear time (a lookup table) when ids are dense."""
     top = int(array.max(initial=0))
     dense = top < _DENSE_ID_LIMIT
@@ -105,7 +108,8 @@ def _relabel_sequential(array: np.ndarray, name: str) -> np.ndarray:
         from skimage.segmentation import relabel_sequential
 
         out = relabel_sequential(array)[0].astype(np.int32, copy=False)
-    _check_one_region_per_label(out, ids, name)
+    if check_regions:
+        _check_one_region_per_label(out, ids, name)
     return out
 
 

@@ -42,6 +42,11 @@ from skimage.segmentation import watershed
 #: the texture-threshold pipeline below.
 METHODS = ("nuclei", "phase", "phase-classical")
 
+#: Centroid F1 on the held-out Usiigaci sets (set1, set20, set50; never trained or tuned on), measured by
+#: ``cellmap bench segmentation`` (docs/benchmarks/segmentation.md): ``auto`` takes the shipped learned model
+#: for phase contrast only while it beats the classical pipeline here.
+HELD_OUT_PHASE_F1 = {"phase": 0.0, "phase-classical": 0.531}
+
 #: Defaults of :func:`segment_nuclei` (lengths in µm, areas in µm²). Chosen once on all 9 BBBC039 images.
 NUCLEI_DEFAULTS: dict[str, float] = {
     "smoothing_um": 1.0,
@@ -533,8 +538,8 @@ def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
     image_2d : (M, N) array
     method : {"auto", "nuclei", "phase", "phase-classical"}
         ``phase`` is the learned phase-contrast model. For phase contrast ``auto`` takes it when ``model`` is
-        given, else ``phase-classical`` (measured better on the held-out Usiigaci sets than the shipped
-        model), and says so.
+        given, and the shipped one while it beats ``phase-classical`` on the held-out Usiigaci sets
+        (:data:`HELD_OUT_PHASE_F1`), and says so.
     pixel_size_um : float
         Pixel size in µm (> 0).
     tile_px : int, optional
@@ -553,13 +558,16 @@ def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
     px = _check_pixel_size(pixel_size_um)
     if method == "auto":
         method, reason = choose_method(image)
-        if method == "phase" and model is None:
-            # Measured (docs/benchmarks/segmentation.md): the shipped learned model does not beat the
-            # classical pipeline on the held-out Usiigaci sets, so auto takes it only for a user's own model.
+        learned, classical = HELD_OUT_PHASE_F1["phase"], HELD_OUT_PHASE_F1["phase-classical"]
+        if method == "phase" and model is None and learned <= classical:
             method = "phase-classical"
-            reason += (": the classical texture pipeline (the shipped learned model scores lower on the "
-                       "held-out Usiigaci sets, centroid F1 0.40 against 0.53; --model uses your own trained "
-                       "model, --method phase the shipped one)")
+            reason += (f": the classical texture pipeline (the shipped learned model scores lower on the "
+                       f"held-out Usiigaci sets, centroid F1 {learned:.2f} against {classical:.2f}; --model uses "
+                       "your own trained model, --method phase the shipped one)")
+        elif method == "phase" and model is None:
+            reason += (f": the shipped learned model (it beats the classical pipeline on the held-out Usiigaci "
+                       f"sets, centroid F1 {learned:.2f} against {classical:.2f}; --method phase-classical for "
+                       "the classical one)")
         elif method == "phase":
             reason += ": the learned model given"
     elif method in METHODS:
@@ -570,12 +578,14 @@ def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
     if model is not None and method != "phase":
         raise SegmentationError(f"a model is for the phase method, but the method is {method} ({reason})")
     if method == "phase":
+        from cellmap.segmentation_cnn import CnnModel
         from cellmap.segmentation_learned import PhaseModel, load_model, segment_learned
 
-        phase_model = model if isinstance(model, PhaseModel) else load_model(model)
+        phase_model = model if isinstance(model, (PhaseModel, CnnModel)) else load_model(model)
         labels = segment_learned(image, pixel_size_um=px, model=phase_model, tile_px=tile_px, **settings)
         meta = phase_model.metadata
-        reason = (f"{reason}; learned pixel classifier {phase_model.name} (trained on "
+        kind = "network" if isinstance(phase_model, CnnModel) else "pixel classifier"
+        reason = (f"{reason}; learned {kind} {phase_model.name} (trained on "
                   f"{meta.get('n_images', '?')} images, {meta.get('n_cells', '?')} cells)")
         resolved = {**phase_model.settings, **{k: float(v) for k, v in settings.items()},
                     "model": phase_model.path or phase_model.name,
@@ -590,6 +600,6 @@ def segment(image_2d: np.ndarray, *, method: str = "auto", pixel_size_um: float,
 
 
 __all__ = [
-    "DEFAULT_TILE_PX", "METHODS", "NUCLEI_DEFAULTS", "PHASE_DEFAULTS", "SegmentationError",
+    "DEFAULT_TILE_PX", "HELD_OUT_PHASE_F1", "METHODS", "NUCLEI_DEFAULTS", "PHASE_DEFAULTS", "SegmentationError",
     "SegmentationResult", "choose_method", "segment", "segment_nuclei", "segment_phase", "segment_tiled",
 ]

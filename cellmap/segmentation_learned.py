@@ -39,13 +39,19 @@ import numpy as np
 
 from cellmap.segmentation import (DEFAULT_TILE_PX, SegmentationError, _blur, _check_image, _check_pixel_size,
                                   segment_tiled)
+from cellmap.segmentation_cnn import CNN_FIXED, CNN_KIND, CnnModel, labels_from_maps, predict_maps, \
+    resolve_cnn_settings
 
 MODEL_FORMAT = "cellmap-phase-model"
-#: Version of the model file layout and of the feature definition: bump when either changes.
+#: Version of the pixel classifier's file layout and feature definition: bump when either changes.
 MODEL_VERSION = 1
+#: Version of the network's file layout, input scaling and output maps (:mod:`cellmap.segmentation_cnn`).
+CNN_MODEL_VERSION = 1
 
 #: The model shipped with cellmap (trained on usiigaci-train by ``cellmap train``; command in its sidecar).
-DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "phase_usiigaci.joblib"
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "phase_usiigaci.onnx"
+#: The pixel classifier trained on the same data (the first learned model; kept for comparison in the benchmark).
+FOREST_MODEL_PATH = Path(__file__).resolve().parent / "data" / "phase_usiigaci.joblib"
 
 #: Settings of features and post-processing (lengths in µm, areas in µm²); stored in every model.
 LEARNED_DEFAULTS: dict[str, float] = {
@@ -436,7 +442,7 @@ def labels_from_probabilities(probabilities: np.ndarray, *, settings: dict | Non
     return new_id[labels]
 
 
-def segment_learned(image: np.ndarray, *, pixel_size_um: float, model: PhaseModel | None = None,
+def segment_learned(image: np.ndarray, *, pixel_size_um: float, model: PhaseModel | CnnModel | None = None,
                     n_jobs: int = 2, tile_px: int | None = None, **settings) -> np.ndarray:
     """Segment a phase-contrast image with a trained model (default: the shipped Usiigaci model).
 
@@ -445,10 +451,11 @@ def segment_learned(image: np.ndarray, *, pixel_size_um: float, model: PhaseMode
     image : (M, N) array
     pixel_size_um : float
         Pixel size in µm; the image is resampled to the model's working pixel size.
-    model : PhaseModel, optional
-        From :func:`load_model` or :func:`train_model`; default the shipped model.
+    model : PhaseModel or CnnModel, optional
+        From :func:`load_model`, :func:`train_model` or :func:`cellmap.training_cnn.train_network`; default
+        the shipped model (a network).
     n_jobs : int
-        Threads for the classifier.
+        Threads for the classifier or the network.
     tile_px : int, optional
         Images larger than this (default :data:`cellmap.segmentation.DEFAULT_TILE_PX`) are segmented in
         overlapping tiles stitched across the seams (bounded memory).
@@ -463,6 +470,8 @@ def segment_learned(image: np.ndarray, *, pixel_size_um: float, model: PhaseMode
     image = _check_image(image)
     px = _check_pixel_size(pixel_size_um)
     model = load_model() if model is None else model
+    if isinstance(model, CnnModel):
+        return _segment_cnn(image, px, model, tile_px=tile_px, n_jobs=n_jobs, **settings)
     feature_keys = {"working_pixel_um", "flatten_um", "sigma_min_um", "sigma_max_um", "num_sigma",
                     "boundary_um"}
     fixed = sorted(set(settings) & feature_keys)
@@ -480,6 +489,31 @@ def segment_learned(image: np.ndarray, *, pixel_size_um: float, model: PhaseMode
     if image.shape[0] <= tile_px and image.shape[1] <= tile_px:
         return one_tile(image)
     # Overlap: the widest cell plus the flattening scale, so a cell is whole in the tile that owns it.
+    overlap_px = int(math.ceil(max(LARGEST_CELL_UM, s["flatten_um"]) / px))
+    return segment_tiled(image, one_tile, tile_px=tile_px, overlap_px=overlap_px)
+
+
+def _segment_cnn(image: np.ndarray, px: float, model: CnnModel, *, tile_px: int | None, n_jobs: int,
+                 **settings) -> np.ndarray:
+    """:func:`segment_learned` for a network model (:mod:`cellmap.segmentation_cnn`)."""
+    fixed = sorted(set(settings) & set(CNN_FIXED))
+    if fixed:
+        raise SegmentationError(f"{', '.join(fixed)} is fixed by the model (it was trained with it); "
+                                "train a new model to change it")
+    s = resolve_cnn_settings({**model.settings, **settings})
+
+    def one_tile(tile: np.ndarray) -> np.ndarray:
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(int(n_jobs))
+        try:
+            maps = predict_maps(tile, pixel_size_um=px, model=model)
+        finally:
+            cv2.setNumThreads(threads)
+        return resample_labels(labels_from_maps(maps, settings=s), tile.shape).astype(np.int32)
+
+    tile_px = DEFAULT_TILE_PX if tile_px is None else int(tile_px)
+    if image.shape[0] <= tile_px and image.shape[1] <= tile_px:
+        return one_tile(image)
     overlap_px = int(math.ceil(max(LARGEST_CELL_UM, s["flatten_um"]) / px))
     return segment_tiled(image, one_tile, tile_px=tile_px, overlap_px=overlap_px)
 
@@ -556,8 +590,11 @@ def _json_default(value):
     raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
-def load_model(path: str | os.PathLike | None = None) -> PhaseModel:
-    """Load a model made by :func:`save_model` (default: the shipped one); cached per file.
+def load_model(path: str | os.PathLike | None = None) -> PhaseModel | CnnModel:
+    """Load a model made by ``cellmap train`` (default: the shipped one); cached per file.
+
+    The sidecar's ``kind`` says what it holds: a pixel classifier (:class:`PhaseModel`, joblib) or a
+    network (:class:`~cellmap.segmentation_cnn.CnnModel`, ONNX).
 
     Raises
     ------
@@ -575,7 +612,7 @@ def load_model(path: str | os.PathLike | None = None) -> PhaseModel:
 
 
 @functools.lru_cache(maxsize=4)
-def _load_model_cached(path: str, model_stat: tuple, sidecar_stat: tuple | None) -> PhaseModel:
+def _load_model_cached(path: str, model_stat: tuple, sidecar_stat: tuple | None) -> PhaseModel | CnnModel:
     """Load once per file version (the stats are part of the cache key)."""
     import joblib
     import sklearn
@@ -591,10 +628,18 @@ def _load_model_cached(path: str, model_stat: tuple, sidecar_stat: tuple | None)
     if meta.get("format") != MODEL_FORMAT:
         raise ModelError(f"{side.name} is not a cellmap phase model (format {meta.get('format')!r}, "
                          f"expected {MODEL_FORMAT!r})")
-    if meta.get("version") != MODEL_VERSION:
+    if meta.get("version") != (CNN_MODEL_VERSION if meta.get("kind") == CNN_KIND else MODEL_VERSION):
         raise ModelError(f"model {name} has version {meta.get('version')}, this cellmap reads version "
-                         f"{MODEL_VERSION}: train it again with the command in {side.name}")
+                         f"{CNN_MODEL_VERSION if meta.get('kind') == CNN_KIND else MODEL_VERSION}: train it again "
+                         f"with the command in {side.name}")
     payload = Path(path).read_bytes()
+    if meta.get("kind") == CNN_KIND:
+        from cellmap.segmentation_cnn import cnn_model_from_file
+
+        try:
+            return cnn_model_from_file(path, payload, meta)
+        except SegmentationError as exc:
+            raise ModelError(str(exc)) from None
     if hashlib.sha256(payload).hexdigest() != meta.get("model_sha256"):
         raise ModelError(f"model {name} does not match the checksum in {side.name} (changed or truncated)")
     made_with = meta.get("versions", {}).get("scikit-learn", "unknown")
@@ -617,7 +662,7 @@ def _load_model_cached(path: str, model_stat: tuple, sidecar_stat: tuple | None)
 
 
 __all__ = [
-    "DEFAULT_MODEL_PATH", "LEARNED_DEFAULTS", "MODEL_FORMAT", "MODEL_VERSION", "ModelError", "PhaseModel",
+    "CNN_MODEL_VERSION", "DEFAULT_MODEL_PATH", "FOREST_MODEL_PATH", "LEARNED_DEFAULTS", "MODEL_FORMAT", "MODEL_VERSION", "ModelError", "PhaseModel",
     "TRAIN_DEFAULTS", "labels_from_probabilities", "load_model", "phase_features", "pixel_classes",
     "predict_probabilities", "resample_labels", "resolve_settings", "save_model", "segment_learned",
     "train_model",

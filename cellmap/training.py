@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cellmap.segmentation_learned import ModelError, file_sha256, save_model, segment_learned, train_model
+from cellmap.segmentation_cnn import CNN_KIND, save_cnn_model
+from cellmap.segmentation_learned import (CNN_MODEL_VERSION, MODEL_FORMAT, ModelError, _versions, file_sha256,
+                                          save_model, segment_learned, train_model)
 
 
 def read_training_pairs(images: Sequence[str], masks: Sequence[str], *, pixel_size_um: float | None = None,
@@ -38,7 +40,8 @@ def read_training_pairs(images: Sequence[str], masks: Sequence[str], *, pixel_si
     pairs = []
     for image_path, mask_path in zip(images, masks):
         picture = read_image(image_path, channel=channel, pixel_size_um=pixel_size_um)
-        labels = import_labels(mask_path, shape=picture.data.shape)
+        # hand outlines often leave stray pixels of a cell's id beside it (every Usiigaci mask does)
+        labels = import_labels(mask_path, shape=picture.data.shape, one_region_per_label=False)
         if not (labels > 0).any():
             raise ModelError(f"mask {Path(mask_path).name} is empty (no labelled cell): every training mask "
                              "needs cells")
@@ -48,10 +51,15 @@ def read_training_pairs(images: Sequence[str], masks: Sequence[str], *, pixel_si
     return pairs
 
 
+#: What ``cellmap train`` can make: the network (shipped, needs torch) or the pixel classifier.
+KINDS = ("unet", "forest")
+
+
 def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *,
-                     pixel_size_um: float | None = None, seed: int = 0, trees: int | None = None,
-                     samples_per_image: int | None = None, jobs: int = 1, channel: int | None = None,
-                     argv: Sequence[str] | None = None) -> dict:
+                     pixel_size_um: float | None = None, seed: int = 0, kind: str = "unet",
+                     trees: int | None = None, samples_per_image: int | None = None, steps: int | None = None,
+                     jobs: int = 1, channel: int | None = None, argv: Sequence[str] | None = None,
+                     progress=None) -> dict:
     """Train a model on image files and write ``output`` and ``output.json``; return a summary.
 
     Parameters
@@ -63,11 +71,18 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
     pixel_size_um : float, optional
         Pixel size of every image (µm); default each file's own calibration (an error where it has none).
     seed : int
-        Seeds the pixel sample and the forest.
+        Seeds the pixel sample and the forest, or the network's weights, crops and augmentation.
+    kind : {"unet", "forest"}
+        ``unet``: the network of :mod:`cellmap.segmentation_cnn` (ONNX; training needs torch, the
+        ``cellmap[train]`` extra); ``forest``: the pixel classifier of :mod:`cellmap.segmentation_learned`.
     trees, samples_per_image : int, optional
-        Overrides of :data:`cellmap.segmentation_learned.TRAIN_DEFAULTS`.
+        Forest only: overrides of :data:`cellmap.segmentation_learned.TRAIN_DEFAULTS`.
+    steps : int, optional
+        Network only: training steps (default :data:`cellmap.training_cnn.CNN_TRAIN_DEFAULTS`).
     jobs : int
         Training threads.
+    progress : callable, optional
+        Network only: ``progress(step, steps, loss)``.
     channel : int, optional
         Channel of multi-channel images.
     argv : sequence of str, optional
@@ -76,19 +91,36 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
     from cellmap.metrics import evaluate
 
     output = Path(output)
+    if kind not in KINDS:
+        raise ModelError(f"unknown model kind {kind!r}; expected one of {', '.join(KINDS)}")
+    if kind == "unet" and (trees is not None or samples_per_image is not None):
+        raise ModelError("trees and samples per image are settings of --kind forest, not of the network")
+    if kind == "forest" and steps is not None:
+        raise ModelError("steps is a setting of --kind unet, not of the forest")
+    if kind == "unet":
+        from cellmap.training_cnn import import_torch
+
+        import_torch()   # before any reading: without torch nothing is done
     if not output.resolve().parent.is_dir():
         raise FileNotFoundError(f"output folder does not exist: {output.parent}")
     pairs = read_training_pairs(images, masks, pixel_size_um=pixel_size_um, channel=channel)
-    train_settings = {}
-    if trees is not None:
-        train_settings["n_estimators"] = int(trees)
-    if samples_per_image is not None:
-        train_settings["samples_per_image"] = int(samples_per_image)
     start = time.perf_counter()
-    model = train_model([p["image"] for p in pairs], [p["labels"] for p in pairs],
-                        pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
-                        train_settings=train_settings, n_jobs=jobs,
-                        names=[(Path(p["image_path"]).name, Path(p["mask_path"]).name) for p in pairs])
+    if kind == "unet":
+        from cellmap.training_cnn import train_network
+
+        model = train_network([p["image"] for p in pairs], [p["labels"] for p in pairs],
+                              pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
+                              train_settings={"steps": steps}, threads=jobs, progress=progress)
+    else:
+        train_settings = {}
+        if trees is not None:
+            train_settings["n_estimators"] = int(trees)
+        if samples_per_image is not None:
+            train_settings["samples_per_image"] = int(samples_per_image)
+        model = train_model([p["image"] for p in pairs], [p["labels"] for p in pairs],
+                            pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
+                            train_settings=train_settings, n_jobs=jobs,
+                            names=[(Path(p["image_path"]).name, Path(p["mask_path"]).name) for p in pairs])
     train_seconds = time.perf_counter() - start
     scores = [evaluate(segment_learned(p["image"], pixel_size_um=p["pixel_size_um"], model=model, n_jobs=jobs),
                        p["labels"]) for p in pairs]
@@ -105,7 +137,20 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
         "metrics_on_training_images": {**metrics, "note": "resubstitution on the training images, not a "
                                        "held-out estimate (see docs/benchmarks/segmentation.md)"},
     }
-    sidecar = save_model(model, output, extra=extra)
-    return {"n_images": len(pairs), "n_cells": int(sum(p["labels"].max() for p in pairs)),
+    if kind == "unet":
+        sidecar = save_cnn_model(model, output, sidecar=cnn_sidecar(model, extra))
+    else:
+        sidecar = save_model(model, output, extra=extra)
+    return {"kind": kind, "n_images": len(pairs), "n_cells": int(sum(p["labels"].max() for p in pairs)),
             "train_seconds": train_seconds, "metrics_on_training_images": metrics,
             "written": [str(output), str(sidecar)]}
+
+
+def cnn_sidecar(model, extra: dict | None = None) -> dict:
+    """The sidecar of a network model: format, kind and version, settings, training record, checksum."""
+    import hashlib
+
+    return {"format": MODEL_FORMAT, "version": CNN_MODEL_VERSION, "kind": CNN_KIND,
+            "outputs": ["foreground logit", "normalised distance logit"], "settings": model.settings,
+            **model.metadata, **(extra or {}), "versions": _versions(),
+            "model_sha256": hashlib.sha256(model.onnx).hexdigest(), "model_bytes": len(model.onnx)}

@@ -9,7 +9,7 @@ import tifffile
 import cli
 from cellmap.metrics import evaluate, read_ground_truth
 from cellmap.segmentation import choose_method, segment
-from cellmap.segmentation_learned import (DEFAULT_MODEL_PATH, ModelError, load_model, pixel_classes,
+from cellmap.segmentation_learned import (FOREST_MODEL_PATH, ModelError, load_model, pixel_classes,
                                           predict_probabilities, save_model, segment_learned, sidecar_path,
                                           train_model)
 from cellmap.segmentation_synthetic import phase_scene
@@ -103,7 +103,7 @@ def test_train_command_then_segment_with_the_model(tmp_path, scenes, capsys):
     pairs = [_write_pair(tmp_path, k, s) for k, s in enumerate(scenes)]
     model = tmp_path / "mine.joblib"
     code, out, err = _run(["train", pairs[0][0], pairs[1][0], "--labels", pairs[0][1], pairs[1][1],
-                           "-o", model, "--trees", 6, "--samples-per-image", 4000], capsys)
+                           "-o", model, "--kind", "forest", "--trees", 6, "--samples-per-image", 4000], capsys)
     assert code == 0, err
     meta = json.loads(sidecar_path(model).read_text())
     assert meta["command"].startswith("cellmap train ") and "--trees 6" in meta["command"]
@@ -126,7 +126,10 @@ def test_train_command_then_segment_with_the_model(tmp_path, scenes, capsys):
     ("empty", "is empty"),
     ("uncalibrated", "no pixel size"),
 ])
-def test_bad_input_to_train_is_one_line_and_writes_nothing(tmp_path, scenes, capsys, case, message):
+@pytest.mark.parametrize("kind", ["forest", "unet"])
+def test_bad_input_to_train_is_one_line_and_writes_nothing(tmp_path, scenes, capsys, case, message, kind):
+    if kind == "unet":
+        pytest.importorskip("torch", reason="the network's training needs torch (pip install 'cellmap[train]')")
     pairs = [_write_pair(tmp_path, k, s, calibrated=case != "uncalibrated") for k, s in enumerate(scenes[:2])]
     images, masks = [p[0] for p in pairs], [p[1] for p in pairs]
     if case == "count":
@@ -138,7 +141,7 @@ def test_bad_input_to_train_is_one_line_and_writes_nothing(tmp_path, scenes, cap
     elif case == "empty":
         tifffile.imwrite(masks[1], np.zeros(scenes[1].labels.shape, np.uint16))
     model = tmp_path / "m.joblib"
-    code, out, err = _run(["train", *images, "--labels", *masks, "-o", model], capsys)
+    code, out, err = _run(["train", *images, "--labels", *masks, "-o", model, "--kind", kind], capsys)
     assert code == 1
     assert message in err and len(err.strip().splitlines()) == 1
     assert not model.exists() and not sidecar_path(model).exists()
@@ -157,13 +160,13 @@ def test_auto_takes_a_given_learned_model_for_phase_contrast_and_says_so(scenes,
 
 
 @pytest.mark.data
-def test_shipped_model_segments_held_out_usiigaci(shared_data):
-    model = load_model()
-    assert DEFAULT_MODEL_PATH.stat().st_size <= 20e6
+def test_shipped_forest_segments_held_out_usiigaci(shared_data):
+    model = load_model(FOREST_MODEL_PATH)
+    assert FOREST_MODEL_PATH.stat().st_size <= 20e6
     assert model.metadata["command"].startswith("cellmap train ")
     image = tifffile.imread(shared_data / "usiigaci" / "set1" / "raw.tif")
     truth = read_ground_truth(shared_data / "usiigaci" / "set1" / "instances_ids.png")
-    result = evaluate(segment_learned(image, pixel_size_um=PX), truth)
-    # Held-out set1, measured for the shipped model: centroid F1 0.803, AP@0.5 0.593 (set20 0.27 / 0.08, set50
+    result = evaluate(segment_learned(image, pixel_size_um=PX, model=model), truth)
+    # Held-out set1, measured for the shipped pixel classifier: centroid F1 0.803, AP@0.5 0.593 (set20 0.27 / 0.08, set50
     # 0.13 / 0.07: see docs/benchmarks/segmentation.md). The floors sit a little below the measured values.
     assert result["centroid_f1"] >= 0.75 and result["ap50"] >= 0.50

@@ -54,8 +54,10 @@ VARIANTS: list[tuple[str, str | None, float | None]] = [
     ("phase-classical", "merge_ratio", 1.0), ("phase-classical", "merge_ratio", 0.6),
     ("phase-classical", "min_area_um2", 150.0), ("phase-classical", "min_area_um2", 800.0),
     ("phase", None, None),
-    ("phase", "seed_threshold", 0.4), ("phase", "seed_threshold", 0.6),
-    ("phase", "min_seed_area_um2", 40.0), ("phase", "min_seed_area_um2", 400.0),
+    ("phase", "seed_threshold", 0.3), ("phase", "seed_threshold", 0.7),
+    ("phase", "foreground_threshold", 0.3), ("phase", "foreground_threshold", 0.7),
+    ("phase", "min_area_um2", 40.0), ("phase", "min_area_um2", 300.0),
+    ("phase-forest", None, None),
     ("baseline", None, None),
 ]
 
@@ -85,10 +87,11 @@ def _segmenter(method: str, setting: str | None, value: float | None) -> Callabl
         return lambda image, px: segment_nuclei(image, pixel_size_um=px, **overrides)
     if method == "phase-classical":
         return lambda image, px: segment_phase(image, pixel_size_um=px, **overrides)
-    if method == "phase":
-        from cellmap.segmentation_learned import load_model, segment_learned
+    if method in ("phase", "phase-forest"):
+        from cellmap.segmentation_learned import FOREST_MODEL_PATH, load_model, segment_learned
 
-        return lambda image, px: segment_learned(image, pixel_size_um=px, model=load_model(), **overrides)
+        path = FOREST_MODEL_PATH if method == "phase-forest" else None
+        return lambda image, px: segment_learned(image, pixel_size_um=px, model=load_model(path), **overrides)
     return lambda image, px: segment_baseline(image, pixel_size_um=px)
 
 
@@ -154,7 +157,8 @@ def _scores(labels: np.ndarray, truth: np.ndarray) -> dict:
 
 def measure_accuracy(items: list[dict], *, repeats: int, cross: bool = True) -> pd.DataFrame:
     """Every variant on the images of its own kind; with ``cross``, the defaults on the other kind too."""
-    native = {"bbbc039": {"nuclei", "baseline"}, "usiigaci": {"phase", "phase-classical", "baseline"}}
+    native = {"bbbc039": {"nuclei", "baseline"},
+              "usiigaci": {"phase", "phase-forest", "phase-classical", "baseline"}}
     jobs = []
     for item in items:
         for method, setting, value in VARIANTS:
@@ -199,7 +203,7 @@ def measure_stability(items: list[dict], *, images_per_dataset: int = 3, seed: i
     chosen = []
     for dataset in ("bbbc039", "usiigaci"):
         chosen += [i for i in items if i["dataset"] == dataset][:images_per_dataset]
-    methods_of = {"bbbc039": ("nuclei",), "usiigaci": ("phase-classical", "phase")}
+    methods_of = {"bbbc039": ("nuclei",), "usiigaci": ("phase-classical", "phase-forest", "phase")}
     jobs = []
     for item in chosen:
         for axis, levels in (("noise", NOISE_LEVELS), ("blur_um", BLUR_LEVELS_UM),
@@ -207,7 +211,7 @@ def measure_stability(items: list[dict], *, images_per_dataset: int = 3, seed: i
             for level in levels:
                 for method in methods_of[item["dataset"]]:
                     jobs.append((axis, level, {**item, "method": method}))
-    for method in ("nuclei", "phase-classical", "phase"):
+    for method in ("nuclei", "phase-classical", "phase-forest", "phase"):
         for level in DENSITY_LEVELS_PER_MM2:
             for repeat in range(2):
                 jobs.append(("density_per_mm2", level, dict(method=method, repeat=repeat)))
@@ -259,8 +263,15 @@ def load_training_set(data_dir: Path) -> list[dict]:
             for p in paths]
 
 
-def _pixel_samples(items: list[dict], *, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The training pixels of every image, computed once (seeded per image) and shared by all fits."""
+def _training_samples(items: list[dict], *, kind: str, seed: int) -> list:
+    """What each fit draws from, computed once per image and shared by all fits: the network's input and
+    target (``unet``), or the seeded pixel sample of the forest (``forest``)."""
+    if kind == "unet":
+        from cellmap.segmentation_cnn import CNN_DEFAULTS
+        from cellmap.training_cnn import prepare_pair
+
+        return [prepare_pair(item["data"], item["truth"], pixel_size_um=item["pixel_size_um"], settings=CNN_DEFAULTS)
+                for item in tqdm(items, desc="bench segmentation: network targets", file=sys.stderr)]
     from cellmap.segmentation_learned import LEARNED_DEFAULTS, TRAIN_DEFAULTS, training_pixels
 
     return [training_pixels(item["data"], item["truth"], pixel_size_um=item["pixel_size_um"],
@@ -269,11 +280,18 @@ def _pixel_samples(items: list[dict], *, seed: int) -> list[tuple[np.ndarray, np
             for k, item in enumerate(tqdm(items, desc="bench segmentation: training pixels", file=sys.stderr))]
 
 
-def _fit(samples: list, indices, *, seed: int):
-    from cellmap.segmentation_learned import LEARNED_DEFAULTS, fit_model
-
+def _fit(samples: list, indices, *, kind: str, seed: int, threads: int = 1):
+    """A model of ``kind`` fitted, with the shipped settings, on the samples of the images ``indices``."""
     start = time.perf_counter()
-    model = fit_model([samples[k] for k in indices], settings=LEARNED_DEFAULTS, seed=seed, n_jobs=1)
+    if kind == "unet":
+        from cellmap.segmentation_cnn import CNN_DEFAULTS
+        from cellmap.training_cnn import fit_network
+
+        model = fit_network([samples[k] for k in indices], settings=CNN_DEFAULTS, seed=seed, threads=threads)
+    else:
+        from cellmap.segmentation_learned import LEARNED_DEFAULTS, fit_model
+
+        model = fit_model([samples[k] for k in indices], settings=LEARNED_DEFAULTS, seed=seed, n_jobs=1)
     return model, time.perf_counter() - start
 
 
@@ -297,38 +315,87 @@ def cross_validation_folds(n_items: int, *, folds: int = 5, seed: int = 0) -> li
 
 
 #: Numbers of training images of the learning curve (plus every image outside the test fold).
-LEARNING_CURVE_SIZES = (2, 4, 8, 16)
+LEARNING_CURVE_SIZES = (3, 10)
 
 
-def measure_learned(items: list[dict], *, folds: int = 5, sizes=LEARNING_CURVE_SIZES,
-                    seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Cross-validation and learning curve of the learned model on the training images.
+def learned_fits(n_items: int, *, folds: int = 5, sizes=LEARNING_CURVE_SIZES, seed: int = 0) -> dict:
+    """Every fit of :func:`measure_learned` by name: ``{"fold0": (train, test), ..., "curve3": ...}``, each
+    a pair of sorted image-index lists."""
+    split = cross_validation_folds(n_items, folds=folds, seed=seed)
+    fits = {}
+    for fold, test in enumerate(split):
+        held = {int(k) for k in test}
+        fits[f"fold{fold}"] = ([k for k in range(n_items) if k not in held], sorted(held))
+    test = sorted(int(k) for k in split[0])
+    pool = [int(k) for k in np.random.default_rng(seed + 1).permutation(n_items) if int(k) not in set(test)]
+    for n in sorted({min(int(n), len(pool)) for n in sizes} - {len(pool)}):
+        fits[f"curve{n}"] = (sorted(pool[:n]), test)
+    return fits
 
-    * k-fold cross-validation: every image scored once, by the model trained (shipped settings) on the
-      other folds' images;
+
+def _cached_fit(name: str, samples: list, train: list[int], items: list[dict], *, kind: str, seed: int,
+                fits_dir: Path | None):
+    """``_fit``, kept as ``fits_dir/NAME.onnx`` (+ ``.json``) for a network so that the fits can run in
+    separate processes (``--learned-fits``) and a later run only scores them; a kept fit is reused only
+    if it was made from the same images, seed and training recipe."""
+    import hashlib
+
+    if kind != "unet" or fits_dir is None:
+        return _fit(samples, train, kind=kind, seed=seed)
+    from cellmap.segmentation_cnn import CNN_DEFAULTS, CnnModel, resolve_cnn_settings
+    from cellmap.training_cnn import CNN_TRAIN_DEFAULTS
+
+    key = hashlib.sha256(json.dumps({"images": [items[k]["image"] for k in train], "seed": seed,
+                                     "train": CNN_TRAIN_DEFAULTS, "settings": CNN_DEFAULTS},
+                                    sort_keys=True).encode()).hexdigest()
+    onnx_path, meta_path = fits_dir / f"{name}.onnx", fits_dir / f"{name}.json"
+    if onnx_path.is_file() and meta_path.is_file():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("key") == key:
+            model = CnnModel(onnx=onnx_path.read_bytes(), settings=resolve_cnn_settings(meta["settings"]),
+                             metadata=meta)
+            return model, meta["train_s"]
+    model, seconds = _fit(samples, train, kind=kind, seed=seed)
+    fits_dir.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(onnx_path, model.onnx)
+    write_text_atomic(meta_path, json.dumps({"key": key, "train_s": seconds, "settings": model.settings,
+                                             "n_train_images": len(train)}, indent=1) + "\n")
+    return model, seconds
+
+
+def measure_learned(items: list[dict], *, kind: str = "unet", folds: int = 5, sizes=LEARNING_CURVE_SIZES,
+                    seed: int = 0, fits_dir: Path | None = None,
+                    only: set[str] | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Cross-validation and learning curve of a learned model kind on the training images.
+
+    * k-fold cross-validation: every image scored once, by the model trained (shipped recipe and seed,
+      post-processing chosen on its own training images) on the other folds' images;
     * learning curve: the first fold's images scored by models trained on seeded, nested random subsets
       of the other folds' images (the largest: all of them, the fold's own cross-validation model).
 
-    Each image's training pixels are drawn once and shared by all fits. Returns ``(curve, cv)``.
+    Each image's training data are prepared once and shared by all fits. With ``fits_dir`` the networks are
+    kept there and reused; with ``only`` (names of :func:`learned_fits`) just those are fitted and nothing is
+    scored. Returns ``(curve, cv)``.
     """
-    samples = _pixel_samples(items, seed=seed)
-    split = cross_validation_folds(len(items), folds=folds, seed=seed)
-    cv_rows, first_model = [], None
-    for fold, test in enumerate(tqdm(split, desc="bench segmentation: cross-validation", file=sys.stderr)):
-        held = {int(k) for k in test}
-        model, seconds = _fit(samples, [k for k in range(len(items)) if k not in held], seed=seed)
-        first_model = model if fold == 0 else first_model
-        for row in _score_learned(model, [items[k] for k in sorted(held)]):
-            cv_rows.append(dict(fold=fold, n_train_images=len(items) - len(held), train_s=seconds, **row))
-    test = sorted(int(k) for k in split[0])
-    pool = [int(k) for k in np.random.default_rng(seed + 1).permutation(len(items)) if int(k) not in set(test)]
-    curve_rows = [dict(n_train_images=len(pool), train_s=r["train_s"], **{k: v for k, v in r.items()
-                  if k not in ("fold", "n_train_images", "train_s")}) for r in cv_rows if r["fold"] == 0]
-    for n in tqdm(sorted({min(int(n), len(pool)) for n in sizes} - {len(pool)}),
-                  desc="bench segmentation: learning curve", file=sys.stderr):
-        model, seconds = _fit(samples, pool[:n], seed=seed)
+    samples = _training_samples(items, kind=kind, seed=seed)
+    fits = learned_fits(len(items), folds=folds, sizes=sizes, seed=seed)
+    if only is not None:
+        unknown = sorted(set(only) - set(fits))
+        if unknown:
+            raise ValueError(f"unknown learned fit(s) {', '.join(unknown)}; expected some of {', '.join(fits)}")
+        for name in tqdm(sorted(only), desc="bench segmentation: fits", file=sys.stderr):
+            _cached_fit(name, samples, fits[name][0], items, kind=kind, seed=seed, fits_dir=fits_dir)
+        return pd.DataFrame(), pd.DataFrame()
+    cv_rows, curve_rows = [], []
+    for name, (train, test) in tqdm(fits.items(), desc="bench segmentation: cross-validation and learning curve",
+                                    file=sys.stderr):
+        model, seconds = _cached_fit(name, samples, train, items, kind=kind, seed=seed, fits_dir=fits_dir)
         for row in _score_learned(model, [items[k] for k in test]):
-            curve_rows.append(dict(n_train_images=n, train_s=seconds, **row))
+            if name.startswith("fold"):
+                cv_rows.append(dict(fold=int(name.removeprefix("fold")), n_train_images=len(train),
+                                    train_s=seconds, **row))
+            if name.startswith("curve") or name == "fold0":
+                curve_rows.append(dict(n_train_images=len(train), train_s=seconds, **row))
     curve = pd.DataFrame(curve_rows).sort_values(["n_train_images", "image"]).reset_index(drop=True)
     return curve, pd.DataFrame(cv_rows)
 
@@ -381,8 +448,8 @@ def measure_speed(*, repeats: int, large: bool, real_1024: dict | None = None) -
 # charts (data in, Figure out)
 # ------------------------------------------------------------------------------------------------
 
-_COLOURS = {"nuclei": "#0072B2", "phase-classical": "#E69F00", "phase": "#D55E00",
-            "baseline": "#7F7F7F"}   # Okabe-Ito; phase = the learned model
+_COLOURS = {"nuclei": "#0072B2", "phase-classical": "#E69F00", "phase-forest": "#009E73", "phase": "#D55E00",
+            "baseline": "#7F7F7F"}   # Okabe-Ito; phase = the shipped network, phase-forest the pixel classifier
 
 
 def plot_speed_accuracy(accuracy: pd.DataFrame):
@@ -426,10 +493,10 @@ def plot_speed_accuracy(accuracy: pd.DataFrame):
         key_text = "\n".join(f"{k}: {v}" for k, v in zip(means.key, means.variant))
         axes[1, col].text(0.0, -0.16, key_text, transform=axes[1, col].transAxes, va="top", fontsize=6.5,
                           family="monospace")
-    handles = [plt.Line2D([], [], color=c, marker="o", ls="", label="phase (learned)" if m == "phase" else m)
-               for m, c in _COLOURS.items()]
+    names = {"phase": "phase (learned network)", "phase-forest": "phase-forest (learned pixel classifier)"}
+    handles = [plt.Line2D([], [], color=c, marker="o", ls="", label=names.get(m, m)) for m, c in _COLOURS.items()]
     handles.append(plt.Line2D([], [], color="grey", marker="*", ls="", markersize=12, label="defaults"))
-    fig.legend(handles=handles, loc="upper center", ncol=5, frameon=False)
+    fig.legend(handles=handles, loc="upper center", ncol=6, frameon=False, fontsize=8)
     return fig
 
 
@@ -446,7 +513,7 @@ def plot_stability(stability: pd.DataFrame):
     fig, axes = plt.subplots(1, 4, figsize=(17, 4.4), sharey=True)
     for ax, (axis, label) in zip(axes, axes_info):
         table = stability[stability.axis == axis]
-        for method in ("nuclei", "phase-classical", "phase"):
+        for method in ("nuclei", "phase-classical", "phase-forest", "phase"):
             sub = table[table.method == method]
             if sub.empty:
                 continue
@@ -461,8 +528,8 @@ def plot_stability(stability: pd.DataFrame):
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("accuracy (mean over images)")
     axes[0].legend(fontsize=8, loc="lower left")
-    fig.suptitle("Stability: real images (nuclei: BBBC039; phase-classical and phase (learned): Usiigaci) "
-                 "degraded one way at a time; density on synthetic scenes")
+    fig.suptitle("Stability: real images (nuclei: BBBC039; phase-classical, phase-forest and phase (network): "
+                 "Usiigaci) degraded one way at a time; density on synthetic scenes")
     fig.tight_layout()
     return fig
 
@@ -559,18 +626,25 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
     return summary
 
 
-def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict:
+def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, only: set[str] | None = None) -> dict:
     """Only the learned model's learning curve, cross-validation and held-out result (``learned_*.csv``,
-    ``learned.png``, ``learned_summary.json``): the part of :func:`run` that trains."""
+    ``learned.png``, ``learned_summary.json``): the part of :func:`run` that trains.
+
+    The networks of the folds and of the learning curve are kept in ``out_dir/fits`` and reused; with
+    ``only`` (fit names such as ``fold0,fold1``) just those are trained and nothing else is done, so that
+    the fits can share the cores in separate processes."""
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     training = load_training_set(data_dir)
     if not training:
         raise FileNotFoundError(f"no training images under {data_dir / 'usiigaci-train'} (expected set*/raw.tif)")
-    held_items = [i for i in load_datasets(data_dir) if i["dataset"] == "usiigaci"]
     out_dir.mkdir(parents=True, exist_ok=True)
+    if only is not None:
+        measure_learned(training, fits_dir=out_dir / "fits", only=only)
+        return {"fitted": sorted(only), "fits_dir": str(out_dir / "fits")}
+    held_items = [i for i in load_datasets(data_dir) if i["dataset"] == "usiigaci"]
     from cellmap.segmentation_learned import load_model
 
-    curve, cv = measure_learned(training)
+    curve, cv = measure_learned(training, fits_dir=out_dir / "fits")
     held = pd.DataFrame(_score_learned(load_model(), held_items))
     _write_csv(curve, out_dir / "learned_curve.csv")
     _write_csv(cv, out_dir / "learned_cv.csv")
@@ -628,7 +702,7 @@ def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int
         _write_figure(plot_stability(table), out_dir / "stability.png")
     summary = summarize(accuracy, loo, speed)
     if training:
-        curve, cv = measure_learned(training)
+        curve, cv = measure_learned(training, fits_dir=out_dir / "fits")
         _write_csv(curve, out_dir / "learned_curve.csv")
         _write_csv(cv, out_dir / "learned_cv.csv")
         held = accuracy[(accuracy.dataset == "usiigaci") & (accuracy.variant == "phase defaults")]

@@ -1,0 +1,278 @@
+"""Phase-contrast segmentation by a small convolutional network, run without torch (OpenCV's DNN module).
+
+A U-Net (a few thousand weights per layer; trained by :mod:`cellmap.training_cnn`, which needs the
+optional ``cellmap[train]`` extra with torch) predicts two maps on a grid of ``working_pixel_um``:
+
+* the **foreground** probability (cell or not);
+* the **normalised distance**: inside each cell, the distance to the cell's own outline divided by the
+  largest such distance of that cell. Every cell, however thin and long, has a ridge of value 1 along its
+  spine, and touching cells are separated by a valley of 0 at their shared outline. This is what gives the
+  thin elongated cells of phase contrast a seed each (a pixel classifier's "interior" class misses them).
+
+Instances: seeds are the connected regions where the normalised distance exceeds ``seed_threshold``
+(within the foreground), grown by a watershed on the negative distance over the foreground
+(``p_foreground > foreground_threshold``); objects smaller than ``min_area_um2`` are dropped.
+
+The network file is ONNX (``MODEL.onnx``), read by ``cv2.dnn`` (opencv-python-headless is a dependency
+already), so inference needs no extra package. Its sidecar ``MODEL.onnx.json`` holds the format and version,
+the settings, the exact training command, the SHA-256 of every training file, the metrics and the library
+versions. Unlike a pickle, an ONNX file holds no code.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cellmap.segmentation import SegmentationError, _blur, _check_image, _check_pixel_size
+
+#: ``kind`` in the sidecar of a network model.
+CNN_KIND = "unet normalised distance + seeded watershed"
+
+#: Settings of the input scaling and the post-processing (lengths in µm, areas in µm²); stored in every model.
+CNN_DEFAULTS: dict[str, float] = {
+    "working_pixel_um": 1.5,
+    "flatten_um": 60.0,
+    "foreground_threshold": 0.5,
+    "seed_threshold": 0.5,
+    "min_seed_area_um2": 20.0,
+    "min_area_um2": 100.0,
+}
+
+#: The settings fixed by training (the network saw its inputs so); the others may be changed per run.
+CNN_FIXED = ("working_pixel_um", "flatten_um")
+
+#: The network's input size must be a multiple of this (its depth: three 2x poolings).
+SIZE_MULTIPLE = 8
+
+
+def resolve_cnn_settings(overrides: dict) -> dict:
+    """:data:`CNN_DEFAULTS` with ``overrides``; unknown keys and non-positive values are errors."""
+    unknown = sorted(set(overrides) - set(CNN_DEFAULTS))
+    if unknown:
+        raise SegmentationError(f"unknown network-model setting(s) {', '.join(unknown)}; expected some of "
+                                f"{', '.join(CNN_DEFAULTS)}")
+    s = dict(CNN_DEFAULTS)
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        value = float(value)
+        if not (math.isfinite(value) and value > 0):
+            raise SegmentationError(f"network-model setting {key} must be finite and > 0, got {value}")
+        s[key] = value
+    for key in ("foreground_threshold", "seed_threshold"):
+        if not 0 < s[key] < 1:
+            raise SegmentationError(f"{key} must lie in (0, 1), got {s[key]}")
+    return s
+
+
+@dataclass(frozen=True)
+class CnnModel:
+    """A trained network (ONNX bytes) with the settings it was trained with.
+
+    Attributes
+    ----------
+    onnx : bytes
+        The network, input ``(1, 1, H, W)`` float32 (H, W multiples of :data:`SIZE_MULTIPLE`), output
+        ``(1, 2, H, W)``: foreground logit and normalised-distance logit.
+    settings : dict
+        :data:`CNN_DEFAULTS` as resolved at training time.
+    metadata : dict
+        The sidecar: command, data hashes, metrics, versions.
+    path : str
+        Where it was loaded from ("" for a model made in memory).
+    """
+
+    onnx: bytes = field(repr=False)
+    settings: dict
+    metadata: dict = field(default_factory=dict)
+    path: str = ""
+
+    @property
+    def name(self) -> str:
+        """Short name for messages: the file name, or "in-memory model"."""
+        return Path(self.path).name if self.path else "in-memory model"
+
+    @functools.cached_property
+    def net(self):
+        """The OpenCV DNN network, built once per model."""
+        try:
+            return cv2.dnn.readNetFromONNX(np.frombuffer(self.onnx, np.uint8))
+        except cv2.error as exc:
+            raise SegmentationError(f"OpenCV cannot read the network of {self.name}: "
+                                    f"{str(exc).strip().splitlines()[-1]}") from None
+
+
+# ------------------------------------------------------------------------------------------------
+# input and target on the working grid (shared by training and inference)
+# ------------------------------------------------------------------------------------------------
+
+
+def working_shape(shape: tuple[int, int], pixel_size_um: float, working_pixel_um: float) -> tuple[int, int]:
+    """Shape of an image of ``shape`` resampled from ``pixel_size_um`` to ``working_pixel_um``."""
+    scale = pixel_size_um / working_pixel_um
+    return max(1, int(round(shape[0] * scale))), max(1, int(round(shape[1] * scale)))
+
+
+def network_input(image: np.ndarray, *, pixel_size_um: float, settings: dict | None = None) -> np.ndarray:
+    """The network's input: the image flattened by its own wide blur, resampled to the working pixel size
+    and scaled by its robust spread (median absolute deviation), float32 on the working grid.
+
+    Examples
+    --------
+    >>> from cellmap.segmentation_synthetic import phase_scene
+    >>> scene = phase_scene(shape=(120, 100), pixel_size_um=0.87, n_cells=3, seed=0)
+    >>> network_input(scene.image, pixel_size_um=0.87).shape
+    (70, 58)
+    """
+    image = _check_image(image)
+    px = _check_pixel_size(pixel_size_um)
+    s = resolve_cnn_settings(settings or {})
+    data = image.astype(np.float32)
+    illumination = _blur(data, s["flatten_um"] / px)
+    flat = data / np.maximum(illumination, 1e-6 * max(float(np.abs(illumination).max()), 1e-30)) - 1.0
+    shape = working_shape(flat.shape, px, s["working_pixel_um"])
+    interpolation = cv2.INTER_AREA if shape[0] < flat.shape[0] else cv2.INTER_LINEAR
+    flat = cv2.resize(flat, (shape[1], shape[0]), interpolation=interpolation)
+    spread = float(np.median(np.abs(flat - np.median(flat)))) * 1.4826
+    return np.clip(flat / max(spread, 1e-12), -20, 20).astype(np.float32)
+
+
+def normalised_distance(labels: np.ndarray) -> np.ndarray:
+    """Per cell, the distance of each pixel to the cell's outline over the cell's largest distance (0..1).
+
+    The outline is every cell pixel with a 4-neighbour of another value (background or a touching cell),
+    so touching cells meet at 0. A cell that is all outline (one or two pixels wide) is 1 throughout.
+    Background is 0.
+
+    Examples
+    --------
+    >>> labels = np.zeros((7, 9), int); labels[1:6, 1:4] = 1; labels[1:6, 4:8] = 2
+    >>> d = normalised_distance(labels)
+    >>> float(d[3, 2]), float(d[3, 0]), float(d[3, 3])
+    (1.0, 0.0, 0.0)
+    """
+    from scipy import ndimage as ndi
+
+    labels = np.asarray(labels).astype(np.int64)
+    padded = np.pad(labels, 1, mode="constant")
+    centre = padded[1:-1, 1:-1]
+    edge = ((centre != padded[:-2, 1:-1]) | (centre != padded[2:, 1:-1]) | (centre != padded[1:-1, :-2])
+            | (centre != padded[1:-1, 2:]))
+    cell = labels > 0
+    distance = cv2.distanceTransform((cell & ~edge).astype(np.uint8), cv2.DIST_L2, 5)
+    n = int(labels.max())
+    peak = np.zeros(n + 1, np.float32)
+    if n:
+        peak[1:] = ndi.maximum(distance, labels, index=np.arange(1, n + 1))
+    out = np.where(cell, distance / np.maximum(peak[labels], 1e-6), 0.0).astype(np.float32)
+    out[cell & (peak[labels] <= 0)] = 1.0
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# prediction
+# ------------------------------------------------------------------------------------------------
+
+
+def predict_maps(image: np.ndarray, *, pixel_size_um: float, model: CnnModel) -> np.ndarray:
+    """Foreground probability and normalised distance on the working grid, shape (2, P, Q) float32."""
+    x = network_input(image, pixel_size_um=pixel_size_um, settings=model.settings)
+    return run_network(model, x)
+
+
+def run_network(model: CnnModel, x: np.ndarray) -> np.ndarray:
+    """The network's two maps (after the sigmoid) for a working-grid input ``x`` (P, Q)."""
+    rows, cols = x.shape
+    pad_r, pad_c = (-rows) % SIZE_MULTIPLE, (-cols) % SIZE_MULTIPLE
+    padded = np.pad(x, ((0, pad_r), (0, pad_c)), mode="reflect") if (pad_r or pad_c) else x
+    net = model.net
+    net.setInput(np.ascontiguousarray(padded[None, None], dtype=np.float32))
+    logits = np.asarray(net.forward(), np.float32)[0, :, :rows, :cols]
+    return 1.0 / (1.0 + np.exp(-logits))
+
+
+def labels_from_maps(maps: np.ndarray, *, settings: dict | None = None) -> np.ndarray:
+    """Instances from the two maps (working grid): seeds on the distance ridge, watershed over the foreground.
+
+    Parameters
+    ----------
+    maps : (2, P, Q) float array
+        Foreground probability, normalised distance.
+    settings : dict, optional
+        Overrides of :data:`CNN_DEFAULTS` (thresholds and areas).
+
+    Returns
+    -------
+    (P, Q) int32 labels on the working grid.
+    """
+    from skimage.segmentation import watershed
+
+    s = resolve_cnn_settings(settings or {})
+    area_px = s["working_pixel_um"] ** 2
+    p_foreground, distance = maps[0], maps[1]
+    foreground = p_foreground > s["foreground_threshold"]
+    seeds = (distance > s["seed_threshold"]) & foreground
+    n, markers, stats, _ = cv2.connectedComponentsWithStats(seeds.astype(np.uint8), connectivity=8)
+    keep = stats[:, cv2.CC_STAT_AREA] >= s["min_seed_area_um2"] / area_px
+    keep[0] = False
+    new_id = np.zeros(n, np.int32)
+    new_id[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
+    labels = watershed(-distance, new_id[markers], mask=foreground)
+    area = np.bincount(labels.ravel())
+    keep = area >= s["min_area_um2"] / area_px
+    keep[0] = False
+    new_id = np.zeros(len(area), np.int32)
+    new_id[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)
+    return new_id[labels]
+
+
+# ------------------------------------------------------------------------------------------------
+# files
+# ------------------------------------------------------------------------------------------------
+
+
+def save_cnn_model(model: CnnModel, path: str | os.PathLike, *, sidecar: dict) -> Path:
+    """Write the ONNX network and its JSON sidecar atomically (both or neither); return the sidecar path."""
+    from core.atomicio import atomic_path
+
+    path = Path(path)
+    side = path.with_name(path.name + ".json")
+    with atomic_path(path) as tmp_model, atomic_path(side) as tmp_side:
+        tmp_model.write_bytes(model.onnx)
+        tmp_side.write_text(json.dumps(sidecar, indent=2, default=_json_default) + "\n", encoding="utf-8")
+        umask = os.umask(0)
+        os.umask(umask)
+        for tmp in (tmp_model, tmp_side):   # temporary files are private; a model is for reading by all
+            os.chmod(tmp, 0o666 & ~umask)
+    return side
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def cnn_model_from_file(path: str, payload: bytes, meta: dict) -> CnnModel:
+    """A :class:`CnnModel` from a file's bytes and its (already checked) sidecar; the network is parsed once."""
+    if hashlib.sha256(payload).hexdigest() != meta.get("model_sha256"):
+        raise SegmentationError(f"model {Path(path).name} does not match the checksum in its sidecar "
+                                "(changed or truncated)")
+    settings = resolve_cnn_settings({k: v for k, v in meta.get("settings", {}).items() if k in CNN_DEFAULTS})
+    model = CnnModel(onnx=payload, settings=settings, metadata=meta, path=path)
+    _ = model.net   # a file OpenCV cannot read is an error at load time, not at the first image
+    return model
+
+
+__all__ = ["CNN_DEFAULTS", "CNN_FIXED", "CNN_KIND", "CnnModel", "labels_from_maps", "network_input",
+           "normalised_distance", "predict_maps", "resolve_cnn_settings", "run_network", "save_cnn_model",
+           "working_shape"]

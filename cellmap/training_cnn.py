@@ -1,0 +1,302 @@
+"""Training the phase-contrast network of :mod:`cellmap.segmentation_cnn` (needs torch: ``cellmap[train]``).
+
+A small U-Net (three poolings, ``base_channels`` at the top, doubling per level) learns, from images and
+their hand-outlined instance masks resampled to the working pixel size, the foreground (binary
+cross-entropy) and the normalised distance to each cell's outline (binary cross-entropy against the soft
+target, every pixel). Training is on random crops with flips, 90° rotations, intensity gain and offset,
+Gaussian noise and blur; the crops, the augmentation and the weights are drawn from one seed, and torch runs
+deterministic kernels on ``threads`` CPU threads, so the same inputs, seed and thread count give the same
+network. The network is exported to ONNX for inference without torch (``cv2.dnn``).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from cellmap.segmentation_cnn import (CNN_DEFAULTS, SIZE_MULTIPLE, CnnModel, network_input, normalised_distance,
+                                      resolve_cnn_settings, working_shape)
+
+#: Training settings of the network.
+CNN_TRAIN_DEFAULTS: dict[str, float] = {
+    "base_channels": 8,
+    "steps": 1000,
+    "batch_size": 8,
+    "crop_px": 128,
+    "learning_rate": 3e-3,
+    "weight_decay": 1e-4,
+}
+
+
+class TorchMissingError(ImportError):
+    """torch is not installed: training a network needs the ``cellmap[train]`` extra."""
+
+
+def import_torch():
+    """torch, or a one-line :class:`TorchMissingError` saying how to install it."""
+    try:
+        import torch
+    except ImportError:
+        raise TorchMissingError("training the phase-contrast network needs torch: pip install 'cellmap[train]' "
+                                "(CPU wheels: --extra-index-url https://download.pytorch.org/whl/cpu), or "
+                                "train a pixel classifier with --kind forest") from None
+    return torch
+
+
+def _build_unet(torch, base: int):
+    nn = torch.nn
+
+    def block(c_in: int, c_out: int):
+        return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out),
+                             nn.ReLU(inplace=True), nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+                             nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+
+    class UNet(nn.Module):
+        """Three levels down, three up, skip connections; 2 output maps (logits)."""
+
+        def __init__(self):
+            super().__init__()
+            widths = [base, 2 * base, 4 * base, 8 * base]
+            self.down = nn.ModuleList([block(1, widths[0]), block(widths[0], widths[1]),
+                                       block(widths[1], widths[2])])
+            self.bottom = block(widths[2], widths[3])
+            self.up = nn.ModuleList([nn.Conv2d(widths[k + 1], widths[k], 1) for k in (2, 1, 0)])
+            self.merge = nn.ModuleList([block(2 * widths[k], widths[k]) for k in (2, 1, 0)])
+            self.pool = nn.MaxPool2d(2)
+            self.upsample = nn.Upsample(scale_factor=2, mode="nearest")
+            self.head = nn.Conv2d(widths[0], 2, 1)
+
+        def forward(self, x):
+            skips = []
+            for down in self.down:
+                x = down(x)
+                skips.append(x)
+                x = self.pool(x)
+            x = self.bottom(x)
+            for up, merge, skip in zip(self.up, self.merge, reversed(skips)):
+                x = merge(torch.cat([up(self.upsample(x)), skip], dim=1))
+            return self.head(x)
+
+    return UNet()
+
+
+def prepare_pair(image: np.ndarray, labels: np.ndarray, *, pixel_size_um: float,
+                 settings: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The network input, its (2, P, Q) target (foreground, normalised distance) and the instance labels,
+    all on the working grid."""
+    from cellmap.segmentation_learned import resample_labels
+
+    x = network_input(image, pixel_size_um=pixel_size_um, settings=settings)
+    small = resample_labels(np.asarray(labels), x.shape)
+    target = np.stack([(small > 0).astype(np.float32), normalised_distance(small)])
+    return x, target, small
+
+
+#: Seed thresholds and smallest seed areas (µm²) tried by :func:`tune_post_processing`.
+SEED_THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6)
+SEED_AREAS_UM2 = (20.0, 50.0)
+#: At most this many training images are used to choose the post-processing (evenly spread).
+TUNING_IMAGES = 16
+
+
+def tune_post_processing(model: CnnModel, pairs) -> tuple[dict, list[dict]]:
+    """The seed threshold and smallest seed area that score best (mean of centroid F1 and AP@0.5) on the
+    training images, on the working grid; returns ``(settings, table of every combination)``.
+
+    The network's distance ridge is lower than 1 where it is unsure (thin cells, short training), so the
+    seed threshold is chosen for each network on its own training data, never on evaluation data.
+    """
+    from cellmap.metrics import evaluate
+    from cellmap.segmentation_cnn import labels_from_maps, run_network
+
+    chosen = np.unique(np.linspace(0, len(pairs) - 1, min(TUNING_IMAGES, len(pairs))).round().astype(int))
+    maps = [(run_network(model, pairs[k][0]), pairs[k][2]) for k in chosen]
+    table = []
+    for threshold in SEED_THRESHOLDS:
+        for area in SEED_AREAS_UM2:
+            trial = {**model.settings, "seed_threshold": threshold, "min_seed_area_um2": area}
+            scores = [evaluate(labels_from_maps(m, settings=trial), truth) for m, truth in maps]
+            f1 = float(np.mean([sc["centroid_f1"] for sc in scores]))
+            ap50 = float(np.mean([sc["ap50"] for sc in scores]))
+            table.append({"seed_threshold": threshold, "min_seed_area_um2": area, "centroid_f1": round(f1, 4),
+                          "ap50": round(ap50, 4)})
+    best = max(table, key=lambda row: row["centroid_f1"] + row["ap50"])
+    return {**model.settings, "seed_threshold": best["seed_threshold"],
+            "min_seed_area_um2": best["min_seed_area_um2"]}, table
+
+
+def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):
+    """One random crop with flips, a 90° rotation, gain/offset, noise and blur (input only)."""
+    import cv2
+
+    rows, cols = x.shape
+    if rows < crop or cols < crop:   # small images: pad by reflection up to one crop
+        pr, pc = max(crop - rows, 0), max(crop - cols, 0)
+        x = np.pad(x, ((0, pr), (0, pc)), mode="reflect")
+        y = np.pad(y, ((0, 0), (0, pr), (0, pc)), mode="constant")
+        rows, cols = x.shape
+    r0, c0 = int(rng.integers(0, rows - crop + 1)), int(rng.integers(0, cols - crop + 1))
+    x, y = x[r0:r0 + crop, c0:c0 + crop], y[:, r0:r0 + crop, c0:c0 + crop]
+    k = int(rng.integers(0, 4))
+    x, y = np.rot90(x, k), np.rot90(y, k, axes=(1, 2))
+    if rng.random() < 0.5:
+        x, y = x[:, ::-1], y[:, :, ::-1]
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    if rng.random() < 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.2)))
+    x = x * float(rng.uniform(0.7, 1.4)) + float(rng.normal(0, 0.3))
+    if rng.random() < 0.5:
+        x = x + rng.normal(0, rng.uniform(0.05, 0.6), x.shape).astype(np.float32)
+    return x.astype(np.float32), np.ascontiguousarray(y, dtype=np.float32)
+
+
+def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dict | None = None, seed: int = 0,
+                train_settings: dict | None = None, threads: int = 2,
+                progress: Callable[[int, int, float], None] | None = None) -> CnnModel:
+    """Train the U-Net on prepared ``(input, target)`` pairs (:func:`prepare_pair`); return it as ONNX.
+
+    Parameters
+    ----------
+    pairs : sequence of ((P, Q) float32, (2, P, Q) float32, (P, Q) int)
+        From :func:`prepare_pair`. After training, the seed threshold and smallest seed area are chosen on
+        these images (:func:`tune_post_processing`) and stored in the model.
+    settings : dict, optional
+        Overrides of :data:`cellmap.segmentation_cnn.CNN_DEFAULTS` (stored in the model).
+    seed : int
+        Seeds the weights, the crops and the augmentation.
+    train_settings : dict, optional
+        Overrides of :data:`CNN_TRAIN_DEFAULTS`.
+    threads : int
+        CPU threads for torch.
+    progress : callable, optional
+        Called as ``progress(step, steps, loss)`` every 50 steps.
+    """
+    torch = import_torch()
+    s = resolve_cnn_settings(settings or {})
+    t = resolve_train_settings(train_settings or {})
+    torch.set_num_threads(int(threads))
+    torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
+    rng = np.random.default_rng([seed, 1])
+    # channels-last convolutions are about 1.8x faster on CPU (measured, 2 threads)
+    net = _build_unet(torch, int(t["base_channels"])).to(memory_format=torch.channels_last)
+    steps, batch, crop = int(t["steps"]), int(t["batch_size"]), int(t["crop_px"])
+    optimiser = torch.optim.AdamW(net.parameters(), lr=t["learning_rate"], weight_decay=t["weight_decay"])
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=t["learning_rate"], total_steps=steps,
+                                                   pct_start=0.1)
+    loss_of = torch.nn.BCEWithLogitsLoss()
+    # Images are drawn in proportion to their area, so each pixel is seen about equally often.
+    weights = np.array([p[0].size for p in pairs], float)
+    weights /= weights.sum()
+    net.train()
+    running = math.nan
+    for step in range(steps):
+        chosen = rng.choice(len(pairs), size=batch, p=weights)
+        xs, ys = zip(*(_augment(pairs[k][0], pairs[k][1], rng, crop) for k in chosen))
+        x = torch.from_numpy(np.stack(xs)[:, None]).to(memory_format=torch.channels_last)
+        y = torch.from_numpy(np.stack(ys))
+        logits = net(x)
+        loss = loss_of(logits[:, 0], y[:, 0]) + loss_of(logits[:, 1], y[:, 1])
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        value = float(loss.detach())
+        running = value if math.isnan(running) else 0.95 * running + 0.05 * value
+        if progress is not None and ((step + 1) % 50 == 0 or step + 1 == steps):
+            progress(step + 1, steps, running)
+    net = net.to(memory_format=torch.contiguous_format).eval()
+    metadata = {"seed": int(seed), "train_settings": t, "n_images": len(pairs), "final_loss": round(running, 5),
+                "n_parameters": int(sum(p.numel() for p in net.parameters())),
+                "torch": torch.__version__}
+    onnx, difference = export_onnx(torch, net)
+    metadata["onnx_max_abs_difference"] = difference
+    tuned, table = tune_post_processing(CnnModel(onnx=onnx, settings=s), pairs)
+    metadata["post_processing_tuning"] = {"on": "the training images (working grid)", "table": table}
+    return CnnModel(onnx=onnx, settings=tuned, metadata=metadata)
+
+
+def resolve_train_settings(overrides: dict) -> dict:
+    """:data:`CNN_TRAIN_DEFAULTS` with ``overrides``; unknown keys or non-positive values are errors."""
+    from cellmap.segmentation_learned import ModelError
+
+    unknown = sorted(set(overrides) - set(CNN_TRAIN_DEFAULTS))
+    if unknown:
+        raise ModelError(f"unknown network training setting(s) {', '.join(unknown)}; expected some of "
+                         f"{', '.join(CNN_TRAIN_DEFAULTS)}")
+    t = {**CNN_TRAIN_DEFAULTS, **{k: v for k, v in overrides.items() if v is not None}}
+    for key, value in t.items():
+        if not (math.isfinite(float(value)) and float(value) > 0):
+            raise ModelError(f"network training setting {key} must be > 0, got {value}")
+    if int(t["crop_px"]) % SIZE_MULTIPLE:
+        raise ModelError(f"crop_px must be a multiple of {SIZE_MULTIPLE}, got {t['crop_px']}")
+    return t
+
+
+def export_onnx(torch, net) -> tuple[bytes, float]:
+    """The network as ONNX bytes (opset 17, dynamic height and width), checked by reading it back with
+    ``cv2.dnn``: returns ``(onnx, max_abs_difference)`` of the two maps' logits on a random input; an export
+    that OpenCV computes differently (more than 1e-3) is an error."""
+    from cellmap.segmentation_cnn import run_network
+
+    buffer = io.BytesIO()
+    dummy = torch.zeros(1, 1, 64, 64)
+    with torch.no_grad():
+        torch.onnx.export(net, (dummy,), buffer, input_names=["image"], output_names=["maps"], opset_version=17,
+                          dynamic_axes={"image": {2: "height", 3: "width"}, "maps": {2: "height", 3: "width"}},
+                          dynamo=False)
+        x = np.random.default_rng(0).normal(size=(88, 120)).astype(np.float32)
+        expected = torch.sigmoid(net(torch.from_numpy(x[None, None]))).numpy()[0]
+    onnx = buffer.getvalue()
+    difference = float(np.abs(run_network(CnnModel(onnx=onnx, settings={}), x) - expected).max())
+    if not difference < 1e-3:
+        raise RuntimeError(f"the ONNX export differs from the torch network by {difference:.2g} in OpenCV")
+    return onnx, difference
+
+
+def train_network(images, labels, *, pixel_size_um, seed: int = 0, settings: dict | None = None,
+                  train_settings: dict | None = None, threads: int = 2, progress=None) -> CnnModel:
+    """Train the network from images and instance masks (checked like :func:`~cellmap.segmentation_learned.train_model`).
+
+    Examples
+    --------
+    Needs torch (skipped otherwise); a few steps on two synthetic scenes:
+
+    >>> import pytest; _ = pytest.importorskip("torch")
+    >>> from cellmap.segmentation_synthetic import phase_scene
+    >>> scenes = [phase_scene(shape=(160, 160), pixel_size_um=0.87, n_cells=6, seed=k) for k in (1, 2)]
+    >>> model = train_network([s.image for s in scenes], [s.labels for s in scenes], pixel_size_um=0.87,
+    ...                       train_settings={"steps": 3, "batch_size": 2, "crop_px": 64, "base_channels": 4})
+    >>> model.onnx[:2] != b""
+    True
+    """
+    from cellmap.segmentation_learned import ModelError, _check_training_pair
+
+    images, labels = list(images), list(labels)
+    if len(images) != len(labels):
+        raise ModelError(f"{len(images)} images but {len(labels)} masks: give one mask per image")
+    if len(images) < 2:
+        raise ModelError(f"training needs at least 2 annotated images, got {len(images)}")
+    sizes = [float(pixel_size_um)] * len(images) if np.ndim(pixel_size_um) == 0 else list(pixel_size_um)
+    if len(sizes) != len(images):
+        raise ModelError(f"{len(sizes)} pixel sizes for {len(images)} images")
+    for k, (image, mask) in enumerate(zip(images, labels)):
+        _check_training_pair(k, np.asarray(image), np.asarray(mask), (f"image #{k + 1}", f"mask #{k + 1}"))
+    s = resolve_cnn_settings(settings or {})
+    resolve_train_settings(train_settings or {})
+    import_torch()
+    pairs = [prepare_pair(image, mask, pixel_size_um=px, settings=s) for image, mask, px in zip(images, labels, sizes)]
+    start = time.perf_counter()
+    model = fit_network(pairs, settings=s, seed=seed, train_settings=train_settings, threads=threads,
+                        progress=progress)
+    model.metadata["fit_seconds"] = round(time.perf_counter() - start, 2)
+    model.metadata["n_cells"] = int(sum(len(np.unique(np.asarray(m))) - 1 for m in labels))
+    return model
+
+
+__all__ = ["CNN_DEFAULTS", "CNN_TRAIN_DEFAULTS", "TorchMissingError", "fit_network", "import_torch",
+           "prepare_pair", "resolve_train_settings", "train_network", "working_shape"]

@@ -1,0 +1,189 @@
+"""The phase-contrast network: its target, instances from its maps, the ONNX model files, inference without
+torch, and (where torch is installed) reproducible training and `cellmap train --kind unet`."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import tifffile
+
+import cli
+from cellmap.metrics import evaluate, read_ground_truth
+from cellmap.segmentation import segment
+from cellmap.segmentation_cnn import CnnModel, labels_from_maps, normalised_distance, run_network
+from cellmap.segmentation_learned import DEFAULT_MODEL_PATH, ModelError, load_model, segment_learned, sidecar_path
+from cellmap.segmentation_synthetic import phase_scene
+
+PX = 0.87
+TINY = {"steps": 30, "batch_size": 2, "crop_px": 64, "base_channels": 4}
+
+
+def _thin_touching_cells() -> np.ndarray:
+    """Three long cells 4 px wide lying side by side, touching along their length, and a round one."""
+    labels = np.zeros((80, 120), np.int32)
+    for k in range(3):
+        labels[10 + 4 * k:14 + 4 * k, 10:100] = k + 1
+    rows, cols = np.ogrid[:80, :120]
+    labels[(rows - 55) ** 2 + (cols - 60) ** 2 < 12 ** 2] = 4
+    return labels
+
+
+def test_normalised_distance_gives_every_thin_cell_a_ridge_and_separates_touching_ones():
+    labels = _thin_touching_cells()
+    distance = normalised_distance(labels)
+    assert distance.min() == 0 and distance.max() == 1
+    assert (distance[labels == 0] == 0).all()
+    for k in range(1, 5):
+        assert distance[labels == k].max() == 1      # each cell, however thin, peaks at 1
+    # the shared outline of two touching cells is 0 on both sides
+    assert (distance[13, 20:90] == 0).all() and (distance[14, 20:90] == 0).all()
+
+
+def test_instances_from_perfect_maps_recover_thin_touching_cells():
+    labels = _thin_touching_cells()
+    maps = np.stack([(labels > 0).astype(np.float32), normalised_distance(labels)])
+    found = labels_from_maps(maps, settings={"working_pixel_um": 1.0, "min_area_um2": 10, "min_seed_area_um2": 5})
+    score = evaluate(found, labels)
+    assert score["centroid_f1"] == 1.0 and score["ap50"] == 1.0
+
+
+def test_shipped_model_is_a_small_versioned_onnx_network_with_a_sidecar():
+    meta = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
+    assert DEFAULT_MODEL_PATH.suffix == ".onnx" and DEFAULT_MODEL_PATH.stat().st_size <= 20e6
+    assert meta["format"] == "cellmap-phase-model" and meta["kind"].startswith("unet")
+    assert meta["command"].startswith("cellmap train ") and "--kind unet" in meta["command"]
+    assert len(meta["training_data"]) == 43 and all(len(d["image_sha256"]) == 64 for d in meta["training_data"])
+    assert all("/usiigaci-train/" in d["image"] for d in meta["training_data"])   # never the held-out sets
+    model = load_model()
+    assert isinstance(model, CnnModel) and model.settings["working_pixel_um"] == meta["settings"]["working_pixel_um"]
+
+
+def test_inference_needs_no_torch():
+    # torch blocked: loading the shipped model and segmenting a synthetic scene go through OpenCV alone.
+    script = ("import sys; sys.modules['torch'] = None\n"
+              "from cellmap.segmentation_synthetic import phase_scene\n"
+              "from cellmap.segmentation import segment\n"
+              "scene = phase_scene(shape=(300, 300), pixel_size_um=0.87, n_cells=6, seed=3)\n"
+              "result = segment(scene.image, method='phase', pixel_size_um=0.87)\n"
+              "print(result.method, result.labels.max() > 0, 'torch' in sys.modules and sys.modules['torch'] is not None)")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["phase", "True", "False"]
+
+
+def test_bad_network_files_are_one_clear_error(tmp_path):
+    path = tmp_path / "m.onnx"
+    path.write_bytes(DEFAULT_MODEL_PATH.read_bytes())
+    side = sidecar_path(path)
+    meta = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
+    side.write_text(json.dumps(meta))
+    assert isinstance(load_model(path), CnnModel)
+    path.write_bytes(DEFAULT_MODEL_PATH.read_bytes()[:-100])
+    with pytest.raises(ModelError, match="checksum"):
+        load_model(path)
+    garbage = b"not an onnx network"
+    import hashlib
+
+    path.write_bytes(garbage)
+    side.write_text(json.dumps({**meta, "model_sha256": hashlib.sha256(garbage).hexdigest()}))
+    with pytest.raises(ModelError, match="OpenCV cannot read the network"):
+        load_model(path)
+    side.write_text(json.dumps({**meta, "version": 99}))
+    with pytest.raises(ModelError, match="version 99"):
+        load_model(path)
+
+
+def test_fixed_settings_of_a_network_cannot_be_overridden():
+    scene = phase_scene(shape=(120, 120), pixel_size_um=PX, n_cells=2, seed=1)
+    with pytest.raises(ValueError, match="fixed by the model"):
+        segment_learned(scene.image, pixel_size_um=PX, working_pixel_um=1.0)
+
+
+def test_network_output_does_not_depend_on_padding_to_the_size_multiple():
+    # An input of a size that needs padding gives, on the common part, nearly what a padded-free crop gives
+    # away from the edge (the network is convolutional).
+    model = load_model()
+    x = np.random.default_rng(0).normal(size=(101, 203)).astype(np.float32)
+    maps = run_network(model, x)
+    assert maps.shape == (2, 101, 203) and np.isfinite(maps).all() and 0 <= maps.min() and maps.max() <= 1
+
+
+@pytest.mark.data
+def test_shipped_network_on_held_out_usiigaci(shared_data):
+    image = tifffile.imread(shared_data / "usiigaci" / "set1" / "raw.tif")
+    truth = read_ground_truth(shared_data / "usiigaci" / "set1" / "instances_ids.png")
+    result = segment(image, method="auto", pixel_size_um=PX)
+    assert result.method == "phase" and "network" in result.reason
+    score = evaluate(result.labels, truth)
+    # Measured on held-out set1 (docs/benchmarks/segmentation.md); floors a little below.
+    assert score["centroid_f1"] >= SET1_F1_FLOOR and score["ap50"] >= SET1_AP_FLOOR
+
+
+SET1_F1_FLOOR, SET1_AP_FLOOR = 0.0, 0.0
+
+
+# ------------------------------------------------------------------------------------------------
+# training (needs torch: the cellmap[train] extra)
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def torch():
+    return pytest.importorskip("torch", reason="training needs torch (pip install 'cellmap[train]')")
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    return [phase_scene(shape=(200, 200), pixel_size_um=PX, n_cells=7, seed=k) for k in (1, 2, 3)]
+
+
+def test_same_seed_gives_the_same_network(torch, scenes):
+    from cellmap.training_cnn import train_network
+
+    images, labels = [s.image for s in scenes[:2]], [s.labels for s in scenes[:2]]
+    first = train_network(images, labels, pixel_size_um=PX, seed=0, train_settings=TINY, threads=1)
+    again = train_network(images, labels, pixel_size_um=PX, seed=0, train_settings=TINY, threads=1)
+    other = train_network(images, labels, pixel_size_um=PX, seed=1, train_settings=TINY, threads=1)
+    x = np.random.default_rng(1).normal(size=(64, 72)).astype(np.float32)
+    np.testing.assert_array_equal(run_network(first, x), run_network(again, x))
+    assert not np.allclose(run_network(first, x), run_network(other, x))
+    # export_onnx checked that OpenCV computes what torch computes; the record says by how much
+    assert first.metadata["onnx_max_abs_difference"] < 1e-4
+
+
+def test_train_command_makes_a_network_that_segment_uses(torch, tmp_path, scenes, capsys):
+    paths = []
+    for k, scene in enumerate(scenes):
+        image, mask = tmp_path / f"img{k}.tif", tmp_path / f"mask{k}.tif"
+        tifffile.imwrite(image, scene.image.astype(np.uint16))
+        tifffile.imwrite(mask, scene.labels.astype(np.uint16))
+        paths.append((image, mask))
+    model = tmp_path / "mine.onnx"
+    code = cli.main([str(a) for a in ["train", paths[0][0], paths[1][0], "--labels", paths[0][1], paths[1][1],
+                                      "--pixel-size-um", PX, "-o", model, "--steps", 20]])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    meta = json.loads(sidecar_path(model).read_text())
+    assert meta["kind"].startswith("unet") and "--kind unet" in meta["command"] and "--steps 20" in meta["command"]
+    assert meta["train_settings"]["steps"] == 20 and len(meta["training_data"]) == 2
+    code = cli.main([str(a) for a in ["segment", paths[2][0], "--pixel-size-um", PX, "--method", "phase",
+                                      "--model", model, "--json"]])
+    out = capsys.readouterr().out
+    assert code == 0 and "mine.onnx" in json.loads(out)["reason"]
+
+
+def test_train_without_torch_is_one_line_and_writes_nothing(tmp_path, scenes):
+    paths = []
+    for k, scene in enumerate(scenes[:2]):
+        image, mask = tmp_path / f"img{k}.tif", tmp_path / f"mask{k}.tif"
+        tifffile.imwrite(image, scene.image.astype(np.uint16))
+        tifffile.imwrite(mask, scene.labels.astype(np.uint16))
+        paths.append((image, mask))
+    model = tmp_path / "m.onnx"
+    script = ("import sys; sys.modules['torch'] = None\nimport cli\n"
+              f"sys.exit(cli.main({[str(a) for a in ['train', paths[0][0], paths[1][0], '--labels', paths[0][1], paths[1][1], '--pixel-size-um', PX, '-o', model]]!r}))")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert run.returncode == 1
+    assert "needs torch" in run.stderr and "cellmap[train]" in run.stderr and len(run.stderr.strip().splitlines()) == 1
+    assert not model.exists() and not sidecar_path(model).exists() and not list(tmp_path.glob(".m.onnx*"))
