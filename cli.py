@@ -457,7 +457,7 @@ def _add_train_command(sub) -> None:
                     "'cellmap[train]'); forest: a pixel classifier on multi-scale features (default unet)")
     tr.add_argument("--seed", type=int, default=0, help="seed of the sample, the augmentation and the weights "
                     "(default 0)")
-    tr.add_argument("--steps", type=_positive_int, help="unet: training steps (default 1000)")
+    tr.add_argument("--steps", type=_positive_int, help="unet: training steps (default 600)")
     tr.add_argument("--trees", type=_positive_int, help="forest: number of trees (default 24)")
     tr.add_argument("--samples-per-image", type=_positive_int, help="forest: training pixels per image "
                     "(default 6000)")

@@ -24,7 +24,7 @@ from cellmap.segmentation_cnn import (CNN_DEFAULTS, SIZE_MULTIPLE, CnnModel, net
 #: Training settings of the network.
 CNN_TRAIN_DEFAULTS: dict[str, float] = {
     "base_channels": 8,
-    "steps": 1000,
+    "steps": 600,
     "batch_size": 8,
     "crop_px": 128,
     "learning_rate": 3e-3,
@@ -194,6 +194,8 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
     weights /= weights.sum()
     net.train()
     running = math.nan
+    if progress is not None:
+        progress(0, steps, running)
     for step in range(steps):
         chosen = rng.choice(len(pairs), size=batch, p=weights)
         xs, ys = zip(*(_augment(pairs[k][0], pairs[k][1], rng, crop) for k in chosen))

@@ -83,3 +83,19 @@ def test_learned_chart_and_folds():
     fig = plot_learned(curve, cv, held)
     assert len(fig.axes) == 2
     assert len(fig.axes[1].get_xticklabels()) == 6       # 5 folds + held-out
+
+
+def test_learned_fits_never_train_on_their_test_images_and_the_curve_is_nested():
+    from cellmap.bench.segmentation import learned_fits
+
+    fits = learned_fits(43, folds=5, sizes=(3, 10), seed=0)
+    assert sorted(fits) == ["curve10", "curve3", "fold0", "fold1", "fold2", "fold3", "fold4"]
+    tested = []
+    for name, (train, test) in fits.items():
+        assert not set(train) & set(test)
+        if name.startswith("fold"):
+            assert len(train) + len(test) == 43
+            tested += test
+    assert sorted(tested) == list(range(43))   # cross-validation scores every image once
+    assert fits["curve3"][1] == fits["fold0"][1] == fits["curve10"][1]
+    assert set(fits["curve3"][0]) < set(fits["curve10"][0]) < set(fits["fold0"][0])

@@ -100,13 +100,14 @@ def test_fixed_settings_of_a_network_cannot_be_overridden():
         segment_learned(scene.image, pixel_size_um=PX, working_pixel_um=1.0)
 
 
-def test_network_output_does_not_depend_on_padding_to_the_size_multiple():
-    # An input of a size that needs padding gives, on the common part, nearly what a padded-free crop gives
-    # away from the edge (the network is convolutional).
+def test_network_takes_any_input_size():
+    # Sizes that are not multiples of the network's 8 are padded by reflection and cropped back; away from
+    # the padded edge the maps are those of the larger image (the network is convolutional).
     model = load_model()
-    x = np.random.default_rng(0).normal(size=(101, 203)).astype(np.float32)
-    maps = run_network(model, x)
+    x = np.random.default_rng(0).normal(size=(104, 208)).astype(np.float32)
+    maps = run_network(model, x[:101, :203])
     assert maps.shape == (2, 101, 203) and np.isfinite(maps).all() and 0 <= maps.min() and maps.max() <= 1
+    np.testing.assert_allclose(maps[:, :50, :150], run_network(model, x)[:, :50, :150], atol=1e-5)   # field ~96 px
 
 
 @pytest.mark.data
@@ -116,11 +117,12 @@ def test_shipped_network_on_held_out_usiigaci(shared_data):
     result = segment(image, method="auto", pixel_size_um=PX)
     assert result.method == "phase" and "network" in result.reason
     score = evaluate(result.labels, truth)
-    # Measured on held-out set1 (docs/benchmarks/segmentation.md); floors a little below.
+    # Measured on held-out set1: centroid F1 0.839, AP@0.5 0.699 (set20 0.468 / 0.297, set50 0.449 / 0.343:
+    # docs/benchmarks/segmentation.md). The floors sit a little below the measured values.
     assert score["centroid_f1"] >= SET1_F1_FLOOR and score["ap50"] >= SET1_AP_FLOOR
 
 
-SET1_F1_FLOOR, SET1_AP_FLOOR = 0.0, 0.0
+SET1_F1_FLOOR, SET1_AP_FLOOR = 0.80, 0.65
 
 
 # ------------------------------------------------------------------------------------------------

@@ -153,10 +153,31 @@ def test_auto_takes_a_given_learned_model_for_phase_contrast_and_says_so(scenes,
     assert choose_method(scenes[2].image)[0] == "phase"
     assert result.method == "phase" and "learned" in result.reason
     assert result.settings["model"] == "in-memory model"
-    # Without a model auto keeps the classical pipeline (it beats the shipped model on held-out data) and
+    # Without a model auto takes the shipped network (it beats the classical pipeline on held-out data) and
     # says why.
     default = segment(scenes[2].image, pixel_size_um=PX)
-    assert default.method == "phase-classical" and "held-out" in default.reason
+    assert default.method == "phase" and "held-out" in default.reason and "network" in default.reason
+
+
+def test_auto_keeps_the_classical_pipeline_while_the_shipped_model_does_not_beat_it(scenes, monkeypatch):
+    from cellmap import segmentation
+
+    monkeypatch.setitem(segmentation.HELD_OUT_PHASE_F1, "phase", 0.40)
+    result = segment(scenes[2].image, pixel_size_um=PX)
+    assert result.method == "phase-classical" and "0.40 against 0.53" in result.reason
+
+
+def test_auto_choice_matches_the_benchmarked_held_out_figures():
+    # The constants auto decides by are the ones docs/benchmarks/segmentation_summary.json measured.
+    import json
+    from pathlib import Path
+
+    from cellmap.segmentation import HELD_OUT_PHASE_F1
+
+    summary = json.loads((Path(__file__).resolve().parents[1] / "docs" / "benchmarks"
+                          / "segmentation_summary.json").read_text())
+    for method, value in HELD_OUT_PHASE_F1.items():
+        assert round(summary[f"usiigaci / {method} defaults"]["centroid_f1"], 3) == value
 
 
 @pytest.mark.data

@@ -431,11 +431,15 @@ def measure_speed(*, repeats: int, large: bool, real_1024: dict | None = None) -
         rows.append(dict(method=method, size_px=2048, time_s=seconds, cpu_s=cpu, repeats=repeats,
                          n_cells=int(labels.max()), peak_rss_gb=np.nan, **_scores(labels, scene.labels)))
     if real_1024 is not None:   # the inference goal of issue 13: a 1024 x 1024 phase-contrast image
-        run = _segmenter("phase", None, None)
         image = real_1024["data"]
-        labels, seconds, cpu = _timed(lambda: run(image, real_1024["pixel_size_um"]), repeats)
-        rows.append(dict(method="phase", size_px=max(image.shape), time_s=seconds, cpu_s=cpu, repeats=repeats,
-                         n_cells=int(labels.max()), peak_rss_gb=np.nan, **_scores(labels, real_1024["truth"])))
+        # the network against the classical pipeline and the pixel classifier, in the same run
+        for method in ("phase", "phase-classical", "phase-forest"):
+            run = _segmenter(method, None, None)
+            run(image, real_1024["pixel_size_um"])   # warm: the model is loaded once per process
+            labels, seconds, cpu = _timed(lambda: run(image, real_1024["pixel_size_um"]), max(repeats, 5))
+            rows.append(dict(method=method, size_px=max(image.shape), time_s=seconds, cpu_s=cpu,
+                             repeats=max(repeats, 5), n_cells=int(labels.max()), peak_rss_gb=np.nan,
+                             **_scores(labels, real_1024["truth"])))
     if large:
         done = subprocess.run([sys.executable, "-c", _LARGE_SCRIPT, "16384"], capture_output=True,
                               text=True, check=True)
