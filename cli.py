@@ -534,6 +534,8 @@ def _add_segmentation_bench(bench_sub) -> None:
     bench.add_argument("--learned-fits", metavar="NAMES",
                        help="with --learned-only: train just these fits (comma-separated: fold0..fold4, curve3, "
                        "curve10) into OUT_DIR/fits and stop; a later --learned-only run reuses them")
+    bench.add_argument("--learned-kept-only", action="store_true",
+                       help="with --learned-only: score only the fits kept in OUT_DIR/fits, train none")
     bench.add_argument("--json", action="store_true", help="print the summary as JSON")
 
 
@@ -542,11 +544,11 @@ def _run_segmentation_bench(args) -> int:
 
     from cellmap.bench.segmentation import run, run_learned
 
-    if args.learned_fits and not args.learned_only:
-        raise ValueError("--learned-fits goes with --learned-only")
+    if (args.learned_fits or args.learned_kept_only) and not args.learned_only:
+        raise ValueError("--learned-fits and --learned-kept-only go with --learned-only")
     if args.learned_only:
         only = {name.strip() for name in args.learned_fits.split(",") if name.strip()} if args.learned_fits else None
-        summary = run_learned(args.data_dir, args.out_dir, only=only)
+        summary = run_learned(args.data_dir, args.out_dir, only=only, kept_only=args.learned_kept_only)
     else:
         summary = run(args.data_dir, args.out_dir, repeats=args.repeats, large=args.large,
                       stability=args.stability, learned=args.learned)

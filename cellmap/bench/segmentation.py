@@ -333,39 +333,54 @@ def learned_fits(n_items: int, *, folds: int = 5, sizes=LEARNING_CURVE_SIZES, se
     return fits
 
 
+def _fit_key(train: list[int], items: list[dict], *, seed: int) -> str:
+    """What a kept network fit was made from: its images, seed and the training recipe (hashed)."""
+    import hashlib
+
+    from cellmap.segmentation_cnn import CNN_DEFAULTS
+    from cellmap.training_cnn import CNN_TRAIN_DEFAULTS
+
+    return hashlib.sha256(json.dumps({"images": [items[k]["image"] for k in train], "seed": seed,
+                                      "train": CNN_TRAIN_DEFAULTS, "settings": CNN_DEFAULTS},
+                                     sort_keys=True).encode()).hexdigest()
+
+
+def _kept_fit(name: str, train: list[int], items: list[dict], *, seed: int, fits_dir: Path | None):
+    """The kept network fit ``fits_dir/NAME`` and its training time, or None if absent or made otherwise."""
+    if fits_dir is None or not (fits_dir / f"{name}.onnx").is_file() or not (fits_dir / f"{name}.json").is_file():
+        return None
+    from cellmap.segmentation_cnn import CnnModel, resolve_cnn_settings
+
+    meta = json.loads((fits_dir / f"{name}.json").read_text())
+    if meta.get("key") != _fit_key(train, items, seed=seed):
+        return None
+    model = CnnModel(onnx=(fits_dir / f"{name}.onnx").read_bytes(), settings=resolve_cnn_settings(meta["settings"]),
+                     metadata=meta)
+    return model, meta["train_s"]
+
+
 def _cached_fit(name: str, samples: list, train: list[int], items: list[dict], *, kind: str, seed: int,
                 fits_dir: Path | None):
     """``_fit``, kept as ``fits_dir/NAME.onnx`` (+ ``.json``) for a network so that the fits can run in
     separate processes (``--learned-fits``) and a later run only scores them; a kept fit is reused only
     if it was made from the same images, seed and training recipe."""
-    import hashlib
-
     if kind != "unet" or fits_dir is None:
         return _fit(samples, train, kind=kind, seed=seed)
-    from cellmap.segmentation_cnn import CNN_DEFAULTS, CnnModel, resolve_cnn_settings
-    from cellmap.training_cnn import CNN_TRAIN_DEFAULTS
-
-    key = hashlib.sha256(json.dumps({"images": [items[k]["image"] for k in train], "seed": seed,
-                                     "train": CNN_TRAIN_DEFAULTS, "settings": CNN_DEFAULTS},
-                                    sort_keys=True).encode()).hexdigest()
-    onnx_path, meta_path = fits_dir / f"{name}.onnx", fits_dir / f"{name}.json"
-    if onnx_path.is_file() and meta_path.is_file():
-        meta = json.loads(meta_path.read_text())
-        if meta.get("key") == key:
-            model = CnnModel(onnx=onnx_path.read_bytes(), settings=resolve_cnn_settings(meta["settings"]),
-                             metadata=meta)
-            return model, meta["train_s"]
+    kept = _kept_fit(name, train, items, seed=seed, fits_dir=fits_dir)
+    if kept is not None:
+        return kept
     model, seconds = _fit(samples, train, kind=kind, seed=seed)
     fits_dir.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(onnx_path, model.onnx)
-    write_text_atomic(meta_path, json.dumps({"key": key, "train_s": seconds, "settings": model.settings,
-                                             "n_train_images": len(train)}, indent=1) + "\n")
+    write_bytes_atomic(fits_dir / f"{name}.onnx", model.onnx)
+    write_text_atomic(fits_dir / f"{name}.json", json.dumps(
+        {"key": _fit_key(train, items, seed=seed), "train_s": seconds, "settings": model.settings,
+         "n_train_images": len(train)}, indent=1) + "\n")
     return model, seconds
 
 
 def measure_learned(items: list[dict], *, kind: str = "unet", folds: int = 5, sizes=LEARNING_CURVE_SIZES,
-                    seed: int = 0, fits_dir: Path | None = None,
-                    only: set[str] | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
+                    seed: int = 0, fits_dir: Path | None = None, only: set[str] | None = None,
+                    kept_only: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Cross-validation and learning curve of a learned model kind on the training images.
 
     * k-fold cross-validation: every image scored once, by the model trained (shipped recipe and seed,
@@ -375,9 +390,10 @@ def measure_learned(items: list[dict], *, kind: str = "unet", folds: int = 5, si
 
     Each image's training data are prepared once and shared by all fits. With ``fits_dir`` the networks are
     kept there and reused; with ``only`` (names of :func:`learned_fits`) just those are fitted and nothing is
-    scored. Returns ``(curve, cv)``.
+    scored; with ``kept_only`` only the fits already kept in ``fits_dir`` are scored (none trained: the rows
+    say which folds and curve points there are). Returns ``(curve, cv)``.
     """
-    samples = _training_samples(items, kind=kind, seed=seed)
+    samples = [] if kept_only else _training_samples(items, kind=kind, seed=seed)
     fits = learned_fits(len(items), folds=folds, sizes=sizes, seed=seed)
     if only is not None:
         unknown = sorted(set(only) - set(fits))
@@ -389,7 +405,13 @@ def measure_learned(items: list[dict], *, kind: str = "unet", folds: int = 5, si
     cv_rows, curve_rows = [], []
     for name, (train, test) in tqdm(fits.items(), desc="bench segmentation: cross-validation and learning curve",
                                     file=sys.stderr):
-        model, seconds = _cached_fit(name, samples, train, items, kind=kind, seed=seed, fits_dir=fits_dir)
+        if kept_only:
+            kept = _kept_fit(name, train, items, seed=seed, fits_dir=fits_dir)
+            if kept is None:
+                continue
+            model, seconds = kept
+        else:
+            model, seconds = _cached_fit(name, samples, train, items, kind=kind, seed=seed, fits_dir=fits_dir)
         for row in _score_learned(model, [items[k] for k in test]):
             if name.startswith("fold"):
                 cv_rows.append(dict(fold=int(name.removeprefix("fold")), n_train_images=len(train),
@@ -630,13 +652,14 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
     return summary
 
 
-def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, only: set[str] | None = None) -> dict:
+def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, only: set[str] | None = None,
+                kept_only: bool = False) -> dict:
     """Only the learned model's learning curve, cross-validation and held-out result (``learned_*.csv``,
     ``learned.png``, ``learned_summary.json``): the part of :func:`run` that trains.
 
     The networks of the folds and of the learning curve are kept in ``out_dir/fits`` and reused; with
     ``only`` (fit names such as ``fold0,fold1``) just those are trained and nothing else is done, so that
-    the fits can share the cores in separate processes."""
+    the fits can share the cores in separate processes; with ``kept_only`` only the kept fits are scored."""
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     training = load_training_set(data_dir)
     if not training:
@@ -648,7 +671,7 @@ def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, only
     held_items = [i for i in load_datasets(data_dir) if i["dataset"] == "usiigaci"]
     from cellmap.segmentation_learned import load_model
 
-    curve, cv = measure_learned(training, fits_dir=out_dir / "fits")
+    curve, cv = measure_learned(training, fits_dir=out_dir / "fits", kept_only=kept_only)
     held = pd.DataFrame(_score_learned(load_model(), held_items))
     _write_csv(curve, out_dir / "learned_curve.csv")
     _write_csv(cv, out_dir / "learned_cv.csv")
@@ -663,7 +686,8 @@ def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, only
 
 def _learned_summary(curve: pd.DataFrame, cv: pd.DataFrame) -> dict:
     return {"usiigaci-train / phase 5-fold cross-validation": {
-                k: round(float(cv[k].mean()), 4) for k in ("centroid_f1", "ap50", "dsb_mean")},
+                **{k: round(float(cv[k].mean()), 4) for k in ("centroid_f1", "ap50", "dsb_mean")},
+                "folds_scored": sorted(int(f) for f in cv.fold.unique()), "images_scored": int(len(cv))},
             "usiigaci-train / phase learning curve (centroid F1)": {
                 str(n): round(float(v), 4) for n, v in curve.groupby("n_train_images").centroid_f1.mean().items()},
             "usiigaci-train / phase learning curve (AP@0.5)": {
