@@ -8,6 +8,7 @@ Errors are one line on stderr and a non-zero exit; ``--debug`` shows the traceba
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Callable, Sequence
 
@@ -71,8 +72,35 @@ def add_command(sub, name: str, help_text: str, handler, **kwargs) -> argparse.A
     return parser
 
 
+@contextlib.contextmanager
+def progress_bar(desc: str, unit: str, *, enabled: bool = True, leave: bool = True, **tqdm_options):
+    """A tqdm bar on stderr behind the :class:`core.progress.Progress` protocol: the one place cellmap draws
+    progress (libraries only report it). Yields the callable ``progress(done, total, what)``; ``total`` 0 is
+    an unknown amount of work, ``what`` other than ``unit`` is shown after the bar."""
+    from tqdm import tqdm
+
+    if not enabled:
+        yield lambda done, total, what: None
+        return
+    with tqdm(total=None, desc=desc, unit=unit, file=sys.stderr, leave=leave, dynamic_ncols=True,
+              **tqdm_options) as bar:
+        def progress(done: int, total: int, what: str) -> None:
+            before = bar.n
+            grown = bool(total) and total != bar.total
+            if grown:
+                bar.total = total
+            if what != unit:
+                bar.set_postfix_str(what, refresh=False)
+            bar.update(done - before)
+            if grown or done == before:  # update() redraws only when the count moved
+                bar.refresh()
+
+        yield progress
+
+
 #: Library parameters that a command offers under a flag of another name.
-FLAG_OF_PARAMETER = {"pair_map_path": "pair_map", "ground_truth_path": "evaluate"}
+FLAG_OF_PARAMETER = {"pair_map_path": "pair_map", "ground_truth_path": "evaluate", "root": "cache_dir",
+                     "render_path": "render", "vtk_dir": "vtk"}
 
 
 def _in_flag_terms(message: str, exc: Exception, command_parser: argparse.ArgumentParser | None) -> str:
@@ -86,7 +114,8 @@ def _in_flag_terms(message: str, exc: Exception, command_parser: argparse.Argume
     for name in parameters:
         flag = flags.get(FLAG_OF_PARAMETER.get(name, name))
         if flag:
-            message = re.sub(rf"(?<![\w-]){re.escape(name)}(?![\w-])", flag, message)
+            # a word of its own, never part of a path or a name (a cache under /root stays /root)
+            message = re.sub(rf"(?<![\w\-/.$]){re.escape(name)}(?![\w\-/])", flag, message)
     return message
 
 
@@ -194,13 +223,12 @@ def _models_read_cells(path):
 
 
 def _run_psi(args) -> int:
+    import itertools
     import json
     from pathlib import Path
 
     import numpy as np
     import pandas as pd
-
-    from tqdm import tqdm
 
     from core.atomicio import atomic_paths
     from models import PairMap, influence
@@ -216,11 +244,12 @@ def _run_psi(args) -> int:
     r_map = pair_map.footprint_radius_um
     if r_map is None or pair_map.d_min_um <= 2.0 * r_map:  # no size to scale by: the pair rules as calibrated
         # a progress bar for layouts that take seconds; silent for small ones
-        with tqdm(total=INFLUENCE_STAGES, desc="cellmap psi", unit="stage", file=sys.stderr,
-                  disable=len(ids) < 50_000) as bar:
+        with progress_bar("cellmap psi", "stage", enabled=len(ids) >= 50_000) as progress:
+            stages = itertools.count(1)  # influence names each of its stages as it passes it
             result = influence(positions, pair_map, flow_angle_deg=args.flow_angle_deg, threshold=args.threshold,
                                measurand=args.measurand, neighbours_for=(args.rule,), first_shell=args.first_shell,
-                               progress=lambda stage: (bar.set_postfix_str(stage), bar.update(1)))
+                               progress=lambda stage: progress(min(next(stages), INFLUENCE_STAGES),
+                                                               INFLUENCE_STAGES, stage))
         counted, psi_by_rule, state, notes = result.neighbours[args.rule], result.psi, result.state, result.notes
     else:
         from models.layer import layer_psi
@@ -375,7 +404,9 @@ def _run_bench_psi(args) -> int:
         raise ValueError(f"--max-cells must be at least 1000, got {args.max_cells:g}")
     if args.repeats < 1:
         raise ValueError(f"--repeats must be at least 1, got {args.repeats}")
-    summary = run_benchmark(out_dir=args.out_dir, max_cells=int(args.max_cells), repeats=args.repeats)
+    with progress_bar("bench psi", "run") as progress:
+        summary = run_benchmark(out_dir=args.out_dir, max_cells=int(args.max_cells), repeats=args.repeats,
+                                progress=progress)
     for line in summary:
         print(line)
     return 0
@@ -758,13 +789,12 @@ def _run_validate(args) -> int:
 
     import dolfinx_solver  # noqa: F401  (locates the MPI library before mpi4py loads it)
     from mpi4py import MPI
-    from tqdm import tqdm
 
     from fsi.validation import run_benchmark
 
-    with tqdm(desc=f"validate {args.name}", bar_format="{desc}: {elapsed} {postfix}", file=sys.stderr,
-              disable=MPI.COMM_WORLD.rank != 0, leave=False) as bar:
-        result = run_benchmark(args.name, mesh=args.mesh, progress=lambda stage: bar.set_postfix_str(stage))
+    with progress_bar(f"validate {args.name}", "stage", bar_format="{desc}: {elapsed} {postfix}",
+                      enabled=MPI.COMM_WORLD.rank == 0, leave=False) as progress:
+        result = run_benchmark(args.name, mesh=args.mesh, progress=progress)
     if MPI.COMM_WORLD.rank != 0:
         return 0
     print(json.dumps(result.to_dict(), indent=2) if args.json else result.to_text())
@@ -815,33 +845,34 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
                        help="meshes per convergence level: the pair moved by less than an element (default 3)")
 
 
+def _scene_from_args(args):
+    """The :class:`fsi.problem.Scene` of the ``simulate`` flags."""
+    from core.scene import Fidelity, Material, MeshLevel, shape_from_arguments
+    from fsi.problem import Cell, Scene
+
+    shape = shape_from_arguments(args.shape, cell_footprint_radius_um=args.cell_footprint_radius_um,
+                                 cell_height_um=args.cell_height_um)
+    return Scene(cells=tuple(Cell(x, y, shape) for x, y in args.cells), dim=args.dim, inflow=_inflow_from_args(args),
+                 material=Material(args.young_pa, args.poisson_ratio), fidelity=Fidelity.parse(args.fidelity),
+                 mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um,
+                 reference_mesh=args.reference_mesh)
+
+
 def _run_simulate(args) -> int:
+    """scene from the flags → output targets checked → solve (scene, references, ψ) → fields → table or JSON."""
     import json
     from pathlib import Path
 
-    from core.scene import CellShape, Fidelity, Material, MeshLevel, shape_preset
-    from fsi.problem import Cell, Scene
     from fsi.scene import simulate, summary_table, write_outputs
 
-    if args.shape == "custom":
-        if args.cell_footprint_radius_um is None or args.cell_height_um is None:
-            raise ValueError("--shape custom needs --cell-footprint-radius-um and --cell-height-um")
-        shape = CellShape(args.cell_footprint_radius_um, args.cell_height_um)
-    elif args.cell_footprint_radius_um is not None or args.cell_height_um is not None:
-        raise ValueError("--cell-footprint-radius-um and --cell-height-um apply only to --shape custom")
-    else:
-        shape = shape_preset(args.shape)
-    inflow = _inflow_from_args(args)
-    scene = Scene(cells=tuple(Cell(x, y, shape) for x, y in args.cells), dim=args.dim, inflow=inflow,
-                  material=Material(args.young_pa, args.poisson_ratio), fidelity=Fidelity.parse(args.fidelity),
-                  mesh=MeshLevel.named(args.mesh, args.dim), origin_um=args.origin_um,
-                  reference_mesh=args.reference_mesh)
+    scene = _scene_from_args(args)
     if args.render and not Path(args.render).resolve().parent.is_dir():
         raise FileNotFoundError(f"--render folder does not exist: {Path(args.render).resolve().parent}")
-    result = simulate(scene, keep_fields=bool(args.vtk or args.render))
-    write_outputs(result, vtk_dir=args.vtk, render_path=args.render)
     from mpi4py import MPI
 
+    with progress_bar("simulate", "run", enabled=MPI.COMM_WORLD.rank == 0, leave=False) as progress:
+        result = simulate(scene, keep_fields=bool(args.vtk or args.render), progress=progress)
+    write_outputs(result, vtk_dir=args.vtk, render_path=args.render)
     if MPI.COMM_WORLD.rank == 0:
         result.pop("_solution", None)
         print(json.dumps(result, indent=2) if args.json else summary_table(result))
@@ -899,14 +930,6 @@ def _inflow_from_args(args):
                                  wall_shear_stress_pa=args.wall_shear_stress_pa, height_um=args.height_um)
 
 
-def _calibration_spec(inflow, **fields):
-    """A :class:`cellmap.calibration.CalibrationSpec` for ``inflow`` and the other ``fields``."""
-    from cellmap.calibration import CalibrationSpec
-
-    return CalibrationSpec(inflow_given=inflow.given, inflow_value=inflow.value, inflow_height_um=inflow.height_um,
-                           **fields)
-
-
 def _add_calibrate_command(sub) -> None:
     cal = add_command(sub, "calibrate", "sweep the pair map psi(d, alpha) with the embedded solver (cached, "
                       "resumable)", _run_calibrate)
@@ -944,9 +967,8 @@ def _run_calibrate(args) -> int:
 
     from core.atomicio import check_output_target
     from cellmap.cache import ResultCache
-    from cellmap.calibration import calibrate, calibration_output_paths, check_options
+    from cellmap.calibration import CalibrationSpec, calibrate, calibration_output_paths, check_options
     from cellmap.fidelity import choose_rung
-    from core.atomicio import check_output_target
 
     _check_output_folders(args.output)
     if not str(args.output).lower().endswith(".csv"):
@@ -957,14 +979,15 @@ def _run_calibrate(args) -> int:
                   distances_um=args.distances_um)
     cache = ResultCache(args.cache_dir)
     inflow = _inflow_from_args(args)
-    probe = _calibration_spec(inflow, dim=args.dim, shape=args.shape, young_pa=args.young_pa, mesh=args.mesh)
+    probe = CalibrationSpec(dim=args.dim, shape=args.shape, young_pa=args.young_pa, inflow=inflow, mesh=args.mesh)
     choice = choose_rung(probe, tolerance=args.tolerance, requested=args.fidelity)
     spec = dataclasses.replace(probe, fidelity=choice["rung"])
     print(f"rung {choice['rung']}: {choice['why']}", file=sys.stderr)
-    result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg, tolerance=args.tolerance,
-                       workers=args.workers, scheduler=args.scheduler, cache=cache,
-                       progress=args.progress, log=lambda line: print(line, file=sys.stderr),
-                       mpi_processes=args.mpi_processes)
+    with progress_bar(f"calibrate {spec.dim}D {spec.shape}", "point", enabled=args.progress) as progress:
+        result = calibrate(spec, distances_um=args.distances_um, angles_deg=args.angles_deg,
+                           tolerance=args.tolerance, workers=args.workers, scheduler=args.scheduler, cache=cache,
+                           progress=progress, log=lambda line: print(line, file=sys.stderr),
+                           mpi_processes=args.mpi_processes)
     result.record["rung_choice"] = choice
     command = "cellmap " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     written = [str(p) for p in result.save(args.output, command=command)]
@@ -1176,12 +1199,35 @@ def signal_received() -> str | None:
     return _SIGNALS_RECEIVED[-1] if _SIGNALS_RECEIVED else None
 
 
+#: Seconds after which a signal that arrived inside a finalizer is raised again (see :func:`_on_signal`).
+_RETRY_S = 0.05
+
+
 def _on_signal(signum, frame) -> None:
+    """Raise the signal as an exception in the main thread, but never inside a ``__del__``.
+
+    Python ignores (prints and drops) an exception raised in a finalizer: a Ctrl-C that lands while PETSc objects
+    are collected would be lost and the command run on. Such a signal is kept and raised again from a short
+    timer (SIGALRM) once the finalizer has returned.
+    """
     import signal
 
-    name = signal.Signals(signum).name
-    _SIGNALS_RECEIVED.append(name)
+    name = signal.Signals(signum).name if signum != signal.SIGALRM else _SIGNALS_RECEIVED[-1]
+    if signum != signal.SIGALRM:
+        _SIGNALS_RECEIVED.append(name)
+    if _in_finalizer(frame):
+        signal.signal(signal.SIGALRM, _on_signal)
+        signal.setitimer(signal.ITIMER_REAL, _RETRY_S)
+        return
     raise Terminated() if name == "SIGTERM" else KeyboardInterrupt()
+
+
+def _in_finalizer(frame) -> bool:
+    while frame is not None:
+        if frame.f_code.co_name == "__del__":
+            return True
+        frame = frame.f_back
+    return False
 
 
 def _end_cleanly_on_signals():
@@ -1206,6 +1252,9 @@ def _restore_signals(previous) -> None:
 
     for sig, handler in (previous or {}).items():
         signal.signal(sig, handler)
+    if previous and signal.getsignal(signal.SIGALRM) is _on_signal:  # a retry of a signal kept in a finalizer
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, signal.SIG_DFL)
 
 
 def _interrupted(terminated: bool) -> int:

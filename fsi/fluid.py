@@ -1,7 +1,14 @@
 """Steady incompressible Navier–Stokes (Taylor–Hood P2–P1), Stokes as its creeping limit.
 
 The solver knows nothing about the problem it solves: it takes a dolfinx mesh, its facet tags and which
-tag plays which role. Everything is SI.
+tag plays which role.
+
+Units: the forms hold in any consistent system of units. Keywords and field names give the SI units
+(``density_kg_m3``, ``velocity_m_s``), and SI is what the public benchmarks (:mod:`fsi.validation`) and the
+tests use. A caller in another consistent system passes its values in that system and reads the names in
+its units: :mod:`fsi.scene` solves cell scenes in the µm system (lengths µm, velocities µm/s, viscosity
+Pa·s, density Pa·s²/µm² = kg/m³ × 1e-12, stresses Pa; see there why), renames the fields it hands out
+(``velocity_um_s``) and converts every reported number back to SI.
 
 Public API
 ----------
@@ -19,8 +26,8 @@ free_slip_tags=(), outlet_tag=None, stokes=False, petsc_options=None)``
     ``method="volume"`` is the Babuška–Miller volume integral of the residual (most accurate on no-slip
     bodies), ``"surface"`` the direct traction integral ``-∫ σ n ds``.
 ``fluid_stress(flow) -> Function``
-    Cauchy stress ``σ = μ(∇u + ∇uᵀ) − p I`` (Pa) interpolated exactly into a DG1 tensor space; the load
-    for a solid (see :mod:`fsi.coupling`) and a field for point evaluation.
+    Cauchy stress ``σ = μ(∇u + ∇uᵀ) − p I`` (Pa) interpolated exactly into a DG1 tensor space, for point
+    evaluation and surface integrals (the load on a solid is :class:`fsi.coupling.InterfaceLoad`).
 ``wall_shear_stress(flow, facet_tags, tags) -> float``
     Mean magnitude of the tangential traction over the facets ``tags`` (Pa).
 ``evaluate_at_points(function, points) -> np.ndarray``
@@ -328,7 +335,6 @@ class FlowProblem:
         rho = fem.Constant(mesh, default_scalar_type(self.density_kg_m3))
         mu = fem.Constant(mesh, default_scalar_type(self.viscosity_pa_s))
         residual = (mu * ufl.inner(ufl.grad(u), ufl.grad(v)) - p * ufl.div(v) - q * ufl.div(u)) * ufl.dx
-        self._stokes_residual = residual
         self._residual = residual + self.convection_factor * rho * ufl.inner(ufl.grad(u) * u, v) * ufl.dx
         options = dict(DEFAULT_PETSC_OPTIONS)
         options.update(petsc_options or {})
