@@ -509,10 +509,19 @@ def _run_train(args) -> int:
                         ("--samples-per-image", args.samples_per_image), ("--channel", args.channel)):
         if value is not None:
             argv += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
-    summary = train_from_files(args.images, args.labels, args.output, pixel_size_um=args.pixel_size_um,
-                               seed=args.seed, kind=args.kind, trees=args.trees, steps=args.steps,
-                               samples_per_image=args.samples_per_image, jobs=args.jobs, channel=args.channel,
-                               argv=argv, progress=_train_progress())
+    with contextlib.ExitStack() as stack:
+        bar = {}
+
+        def progress(done: int, total: int, what: str) -> None:
+            # the bar opens with the first step, after every input check (a bad input prints one line only)
+            if "bar" not in bar:
+                bar["bar"] = stack.enter_context(progress_bar("cellmap train", "step"))
+            bar["bar"](done, total, what)
+
+        summary = train_from_files(args.images, args.labels, args.output, pixel_size_um=args.pixel_size_um,
+                                   seed=args.seed, kind=args.kind, trees=args.trees, steps=args.steps,
+                                   samples_per_image=args.samples_per_image, jobs=args.jobs, channel=args.channel,
+                                   argv=argv, progress=progress)
     if args.json:
         print(json.dumps(summary))
     else:
@@ -523,22 +532,6 @@ def _run_train(args) -> int:
         for path in summary["written"]:
             print(f"wrote {path}")
     return 0
-
-
-def _train_progress():
-    """A progress bar over the network's training steps (stderr), with the running loss."""
-    from tqdm import tqdm
-
-    state = {}
-
-    def update(step: int, steps: int, loss: float) -> None:
-        bar = state.setdefault("bar", tqdm(total=steps, desc="cellmap train", unit="step", file=sys.stderr))
-        bar.n = step
-        bar.set_postfix(loss=f"{loss:.4f}")
-        if step >= steps:
-            bar.close()
-
-    return update
 
 
 def _add_segmentation_bench(bench_sub) -> None:

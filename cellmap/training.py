@@ -81,8 +81,8 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
         Network only: training steps (default :data:`cellmap.training_cnn.CNN_TRAIN_DEFAULTS`).
     jobs : int
         Training threads.
-    progress : callable, optional
-        Network only: ``progress(step, steps, loss)``.
+    progress : core.progress.Progress, optional
+        Network only: told ``(step, steps, "loss L")`` as training goes.
     channel : int, optional
         Channel of multi-channel images.
     argv : sequence of str, optional

@@ -14,10 +14,11 @@ from __future__ import annotations
 import io
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
+from core.progress import report
 from cellmap.segmentation_cnn import (CNN_DEFAULTS, SIZE_MULTIPLE, CnnModel, network_input, normalised_distance,
                                       resolve_cnn_settings, working_shape)
 
@@ -156,7 +157,7 @@ def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):
 
 def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dict | None = None, seed: int = 0,
                 train_settings: dict | None = None, threads: int = 2,
-                progress: Callable[[int, int, float], None] | None = None) -> CnnModel:
+                progress=None) -> CnnModel:
     """Train the U-Net on prepared ``(input, target)`` pairs (:func:`prepare_pair`); return it as ONNX.
 
     Parameters
@@ -172,8 +173,8 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
         Overrides of :data:`CNN_TRAIN_DEFAULTS`.
     threads : int
         CPU threads for torch.
-    progress : callable, optional
-        Called as ``progress(step, steps, loss)`` every 50 steps.
+    progress : core.progress.Progress, optional
+        Told ``(step, steps, "loss L")`` every 50 steps.
     """
     torch = import_torch()
     s = resolve_cnn_settings(settings or {})
@@ -194,8 +195,7 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
     weights /= weights.sum()
     net.train()
     running = math.nan
-    if progress is not None:
-        progress(0, steps, running)
+    report(progress, 0, steps, "step")
     for step in range(steps):
         chosen = rng.choice(len(pairs), size=batch, p=weights)
         xs, ys = zip(*(_augment(pairs[k][0], pairs[k][1], rng, crop) for k in chosen))
@@ -209,8 +209,8 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
         schedule.step()
         value = float(loss.detach())
         running = value if math.isnan(running) else 0.95 * running + 0.05 * value
-        if progress is not None and ((step + 1) % 50 == 0 or step + 1 == steps):
-            progress(step + 1, steps, running)
+        if (step + 1) % 50 == 0 or step + 1 == steps:
+            report(progress, step + 1, steps, f"loss {running:.4f}")
     net = net.to(memory_format=torch.contiguous_format).eval()
     metadata = {"seed": int(seed), "train_settings": t, "n_images": len(pairs), "final_loss": round(running, 5),
                 "n_parameters": int(sum(p.numel() for p in net.parameters())),

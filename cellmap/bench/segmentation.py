@@ -561,7 +561,7 @@ def plot_stability(stability: pd.DataFrame):
 
 
 def plot_learned(curve: pd.DataFrame, cv: pd.DataFrame, held_out: pd.DataFrame):
-    """Learning curve, cross-validation per fold and the held-out result of the learned phase model.
+    """Learning curve, cross-validation per fold and the held-out result of the learned phase model (the network).
 
     Parameters
     ----------
@@ -608,7 +608,9 @@ def plot_learned(curve: pd.DataFrame, cv: pd.DataFrame, held_out: pd.DataFrame):
         right.axhline(goal, color="black", ls=":", lw=1)
     right.set_ylim(0, 1)
     right.set_ylabel("accuracy (bars: mean; dots: images)")
-    right.set_title("5-fold CV on Usiigaci-train; shipped model on the held-out sets")
+    n_folds = cv.fold.nunique() if not cv.empty else 0
+    right.set_title(f"Cross-validation on Usiigaci-train ({n_folds} of 5 folds scored); shipped model on the "
+                    "held-out sets", fontsize=10)
     right.legend(loc="upper right", fontsize=8)
     right.grid(alpha=0.3, axis="y")
     fig.tight_layout()
