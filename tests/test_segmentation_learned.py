@@ -9,7 +9,7 @@ import tifffile
 import cli
 from cellmap.metrics import evaluate, read_ground_truth
 from cellmap.segmentation import choose_method, segment
-from cellmap.segmentation_learned import (DEFAULT_MODEL_PATH, ModelError, load_model, pixel_classes,
+from cellmap.segmentation_learned import (FOREST_MODEL_PATH, ModelError, load_model, pixel_classes,
                                           predict_probabilities, save_model, segment_learned, sidecar_path,
                                           train_model)
 from cellmap.segmentation_synthetic import phase_scene
@@ -103,7 +103,7 @@ def test_train_command_then_segment_with_the_model(tmp_path, scenes, capsys):
     pairs = [_write_pair(tmp_path, k, s) for k, s in enumerate(scenes)]
     model = tmp_path / "mine.joblib"
     code, out, err = _run(["train", pairs[0][0], pairs[1][0], "--labels", pairs[0][1], pairs[1][1],
-                           "-o", model, "--trees", 6, "--samples-per-image", 4000], capsys)
+                           "-o", model, "--kind", "forest", "--trees", 6, "--samples-per-image", 4000], capsys)
     assert code == 0, err
     meta = json.loads(sidecar_path(model).read_text())
     assert meta["command"].startswith("cellmap train ") and "--trees 6" in meta["command"]
@@ -126,7 +126,10 @@ def test_train_command_then_segment_with_the_model(tmp_path, scenes, capsys):
     ("empty", "is empty"),
     ("uncalibrated", "no pixel size"),
 ])
-def test_bad_input_to_train_is_one_line_and_writes_nothing(tmp_path, scenes, capsys, case, message):
+@pytest.mark.parametrize("kind", ["forest", "unet"])
+def test_bad_input_to_train_is_one_line_and_writes_nothing(tmp_path, scenes, capsys, case, message, kind):
+    if kind == "unet":
+        pytest.importorskip("torch", reason="the network's training needs torch (pip install 'cellmap[train]')")
     pairs = [_write_pair(tmp_path, k, s, calibrated=case != "uncalibrated") for k, s in enumerate(scenes[:2])]
     images, masks = [p[0] for p in pairs], [p[1] for p in pairs]
     if case == "count":
@@ -138,7 +141,7 @@ def test_bad_input_to_train_is_one_line_and_writes_nothing(tmp_path, scenes, cap
     elif case == "empty":
         tifffile.imwrite(masks[1], np.zeros(scenes[1].labels.shape, np.uint16))
     model = tmp_path / "m.joblib"
-    code, out, err = _run(["train", *images, "--labels", *masks, "-o", model], capsys)
+    code, out, err = _run(["train", *images, "--labels", *masks, "-o", model, "--kind", kind], capsys)
     assert code == 1
     assert message in err and len(err.strip().splitlines()) == 1
     assert not model.exists() and not sidecar_path(model).exists()
@@ -150,20 +153,41 @@ def test_auto_takes_a_given_learned_model_for_phase_contrast_and_says_so(scenes,
     assert choose_method(scenes[2].image)[0] == "phase"
     assert result.method == "phase" and "learned" in result.reason
     assert result.settings["model"] == "in-memory model"
-    # Without a model auto keeps the classical pipeline (it beats the shipped model on held-out data) and
+    # Without a model auto takes the shipped network (it beats the classical pipeline on held-out data) and
     # says why.
     default = segment(scenes[2].image, pixel_size_um=PX)
-    assert default.method == "phase-classical" and "held-out" in default.reason
+    assert default.method == "phase" and "held-out" in default.reason and "network" in default.reason
+
+
+def test_auto_keeps_the_classical_pipeline_while_the_shipped_model_does_not_beat_it(scenes, monkeypatch):
+    from cellmap import segmentation
+
+    monkeypatch.setitem(segmentation.HELD_OUT_PHASE_F1, "phase", 0.40)
+    result = segment(scenes[2].image, pixel_size_um=PX)
+    assert result.method == "phase-classical" and "0.40 against 0.53" in result.reason
+
+
+def test_auto_choice_matches_the_benchmarked_held_out_figures():
+    # The constants auto decides by are the ones docs/benchmarks/segmentation_summary.json measured.
+    import json
+    from pathlib import Path
+
+    from cellmap.segmentation import HELD_OUT_PHASE_F1
+
+    summary = json.loads((Path(__file__).resolve().parents[1] / "docs" / "benchmarks"
+                          / "segmentation_summary.json").read_text())
+    for method, value in HELD_OUT_PHASE_F1.items():
+        assert round(summary[f"usiigaci / {method} defaults"]["centroid_f1"], 3) == value
 
 
 @pytest.mark.data
-def test_shipped_model_segments_held_out_usiigaci(shared_data):
-    model = load_model()
-    assert DEFAULT_MODEL_PATH.stat().st_size <= 20e6
+def test_shipped_forest_segments_held_out_usiigaci(shared_data):
+    model = load_model(FOREST_MODEL_PATH)
+    assert FOREST_MODEL_PATH.stat().st_size <= 20e6
     assert model.metadata["command"].startswith("cellmap train ")
     image = tifffile.imread(shared_data / "usiigaci" / "set1" / "raw.tif")
     truth = read_ground_truth(shared_data / "usiigaci" / "set1" / "instances_ids.png")
-    result = evaluate(segment_learned(image, pixel_size_um=PX), truth)
-    # Held-out set1, measured for the shipped model: centroid F1 0.803, AP@0.5 0.593 (set20 0.27 / 0.08, set50
+    result = evaluate(segment_learned(image, pixel_size_um=PX, model=model), truth)
+    # Held-out set1, measured for the shipped pixel classifier: centroid F1 0.803, AP@0.5 0.593 (set20 0.27 / 0.08, set50
     # 0.13 / 0.07: see docs/benchmarks/segmentation.md). The floors sit a little below the measured values.
     assert result["centroid_f1"] >= 0.75 and result["ap50"] >= 0.50

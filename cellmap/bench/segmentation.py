@@ -54,8 +54,10 @@ VARIANTS: list[tuple[str, str | None, float | None]] = [
     ("phase-classical", "merge_ratio", 1.0), ("phase-classical", "merge_ratio", 0.6),
     ("phase-classical", "min_area_um2", 150.0), ("phase-classical", "min_area_um2", 800.0),
     ("phase", None, None),
-    ("phase", "seed_threshold", 0.4), ("phase", "seed_threshold", 0.6),
-    ("phase", "min_seed_area_um2", 40.0), ("phase", "min_seed_area_um2", 400.0),
+    ("phase", "seed_threshold", 0.3), ("phase", "seed_threshold", 0.7),
+    ("phase", "foreground_threshold", 0.3), ("phase", "foreground_threshold", 0.7),
+    ("phase", "min_area_um2", 40.0), ("phase", "min_area_um2", 300.0),
+    ("phase-forest", None, None),
     ("baseline", None, None),
 ]
 
@@ -85,10 +87,11 @@ def _segmenter(method: str, setting: str | None, value: float | None) -> Callabl
         return lambda image, px: segment_nuclei(image, pixel_size_um=px, **overrides)
     if method == "phase-classical":
         return lambda image, px: segment_phase(image, pixel_size_um=px, **overrides)
-    if method == "phase":
-        from cellmap.segmentation_learned import load_model, segment_learned
+    if method in ("phase", "phase-forest"):
+        from cellmap.segmentation_learned import FOREST_MODEL_PATH, load_model, segment_learned
 
-        return lambda image, px: segment_learned(image, pixel_size_um=px, model=load_model(), **overrides)
+        path = FOREST_MODEL_PATH if method == "phase-forest" else None
+        return lambda image, px: segment_learned(image, pixel_size_um=px, model=load_model(path), **overrides)
     return lambda image, px: segment_baseline(image, pixel_size_um=px)
 
 
@@ -154,7 +157,8 @@ def _scores(labels: np.ndarray, truth: np.ndarray) -> dict:
 
 def measure_accuracy(items: list[dict], *, repeats: int, cross: bool = True) -> pd.DataFrame:
     """Every variant on the images of its own kind; with ``cross``, the defaults on the other kind too."""
-    native = {"bbbc039": {"nuclei", "baseline"}, "usiigaci": {"phase", "phase-classical", "baseline"}}
+    native = {"bbbc039": {"nuclei", "baseline"},
+              "usiigaci": {"phase", "phase-forest", "phase-classical", "baseline"}}
     jobs = []
     for item in items:
         for method, setting, value in VARIANTS:
@@ -199,7 +203,7 @@ def measure_stability(items: list[dict], *, images_per_dataset: int = 3, seed: i
     chosen = []
     for dataset in ("bbbc039", "usiigaci"):
         chosen += [i for i in items if i["dataset"] == dataset][:images_per_dataset]
-    methods_of = {"bbbc039": ("nuclei",), "usiigaci": ("phase-classical", "phase")}
+    methods_of = {"bbbc039": ("nuclei",), "usiigaci": ("phase-classical", "phase-forest", "phase")}
     jobs = []
     for item in chosen:
         for axis, levels in (("noise", NOISE_LEVELS), ("blur_um", BLUR_LEVELS_UM),
@@ -207,7 +211,7 @@ def measure_stability(items: list[dict], *, images_per_dataset: int = 3, seed: i
             for level in levels:
                 for method in methods_of[item["dataset"]]:
                     jobs.append((axis, level, {**item, "method": method}))
-    for method in ("nuclei", "phase-classical", "phase"):
+    for method in ("nuclei", "phase-classical", "phase-forest", "phase"):
         for level in DENSITY_LEVELS_PER_MM2:
             for repeat in range(2):
                 jobs.append(("density_per_mm2", level, dict(method=method, repeat=repeat)))
@@ -259,8 +263,15 @@ def load_training_set(data_dir: Path) -> list[dict]:
             for p in paths]
 
 
-def _pixel_samples(items: list[dict], *, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The training pixels of every image, computed once (seeded per image) and shared by all fits."""
+def _training_samples(items: list[dict], *, kind: str, seed: int) -> list:
+    """What each fit draws from, computed once per image and shared by all fits: the network's input and
+    target (``unet``), or the seeded pixel sample of the forest (``forest``)."""
+    if kind == "unet":
+        from cellmap.segmentation_cnn import CNN_DEFAULTS
+        from cellmap.training_cnn import prepare_pair
+
+        return [prepare_pair(item["data"], item["truth"], pixel_size_um=item["pixel_size_um"], settings=CNN_DEFAULTS)
+                for item in tqdm(items, desc="bench segmentation: network targets", file=sys.stderr)]
     from cellmap.segmentation_learned import LEARNED_DEFAULTS, TRAIN_DEFAULTS, training_pixels
 
     return [training_pixels(item["data"], item["truth"], pixel_size_um=item["pixel_size_um"],
@@ -269,11 +280,18 @@ def _pixel_samples(items: list[dict], *, seed: int) -> list[tuple[np.ndarray, np
             for k, item in enumerate(tqdm(items, desc="bench segmentation: training pixels", file=sys.stderr))]
 
 
-def _fit(samples: list, indices, *, seed: int):
-    from cellmap.segmentation_learned import LEARNED_DEFAULTS, fit_model
-
+def _fit(samples: list, indices, *, kind: str, seed: int, threads: int = 1):
+    """A model of ``kind`` fitted, with the shipped settings, on the samples of the images ``indices``."""
     start = time.perf_counter()
-    model = fit_model([samples[k] for k in indices], settings=LEARNED_DEFAULTS, seed=seed, n_jobs=1)
+    if kind == "unet":
+        from cellmap.segmentation_cnn import CNN_DEFAULTS
+        from cellmap.training_cnn import fit_network
+
+        model = fit_network([samples[k] for k in indices], settings=CNN_DEFAULTS, seed=seed, threads=threads)
+    else:
+        from cellmap.segmentation_learned import LEARNED_DEFAULTS, fit_model
+
+        model = fit_model([samples[k] for k in indices], settings=LEARNED_DEFAULTS, seed=seed, n_jobs=1)
     return model, time.perf_counter() - start
 
 
@@ -297,38 +315,109 @@ def cross_validation_folds(n_items: int, *, folds: int = 5, seed: int = 0) -> li
 
 
 #: Numbers of training images of the learning curve (plus every image outside the test fold).
-LEARNING_CURVE_SIZES = (2, 4, 8, 16)
+LEARNING_CURVE_SIZES = (3, 10)
 
 
-def measure_learned(items: list[dict], *, folds: int = 5, sizes=LEARNING_CURVE_SIZES,
-                    seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Cross-validation and learning curve of the learned model on the training images.
+def learned_fits(n_items: int, *, folds: int = 5, sizes=LEARNING_CURVE_SIZES, seed: int = 0) -> dict:
+    """Every fit of :func:`measure_learned` by name: ``{"fold0": (train, test), ..., "curve3": ...}``, each
+    a pair of sorted image-index lists."""
+    split = cross_validation_folds(n_items, folds=folds, seed=seed)
+    fits = {}
+    for fold, test in enumerate(split):
+        held = {int(k) for k in test}
+        fits[f"fold{fold}"] = ([k for k in range(n_items) if k not in held], sorted(held))
+    test = sorted(int(k) for k in split[0])
+    pool = [int(k) for k in np.random.default_rng(seed + 1).permutation(n_items) if int(k) not in set(test)]
+    for n in sorted({min(int(n), len(pool)) for n in sizes} - {len(pool)}):
+        fits[f"curve{n}"] = (sorted(pool[:n]), test)
+    return fits
 
-    * k-fold cross-validation: every image scored once, by the model trained (shipped settings) on the
-      other folds' images;
+
+def _fit_key(train: list[int], items: list[dict], *, seed: int) -> str:
+    """What a kept network fit was made from: its images, seed and the training recipe (hashed)."""
+    import hashlib
+
+    from cellmap.segmentation_cnn import CNN_DEFAULTS
+    from cellmap.training_cnn import CNN_TRAIN_DEFAULTS
+
+    return hashlib.sha256(json.dumps({"images": [items[k]["image"] for k in train], "seed": seed,
+                                      "train": CNN_TRAIN_DEFAULTS, "settings": CNN_DEFAULTS},
+                                     sort_keys=True).encode()).hexdigest()
+
+
+def _kept_fit(name: str, train: list[int], items: list[dict], *, seed: int, fits_dir: Path | None):
+    """The kept network fit ``fits_dir/NAME`` and its training time, or None if absent or made otherwise."""
+    if fits_dir is None or not (fits_dir / f"{name}.onnx").is_file() or not (fits_dir / f"{name}.json").is_file():
+        return None
+    from cellmap.segmentation_cnn import CnnModel, resolve_cnn_settings
+
+    meta = json.loads((fits_dir / f"{name}.json").read_text())
+    if meta.get("key") != _fit_key(train, items, seed=seed):
+        return None
+    model = CnnModel(onnx=(fits_dir / f"{name}.onnx").read_bytes(), settings=resolve_cnn_settings(meta["settings"]),
+                     metadata=meta)
+    return model, meta["train_s"]
+
+
+def _cached_fit(name: str, samples: list, train: list[int], items: list[dict], *, kind: str, seed: int,
+                fits_dir: Path | None):
+    """``_fit``, kept as ``fits_dir/NAME.onnx`` (+ ``.json``) for a network so that the fits can run in
+    separate processes (``--learned-fits``) and a later run only scores them; a kept fit is reused only
+    if it was made from the same images, seed and training recipe."""
+    if kind != "unet" or fits_dir is None:
+        return _fit(samples, train, kind=kind, seed=seed)
+    kept = _kept_fit(name, train, items, seed=seed, fits_dir=fits_dir)
+    if kept is not None:
+        return kept
+    model, seconds = _fit(samples, train, kind=kind, seed=seed)
+    fits_dir.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(fits_dir / f"{name}.onnx", model.onnx)
+    write_text_atomic(fits_dir / f"{name}.json", json.dumps(
+        {"key": _fit_key(train, items, seed=seed), "train_s": seconds, "settings": model.settings,
+         "n_train_images": len(train)}, indent=1) + "\n")
+    return model, seconds
+
+
+def measure_learned(items: list[dict], *, kind: str = "unet", folds: int = 5, sizes=LEARNING_CURVE_SIZES,
+                    seed: int = 0, fits_dir: Path | None = None, only: set[str] | None = None,
+                    kept_only: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Cross-validation and learning curve of a learned model kind on the training images.
+
+    * k-fold cross-validation: every image scored once, by the model trained (shipped recipe and seed,
+      post-processing chosen on its own training images) on the other folds' images;
     * learning curve: the first fold's images scored by models trained on seeded, nested random subsets
       of the other folds' images (the largest: all of them, the fold's own cross-validation model).
 
-    Each image's training pixels are drawn once and shared by all fits. Returns ``(curve, cv)``.
+    Each image's training data are prepared once and shared by all fits. With ``fits_dir`` the networks are
+    kept there and reused; with ``only`` (names of :func:`learned_fits`) just those are fitted and nothing is
+    scored; with ``kept_only`` only the fits already kept in ``fits_dir`` are scored (none trained: the rows
+    say which folds and curve points there are). Returns ``(curve, cv)``.
     """
-    samples = _pixel_samples(items, seed=seed)
-    split = cross_validation_folds(len(items), folds=folds, seed=seed)
-    cv_rows, first_model = [], None
-    for fold, test in enumerate(tqdm(split, desc="bench segmentation: cross-validation", file=sys.stderr)):
-        held = {int(k) for k in test}
-        model, seconds = _fit(samples, [k for k in range(len(items)) if k not in held], seed=seed)
-        first_model = model if fold == 0 else first_model
-        for row in _score_learned(model, [items[k] for k in sorted(held)]):
-            cv_rows.append(dict(fold=fold, n_train_images=len(items) - len(held), train_s=seconds, **row))
-    test = sorted(int(k) for k in split[0])
-    pool = [int(k) for k in np.random.default_rng(seed + 1).permutation(len(items)) if int(k) not in set(test)]
-    curve_rows = [dict(n_train_images=len(pool), train_s=r["train_s"], **{k: v for k, v in r.items()
-                  if k not in ("fold", "n_train_images", "train_s")}) for r in cv_rows if r["fold"] == 0]
-    for n in tqdm(sorted({min(int(n), len(pool)) for n in sizes} - {len(pool)}),
-                  desc="bench segmentation: learning curve", file=sys.stderr):
-        model, seconds = _fit(samples, pool[:n], seed=seed)
+    samples = [] if kept_only else _training_samples(items, kind=kind, seed=seed)
+    fits = learned_fits(len(items), folds=folds, sizes=sizes, seed=seed)
+    if only is not None:
+        unknown = sorted(set(only) - set(fits))
+        if unknown:
+            raise ValueError(f"unknown learned fit(s) {', '.join(unknown)}; expected some of {', '.join(fits)}")
+        for name in tqdm(sorted(only), desc="bench segmentation: fits", file=sys.stderr):
+            _cached_fit(name, samples, fits[name][0], items, kind=kind, seed=seed, fits_dir=fits_dir)
+        return pd.DataFrame(), pd.DataFrame()
+    cv_rows, curve_rows = [], []
+    for name, (train, test) in tqdm(fits.items(), desc="bench segmentation: cross-validation and learning curve",
+                                    file=sys.stderr):
+        if kept_only:
+            kept = _kept_fit(name, train, items, seed=seed, fits_dir=fits_dir)
+            if kept is None:
+                continue
+            model, seconds = kept
+        else:
+            model, seconds = _cached_fit(name, samples, train, items, kind=kind, seed=seed, fits_dir=fits_dir)
         for row in _score_learned(model, [items[k] for k in test]):
-            curve_rows.append(dict(n_train_images=n, train_s=seconds, **row))
+            if name.startswith("fold"):
+                cv_rows.append(dict(fold=int(name.removeprefix("fold")), n_train_images=len(train),
+                                    train_s=seconds, **row))
+            if name.startswith("curve") or name == "fold0":
+                curve_rows.append(dict(n_train_images=len(train), train_s=seconds, **row))
     curve = pd.DataFrame(curve_rows).sort_values(["n_train_images", "image"]).reset_index(drop=True)
     return curve, pd.DataFrame(cv_rows)
 
@@ -364,11 +453,15 @@ def measure_speed(*, repeats: int, large: bool, real_1024: dict | None = None) -
         rows.append(dict(method=method, size_px=2048, time_s=seconds, cpu_s=cpu, repeats=repeats,
                          n_cells=int(labels.max()), peak_rss_gb=np.nan, **_scores(labels, scene.labels)))
     if real_1024 is not None:   # the inference goal of issue 13: a 1024 x 1024 phase-contrast image
-        run = _segmenter("phase", None, None)
         image = real_1024["data"]
-        labels, seconds, cpu = _timed(lambda: run(image, real_1024["pixel_size_um"]), repeats)
-        rows.append(dict(method="phase", size_px=max(image.shape), time_s=seconds, cpu_s=cpu, repeats=repeats,
-                         n_cells=int(labels.max()), peak_rss_gb=np.nan, **_scores(labels, real_1024["truth"])))
+        # the network against the classical pipeline and the pixel classifier, in the same run
+        for method in ("phase", "phase-classical", "phase-forest"):
+            run = _segmenter(method, None, None)
+            run(image, real_1024["pixel_size_um"])   # warm: the model is loaded once per process
+            labels, seconds, cpu = _timed(lambda: run(image, real_1024["pixel_size_um"]), max(repeats, 5))
+            rows.append(dict(method=method, size_px=max(image.shape), time_s=seconds, cpu_s=cpu,
+                             repeats=max(repeats, 5), n_cells=int(labels.max()), peak_rss_gb=np.nan,
+                             **_scores(labels, real_1024["truth"])))
     if large:
         done = subprocess.run([sys.executable, "-c", _LARGE_SCRIPT, "16384"], capture_output=True,
                               text=True, check=True)
@@ -381,8 +474,8 @@ def measure_speed(*, repeats: int, large: bool, real_1024: dict | None = None) -
 # charts (data in, Figure out)
 # ------------------------------------------------------------------------------------------------
 
-_COLOURS = {"nuclei": "#0072B2", "phase-classical": "#E69F00", "phase": "#D55E00",
-            "baseline": "#7F7F7F"}   # Okabe-Ito; phase = the learned model
+_COLOURS = {"nuclei": "#0072B2", "phase-classical": "#E69F00", "phase-forest": "#009E73", "phase": "#D55E00",
+            "baseline": "#7F7F7F"}   # Okabe-Ito; phase = the shipped network, phase-forest the pixel classifier
 
 
 def plot_speed_accuracy(accuracy: pd.DataFrame):
@@ -426,10 +519,10 @@ def plot_speed_accuracy(accuracy: pd.DataFrame):
         key_text = "\n".join(f"{k}: {v}" for k, v in zip(means.key, means.variant))
         axes[1, col].text(0.0, -0.16, key_text, transform=axes[1, col].transAxes, va="top", fontsize=6.5,
                           family="monospace")
-    handles = [plt.Line2D([], [], color=c, marker="o", ls="", label="phase (learned)" if m == "phase" else m)
-               for m, c in _COLOURS.items()]
+    names = {"phase": "phase (learned network)", "phase-forest": "phase-forest (learned pixel classifier)"}
+    handles = [plt.Line2D([], [], color=c, marker="o", ls="", label=names.get(m, m)) for m, c in _COLOURS.items()]
     handles.append(plt.Line2D([], [], color="grey", marker="*", ls="", markersize=12, label="defaults"))
-    fig.legend(handles=handles, loc="upper center", ncol=5, frameon=False)
+    fig.legend(handles=handles, loc="upper center", ncol=6, frameon=False, fontsize=8)
     return fig
 
 
@@ -446,7 +539,7 @@ def plot_stability(stability: pd.DataFrame):
     fig, axes = plt.subplots(1, 4, figsize=(17, 4.4), sharey=True)
     for ax, (axis, label) in zip(axes, axes_info):
         table = stability[stability.axis == axis]
-        for method in ("nuclei", "phase-classical", "phase"):
+        for method in ("nuclei", "phase-classical", "phase-forest", "phase"):
             sub = table[table.method == method]
             if sub.empty:
                 continue
@@ -461,14 +554,14 @@ def plot_stability(stability: pd.DataFrame):
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("accuracy (mean over images)")
     axes[0].legend(fontsize=8, loc="lower left")
-    fig.suptitle("Stability: real images (nuclei: BBBC039; phase-classical and phase (learned): Usiigaci) "
-                 "degraded one way at a time; density on synthetic scenes")
+    fig.suptitle("Stability: real images (nuclei: BBBC039; phase-classical, phase-forest and phase (network): "
+                 "Usiigaci) degraded one way at a time; density on synthetic scenes")
     fig.tight_layout()
     return fig
 
 
 def plot_learned(curve: pd.DataFrame, cv: pd.DataFrame, held_out: pd.DataFrame):
-    """Learning curve, cross-validation per fold and the held-out result of the learned phase model.
+    """Learning curve, cross-validation per fold and the held-out result of the learned phase model (the network).
 
     Parameters
     ----------
@@ -515,7 +608,9 @@ def plot_learned(curve: pd.DataFrame, cv: pd.DataFrame, held_out: pd.DataFrame):
         right.axhline(goal, color="black", ls=":", lw=1)
     right.set_ylim(0, 1)
     right.set_ylabel("accuracy (bars: mean; dots: images)")
-    right.set_title("5-fold CV on Usiigaci-train; shipped model on the held-out sets")
+    n_folds = cv.fold.nunique() if not cv.empty else 0
+    right.set_title(f"Cross-validation on Usiigaci-train ({n_folds} of 5 folds scored); shipped model on the "
+                    "held-out sets", fontsize=10)
     right.legend(loc="upper right", fontsize=8)
     right.grid(alpha=0.3, axis="y")
     fig.tight_layout()
@@ -559,18 +654,26 @@ def summarize(accuracy: pd.DataFrame, loo: pd.DataFrame, speed: pd.DataFrame) ->
     return summary
 
 
-def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict:
+def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, only: set[str] | None = None,
+                kept_only: bool = False) -> dict:
     """Only the learned model's learning curve, cross-validation and held-out result (``learned_*.csv``,
-    ``learned.png``, ``learned_summary.json``): the part of :func:`run` that trains."""
+    ``learned.png``, ``learned_summary.json``): the part of :func:`run` that trains.
+
+    The networks of the folds and of the learning curve are kept in ``out_dir/fits`` and reused; with
+    ``only`` (fit names such as ``fold0,fold1``) just those are trained and nothing else is done, so that
+    the fits can share the cores in separate processes; with ``kept_only`` only the kept fits are scored."""
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     training = load_training_set(data_dir)
     if not training:
         raise FileNotFoundError(f"no training images under {data_dir / 'usiigaci-train'} (expected set*/raw.tif)")
-    held_items = [i for i in load_datasets(data_dir) if i["dataset"] == "usiigaci"]
     out_dir.mkdir(parents=True, exist_ok=True)
+    if only is not None:
+        measure_learned(training, fits_dir=out_dir / "fits", only=only)
+        return {"fitted": sorted(only), "fits_dir": str(out_dir / "fits")}
+    held_items = [i for i in load_datasets(data_dir) if i["dataset"] == "usiigaci"]
     from cellmap.segmentation_learned import load_model
 
-    curve, cv = measure_learned(training)
+    curve, cv = measure_learned(training, fits_dir=out_dir / "fits", kept_only=kept_only)
     held = pd.DataFrame(_score_learned(load_model(), held_items))
     _write_csv(curve, out_dir / "learned_curve.csv")
     _write_csv(cv, out_dir / "learned_cv.csv")
@@ -585,7 +688,8 @@ def run_learned(data_dir: str | os.PathLike, out_dir: str | os.PathLike) -> dict
 
 def _learned_summary(curve: pd.DataFrame, cv: pd.DataFrame) -> dict:
     return {"usiigaci-train / phase 5-fold cross-validation": {
-                k: round(float(cv[k].mean()), 4) for k in ("centroid_f1", "ap50", "dsb_mean")},
+                **{k: round(float(cv[k].mean()), 4) for k in ("centroid_f1", "ap50", "dsb_mean")},
+                "folds_scored": sorted(int(f) for f in cv.fold.unique()), "images_scored": int(len(cv))},
             "usiigaci-train / phase learning curve (centroid F1)": {
                 str(n): round(float(v), 4) for n, v in curve.groupby("n_train_images").centroid_f1.mean().items()},
             "usiigaci-train / phase learning curve (AP@0.5)": {
@@ -628,7 +732,7 @@ def run(data_dir: str | os.PathLike, out_dir: str | os.PathLike, *, repeats: int
         _write_figure(plot_stability(table), out_dir / "stability.png")
     summary = summarize(accuracy, loo, speed)
     if training:
-        curve, cv = measure_learned(training)
+        curve, cv = measure_learned(training, fits_dir=out_dir / "fits")
         _write_csv(curve, out_dir / "learned_curve.csv")
         _write_csv(cv, out_dir / "learned_cv.csv")
         held = accuracy[(accuracy.dataset == "usiigaci") & (accuracy.variant == "phase defaults")]
