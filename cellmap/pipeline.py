@@ -738,55 +738,58 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
     # matplotlib takes about as long to import as the image takes to segment: import it alongside
     prefetch = threading.Thread(target=_import_plotting, daemon=True)
     prefetch.start()
-    clock = _Stopwatch()
+    try:
+        clock = _Stopwatch()
 
-    out_dir = check_output_folder(out_dir)
-    check_settings_before_work(settings)
-    wanted = pair_data_request(settings)
-    image = read_image(image_path, channel=settings.channel, z=settings.z, frame=settings.frame,
-                       pixel_size_um=settings.pixel_size_um)
-    clock.lap("read")
-    cells = find_cells(image, method=settings.method, name=Path(image_path).name, model=settings.model,
-                       import_path=settings.import_path)
-    clock.lap("segment_measure")
-    pair_data = find_pair_data(wanted, settings, say=say)
-    warnings = [w for w in [pair_data_warning(pair_data)] if w]
-    for warning in warnings:
-        say("warning: " + warning)
-    clock.lap("pair_data")
+        out_dir = check_output_folder(out_dir)
+        check_settings_before_work(settings)
+        wanted = pair_data_request(settings)
+        image = read_image(image_path, channel=settings.channel, z=settings.z, frame=settings.frame,
+                           pixel_size_um=settings.pixel_size_um)
+        clock.lap("read")
+        cells = find_cells(image, method=settings.method, name=Path(image_path).name, model=settings.model,
+                           import_path=settings.import_path)
+        clock.lap("segment_measure")
+        pair_data = find_pair_data(wanted, settings, say=say)
+        warnings = [w for w in [pair_data_warning(pair_data)] if w]
+        for warning in warnings:
+            say("warning: " + warning)
+        clock.lap("pair_data")
 
-    feet = footprints(cells.table, shape=settings.shape, cell_radius_um=settings.cell_radius_um,
-                      method=cells.method)
-    warnings += [feet.warning] if feet.warning else []
-    critical = critical_area(pair_data.pair_map, threshold=settings.threshold, measurand=settings.measurand)
-    px = image.pixel_size_um
-    n_rows, n_cols = image.data.shape[:2]
-    tau_pa = wanted.flow_record()["wall_shear_stress_pa"]
-    result = compute_psi(cells.table[["x_um", "y_um"]].to_numpy(float), feet.radius_um, pair_data,
-                         bounds_um=(-px / 2, -px / 2, (n_cols - 0.5) * px, (n_rows - 0.5) * px),
-                         flow_angle_deg=settings.flow_angle_deg, threshold=settings.threshold, rule=settings.rule,
-                         wall_shear_stress_pa=tau_pa, measurand=settings.measurand)
-    clock.lap("psi")
-    if not result.answered.any():
-        raise AnalyzeError(f"no cell got a ψ ({'; '.join(f'{k}: {v}' for k, v in result.layer.counts().items())})")
-    if not result.answered.all():
-        lacking = {k: v for k, v in result.layer.counts().items() if k.startswith("none")}
-        warnings.append(f"{int((~result.answered).sum())} of {len(result.psi)} cells have no ψ (" +
-                        "; ".join(f"{v} {k[len('none: '):]}" for k, v in lacking.items()) + "): see psi_model")
-        say("warning: " + warnings[-1])
-    note = reynolds_note(result)
-    if note:
-        warnings.append(note)
-        say("warning: " + note)
+        feet = footprints(cells.table, shape=settings.shape, cell_radius_um=settings.cell_radius_um,
+                          method=cells.method)
+        warnings += [feet.warning] if feet.warning else []
+        critical = critical_area(pair_data.pair_map, threshold=settings.threshold, measurand=settings.measurand)
+        px = image.pixel_size_um
+        n_rows, n_cols = image.data.shape[:2]
+        tau_pa = wanted.flow_record()["wall_shear_stress_pa"]
+        result = compute_psi(cells.table[["x_um", "y_um"]].to_numpy(float), feet.radius_um, pair_data,
+                             bounds_um=(-px / 2, -px / 2, (n_cols - 0.5) * px, (n_rows - 0.5) * px),
+                             flow_angle_deg=settings.flow_angle_deg, threshold=settings.threshold, rule=settings.rule,
+                             wall_shear_stress_pa=tau_pa, measurand=settings.measurand)
+        clock.lap("psi")
+        if not result.answered.any():
+            raise AnalyzeError(f"no cell got a ψ ({'; '.join(f'{k}: {v}' for k, v in result.layer.counts().items())})")
+        if not result.answered.all():
+            lacking = {k: v for k, v in result.layer.counts().items() if k.startswith("none")}
+            warnings.append(f"{int((~result.answered).sum())} of {len(result.psi)} cells have no ψ (" +
+                            "; ".join(f"{v} {k[len('none: '):]}" for k, v in lacking.items()) + "): see psi_model")
+            say("warning: " + warnings[-1])
+        note = reynolds_note(result)
+        if note:
+            warnings.append(note)
+            say("warning: " + note)
 
-    table = cell_table(image, cells, feet, result, pair_data, critical, settings, tau_pa)
-    summary = summarize(image_path, image, cells, table, feet, result, pair_data, settings, warnings)
-    run = run_record(image_path, image, cells, pair_data, wanted, settings, summary, argv)
-    run["timings"] = write_analysis(out_dir, image, cells, table, settings, run, clock=clock,
-                                    before_overlay=prefetch.join)
-    summary["timings"] = run["timings"]
-    summary["written"] = [str(out_dir / n) for n in OUTPUT_FILES]
-    return summary
+        table = cell_table(image, cells, feet, result, pair_data, critical, settings, tau_pa)
+        summary = summarize(image_path, image, cells, table, feet, result, pair_data, settings, warnings)
+        run = run_record(image_path, image, cells, pair_data, wanted, settings, summary, argv)
+        run["timings"] = write_analysis(out_dir, image, cells, table, settings, run, clock=clock,
+                                        before_overlay=prefetch.join)
+        summary["timings"] = run["timings"]
+        summary["written"] = [str(out_dir / n) for n in OUTPUT_FILES]
+        return summary
+    finally:  # a daemon thread still importing at interpreter exit can crash it (seen as SIGSEGV)
+        prefetch.join()
 
 
 def write_analysis(out_dir: Path, image, cells: FoundCells, table, settings: AnalysisSettings,

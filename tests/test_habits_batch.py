@@ -99,7 +99,6 @@ def test_every_frame_of_a_time_lapse(images):
         assert (pooled["frame"] == 1).sum() == len(well_2)
 
 
-@pytest.mark.xfail(reason="open bug: in a fresh install the batch process sometimes ends in SIGSEGV (-11) after reporting the failed image, instead of exit 1; reproduced in a fresh clone on 2026-12-16, not in the development venv; see the session-5 closing note", strict=False)
 def test_a_bad_image_fails_alone_and_is_retried(images, tmp_path):
     for name in ("a.tif", "b.tif"):
         (tmp_path / name).write_bytes((images / "imgs" / "well_1.tif").read_bytes())
