@@ -56,17 +56,23 @@ SIZE_MULTIPLE = 8
 
 def resolve_cnn_settings(overrides: dict) -> dict:
     """:data:`CNN_DEFAULTS` with ``overrides``; unknown keys and non-positive values are errors."""
-    unknown = sorted(set(overrides) - set(CNN_DEFAULTS))
+    return resolve_model_settings(CNN_DEFAULTS, overrides, "network-model")
+
+
+def resolve_model_settings(defaults: dict, overrides: dict, what: str) -> dict:
+    """``defaults`` with ``overrides`` (None: keep the default); unknown keys, values that are not finite and > 0,
+    and thresholds outside (0, 1) are errors naming ``what`` model's setting."""
+    unknown = sorted(set(overrides) - set(defaults))
     if unknown:
-        raise SegmentationError(f"unknown network-model setting(s) {', '.join(unknown)}; expected some of "
-                                f"{', '.join(CNN_DEFAULTS)}")
-    s = dict(CNN_DEFAULTS)
+        raise SegmentationError(f"unknown {what} setting(s) {', '.join(unknown)}; expected some of "
+                                f"{', '.join(defaults)}")
+    s = dict(defaults)
     for key, value in overrides.items():
         if value is None:
             continue
         value = float(value)
         if not (math.isfinite(value) and value > 0):
-            raise SegmentationError(f"network-model setting {key} must be finite and > 0, got {value}")
+            raise SegmentationError(f"{what} setting {key} must be finite and > 0, got {value}")
         s[key] = value
     for key in ("foreground_threshold", "seed_threshold"):
         if not 0 < s[key] < 1:

@@ -40,7 +40,7 @@ import numpy as np
 from cellmap.segmentation import (DEFAULT_TILE_PX, SegmentationError, _blur, _check_image, _check_pixel_size,
                                   segment_tiled)
 from cellmap.segmentation_cnn import CNN_FIXED, CNN_KIND, CnnModel, labels_from_maps, predict_maps, \
-    resolve_cnn_settings
+    resolve_cnn_settings, resolve_model_settings
 
 MODEL_FORMAT = "cellmap-phase-model"
 #: Version of the pixel classifier's file layout and feature definition: bump when either changes.
@@ -237,22 +237,7 @@ def pixel_classes(labels: np.ndarray, *, pixel_size_um: float, settings: dict | 
 
 def resolve_settings(overrides: dict) -> dict:
     """:data:`LEARNED_DEFAULTS` with ``overrides``; unknown keys and non-positive values are errors."""
-    unknown = sorted(set(overrides) - set(LEARNED_DEFAULTS))
-    if unknown:
-        raise SegmentationError(f"unknown learned-model setting(s) {', '.join(unknown)}; expected some of "
-                                f"{', '.join(LEARNED_DEFAULTS)}")
-    s = dict(LEARNED_DEFAULTS)
-    for key, value in overrides.items():
-        if value is None:
-            continue
-        value = float(value)
-        if not (math.isfinite(value) and value > 0):
-            raise SegmentationError(f"learned-model setting {key} must be finite and > 0, got {value}")
-        s[key] = value
-    for key in ("foreground_threshold", "seed_threshold"):
-        if not 0 < s[key] < 1:
-            raise SegmentationError(f"{key} must lie in (0, 1), got {s[key]}")
-    return s
+    return resolve_model_settings(LEARNED_DEFAULTS, overrides, "learned-model")
 
 
 # ------------------------------------------------------------------------------------------------
