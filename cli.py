@@ -74,7 +74,7 @@ def add_command(sub, name: str, help_text: str, handler, **kwargs) -> argparse.A
 
 @contextlib.contextmanager
 def progress_bar(desc: str, unit: str, *, enabled: bool = True, leave: bool = True, **tqdm_options):
-    """A tqdm bar on stderr behind the :class:`core.progress.Progress` protocol: the one place cellmap draws
+    """A tqdm bar on stderr behind the :class:`cellmap.core.progress.Progress` protocol: the one place cellmap draws
     progress (libraries only report it). Yields the callable ``progress(done, total, what)``; ``total`` 0 is
     an unknown amount of work, ``what`` other than ``unit`` is shown after the bar."""
     from tqdm import tqdm
@@ -125,7 +125,7 @@ def _in_flag_terms(message: str, exc: Exception, command_parser: argparse.Argume
 
 
 def _add_models_commands(sub, bench_sub) -> None:
-    """Register the commands backed by :mod:`models` (issue 2)."""
+    """Register the commands backed by :mod:`cellmap.models` (issue 2)."""
     p = add_command(sub, "psi", "per-cell influence factor psi of a cell layout from a pair map (product and "
                     "neighbourhood rules)", _run_psi)
     p.add_argument("cells", metavar="CELLS.csv", help="cell table with x_um,y_um (optional id,radius_um)")
@@ -232,9 +232,9 @@ def _run_psi(args) -> int:
     import numpy as np
     from cellmap.psi_table import layout_psi, links_table, psi_table
     from cellmap.tables import table_format, write_table
-    from core.atomicio import atomic_paths
-    from models import PairMap
-    from models.rules import INFLUENCE_STAGES
+    from cellmap.core.atomicio import atomic_paths
+    from cellmap.models import PairMap
+    from cellmap.models.rules import INFLUENCE_STAGES
 
     _check_output_folders(args.output, args.critical_area_out, args.links_out,
                           _psi_params_path(args.output) if args.output else None)
@@ -304,7 +304,7 @@ def _models_critical_area_csv(pair_map, threshold: float, measurand: str) -> str
     """d_crit(alpha) over the full circle (mirrored from 0..180 deg) as CSV text alpha_deg,d_crit_um."""
     import numpy as np
 
-    from models import critical_area
+    from cellmap.models import critical_area
 
     area = critical_area(pair_map, threshold=threshold, measurand=measurand)
     alpha = np.concatenate([area.alpha_deg, 360.0 - area.alpha_deg[::-1][1:-1]]) if area.alpha_deg[-1] == 180 \
@@ -320,8 +320,8 @@ def _run_density(args) -> int:
     import json
     from pathlib import Path
 
-    from core.atomicio import atomic_path, write_text_atomic
-    from models import CoverageError, PairMap, arbitrary_cell, density_table
+    from cellmap.core.atomicio import atomic_path, write_text_atomic
+    from cellmap.models import CoverageError, PairMap, arbitrary_cell, density_table
 
     _check_output_folders(args.output, args.plot)
     if not args.threshold <= 1:
@@ -685,7 +685,7 @@ def _check_output_folders(*paths) -> None:
     """Every output can be written (its folder exists, it is not a folder), before any work."""
     from pathlib import Path
 
-    from core.atomicio import check_output_target
+    from cellmap.core.atomicio import check_output_target
 
     for path in paths:
         if path is not None and not Path(path).resolve().parent.is_dir():
@@ -783,14 +783,14 @@ def _read_critical_areas(path, cells):
 
 
 def _add_solver_commands(sub, bench_sub) -> None:
-    """Register the commands backed by :mod:`fsi` (issue 4)."""
+    """Register the commands backed by :mod:`cellmap.fsi` (issue 4)."""
     _add_validate_command(sub)
     _add_cell_solver_commands(sub, bench_sub)
 
 
 def _add_validate_command(sub) -> None:
     """Register ``validate``: the public benchmarks of SPEC 8 against their reference values (issue 4 A)."""
-    from core.validation_names import BENCHMARKS, MESH_LEVEL_NAMES  # nothing of fsi: the solver is optional
+    from cellmap.core.validation_names import BENCHMARKS, MESH_LEVEL_NAMES  # nothing of fsi: the solver is optional
 
     parser = add_command(sub, "validate", "run a public FSI benchmark and compare with its reference values",
                          _run_validate)
@@ -803,13 +803,13 @@ def _add_validate_command(sub) -> None:
 def _run_validate(args) -> int:
     import json
 
-    from core.extras import require
+    from cellmap.core.extras import require
 
     require("solver", "cellmap validate")
     import dolfinx_solver  # noqa: F401  (locates the MPI library before mpi4py loads it)
     from mpi4py import MPI
 
-    from fsi.validation import run_benchmark
+    from cellmap.fsi.validation import run_benchmark
 
     with progress_bar(f"validate {args.name}", "stage", bar_format="{desc}: {elapsed} {postfix}",
                       enabled=MPI.COMM_WORLD.rank == 0, leave=False) as progress:
@@ -865,9 +865,9 @@ def _add_cell_solver_commands(sub, bench_sub) -> None:
 
 
 def _scene_from_args(args):
-    """The :class:`fsi.problem.Scene` of the ``simulate`` flags."""
-    from core.scene import Fidelity, Material, MeshLevel, shape_from_arguments
-    from fsi.problem import Cell, Scene
+    """The :class:`cellmap.fsi.problem.Scene` of the ``simulate`` flags."""
+    from cellmap.core.scene import Fidelity, Material, MeshLevel, shape_from_arguments
+    from cellmap.fsi.problem import Cell, Scene
 
     shape = shape_from_arguments(args.shape, cell_footprint_radius_um=args.cell_footprint_radius_um,
                                  cell_height_um=args.cell_height_um)
@@ -882,12 +882,12 @@ def _run_simulate(args) -> int:
     import json
     from pathlib import Path
 
-    from core.extras import require
+    from cellmap.core.extras import require
 
     require("solver", "cellmap simulate")
     if args.render:
         require("render", "cellmap simulate --render")
-    from fsi.scene import simulate, summary_table, write_outputs
+    from cellmap.fsi.scene import simulate, summary_table, write_outputs
 
     scene = _scene_from_args(args)
     if args.render and not Path(args.render).resolve().parent.is_dir():
@@ -904,10 +904,10 @@ def _run_simulate(args) -> int:
 
 
 def _run_bench_fsi(args) -> int:
-    from core.extras import require
+    from cellmap.core.extras import require
 
     require("solver", "cellmap bench fsi")
-    from fsi.bench import run_fsi_bench
+    from cellmap.fsi.bench import run_fsi_bench
 
     dims = [int(d) for d in args.dims]
     if not set(dims) <= {2, 3}:
@@ -938,7 +938,7 @@ def _add_pipeline_commands(sub, bench_sub) -> None:
 
 
 def _add_flow_arguments(parser) -> None:
-    """The load, in one of three ways (default: :data:`core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm)."""
+    """The load, in one of three ways (default: :data:`cellmap.core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm)."""
     flow = parser.add_mutually_exclusive_group()
     flow.add_argument("--velocity-mean-m-s", type=_positive_float, metavar="V", help="mean inlet velocity (m/s)")
     flow.add_argument("--velocity-at-height-m-s", type=_positive_float, metavar="V",
@@ -950,8 +950,8 @@ def _add_flow_arguments(parser) -> None:
 
 
 def _inflow_from_args(args):
-    """The :class:`core.scene.Inflow` of the flow flags of :func:`_add_flow_arguments`."""
-    from core.scene import inflow_from_arguments
+    """The :class:`cellmap.core.scene.Inflow` of the flow flags of :func:`_add_flow_arguments`."""
+    from cellmap.core.scene import inflow_from_arguments
 
     return inflow_from_arguments(velocity_mean_m_s=args.velocity_mean_m_s,
                                  velocity_at_height_m_s=args.velocity_at_height_m_s,
@@ -993,12 +993,12 @@ def _run_calibrate(args) -> int:
     import shlex
     from pathlib import Path
 
-    from core.atomicio import check_output_target
+    from cellmap.core.atomicio import check_output_target
     from cellmap.cache import ResultCache
     from cellmap.calibration import CalibrationSpec, calibrate, calibration_output_paths, check_options
     from cellmap.fidelity import choose_rung
 
-    from core.extras import require
+    from cellmap.core.extras import require
 
     require("solver", "cellmap calibrate")
     if args.scheduler:
@@ -1245,7 +1245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _interrupted(isinstance(exc, Terminated) or signal_received() == "SIGTERM")
     except Exception as exc:  # one clear line for every failure, the traceback only on request
         if "mpi4py.MPI" in sys.modules:  # under mpiexec: name the rank, end the others
-            from fsi.parallel import abort_all_ranks, rank_label, world_size
+            from cellmap.fsi.parallel import abort_all_ranks, rank_label, world_size
         else:  # serial: nothing of the (optional) solver package is needed to say what went wrong
             abort_all_ranks, rank_label, world_size = (lambda code: None), (lambda: ""), (lambda: 1)
 

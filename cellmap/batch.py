@@ -28,7 +28,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from core.jsonable import to_jsonable
+from cellmap.core.jsonable import to_jsonable
 
 #: Files of a batch folder besides the per-image subfolders.
 BATCH_FILES = ("cells.csv", "summary.csv", "batch.json")
@@ -279,7 +279,7 @@ def _write_tables(out: Path, items: Sequence[BatchItem], rows: Sequence[dict], s
     """The pooled cell table, the summary and batch.json, together (atomically) or not at all."""
     import pandas as pd
 
-    from core.atomicio import atomic_paths
+    from cellmap.core.atomicio import atomic_paths
 
     tables = []
     for item, row in zip(items, rows):

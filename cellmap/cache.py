@@ -27,8 +27,8 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from core.atomicio import current_umask, write_text_atomic
-from core.scene import ParameterError
+from cellmap.core.atomicio import current_umask, write_text_atomic
+from cellmap.core.scene import ParameterError
 
 CACHE_ENV_VAR = "CELLMAP_CACHE_DIR"
 _SIGNIFICANT_DIGITS = 12

@@ -1,6 +1,6 @@
 """Pair-map calibration: sweep ψ_pair(d, α) with the embedded solver, point by point through the cache.
 
-One *point* is one pair simulation (:func:`fsi.scene.simulate`) of an observed cell at the scene's origin and
+One *point* is one pair simulation (:func:`cellmap.fsi.scene.simulate`) of an observed cell at the scene's origin and
 a neighbour at distance ``d`` and direction ``α_sim`` (0° ≤ α_sim ≤ 90°), plus the single-cell references.
 The neighbour of that same run sees the observed cell at α_sim + 180°, which folds to 180° − α_sim by the
 mirror symmetry ψ(α) = ψ(360° − α): one run gives the map at two angles (α = 0° gives the anterior and the
@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 
 from cellmap.cache import ResultCache
-from core.progress import Progress, report
-from core.scene import DEFAULT_INFLOW, Inflow, ParameterError, from_mapping
+from cellmap.core.progress import Progress, report
+from cellmap.core.scene import DEFAULT_INFLOW, Inflow, ParameterError, from_mapping
 
 #: Version of the physics behind a cached pair point, per flow model: bump it when the solver's forms,
 #: measurands or the meaning of a result field change (not when unrelated code does). Stokes 2: forces and
@@ -95,19 +95,19 @@ class CalibrationSpec:
     ----------
     dim : {2, 3}
     shape : str
-        A shape preset of :func:`core.scene.shape_preset`.
+        A shape preset of :func:`cellmap.core.scene.shape_preset`.
     young_pa : float
-    inflow : core.scene.Inflow
-        The load as given (default :data:`core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm).
+    inflow : cellmap.core.scene.Inflow
+        The load as given (default :data:`cellmap.core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm).
     fidelity : str
-        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`core.scene.Fidelity`).
+        A rung name ``FLOW/SOLID/COUPLING`` (see :class:`cellmap.core.scene.Fidelity`).
     mesh : str
-        A mesh level name of :data:`core.scene.MESH_LEVELS`.
+        A mesh level name of :data:`cellmap.core.scene.MESH_LEVELS`.
     poisson_ratio : float
 
     Examples
     --------
-    >>> from core.scene import Inflow
+    >>> from cellmap.core.scene import Inflow
     >>> spec = CalibrationSpec(dim=2, inflow=Inflow("mean", 0.05))
     >>> CalibrationSpec.from_dict(spec.to_dict()) == spec
     True
@@ -125,12 +125,12 @@ class CalibrationSpec:
     poisson_ratio: float = 0.49
 
     def __post_init__(self) -> None:
-        from core.scene import Fidelity, MeshLevel, shape_preset
+        from cellmap.core.scene import Fidelity, MeshLevel, shape_preset
 
         if self.dim not in (2, 3):
             raise CalibrationError(f"dim must be 2 or 3, got {self.dim!r}")
         if not isinstance(self.inflow, Inflow):
-            raise CalibrationError(f"inflow must be a core.scene.Inflow, got {type(self.inflow).__name__}")
+            raise CalibrationError(f"inflow must be a cellmap.core.scene.Inflow, got {type(self.inflow).__name__}")
         object.__setattr__(self, "fidelity", Fidelity.parse(self.fidelity).name)
         object.__setattr__(self, "shape", shape_preset(self.shape).name)
         MeshLevel.named(self.mesh, self.dim)
@@ -156,19 +156,19 @@ class CalibrationSpec:
     # the physical problem -----------------------------------------------------------------------
 
     def cell_shape(self):
-        from core.scene import shape_preset
+        from cellmap.core.scene import shape_preset
 
         return shape_preset(self.shape)
 
     def flow_box(self):
-        """The flow box of every point's scene (the default :class:`core.scene.FlowBox`)."""
-        from core.scene import FlowBox
+        """The flow box of every point's scene (the default :class:`cellmap.core.scene.FlowBox`)."""
+        from cellmap.core.scene import FlowBox
 
         return FlowBox()
 
     def fluid(self):
-        """The fluid of every point's scene (the default :class:`core.scene.Fluid`)."""
-        from core.scene import Fluid
+        """The fluid of every point's scene (the default :class:`cellmap.core.scene.Fluid`)."""
+        from cellmap.core.scene import Fluid
 
         return Fluid()
 
@@ -177,7 +177,7 @@ class CalibrationSpec:
 
     def flow_record(self) -> dict[str, Any]:
         """The flow as given and converted (SI, units in the keys)."""
-        from core.scene import flow_record
+        from cellmap.core.scene import flow_record
 
         return flow_record(self.inflow, self.flow_box(), self.fluid(), cell_height_um=self.cell_shape().height_um)
 
@@ -198,8 +198,8 @@ class CalibrationSpec:
 
     def scene(self, d_um: float, alpha_sim_deg: float):
         """The pair scene: observed cell at (0, 0), neighbour at d along α_sim (box-centred)."""
-        from core.scene import Fidelity, Material, MeshLevel
-        from fsi.problem import Cell, Scene  # pure Python
+        from cellmap.core.scene import Fidelity, Material, MeshLevel
+        from cellmap.fsi.problem import Cell, Scene  # pure Python
 
         shape = self.cell_shape()
         a = math.radians(alpha_sim_deg)
@@ -304,7 +304,7 @@ def solve_point(spec: CalibrationSpec, d_um: float, alpha_sim_deg: float) -> dic
         os.environ["PETSC_OPTIONS"] = (os.environ.get("PETSC_OPTIONS", "") + " -no_signal_handler").strip()
     import dolfinx_solver  # noqa: F401  (must precede dolfinx: it finds the MPI library)
 
-    from fsi.scene import simulate
+    from cellmap.fsi.scene import simulate
 
     _restore_python_sigterm()
     scene = spec.scene(d_um, alpha_sim_deg)
@@ -359,12 +359,12 @@ def compute_point(spec_dict: Mapping[str, Any], d_um: float, alpha_sim_deg: floa
 
     Runs in a worker process (pool or Dask); returns ``{"result", "key", "computed", "duplicate"}``, where
     ``duplicate`` says another calibration stored the same point while this one was solving it (the work was
-    done twice; the first entry is kept). A solver failure (:class:`fsi.errors.FsiError`: divergence,
+    done twice; the first entry is kept). A solver failure (:class:`cellmap.fsi.errors.FsiError`: divergence,
     meshing failure, inverted elements) is returned as ``{"failed": reason}``: the sweep records the point as
     failed and goes on; nothing is cached for it, so a later run tries it again. With ``mpi_processes > 1``
     the solve runs under ``mpiexec -n mpi_processes`` (:func:`solve_point_under_mpiexec`).
     """
-    from fsi.errors import FsiError  # pure Python
+    from cellmap.fsi.errors import FsiError  # pure Python
 
     try:
         return _compute_point(spec_dict, d_um, alpha_sim_deg, cache_root, mpi_processes)
@@ -404,7 +404,7 @@ def solve_point_under_mpiexec(spec: CalibrationSpec, d_um: float, alpha_sim_deg:
     """
     import subprocess
 
-    from fsi.parallel import find_mpiexec
+    from cellmap.fsi.parallel import find_mpiexec
 
     mpiexec = find_mpiexec()
     if mpiexec is None:
@@ -417,7 +417,7 @@ def solve_point_under_mpiexec(spec: CalibrationSpec, d_um: float, alpha_sim_deg:
         lines = done.stderr.strip().splitlines() or ["no output"]
         failure = next((line for line in lines if _MPI_SOLVER_FAILURE in line), None)
         if failure is not None:  # the solver's own failure: a failed point, as in a local sweep
-            from fsi.errors import FsiError
+            from cellmap.fsi.errors import FsiError
 
             reason = failure.split(_MPI_SOLVER_FAILURE, 1)[1].strip()
             raise type("MpiPointSolverFailure", (FsiError,), {})(f"under mpiexec -n {processes}: {reason}")
@@ -432,7 +432,7 @@ _MPI_SOLVER_FAILURE = "cellmap calibrate point: solver failure:"
 
 def _mpi_point_main(argv: Sequence[str]) -> int:
     """Entry of one MPI rank of :func:`solve_point_under_mpiexec`: every rank solves, rank 0 stores."""
-    from fsi.parallel import abort_all_ranks, rank_label
+    from cellmap.fsi.parallel import abort_all_ranks, rank_label
 
     spec_json, d_text, alpha_text, root = argv
     try:
@@ -447,7 +447,7 @@ def _mpi_point_main(argv: Sequence[str]) -> int:
                                   schema_version=physics_schema_version(spec.fidelity))
         MPI.COMM_WORLD.barrier()
     except Exception as exc:
-        from fsi.errors import FsiError
+        from cellmap.fsi.errors import FsiError
 
         if isinstance(exc, FsiError):
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
@@ -475,7 +475,7 @@ class PointRunner:
         Local processes (1: in this process).
     scheduler : str, optional
         Address of a Dask distributed scheduler (``tcp://host:8786``); overrides ``workers``.
-    progress : core.progress.Progress, optional
+    progress : cellmap.core.progress.Progress, optional
         Told of every finished point (done, total points asked for so far, ``"point"``).
     mpi_processes : int
         MPI ranks per point (> 1: every point is solved under ``mpiexec -n``).
@@ -641,7 +641,7 @@ class Calibration:
 
         All three appear together or none does (a failure leaves no partial map).
         """
-        from core.atomicio import atomic_paths
+        from cellmap.core.atomicio import atomic_paths
 
         csv_path, json_path, side = calibration_output_paths(path)
         record = dict(self.record)
@@ -657,7 +657,7 @@ class Calibration:
 
 def calibration_output_paths(path: str | os.PathLike) -> tuple[Path, Path, Path]:
     """``MAP.csv`` -> (``MAP.csv``, ``MAP.json``, ``MAP.calibration.json``): the files a calibration writes."""
-    from models.pair_map import sidecar_path
+    from cellmap.models.pair_map import sidecar_path
 
     csv_path = Path(path)
     if csv_path.suffix.lower() != ".csv":
@@ -868,7 +868,7 @@ def refine_angles(runner: PointRunner, sweep: DistanceSweep, plan: SweepPlan, *,
                   say: Callable[[str], None]) -> AngleRefinement:
     """Bisect every α interval while the map of the coarser angles mispredicts the new midpoints by more than
     ``tolerance``, down to :data:`MIN_ALPHA_STEP_DEG` (only when the plan refines; else the sweep as it is)."""
-    from models.pair_map import PairMap
+    from cellmap.models.pair_map import PairMap
 
     points, used, sim_angles = dict(sweep.points), list(sweep.distances_um), list(plan.sim_angles_deg)
     history: list[dict[str, Any]] = []
@@ -994,7 +994,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     scheduler : str, optional
         Dask scheduler address.
     cache : ResultCache, optional
-    progress : core.progress.Progress, optional
+    progress : cellmap.core.progress.Progress, optional
         Told of every finished point: (done, points asked for so far, ``"point"``); the total grows as the
         sweep goes outwards and refines.
     log : callable, optional
@@ -1002,7 +1002,7 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     mpi_processes : int
         MPI ranks per point: each missing point runs under ``mpiexec -n mpi_processes`` (large 3D cases).
     """
-    from models.pair_map import PairMap
+    from cellmap.models.pair_map import PairMap
 
     if not 0 < tolerance < 0.5:
         raise CalibrationError(f"tolerance must lie in (0, 0.5), got {tolerance}", parameters=("tolerance",))
@@ -1059,7 +1059,7 @@ def check_options(*, dim: int, mesh: str | None, fidelity: str, tolerance: float
     One :class:`CalibrationError` naming the parameter (in the message and in ``parameters``), what it was
     and what is expected.
     """
-    from core.scene import MESH_LEVELS, Fidelity, ProblemError
+    from cellmap.core.scene import MESH_LEVELS, Fidelity, ProblemError
 
     if mesh is not None and mesh not in MESH_LEVELS[dim]:
         raise CalibrationError(f"mesh {mesh!r} is not a level; expected one of {', '.join(MESH_LEVELS[dim])}",

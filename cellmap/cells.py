@@ -3,7 +3,7 @@
 The steps of ``cellmap segment`` and the first step of ``cellmap analyze``, each a function of frozen
 dataclasses: :func:`find_cells` → :class:`FoundCells` → :func:`segment_table` (the table with its metadata)
 and :func:`evaluate_cells` (scores against ground-truth labels). Errors are
-:class:`~core.scene.ParameterError` naming the parameters (``import_path``), which a front end maps to its own
+:class:`~cellmap.core.scene.ParameterError` naming the parameters (``import_path``), which a front end maps to its own
 names.
 """
 
@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from core.scene import ParameterError
+from cellmap.core.scene import ParameterError
 
 #: Ways to find cells: segmented here (``auto``, ``nuclei``, ``phase`` (the learned model), ``phase-classical``)
 #: or imported (``labels``, ``points``).
@@ -130,7 +130,7 @@ def write_labels_tiff(path: str | os.PathLike, labels: np.ndarray, pixel_size_um
     """
     import tifffile
 
-    from core.atomicio import atomic_path
+    from cellmap.core.atomicio import atomic_path
 
     top = int(labels.max(initial=0))
     if top > 1 << 24:

@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from cellmap.calibration import RUNG_ORDER, CalibrationSpec, compute_point
-from core.progress import Progress, report
-from core.scene import Inflow
+from cellmap.core.progress import Progress, report
+from cellmap.core.scene import Inflow
 
 ERROR_TABLE = Path(__file__).with_name("data") / "fidelity_errors.csv"
 TOP_RUNG = RUNG_ORDER[-1]
@@ -79,7 +79,7 @@ def choose_rung(spec: CalibrationSpec, *, tolerance: float = 0.01, requested: st
     dict
         ``{"rung", "why", "estimated_error", "load", "table"}``.
     """
-    from core.scene import Fidelity
+    from cellmap.core.scene import Fidelity
 
     load = scene_load(spec)
     if requested != "auto":
@@ -115,9 +115,9 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, dim: int = 2, mes
     """Solve aligned pairs at every rung and load of the table and write the errors against the top rung.
 
     Every point goes through the cache, so the table's points also serve later calibrations. ``progress``
-    (:class:`core.progress.Progress`) is told of every finished point.
+    (:class:`cellmap.core.progress.Progress`) is told of every finished point.
     """
-    from core.atomicio import write_text_atomic
+    from cellmap.core.atomicio import write_text_atomic
     from cellmap.cache import ResultCache
 
     cache = cache or ResultCache()

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from core.jsonable import to_jsonable
-from core.atomicio import atomic_path, atomic_paths, write_text_atomic
+from cellmap.core.jsonable import to_jsonable
+from cellmap.core.atomicio import atomic_path, atomic_paths, write_text_atomic
 
 CELL_COLUMNS = (
     "id", "x_um", "y_um", "area_um2", "radius_um", "major_axis_um", "minor_axis_um", "orientation_deg",

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from core.atomicio import atomic_path, atomic_paths
+from cellmap.core.atomicio import atomic_path, atomic_paths
 
 DEFAULT_CMAP = "viridis"
 #: Diverging map of ψ, centred on 1 (see the module docstring).

@@ -13,7 +13,7 @@ tested alone:
 5. :func:`footprints` — footprint radii from the user, the segmented outlines or the shape preset, and where
    they came from: :class:`Footprints`.
 6. :func:`compute_psi` — pairs closer than the pair data reach are flagged, never extrapolated; ψ by the
-   chosen rule (:func:`models.influence`) over the critical area computed once: :class:`PsiResult`.
+   chosen rule (:func:`cellmap.models.influence`) over the critical area computed once: :class:`PsiResult`.
 7. :func:`cell_table`, :func:`summarize`, :func:`run_record` — the table (effective stress = ψ × the isolated
    cell's value for that flow, Pa), the summary and ``run.json``.
 8. :func:`write_analysis` — ``cells.csv``, ``overlay.png``, ``overlay.svg`` and ``run.json`` in OUTDIR, all
@@ -42,9 +42,9 @@ from typing import Any
 
 import numpy as np
 
-from core.jsonable import to_jsonable
+from cellmap.core.jsonable import to_jsonable
 from cellmap.cells import SEGMENTED, FoundCells
-from core.scene import DEFAULT_INFLOW, Inflow, ParameterError
+from cellmap.core.scene import DEFAULT_INFLOW, Inflow, ParameterError
 
 DATA_DIR = Path(__file__).with_name("data")
 #: Embedded pair-map families over the cell Reynolds number (docs/benchmarks/family_embed.py makes them).
@@ -85,7 +85,7 @@ class AnalysisSettings:
     flow_angle_deg : float
         Flow direction, counterclockwise from the image's rightward axis as displayed.
     inflow : Inflow
-        The load (default :data:`core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm).
+        The load (default :data:`cellmap.core.scene.DEFAULT_INFLOW`, 0.2 m/s at 10 µm).
     shape : str
         A shape preset, or ``"auto"`` (footprints from the segmented outlines; hemisphere pair data).
     cell_radius_um : float, optional
@@ -241,7 +241,7 @@ class PairDataSource:
 class FamilyData:
     """An embedded family of pair maps over the cell Reynolds number with each member's calibration record."""
 
-    family: Any  # models.family.PairMapFamily, members in increasing Re
+    family: Any  # cellmap.models.family.PairMapFamily, members in increasing Re
     records: tuple[Mapping[str, Any], ...]
     index: Mapping[str, Any]
     path: str
@@ -266,7 +266,7 @@ class PairData:
 
 def embedded_family(map_path: str | os.PathLike, measurand: str) -> FamilyData | None:
     """The embedded family the map at ``map_path`` belongs to, if one holds ``measurand`` (else None)."""
-    from models.family import PairMapFamily
+    from cellmap.models.family import PairMapFamily
 
     map_path = Path(map_path).resolve()
     for index_path in sorted(FAMILY_DIR.glob("family_*.json")):
@@ -295,7 +295,7 @@ def _record_path(csv_path: Path) -> Path:
 
 def load_calibrated_map(csv_path: str | os.PathLike) -> tuple[Any, dict]:
     """A pair map and its calibration record (isolated-cell values, spec, command)."""
-    from models.pair_map import PairMap
+    from cellmap.models.pair_map import PairMap
 
     csv_path = Path(csv_path)
     record_path = _record_path(csv_path)
@@ -376,7 +376,7 @@ def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], N
 
 
 def points_said(say: Callable[[str], None]):
-    """A :class:`core.progress.Progress` that says one line per finished point of a calibration."""
+    """A :class:`cellmap.core.progress.Progress` that says one line per finished point of a calibration."""
     last = [0]
 
     def progress(done: int, total: int, what: str) -> None:
@@ -389,7 +389,7 @@ def points_said(say: Callable[[str], None]):
 
 def calibrate_for_scene(wanted, settings: AnalysisSettings, *, say: Callable[[str], None]) -> PairData:
     """Calibrate the 3D map the scene needs through the cache, saying first what it costs."""
-    from core.extras import require
+    from cellmap.core.extras import require
 
     from cellmap.cache import ResultCache
     from cellmap.calibration import calibrate, estimate_points
@@ -472,7 +472,7 @@ def footprints(cells, *, shape: str, cell_radius_um: float | None, method: str) 
                       "footprints; the cells are larger than these radii (give --cell-radius-um)")
             return Footprints(radii, source, warning=source)
         return Footprints(radii, f"segmented outlines ({method}, --shape auto: equal-area radius)")
-    from core.scene import shape_preset
+    from cellmap.core.scene import shape_preset
 
     preset = shape_preset(shape)
     return Footprints(np.full(n, preset.max_radius_um), f"shape preset {preset.name}")
@@ -480,9 +480,9 @@ def footprints(cells, *, shape: str, cell_radius_um: float | None, method: str) 
 
 @dataclasses.dataclass(frozen=True)
 class PsiResult:
-    """ψ of every cell (:func:`models.layer.layer_psi`) and the Reynolds numbers behind it."""
+    """ψ of every cell (:func:`cellmap.models.layer.layer_psi`) and the Reynolds numbers behind it."""
 
-    layer: Any  # models.layer.LayerPsi
+    layer: Any  # cellmap.models.layer.LayerPsi
     #: Each cell's Re = ρ·γ̇·r²/μ at its modelled footprint, in the scene's flow.
     reynolds_cell: np.ndarray
     #: The Re of the pair data read for it (one map: the map's Re at its own footprint, read in units of r).
@@ -502,8 +502,8 @@ class PsiResult:
 
 def scene_reynolds(wall_shear_stress_pa: float, radius_um):
     """Cell Reynolds number ρ·γ̇·r²/μ of cells of ``radius_um`` in a flow of wall shear stress τ (water, 37 °C)."""
-    from core.scene import Fluid
-    from models.family import reynolds_shear
+    from cellmap.core.scene import Fluid
+    from cellmap.models.family import reynolds_shear
 
     fluid = Fluid()
     return reynolds_shear(wall_shear_stress_pa, radius_um, density_kg_m3=fluid.density_kg_m3,
@@ -513,9 +513,9 @@ def scene_reynolds(wall_shear_stress_pa: float, radius_um):
 def compute_psi(xy_um: np.ndarray, radius_um: np.ndarray, pair_data: PairData, *, bounds_um, flow_angle_deg: float,
                 threshold: float, rule: str, wall_shear_stress_pa: float, measurand: str = "psi_mis") -> PsiResult:
     """ψ of every cell at ``xy_um``: the pair rules, crowded footprints where neighbours limit them, the
-    density model, and for each cell which model answered (:func:`models.layer.layer_psi`)."""
-    from models import CoverageError, ModelError
-    from models.layer import layer_psi
+    density model, and for each cell which model answered (:func:`cellmap.models.layer.layer_psi`)."""
+    from cellmap.models import CoverageError, ModelError
+    from cellmap.models.layer import layer_psi
 
     pmap = pair_data.pair_map
     r_map = float(pmap.footprint_radius_um)
@@ -731,7 +731,7 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
         Fields of :class:`AnalysisSettings` that replace those of ``settings``.
     """
     from cellmap.imageio import read_image
-    from models import critical_area
+    from cellmap.models import critical_area
 
     settings = dataclasses.replace(settings or AnalysisSettings(), **overrides)
     say = say or (lambda line: print(line, file=sys.stderr))

@@ -3,8 +3,8 @@
 :func:`layout_psi` gives every cell its ψ by the three pair rules where the map can answer them:
 
 * a map that records its footprint radius and reaches below two radii answers crowded cells by the crowded
-  model (:func:`models.layer.layer_psi`), as ``analyze`` does;
-* otherwise the pair rules as calibrated (:func:`models.rules.influence`); a cell with a neighbour closer than
+  model (:func:`cellmap.models.layer.layer_psi`), as ``analyze`` does;
+* otherwise the pair rules as calibrated (:func:`cellmap.models.rules.influence`); a cell with a neighbour closer than
   the map's smallest distance gets no ψ (``psi_model = "none: ..."``) and its neighbours' ψ leave it out,
   instead of the whole layout being refused;
 * a rule the map cannot answer (the critical area of a map that has not reached the threshold) leaves its
@@ -23,9 +23,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import pandas as pd
 
-from models.rules import RULES
+from cellmap.models.rules import RULES
 
-_CLOSE_RTOL = 1e-9  # as models.rules: a pair at the map's smallest distance (to rounding) is covered
+_CLOSE_RTOL = 1e-9  # as cellmap.models.rules: a pair at the map's smallest distance (to rounding) is covered
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +39,7 @@ class LayoutPsi:
     psi_by_rule: dict
     psi_model: np.ndarray
     state: np.ndarray | None
-    neighbours: object  # models.rules.Neighbours of the asked rule, rows of the input
+    neighbours: object  # cellmap.models.rules.Neighbours of the asked rule, rows of the input
     pair_radius_um: np.ndarray | None  # footprint radii the pairs were read at (None: the map's own)
     extra: dict
     notes: tuple[str, ...]
@@ -49,7 +49,7 @@ def layout_psi(positions_um: np.ndarray, pair_map, *, rule: str, threshold: floa
                measurand: str, first_shell: str = "gabriel", cell_radius_um: float | None = None,
                progress: Callable[[str], None] | None = None) -> LayoutPsi:
     """ψ of every cell at ``positions_um`` by each pair rule (see the module docstring)."""
-    from models import CoverageError, ModelError
+    from cellmap.models import CoverageError, ModelError
 
     if rule not in RULES:
         raise ModelError(f"unknown rule {rule!r}; expected one of {', '.join(RULES)}")
@@ -70,7 +70,7 @@ def layout_psi(positions_um: np.ndarray, pair_map, *, rule: str, threshold: floa
 
 
 def _crowded_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, measurand, cell_radius_um):
-    from models.layer import layer_psi
+    from cellmap.models.layer import layer_psi
 
     layer = layer_psi(positions_um, cell_radius_um, pair_map, bounds_um=None, rule=rule,
                       flow_angle_deg=flow_angle_deg, threshold=threshold, measurand=measurand, also=RULES)
@@ -87,8 +87,8 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
     """The pair rules as calibrated, cells closer than the map's smallest distance flagged and left out."""
     from scipy.spatial import cKDTree
 
-    from models import CoverageError, influence
-    from models.rules import Neighbours
+    from cellmap.models import CoverageError, influence
+    from cellmap.models.rules import Neighbours
 
     pts = np.asarray(positions_um, dtype=float)
     n = len(pts)
@@ -171,8 +171,8 @@ def links_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi, pair
     """One row per counted neighbour of the asked rule: ``id_a`` (the observed cell), ``id_b``, their distance
     ``d_um``, the angle ``alpha_deg`` from a to b counterclockwise from the flow (0..360) and the pair factor
     ``psi_pair`` a gets from b (NaN where the map cannot tell). ``cellmap overlay --links`` draws them."""
-    from models import CoverageError
-    from models.pair_map import fold_alpha_deg
+    from cellmap.models import CoverageError
+    from cellmap.models.pair_map import fold_alpha_deg
 
     bounds, rows = result.neighbours.indptr, result.neighbours.rows
     a = np.repeat(np.arange(len(bounds) - 1), np.diff(bounds))
@@ -195,7 +195,7 @@ def links_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi, pair
 
 
 def _pair_or_nan(pair_map, d_um: float, alpha_folded_deg: float, measurand: str) -> float:
-    from models import CoverageError
+    from cellmap.models import CoverageError
 
     try:
         return float(pair_map.evaluate_folded(np.array([d_um]), np.array([alpha_folded_deg]), measurand,

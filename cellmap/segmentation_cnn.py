@@ -248,7 +248,7 @@ def labels_from_maps(maps: np.ndarray, *, settings: dict | None = None) -> np.nd
 
 def save_cnn_model(model: CnnModel, path: str | os.PathLike, *, sidecar: dict) -> Path:
     """Write the ONNX network and its JSON sidecar atomically (both or neither); return the sidecar path."""
-    from core.atomicio import atomic_path
+    from cellmap.core.atomicio import atomic_path
 
     path = Path(path)
     side = path.with_name(path.name + ".json")

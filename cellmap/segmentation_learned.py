@@ -547,7 +547,7 @@ def save_model(model: PhaseModel, path: str | os.PathLike, *, extra: dict | None
     """
     import joblib
 
-    from core.atomicio import atomic_path
+    from cellmap.core.atomicio import atomic_path
 
     path = Path(path)
     buffer = io.BytesIO()

@@ -15,7 +15,7 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
-from core.scene import ParameterError
+from cellmap.core.scene import ParameterError
 
 
 @dataclasses.dataclass(frozen=True)

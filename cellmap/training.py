@@ -81,7 +81,7 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
         Network only: training steps (default :data:`cellmap.training_cnn.CNN_TRAIN_DEFAULTS`).
     jobs : int
         Training threads.
-    progress : core.progress.Progress, optional
+    progress : cellmap.core.progress.Progress, optional
         Network only: told ``(step, steps, "loss L")`` as training goes.
     channel : int, optional
         Channel of multi-channel images.

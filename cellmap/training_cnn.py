@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from core.progress import report
+from cellmap.core.progress import report
 from cellmap.segmentation_cnn import (CNN_DEFAULTS, SIZE_MULTIPLE, CnnModel, network_input, normalised_distance,
                                       resolve_cnn_settings, working_shape)
 
@@ -173,7 +173,7 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
         Overrides of :data:`CNN_TRAIN_DEFAULTS`.
     threads : int
         CPU threads for torch.
-    progress : core.progress.Progress, optional
+    progress : cellmap.core.progress.Progress, optional
         Told ``(step, steps, "loss L")`` every 50 steps.
     """
     torch = import_torch()

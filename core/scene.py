@@ -3,7 +3,7 @@
 Every object is a frozen dataclass validated on construction; ``from_dict`` rejects unknown keys. Lengths
 are in µm (the unit of positions and shapes at the interface), everything else is SI. Pure Python: the image
 pipeline, the influence models and the solver all describe a scene with these types, and none of them has to
-import another to do so (:class:`fsi.problem.Scene` puts cells of these shapes into a box with this flow).
+import another to do so (:class:`cellmap.fsi.problem.Scene` puts cells of these shapes into a box with this flow).
 
 Examples
 --------
@@ -370,7 +370,7 @@ def flow_record(inflow: Inflow, box: FlowBox, fluid: Fluid, *, cell_height_um: f
 class Material:
     """The cell material: Young's modulus and Poisson ratio (quasi-incompressible by default).
 
-    The solver's :class:`fsi.solid.SolidMaterial` is this material with a constitutive model and a mass
+    The solver's :class:`cellmap.fsi.solid.SolidMaterial` is this material with a constitutive model and a mass
     density; the moduli below serve both (λ and K are infinite at ν = 0.5, which only the solver's mixed
     models accept).
     """

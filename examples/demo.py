@@ -18,7 +18,7 @@ def main() -> int:
     OUT.mkdir(exist_ok=True)
     image = OUT / "example.tif"
     subprocess.run([sys.executable, str(HERE / "make_example_image.py"), str(image)], check=True)
-    command = [sys.executable, "-m", "cli", "analyze", str(image), "--flow-angle-deg", "0",
+    command = [sys.executable, "-m", "cellmap.cli", "analyze", str(image), "--flow-angle-deg", "0",
                "--velocity-at-height-m-s", "0.2", "--height-um", "10", "--shape", "hemisphere",
                "--young-pa", "10000", "--rule", "critical", "--no-simulate", "-o", str(OUT / "analysis")]
     print("$ cellmap " + " ".join(command[3:]), flush=True)

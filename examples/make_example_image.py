@@ -40,7 +40,7 @@ def make_example_image(path, *, seed: int = 0) -> tuple[Path, Path]:
     -------
     image_path, labels_path : pathlib.Path
     """
-    from core.atomicio import atomic_path
+    from cellmap.core.atomicio import atomic_path
 
     image, labels = synthesise_nuclei(seed=seed)
     path = Path(path)

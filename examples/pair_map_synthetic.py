@@ -10,7 +10,7 @@ A from 0.15 (neighbour downstream) to 0.40 (neighbour upstream); psi reaches exa
 
 from pathlib import Path
 
-from models.pair_map import synthetic_pair_map
+from cellmap.models.pair_map import synthetic_pair_map
 
 if __name__ == "__main__":
     here = Path(__file__).resolve().parent

@@ -17,7 +17,7 @@ Measures, then writes (no assertions; the tests assert behaviour):
 - ``fsi_mpi.csv``: 3D pair solves (:data:`MPI_CASES`) in one and in two MPI processes, with the speed-up;
 - ``fsi_convergence.png``, ``fsi_mesh_scatter.png`` and ``fsi_speed_accuracy.png``.
 
-Every run is a fresh subprocess (``python -m fsi.bench RUN-JSON``) so that wall time and peak memory
+Every run is a fresh subprocess (``python -m cellmap.fsi.bench RUN-JSON``) so that wall time and peak memory
 (``ru_maxrss``, summed over MPI ranks) belong to that run alone; forms are JIT-compiled once beforehand.
 """
 
@@ -36,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from core.atomicio import write_bytes_atomic, write_text_atomic
-from fsi.parallel import find_mpiexec
+from cellmap.core.atomicio import write_bytes_atomic, write_text_atomic
+from cellmap.fsi.parallel import find_mpiexec
 
 PAIR_FIDELITY = "navier-stokes/linear/one-way"
 RUNGS = ("stokes/linear/one-way", "navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way",
@@ -60,7 +60,7 @@ def _scene(spec: dict[str, Any]):
     """The benchmark pair; ``spec["offset_um"]`` moves it off the middle of the box (another mesh sample)."""
     import dataclasses
 
-    from fsi.problem import Cell, Fidelity, Inflow, MeshLevel, Scene
+    from cellmap.fsi.problem import Cell, Fidelity, Inflow, MeshLevel, Scene
 
     d = spec["distance_um"]
     scene = Scene(cells=(Cell(0.0, 0.0), Cell(d, 0.0)), dim=spec["dim"], inflow=Inflow("at-height", 0.2, 10.0),
@@ -99,7 +99,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
 
     from mpi4py import MPI
 
-    from fsi.scene import simulate, solve_scene
+    from cellmap.fsi.scene import simulate, solve_scene
 
     scene = _scene(spec)
     if spec.get("warm", False):
@@ -127,7 +127,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
 
 def _spawn(spec: dict[str, Any], *, processes: int = 1, timeout_s: float = 3600.0) -> dict[str, Any]:
     """Run :func:`run_one` in a fresh process (under ``mpiexec -n`` when ``processes > 1``)."""
-    command = [sys.executable, "-m", "fsi.bench", json.dumps(spec)]
+    command = [sys.executable, "-m", "cellmap.fsi.bench", json.dumps(spec)]
     if processes > 1:
         mpiexec = find_mpiexec()
         if mpiexec is None:
@@ -436,7 +436,7 @@ def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse
     of the 3D pair at ``scatter_level_3d``, with the reference runs on the pair's mesh and on meshes of
     their own, measure how much of that scatter the shared reference mesh removes.
     """
-    from fsi.problem import MeshLevel
+    from cellmap.fsi.problem import MeshLevel
 
     if mesh_samples < 1:
         raise ValueError(f"mesh_samples must be at least 1, got {mesh_samples}")
@@ -527,12 +527,12 @@ def run_fsi_bench(out_dir: str | os.PathLike, *, dims=(2, 3), levels_2d=("coarse
 
 
 if __name__ == "__main__":
-    from fsi.parallel import abort_all_ranks, rank_label
+    from cellmap.fsi.parallel import abort_all_ranks, rank_label
 
     try:
         result = run_one(json.loads(sys.argv[1]))
     except Exception as exc:
-        print(f"fsi.bench: error: {exc}{rank_label()}", file=sys.stderr)
+        print(f"cellmap.fsi.bench: error: {exc}{rank_label()}", file=sys.stderr)
         abort_all_ranks(1)
         raise
     from mpi4py import MPI

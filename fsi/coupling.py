@@ -1,7 +1,7 @@
 """Fluid–solid coupling: one-way stress recovery and two-way steady ALE.
 
 The fluid and the solid live on separate meshes whose interface nodes coincide in the reference
-configuration (cut from one mesh, e.g. :func:`fsi.validation_geometry.submesh`). Data cross the interface by
+configuration (cut from one mesh, e.g. :func:`cellmap.fsi.validation_geometry.submesh`). Data cross the interface by
 non-matching interpolation in the reference configuration, so the transfer operators are built once:
 
 - fluid → solid: the consistent nodal reactions of the fluid momentum residual on the interface
@@ -19,17 +19,17 @@ solid_interface_tags)``
     ``.update()`` -> the reference traction Function on the solid (Pa) from the current flow state;
     ``.nodal_forces()`` the fluid's force on each interface dof.
 ``solve_one_way(flow_problem, fluid_facet_tags, fluid_interface_tags, solid_mesh, solid_facet_tags, material,
-*, clamped_tags, solid_interface_tags, load_steps=1)`` -> :class:`fsi.solid.SolidSolution`: the solved
+*, clamped_tags, solid_interface_tags, load_steps=1)`` -> :class:`cellmap.fsi.solid.SolidSolution`: the solved
     flow on the undeformed geometry loads the solid.
 ``SteadyFsi(fluid_mesh, fluid_facet_tags, solid_mesh, solid_facet_tags, *, flow_options, material,
 clamped_tags, fluid_interface_tags, solid_interface_tags, solid_options=None)``
-    ``flow_options``: keywords of :class:`fsi.fluid.FlowProblem` (the interface must be among its
+    ``flow_options``: keywords of :class:`cellmap.fsi.fluid.FlowProblem` (the interface must be among its
     ``no_slip_tags``). ``.solve(rtol=1e-5, max_iterations=50)`` -> :class:`FsiSolution`: fixed-point
     iterations with Aitken relaxation until the relative change of the interface displacement is below
     ``rtol``. Leaves the fluid mesh deformed; ``.reset_mesh()`` moves it back; ``.move_fluid_mesh(d)``
     applies the mesh extension of a solid displacement ``d``.
 ``check_mesh_orientation(mesh, reference_signs, what, step=None)``
-    Raise :class:`fsi.errors.InvertedElementError` if any cell flipped or collapsed.
+    Raise :class:`cellmap.fsi.errors.InvertedElementError` if any cell flipped or collapsed.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
+import cellmap.fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
 import basix
 import numpy as np
 import ufl
@@ -46,10 +46,10 @@ from dolfinx import fem, mesh as dmesh
 from dolfinx.fem.petsc import LinearProblem
 from mpi4py import MPI
 
-from core.progress import Progress, report
-from fsi.errors import InvertedElementError, SolverDivergedError
-from fsi.fluid import FlowProblem, FlowSolution, _as_tags
-from fsi.solid import SolidMaterial, SolidProblem, SolidSolution
+from cellmap.core.progress import Progress, report
+from cellmap.fsi.errors import InvertedElementError, SolverDivergedError
+from cellmap.fsi.fluid import FlowProblem, FlowSolution, _as_tags
+from cellmap.fsi.solid import SolidMaterial, SolidProblem, SolidSolution
 
 _EXTENSION_OPTIONS = {"ksp_type": "preonly", "pc_type": "lu", "pc_factor_mat_solver_type": "mumps",
                       "ksp_error_if_not_converged": True}
@@ -99,7 +99,7 @@ class InterfaceLoad:
 
     The fluid momentum residual tested with the velocity basis functions of the interface dofs is the
     discrete force the fluid exerts there (the same superconvergent reaction as the volume-integral drag:
-    the reactions sum to :func:`fsi.fluid.surface_force` with ``method="volume"``). The nodal forces are
+    the reactions sum to :func:`cellmap.fsi.fluid.surface_force` with ``method="volume"``). The nodal forces are
     matched to the solid's P2 interface dofs by position in the reference configuration (gathered on every
     rank, so fluid and solid may be distributed differently) and turned into a reference traction field
     ``t₀`` (Pa) on the solid by a boundary mass solve, ``∫ t₀·φᵢ dA = fᵢ``; ``∫ t₀·v dA`` then reproduces
@@ -107,7 +107,7 @@ class InterfaceLoad:
 
     Parameters
     ----------
-    flow_problem : fsi.fluid.FlowProblem
+    flow_problem : cellmap.fsi.fluid.FlowProblem
     fluid_facet_tags, fluid_interface_tags
         The fluid side of the interface.
     solid_space : dolfinx.fem.FunctionSpace
@@ -150,7 +150,7 @@ class InterfaceLoad:
         scale = _global_extent(solid_mesh)
         distance, index = cKDTree(all_coords).query(solid_coords) if len(all_coords) else (np.zeros(0), None)
         if len(solid_dofs) and float(np.max(distance)) > 1e-8 * scale:
-            from fsi.errors import MeshError
+            from cellmap.fsi.errors import MeshError
 
             raise MeshError("fluid and solid interface nodes do not coincide (largest gap "
                             f"{float(np.max(distance)):.3g} m); expected meshes cut from one mesh")
@@ -213,7 +213,7 @@ def solve_one_way(flow_problem: FlowProblem, fluid_facet_tags: dmesh.MeshTags,
 
     ``flow_problem`` must have been solved (its current state is the flow used).
     """
-    from fsi.solid import displacement_space
+    from cellmap.fsi.solid import displacement_space
 
     load = InterfaceLoad(flow_problem, fluid_facet_tags, fluid_interface_tags, displacement_space(solid_mesh),
                          solid_facet_tags, solid_interface_tags)
@@ -265,7 +265,7 @@ class SteadyFsi:
         # fluid and solid problems (built once; re-solved with warm starts)
         self.flow_problem = FlowProblem(fluid_mesh, fluid_facet_tags, **flow_options)
         gdim = solid_mesh.geometry.dim
-        from fsi.solid import displacement_space
+        from cellmap.fsi.solid import displacement_space
 
         solid_V = displacement_space(solid_mesh)
         self.load = InterfaceLoad(self.flow_problem, fluid_facet_tags, self.fluid_interface_tags, solid_V,
@@ -347,7 +347,7 @@ class SteadyFsi:
               load_steps: int = 1, progress: Progress | None = None) -> FsiSolution:
         """Iterate fluid → solid → mesh until the relative interface-displacement change is below ``rtol``.
 
-        ``progress`` (:class:`core.progress.Progress`) is told of each iteration: (iteration,
+        ``progress`` (:class:`cellmap.core.progress.Progress`) is told of each iteration: (iteration,
         ``max_iterations``, ``"relative change 1.2e-03"``).
 
         Raises

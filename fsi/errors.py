@@ -16,7 +16,7 @@ from __future__ import annotations
 
 
 class FsiError(Exception):
-    """Base class of every named error raised by :mod:`fsi`."""
+    """Base class of every named error raised by :mod:`cellmap.fsi`."""
 
 
 class SolverDivergedError(FsiError, RuntimeError):

@@ -4,9 +4,9 @@ The solver knows nothing about the problem it solves: it takes a dolfinx mesh, i
 tag plays which role.
 
 Units: the forms hold in any consistent system of units. Keywords and field names give the SI units
-(``density_kg_m3``, ``velocity_m_s``), and SI is what the public benchmarks (:mod:`fsi.validation`) and the
+(``density_kg_m3``, ``velocity_m_s``), and SI is what the public benchmarks (:mod:`cellmap.fsi.validation`) and the
 tests use. A caller in another consistent system passes its values in that system and reads the names in
-its units: :mod:`fsi.scene` solves cell scenes in the µm system (lengths µm, velocities µm/s, viscosity
+its units: :mod:`cellmap.fsi.scene` solves cell scenes in the µm system (lengths µm, velocities µm/s, viscosity
 Pa·s, density Pa·s²/µm² = kg/m³ × 1e-12, stresses Pa; see there why), renames the fields it hands out
 (``velocity_um_s``) and converts every reported number back to SI.
 
@@ -27,13 +27,13 @@ free_slip_tags=(), outlet_tag=None, stokes=False, petsc_options=None)``
     bodies), ``"surface"`` the direct traction integral ``-∫ σ n ds``.
 ``fluid_stress(flow) -> Function``
     Cauchy stress ``σ = μ(∇u + ∇uᵀ) − p I`` (Pa) interpolated exactly into a DG1 tensor space, for point
-    evaluation and surface integrals (the load on a solid is :class:`fsi.coupling.InterfaceLoad`).
+    evaluation and surface integrals (the load on a solid is :class:`cellmap.fsi.coupling.InterfaceLoad`).
 ``wall_shear_stress(flow, facet_tags, tags) -> float``
     Mean magnitude of the tangential traction over the facets ``tags`` (Pa).
 ``evaluate_at_points(function, points) -> np.ndarray``
     Values of any dolfinx Function at physical points ``(n, 3)``; NaN rows for points outside the mesh.
 ``check_converged(solver, what, step=None)``
-    Raise :class:`fsi.errors.SolverDivergedError` unless a PETSc SNES converged.
+    Raise :class:`cellmap.fsi.errors.SolverDivergedError` unless a PETSc SNES converged.
 
 Boundary roles
 --------------
@@ -47,7 +47,7 @@ Newton
 ------
 PETSc SNES (Newton with line search). Continuation in the Reynolds number: a Stokes solve first, then the
 convective term is switched on with a factor ramped to 1; a failed step is halved (down to 1/64) before
-:class:`~fsi.errors.SolverDivergedError` is raised. Options are a dict with prefix ``fsi_fluid_`` (keys
+:class:`~cellmap.fsi.errors.SolverDivergedError` is raised. Options are a dict with prefix ``fsi_fluid_`` (keys
 without the prefix), merged over :data:`DEFAULT_PETSC_OPTIONS`.
 
 Linear solves: GMRES preconditioned by a MUMPS LU factorization that is *lagged*: it is computed at the
@@ -72,7 +72,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
+import cellmap.fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
 import basix.ufl
 import numpy as np
 import ufl
@@ -80,7 +80,7 @@ from dolfinx import default_scalar_type, fem, geometry, mesh as dmesh
 from dolfinx.fem.petsc import NonlinearProblem
 from mpi4py import MPI
 
-from fsi.errors import MeshError, SolverDivergedError
+from cellmap.fsi.errors import MeshError, SolverDivergedError
 
 DEFAULT_PETSC_OPTIONS: dict[str, object] = {
     "snes_type": "newtonls",

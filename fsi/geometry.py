@@ -9,7 +9,7 @@ Physical groups are the members of :class:`Tag`; cell ``i`` gets ``Tag.CELL + i`
 
 Examples
 --------
->>> from fsi.problem import MESH_LEVELS, Cell, Scene
+>>> from cellmap.fsi.problem import MESH_LEVELS, Cell, Scene
 >>> cm = build_cell_mesh(Scene(cells=(Cell(0.0, 0.0),), dim=2))   # doctest: +SKIP
 >>> cm.mesh.topology.dim                                             # doctest: +SKIP
 2
@@ -24,8 +24,8 @@ import math
 
 import numpy as np
 
-from fsi.errors import MeshError
-from fsi.problem import MESH_LEVELS, Cell, Scene
+from cellmap.fsi.errors import MeshError
+from cellmap.fsi.problem import MESH_LEVELS, Cell, Scene
 
 
 #: Thickness of the layer of uniformly fine elements on every cell surface (µm).
@@ -279,7 +279,7 @@ def gmsh_session(model_name: str = "cellmap"):
     gmsh is initialised here unless it already runs; a session started here is finalised at the end (so no
     option outlives it), inside a running one only the model is removed.
     """
-    import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache)
+    import cellmap.fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache)
     import gmsh
 
     started_here = not gmsh.isInitialized()
@@ -300,7 +300,7 @@ def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
     """Mesh the flow box with the scene's cells (µm) and read it into dolfinx.
 
     Overlapping cells, gaps too thin to mesh and cells outside the box are rejected with a
-    :class:`~fsi.errors.MeshError` when the :class:`~fsi.problem.Scene` is built, before gmsh runs.
+    :class:`~cellmap.fsi.errors.MeshError` when the :class:`~cellmap.fsi.problem.Scene` is built, before gmsh runs.
     gmsh runs on rank 0; dolfinx distributes the mesh over ``comm``.
 
     Parameters
@@ -315,7 +315,7 @@ def build_cell_mesh(scene: Scene, *, comm=None) -> CellMesh:
     """
     import time
 
-    import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache)
+    import cellmap.fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache)
     import gmsh
     from dolfinx.io import gmsh as gmshio
     from mpi4py import MPI

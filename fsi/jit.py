@@ -5,7 +5,7 @@ compiled by creating ``MODULE.c`` and as finished by creating ``MODULE.c.cached`
 leaves the ``.c`` without its marker, and every later process that needs that module waits for the marker and
 fails with "JIT compilation timed out", whatever command it runs, until someone deletes the file by hand.
 
-This module owns that failure mode. Importing it (every module of :mod:`fsi` that imports dolfinx does, first)
+This module owns that failure mode. Importing it (every module of :mod:`cellmap.fsi` that imports dolfinx does, first)
 
 - points dolfinx at cellmap's own JIT folder (:func:`jit_cache_dir`), so that no other program's compiles share
   the protocol below;
@@ -140,13 +140,13 @@ def _install() -> None:
         return
     found = list(inspect.signature(ffcx_jit.get_cached_module).parameters)
     if found != _EXPECTED_SIGNATURE or not hasattr(ffcx_jit, "_load_objects"):
-        raise ImportError(f"fsi.jit: ffcx.codegeneration.jit.get_cached_module{tuple(found)} is not the "
+        raise ImportError(f"cellmap.fsi.jit: ffcx.codegeneration.jit.get_cached_module{tuple(found)} is not the "
                           f"{tuple(_EXPECTED_SIGNATURE)} this module wraps; update fsi/jit.py for this FFCx")
     ffcx_jit.get_cached_module = get_cached_module
     ffcx_jit.compile_forms = _releasing_locks(ffcx_jit.compile_forms)
     ffcx_jit.compile_expressions = _releasing_locks(ffcx_jit.compile_expressions)
     options = dolfinx.jit.DOLFINX_DEFAULT_JIT_OPTIONS
-    options["cache_dir"] = (jit_cache_dir(), "cellmap's JIT folder (fsi.jit)")
+    options["cache_dir"] = (jit_cache_dir(), "cellmap's JIT folder (cellmap.fsi.jit)")
     options["timeout"] = (WAIT_FOR_LIVE_COMPILER_S, "seconds to wait for another live process's compile")
 
 

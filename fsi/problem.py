@@ -1,8 +1,8 @@
 """The solver's problem: cells of given shapes placed in a flow box, with everything needed to solve it.
 
 The parts of a scene (shapes, box, fluid, inflow, material, fidelity rung, mesh level) are the pure types of
-:mod:`core.scene`, re-exported here; this module adds the placed cells and the :class:`Scene` that
-:mod:`fsi.scene` turns into meshes and forms. The solver does not know which problem it solves.
+:mod:`cellmap.core.scene`, re-exported here; this module adds the placed cells and the :class:`Scene` that
+:mod:`cellmap.fsi.scene` turns into meshes and forms. The solver does not know which problem it solves.
 
 Examples
 --------
@@ -18,10 +18,10 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-from core.scene import (CELL_VOLUME_UM3, COUPLINGS, FLOW_MODELS, HEMISPHERE_RADIUS_UM, INFLOW_KINDS, MESH_LEVELS,
-                        SHAPE_PRESETS, SOLID_MODELS, SPHERE_CONTACT_RADIUS_UM, CellShape, Fidelity, FlowBox, Fluid,
-                        Inflow, Material, MeshLevel, ProblemError, cap_for_height, from_mapping, shape_preset,
-                        truncated_sphere)
+from cellmap.core.scene import (CELL_VOLUME_UM3, COUPLINGS, FLOW_MODELS, HEMISPHERE_RADIUS_UM, INFLOW_KINDS,
+                                MESH_LEVELS, SHAPE_PRESETS, SOLID_MODELS, SPHERE_CONTACT_RADIUS_UM, CellShape,
+                                Fidelity, FlowBox, Fluid, Inflow, Material, MeshLevel, ProblemError, cap_for_height,
+                                from_mapping, shape_preset, truncated_sphere)
 
 __all__ = [
     "CELL_VOLUME_UM3", "COUPLINGS", "FLOW_MODELS", "HEMISPHERE_RADIUS_UM", "INFLOW_KINDS", "MESH_LEVELS",
@@ -152,7 +152,7 @@ class Scene:
 
     def _check_placement(self) -> None:
         """Overlaps, gaps too thin to mesh and cells outside the box: one clear error, before gmsh."""
-        from fsi.errors import MeshError  # part A's error hierarchy
+        from cellmap.fsi.errors import MeshError  # part A's error hierarchy
 
         placed = self.placed_cells()
         box = self.box

@@ -3,7 +3,7 @@
 :func:`scene_grids` turns the solution into pyvista grids (computation); :func:`render_scene` draws the
 grids (σ_zz on the cells, the velocity magnitude on the fluid: the whole section in 2D, the x–z slice
 through the cells in 3D) and returns the image as an array; :func:`write_png` saves it atomically.
-Coordinates are shown in µm (the mesh unit of :mod:`fsi.scene`), σ_zz in Pa, the velocity in m/s: the
+Coordinates are shown in µm (the mesh unit of :mod:`cellmap.fsi.scene`), σ_zz in Pa, the velocity in m/s: the
 scene's fields in µm/s and µm are converted to SI here.
 """
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.atomicio import atomic_path
+from cellmap.core.atomicio import atomic_path
 
 
 def _p1(function, shape=()):
@@ -32,7 +32,7 @@ def _sigma_zz(solution, dim: int):
     """σ_zz of the solid (Pa) as a DG1 scalar Function."""
     from dolfinx import fem
 
-    from fsi.solid import cauchy_stress
+    from cellmap.fsi.solid import cauchy_stress
 
     msh = solution.u.function_space.mesh
     space = fem.functionspace(msh, ("Discontinuous Lagrange", 1))

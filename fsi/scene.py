@@ -1,20 +1,20 @@
 """Solve a scene of cells in the flow box: flow, cell stress, measurands per cell and ψ (SPEC §3, §6).
 
-Order of work (as in the dolfinx demos): mesh (:mod:`fsi.geometry`) → flow on the fluid submesh around the
-undeformed cells (:mod:`fsi.fluid`) → the fluid traction loads the cells on the solid submesh, bonded on
-their footprints (:mod:`fsi.solid`; two-way coupling via :mod:`fsi.coupling`) → measurands per cell → ψ from
-single-cell reference runs of each cell at its own position, same flow, same mesh level.
+Order of work (as in the dolfinx demos): mesh (:mod:`cellmap.fsi.geometry`) → flow on the fluid submesh around the
+undeformed cells (:mod:`cellmap.fsi.fluid`) → the fluid traction loads the cells on the solid submesh, bonded on
+their footprints (:mod:`cellmap.fsi.solid`; two-way coupling via :mod:`cellmap.fsi.coupling`) → measurands per cell
+→ ψ from single-cell reference runs of each cell at its own position, same flow, same mesh level.
 
 Units: the solver runs in a scaled system, lengths in µm, velocities in µm/s, displacements in µm, stresses
 in Pa, viscosity in Pa·s and density in Pa·s²/µm² (= kg/m³ × 1e-12, passed as the solvers' ``density_kg_m3``,
-whose names give SI units: see :mod:`fsi.fluid`). Element sizes are then of order one and the residuals of
+whose names give SI units: see :mod:`cellmap.fsi.fluid`). Element sizes are then of order one and the residuals of
 order the physical loads, which keeps MUMPS and the Newton tolerances well conditioned. Every number
 leaves this module in SI with the unit in its key; the fields of a :class:`SceneSolution` are named in the
-scaled units (``velocity_um_s``, ``displacement_um``; :mod:`fsi.render` writes them in SI).
+scaled units (``velocity_um_s``, ``displacement_um``; :mod:`cellmap.fsi.render` writes them in SI).
 
 Examples
 --------
->>> from fsi.problem import Cell, Scene, MeshLevel
+>>> from cellmap.fsi.problem import Cell, Scene, MeshLevel
 >>> result = simulate(Scene(cells=(Cell(0, 0), Cell(25, 0)), dim=2))   # doctest: +SKIP
 >>> result["cells"][1]["psi_mis"] < 1                                    # doctest: +SKIP
 True
@@ -30,10 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from core.progress import Progress, report
-from core.scene import ParameterError
-from fsi.geometry import CellMesh, Tag, build_cell_mesh
-from fsi.problem import Cell, Scene
+from cellmap.core.progress import Progress, report
+from cellmap.core.scene import ParameterError
+from cellmap.fsi.geometry import CellMesh, Tag, build_cell_mesh
+from cellmap.fsi.problem import Cell, Scene
 
 UM = 1e-6
 #: Density in the scaled system per kg/m³ (Pa·s²/µm²).
@@ -90,7 +90,7 @@ def _inflow_profile(scene: Scene):
 
 
 def flow_options(scene: Scene, num_cells: int) -> dict[str, Any]:
-    """Keywords of :class:`fsi.fluid.FlowProblem` for the scene, in the scaled units (see module docstring)."""
+    """Keywords of :class:`cellmap.fsi.fluid.FlowProblem` for the scene, in the scaled units (see module docstring)."""
     free_slip = [int(Tag.TOP)] + ([int(Tag.SIDE_Y0), int(Tag.SIDE_Y1)] if scene.dim == 3 else [])
     no_slip = [int(Tag.SUBSTRATE)] + [int(Tag.INTERFACE) + i for i in range(num_cells)]
     return dict(density_kg_m3=scene.fluid.density_kg_m3 * DENSITY_SCALE,  # scaled: Pa·s²/µm²
@@ -106,9 +106,9 @@ def solve_flow_around_cells(scene: Scene, cell_mesh: CellMesh):
 
     Returns
     -------
-    (fsi.fluid.FlowProblem, fsi.fluid.FlowSolution, fsi.geometry.SubMesh)
+    (cellmap.fsi.fluid.FlowProblem, cellmap.fsi.fluid.FlowSolution, cellmap.fsi.geometry.SubMesh)
     """
-    from fsi.fluid import FlowProblem
+    from cellmap.fsi.fluid import FlowProblem
 
     fluid_sub = cell_mesh.fluid_submesh()
     problem = FlowProblem(fluid_sub.mesh, fluid_sub.facet_tags, **flow_options(scene, len(cell_mesh.cells)))
@@ -121,7 +121,7 @@ def flow_measurands(scene: Scene, cell_mesh: CellMesh, flow, fluid_sub) -> list[
     from dolfinx import fem
     from mpi4py import MPI
 
-    from fsi.fluid import fluid_stress, surface_force, wall_shear_stress
+    from cellmap.fsi.fluid import fluid_stress, surface_force, wall_shear_stress
 
     dim = scene.dim
     keys = unit_keys(dim)
@@ -152,7 +152,7 @@ def flow_measurands(scene: Scene, cell_mesh: CellMesh, flow, fluid_sub) -> list[
 
 
 def _solid_material(scene: Scene):
-    from fsi.solid import SolidMaterial
+    from cellmap.fsi.solid import SolidMaterial
 
     return SolidMaterial(scene.fidelity.solid, scene.material.young_pa, scene.material.poisson_ratio)
 
@@ -174,8 +174,8 @@ def solid_measurands(scene: Scene, cell_mesh: CellMesh, solid_sub, solution) -> 
     from dolfinx import fem
     from mpi4py import MPI
 
-    from fsi.fluid import evaluate_at_points
-    from fsi.solid import integrate_over_facets, stress_function, von_mises
+    from cellmap.fsi.fluid import evaluate_at_points
+    from cellmap.fsi.solid import integrate_over_facets, stress_function, von_mises
 
     dim = scene.dim
     keys = unit_keys(dim)
@@ -222,7 +222,7 @@ def solve_scene(scene: Scene, *, keep_fields: bool = False, comm=None) -> SceneS
     """Solve one scene at its fidelity rung: measurands of every cell, no ψ.
 
     One-way coupling: the flow around the undeformed cells, whose traction loads the cells (bonded on
-    their footprints). Two-way: :func:`fsi.coupling.solve_two_way` iterates flow and solid on the moved
+    their footprints). Two-way: :func:`cellmap.fsi.coupling.solve_two_way` iterates flow and solid on the moved
     fluid mesh to a relative tolerance of 1e-5.
 
     Parameters
@@ -245,7 +245,7 @@ def solve_scene(scene: Scene, *, keep_fields: bool = False, comm=None) -> SceneS
     interfaces = [int(Tag.INTERFACE) + i for i in range(len(cell_mesh.cells))]
     coupling_iterations = 0
     if fid.coupling == "one-way":
-        from fsi.coupling import solve_one_way
+        from cellmap.fsi.coupling import solve_one_way
 
         flow_problem, flow, fluid_sub = solve_flow_around_cells(scene, cell_mesh)
         # the consistent nodal reactions of the fluid on the interface load the cells
@@ -253,7 +253,7 @@ def solve_scene(scene: Scene, *, keep_fields: bool = False, comm=None) -> SceneS
                               material, clamped_tags=clamped, solid_interface_tags=interfaces)
         flow_time, solid_time = flow.wall_time_s, solid.wall_time_s
     else:
-        from fsi.coupling import SteadyFsi
+        from cellmap.fsi.coupling import SteadyFsi
 
         fluid_sub = cell_mesh.fluid_submesh()
         fsi = SteadyFsi(fluid_sub.mesh, fluid_sub.facet_tags, solid_sub.mesh, solid_sub.facet_tags,
@@ -327,7 +327,7 @@ class References:
 
 def solve_references(scene: Scene, main: SceneSolution, *, comm=None,
                      done: Callable[[], None] = lambda: None) -> References:
-    """Solve the reference scene of each cell (:meth:`fsi.problem.Scene.reference_scene`), identical ones once.
+    """Solve the reference scene of each cell (:meth:`cellmap.fsi.problem.Scene.reference_scene`), identical ones once.
 
     A lone cell is its own reference: ``main`` is returned for it and nothing is solved. ``done`` is called
     after each cell's reference.
@@ -362,7 +362,7 @@ def simulate(scene: Scene, *, keep_fields: bool = False, progress: Progress | No
     Steps: :func:`solve_scene` → :func:`solve_references` → :func:`psi_table` and :func:`run_record`. The
     reference of cell ``i`` is the same scene with only that cell, at the same box position, the same flow,
     rung and mesh level. Identical references (a lone cell) are solved once. ``progress``
-    (:class:`core.progress.Progress`) is told of every finished run (the scene, then each reference).
+    (:class:`cellmap.core.progress.Progress`) is told of every finished run (the scene, then each reference).
 
     Returns
     -------
@@ -418,7 +418,7 @@ def write_outputs(result: dict[str, Any], *, vtk_dir=None, render_path=None) -> 
     solution = result.get("_solution")
     if solution is None:
         raise ValueError("write_outputs needs simulate(..., keep_fields=True)")
-    from fsi import render
+    from cellmap.fsi import render
 
     if render_path:
         from pathlib import Path

@@ -12,19 +12,19 @@ Models (:class:`SolidMaterial` ``model``):
 In 2D the mesh is a section in plane strain: the deformation gradient is embedded in 3×3 with ``F₃₃ = 1``,
 so every stress is a 3×3 tensor whose ``[2, 2]`` component is the out-of-plane normal stress.
 
-Units as in :mod:`fsi.fluid`: any consistent system, names in SI. In the µm system of :mod:`fsi.scene` the
-displacement is in µm (that module names it ``displacement_um``) and stresses stay in Pa.
+Units as in :mod:`cellmap.fsi.fluid`: any consistent system, names in SI. In the µm system of :mod:`cellmap.fsi.scene`
+the displacement is in µm (that module names it ``displacement_um``) and stresses stay in Pa.
 
 Public API
 ----------
 ``SolidMaterial(model, young_pa, poisson_ratio, density_kg_m3=0.0)``
-    A :class:`core.scene.Material` with a model and a density; frozen, validated; ``shear_modulus_pa``,
+    A :class:`cellmap.core.scene.Material` with a model and a density; frozen, validated; ``shear_modulus_pa``,
     ``lame_lambda_pa``, ``bulk_modulus_pa`` (inf at ν = 0.5).
 ``SolidProblem(mesh, facet_tags, material, *, clamped_tags, gravity_m_s2=None, load_tags=(),
 reference_traction=None, traction=None, pressure=None, symmetry_tags=(), petsc_options=None)``
     ``clamped_tags``: bonded (u = 0) facets. ``gravity_m_s2``: body acceleration vector (dead load
     ρ g per reference volume). ``reference_traction``: a vector Function on this mesh (Pa per reference
-    area, e.g. :class:`fsi.coupling.InterfaceLoad`), applied on ``load_tags`` as a dead load (the consistent
+    area, e.g. :class:`cellmap.fsi.coupling.InterfaceLoad`), applied on ``load_tags`` as a dead load (the consistent
     fluid load). ``traction``: ``{tag: vector}`` constant dead tractions (Pa). ``pressure``: ``{tag: Pa}``
     normal pressure (follower for the nonlinear models). ``symmetry_tags``: roller walls, u·n = 0 on
     axis-aligned planes. ``.solve(load_steps=1)`` -> :class:`SolidSolution`; call again after changing the
@@ -33,7 +33,7 @@ reference_traction=None, traction=None, pressure=None, symmetry_tags=(), petsc_o
 ``SolidSolution(u, p, material, newton_iterations, num_dofs, wall_time_s)``
 ``cauchy_stress(solution)``, ``von_mises(solution)``: UFL expressions (Pa) for forms.
 ``stress_function(solution, kind="cauchy"|"von_mises", degree=1) -> Function``: DG interpolation for
-    point evaluation (:func:`fsi.fluid.evaluate_at_points`) and output.
+    point evaluation (:func:`cellmap.fsi.fluid.evaluate_at_points`) and output.
 ``integrate_over_facets(solution, expression, facet_tags, tags) -> float``: ∫ expression ds (reference).
 ``volume_change(solution) -> float``: (V − V₀)/V₀.
 ``max_displacement_m(solution) -> float``: largest displacement magnitude at the dofs.
@@ -47,7 +47,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
+import cellmap.fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
 import basix.ufl
 import numpy as np
 import ufl
@@ -55,9 +55,9 @@ from dolfinx import default_scalar_type, fem, mesh as dmesh
 from dolfinx.fem.petsc import NonlinearProblem
 from mpi4py import MPI
 
-from core.scene import Material
-from fsi.errors import SolverDivergedError
-from fsi.fluid import _as_tags, _facets_of, check_converged, solve_with_lagged_factors, wall_normal_axis
+from cellmap.core.scene import Material
+from cellmap.fsi.errors import SolverDivergedError
+from cellmap.fsi.fluid import _as_tags, _facets_of, check_converged, solve_with_lagged_factors, wall_normal_axis
 
 MODELS = ("linear", "svk", "neo-hookean")
 """Solid models, from the small-strain rung to the hyperelastic ones."""
@@ -79,7 +79,7 @@ DEFAULT_PETSC_OPTIONS: dict[str, object] = {
 }
 """SNES/KSP options of the solid solve (prefix ``fsi_solid_``): GMRES around LU factors computed at the
 first Newton iteration and kept for later iterations, load steps and re-solves (new factors when GMRES
-fails with the old ones; see :func:`fsi.fluid.solve_with_lagged_factors`). ``ksp_type: preonly``: a fresh
+fails with the old ones; see :func:`cellmap.fsi.fluid.solve_with_lagged_factors`). ``ksp_type: preonly``: a fresh
 LU at every iteration."""
 
 _problem_counter = itertools.count()
@@ -87,7 +87,7 @@ _problem_counter = itertools.count()
 
 @dataclass(frozen=True, init=False)
 class SolidMaterial(Material):
-    """A :class:`core.scene.Material` with the constitutive model the solver uses and a mass density.
+    """A :class:`cellmap.core.scene.Material` with the constitutive model the solver uses and a mass density.
 
     The moduli (``shear_modulus_pa``, ``lame_lambda_pa``, ``bulk_modulus_pa``) are the material's.
 

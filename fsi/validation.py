@@ -23,8 +23,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from core.progress import Progress, report
-from core.validation_names import BENCHMARKS, MESH_LEVEL_NAMES  # noqa: F401  (known without the solver)
+from cellmap.core.progress import Progress, report
+from cellmap.core.validation_names import BENCHMARKS, MESH_LEVEL_NAMES  # noqa: F401  (known without the solver)
 
 # element sizes (m): at the bodies, far field, and inside the flag (Turek–Hron)
 MESH_LEVELS: dict[str, dict[str, dict[str, float]]] = {
@@ -114,8 +114,8 @@ def _sizes(name: str, mesh: str) -> dict[str, float]:
 
 
 def _dfg_2d1(mesh: str, progress) -> ValidationResult:
-    from fsi.fluid import evaluate_at_points, solve_flow, surface_force
-    from fsi.validation_geometry import DfgTag, dfg_2d_mesh
+    from cellmap.fsi.fluid import evaluate_at_points, solve_flow, surface_force
+    from cellmap.fsi.validation_geometry import DfgTag, dfg_2d_mesh
 
     start = time.perf_counter()
     sizes = _sizes("dfg-2d1", mesh)
@@ -140,8 +140,8 @@ def _dfg_2d1(mesh: str, progress) -> ValidationResult:
 
 
 def _dfg_3d1z(mesh: str, progress) -> ValidationResult:
-    from fsi.fluid import solve_flow, surface_force
-    from fsi.validation_geometry import DfgTag, dfg_3d_mesh
+    from cellmap.fsi.fluid import solve_flow, surface_force
+    from cellmap.fsi.validation_geometry import DfgTag, dfg_3d_mesh
 
     start = time.perf_counter()
     sizes = _sizes("dfg-3d1z", mesh)
@@ -170,7 +170,7 @@ TUREK_HRON_SOLID = {"density_kg_m3": 1000.0, "poisson_ratio": 0.4, "shear_modulu
 
 
 def _turek_hron_material():
-    from fsi.solid import SolidMaterial
+    from cellmap.fsi.solid import SolidMaterial
 
     mu, nu = TUREK_HRON_SOLID["shear_modulus_pa"], TUREK_HRON_SOLID["poisson_ratio"]
     return SolidMaterial("svk", young_pa=2 * mu * (1 + nu), poisson_ratio=nu,
@@ -188,9 +188,9 @@ def _turek_hron_flow_options(tag_enum) -> dict:
 
 
 def _turek_hron_csm1(mesh: str, progress) -> ValidationResult:
-    from fsi.fluid import evaluate_at_points
-    from fsi.solid import solve_solid
-    from fsi.validation_geometry import TUREK_HRON_POINT_A, TurekHronTag, turek_hron_meshes
+    from cellmap.fsi.fluid import evaluate_at_points
+    from cellmap.fsi.solid import solve_solid
+    from cellmap.fsi.validation_geometry import TUREK_HRON_POINT_A, TurekHronTag, turek_hron_meshes
 
     start = time.perf_counter()
     sizes = _sizes("turek-hron-csm1", mesh)
@@ -211,8 +211,8 @@ def _turek_hron_csm1(mesh: str, progress) -> ValidationResult:
 
 
 def _turek_hron_cfd1(mesh: str, progress) -> ValidationResult:
-    from fsi.fluid import solve_flow, surface_force
-    from fsi.validation_geometry import TurekHronTag, turek_hron_meshes
+    from cellmap.fsi.fluid import solve_flow, surface_force
+    from cellmap.fsi.validation_geometry import TurekHronTag, turek_hron_meshes
 
     start = time.perf_counter()
     sizes = _sizes("turek-hron-cfd1", mesh)
@@ -230,9 +230,9 @@ def _turek_hron_cfd1(mesh: str, progress) -> ValidationResult:
 
 
 def _turek_hron_fsi1(mesh: str, progress) -> ValidationResult:
-    from fsi.coupling import SteadyFsi
-    from fsi.fluid import evaluate_at_points, surface_force
-    from fsi.validation_geometry import TUREK_HRON_POINT_A, TurekHronTag, turek_hron_meshes
+    from cellmap.fsi.coupling import SteadyFsi
+    from cellmap.fsi.fluid import evaluate_at_points, surface_force
+    from cellmap.fsi.validation_geometry import TUREK_HRON_POINT_A, TurekHronTag, turek_hron_meshes
 
     start = time.perf_counter()
     sizes = _sizes("turek-hron-fsi1", mesh)
@@ -271,7 +271,7 @@ def run_benchmark(name: str, mesh: str = "default", progress: Progress | None = 
     name : str
         One of :data:`BENCHMARKS`.
     mesh : {"coarse", "default", "fine"}
-    progress : core.progress.Progress, optional
+    progress : cellmap.core.progress.Progress, optional
         Told of each stage as it starts: (stages finished, 0 as the number of stages is not known ahead,
         a short description: meshing, solving, coupling steps).
 

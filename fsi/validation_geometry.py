@@ -16,15 +16,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-import fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
+import cellmap.fsi.jit  # noqa: F401  (first: it imports dolfinx_solver and guards the JIT cache against killed runs)
 import gmsh
 import numpy as np
 from dolfinx import mesh as dmesh
 from dolfinx.io import gmsh as gmshio
 from mpi4py import MPI
 
-from fsi.errors import MeshError
-from fsi.geometry import gmsh_session
+from cellmap.fsi.errors import MeshError
+from cellmap.fsi.geometry import gmsh_session
 
 
 class DfgTag(IntEnum):

@@ -1,12 +1,12 @@
 """Influence models: pair maps psi_pair(d, alpha), the product and neighbourhood rules, critical
 distances and the square-grid density model (numpy and scipy only)."""
 
-from models.critical import DEFAULT_THRESHOLD, CriticalArea, critical_area, critical_distance_um
-from models.density import (DIAG_COUNTS, ArbitraryCell, GridDensity, arbitrary_cell, density_table,
+from cellmap.models.critical import DEFAULT_THRESHOLD, CriticalArea, critical_area, critical_distance_um
+from cellmap.models.density import (DIAG_COUNTS, ArbitraryCell, GridDensity, arbitrary_cell, density_table,
                             grid_density)
-from models.errors import CoverageError, LayoutError, ModelError, PairMapFormatError
-from models.pair_map import MEASURANDS, PairMap, fold_alpha_deg, synthetic_pair_map
-from models.rules import RULES, InfluenceResult, first_shell_edges, influence
+from cellmap.models.errors import CoverageError, LayoutError, ModelError, PairMapFormatError
+from cellmap.models.pair_map import MEASURANDS, PairMap, fold_alpha_deg, synthetic_pair_map
+from cellmap.models.rules import RULES, InfluenceResult, first_shell_edges, influence
 
 __all__ = [
     "DEFAULT_THRESHOLD", "DIAG_COUNTS", "MEASURANDS", "RULES", "ArbitraryCell", "CoverageError", "CriticalArea",

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import CoverageError, ModelError
-from models.pair_map import PairMap, fold_alpha_deg
+from cellmap.models.errors import CoverageError, ModelError
+from cellmap.models.pair_map import PairMap, fold_alpha_deg
 
 #: numpy >= 2 names it trapezoid; 1.26 (napari and Cellpose environments) only has trapz
 _trapezoid = getattr(np, "trapezoid", None) or np.trapz

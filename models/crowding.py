@@ -13,7 +13,7 @@ data reach, in units of radius, and never closer.
 
 Shape rule: a clipped cell is the preset shape scaled down (same height over radius), not a taller cap of the
 same volume: the scaled shape keeps the map's dimensionless ψ(d/r, α) valid (see
-:func:`models.rules.influence` with ``radii_um``), while a volume-conserving cap would change the shape ratio
+:func:`cellmap.models.rules.influence` with ``radii_um``), while a volume-conserving cap would change the shape ratio
 and need pair data of its own for every clipping. docs/benchmarks/dense.md compares the two on solved pairs.
 
 Two nuclei closer than twice the smallest footprint a cell can have (:data:`MIN_FOOTPRINT_RADIUS_UM`) are not a
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from models.errors import ModelError
+from cellmap.models.errors import ModelError
 
 MIN_FOOTPRINT_RADIUS_UM = 2.5
 """Smallest footprint radius a crowded adherent cell is given (µm): about the radius of a small nucleus."""

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.critical import DEFAULT_THRESHOLD, _check_threshold
-from models.errors import CoverageError, ModelError
-from models.pair_map import PairMap, fold_alpha_deg
+from cellmap.models.critical import DEFAULT_THRESHOLD, _check_threshold
+from cellmap.models.errors import CoverageError, ModelError
+from cellmap.models.pair_map import PairMap, fold_alpha_deg
 
 DIAG_COUNTS = ("paper", "exact")
 CONFLUENT_PER_MM2 = 2500.0
@@ -153,7 +153,7 @@ def grid_cell_at_spacing(spacing_um: float, pair_map: PairMap, *, threshold: flo
 
     Examples
     --------
-    >>> from models.pair_map import synthetic_pair_map
+    >>> from cellmap.models.pair_map import synthetic_pair_map
     >>> cell = grid_cell_at_spacing(20.0, synthetic_pair_map())
     >>> cell.n_per_mm2, int(cell.counted.sum()) > 0
     (2500.0, True)
@@ -196,7 +196,7 @@ def grid_psi_at_spacings(spacings_um, pair_map: PairMap, *, threshold: float = D
     One set of grid offsets serves every spacing (their angles do not depend on it), so the pair factors of
     all spacings come from one vectorised map evaluation. NaN where a counted neighbour has no known factor.
 
-    >>> from models.pair_map import synthetic_pair_map
+    >>> from cellmap.models.pair_map import synthetic_pair_map
     >>> m = synthetic_pair_map()
     >>> bool(np.isclose(grid_psi_at_spacings([20.0], m)[0], grid_cell_at_spacing(20.0, m).psi))
     True

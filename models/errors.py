@@ -1,10 +1,10 @@
-"""Errors raised by :mod:`models`: one clear line naming what is wrong and what was expected."""
+"""Errors raised by :mod:`cellmap.models`: one clear line naming what is wrong and what was expected."""
 
 from __future__ import annotations
 
 
 class ModelError(ValueError):
-    """Base class of every error raised by :mod:`models`."""
+    """Base class of every error raised by :mod:`cellmap.models`."""
 
 
 class CoverageError(ModelError):

@@ -7,7 +7,7 @@ a 10 µm cell at 15 Pa are points of one family, and at Re → 0 the family has 
 
 :class:`PairMapFamily` holds members of one shape and footprint radius (their node grids may differ) and
 interpolates ψ linearly in Re between them, per pair; outside its range of
-Re it refuses (:class:`~models.errors.CoverageError`), it never extrapolates. :func:`reynolds_shear` gives Re.
+Re it refuses (:class:`~cellmap.models.errors.CoverageError`), it never extrapolates. :func:`reynolds_shear` gives Re.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import CoverageError, ModelError
-from models.pair_map import PairMap
+from cellmap.models.errors import CoverageError, ModelError
+from cellmap.models.pair_map import PairMap
 
 
 def reynolds_shear(wall_shear_stress_pa, radius_um, *, density_kg_m3: float, viscosity_pa_s: float):
@@ -43,7 +43,7 @@ class PairMapFamily:
     reynolds : sequence of float
         The Re of each member (strictly increasing after sorting; 0 allowed once, for Stokes).
     outside : {"raise", "end-member"}
-        A Re outside the members' range: :class:`~models.errors.CoverageError` (default), or read at the end
+        A Re outside the members' range: :class:`~cellmap.models.errors.CoverageError` (default), or read at the end
         member nearest to it, for callers that say so per cell (``cellmap analyze``: ``reynolds_pair_data``).
     interpolation : {"re", "log1p_re"}
         ψ is linear between members in Re (default) or in ln(1 + Re). ψ changes fastest at small Re (the
@@ -208,7 +208,7 @@ def corrected_member(coarse_member: PairMap, coarse_anchor: PairMap, fine_anchor
     >>> corrected_member(c1, c0, f, produced_by="x").psi["psi_mis"][0].round(6).tolist()
     [0.88, 0.7]
     """
-    from models.pair_map import PSI_MAX
+    from cellmap.models.pair_map import PSI_MAX
 
     if not (coarse_member.footprint_radius_um == coarse_anchor.footprint_radius_um == fine_anchor.footprint_radius_um
             and coarse_member.shape == coarse_anchor.shape == fine_anchor.shape):

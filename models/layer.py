@@ -2,13 +2,13 @@
 
 One step from positions and preset footprints to per-cell ψ (numpy and scipy only):
 
-1. footprints limited by the neighbours (:func:`models.crowding.crowded_footprints`); overlapping cells
+1. footprints limited by the neighbours (:func:`cellmap.models.crowding.crowded_footprints`); overlapping cells
    (nuclei closer than two smallest footprints) are left out and say so;
-2. ψ of every other cell by the chosen pair rule (:func:`models.rules.influence`), each pair read from the
+2. ψ of every other cell by the chosen pair rule (:func:`cellmap.models.rules.influence`), each pair read from the
    map in units of its mean footprint radius, so crowded cells are answered at the closest distance the pair
    data reach in units of radius instead of being blanks;
 3. each cell's local density (the square grid of its four nearest neighbours' mean distance,
-   :func:`models.density.nearest_neighbour_density`) and the square-grid model's ψ of an arbitrary cell at
+   :func:`cellmap.models.density.nearest_neighbour_density`) and the square-grid model's ψ of an arbitrary cell at
    that density (SPEC §5), with the footprints of a grid that dense limited by the same crowding rule.
 
 ``psi_model`` says which model answered each cell:
@@ -37,13 +37,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.critical import DEFAULT_THRESHOLD
-from models.crowding import MIN_FOOTPRINT_RADIUS_UM, contact_ratio_of, crowded_footprints
-from models.density import grid_psi_at_spacings, nearest_neighbour_density
-from models.errors import CoverageError, ModelError
-from models.family import PairMapFamily
-from models.pair_map import PairMap
-from models.rules import RULES, Neighbours, influence
+from cellmap.models.critical import DEFAULT_THRESHOLD
+from cellmap.models.crowding import MIN_FOOTPRINT_RADIUS_UM, contact_ratio_of, crowded_footprints
+from cellmap.models.density import grid_psi_at_spacings, nearest_neighbour_density
+from cellmap.models.errors import CoverageError, ModelError
+from cellmap.models.family import PairMapFamily
+from cellmap.models.pair_map import PairMap
+from cellmap.models.rules import RULES, Neighbours, influence
 
 LAYER_RULES = (*RULES, "density")
 DENSITY_TABLE_RTOL = 5e-4
@@ -94,7 +94,7 @@ class LayerPsi:
     notes: tuple[str, ...]
     #: ψ by every pair rule computed (the main rule's and those asked for with ``also``).
     psi_by_rule: dict | None = None
-    #: The neighbours that counted for the main pair rule, rows of the input (:class:`models.rules.Neighbours`).
+    #: The neighbours that counted for the main pair rule, rows of the input (:class:`cellmap.models.rules.Neighbours`).
     neighbours: object | None = None
 
     def counts(self) -> dict[str, int]:
@@ -129,7 +129,7 @@ def density_psi(density_per_mm2, pair_map: PairMap, *, preset_radius_um: float, 
     are read from the map in units of that radius. Densities are looked up in a table of spacings
     :data:`DENSITY_TABLE_RTOL` apart (nearest node), so a million cells cost a few hundred grid evaluations.
 
-    >>> from models.pair_map import synthetic_pair_map
+    >>> from cellmap.models.pair_map import synthetic_pair_map
     >>> m = synthetic_pair_map(d_min_um=21.0, d_max_um=80.0)
     >>> psi = density_psi([100.0, 2500.0, 10000.0], m, preset_radius_um=10.0)
     >>> bool(psi[0] > psi[1] > psi[2] - 1e-12), bool(np.isfinite(psi).all())
@@ -190,7 +190,7 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
 
     Examples
     --------
-    >>> from models.pair_map import synthetic_pair_map
+    >>> from cellmap.models.pair_map import synthetic_pair_map
     >>> m = synthetic_pair_map(d_min_um=21.0, d_max_um=80.0)
     >>> r = layer_psi([[20, 50], [35, 50], [150, 50], [151, 50]], 10.0, m, bounds_um=(0, 0, 200, 100))
     >>> r.psi_model.tolist()

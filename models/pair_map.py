@@ -40,7 +40,7 @@ from typing import Literal
 
 import numpy as np
 
-from models.errors import CoverageError, ModelError, PairMapFormatError
+from cellmap.models.errors import CoverageError, ModelError, PairMapFormatError
 
 MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp", "psi_wall_shear_stress")
 """Measurands a map may hold (SPEC §3); ``psi_mis`` is required and the default."""
@@ -270,7 +270,7 @@ class PairMap:
     def __call__(self, d_um, alpha_deg, measurand: str = "psi_mis") -> np.ndarray:
         """psi_pair at distances ``d_um`` (µm) and angles ``alpha_deg`` (degrees), broadcast together.
 
-        Raises :class:`~models.errors.CoverageError` for any query outside the map's coverage.
+        Raises :class:`~cellmap.models.errors.CoverageError` for any query outside the map's coverage.
         """
         d, a = np.broadcast_arrays(np.asarray(d_um, dtype=float), np.asarray(alpha_deg, dtype=float))
         values = self.evaluate_folded(d.ravel(), fold_alpha_deg(a.ravel()), measurand, beyond="raise")
@@ -407,7 +407,7 @@ class PairMap:
 
     def save(self, path: str | os.PathLike) -> tuple[Path, Path]:
         """Write ``NAME.csv`` and its sidecar ``NAME.json`` atomically, both or neither; return both paths."""
-        from core.atomicio import atomic_paths  # stdlib-only helper
+        from cellmap.core.atomicio import atomic_paths  # stdlib-only helper
 
         csv_path = Path(path)
         if csv_path.suffix.lower() != ".csv":
@@ -659,7 +659,7 @@ def synthetic_pair_map(*, d_min_um: float = 10.0, d_max_um: float = 60.0, n_d: i
     s = ((d_max_um - d) / (d_max_um - d_min_um)) ** 2
     psi = 1.0 - s[:, None] * depth[None, :]
     return PairMap(d_um=d, alpha_deg=a, psi={"psi_mis": psi}, psi_reaches_one=True,
-                   produced_by="synthetic: cellmap models.pair_map.synthetic_pair_map (made-up values, not physics)",
+                   produced_by="synthetic: cellmap.models.pair_map.synthetic_pair_map (made-up values, not physics)",
                    shape="hemisphere", footprint_radius_um=10.0,
                    notes=f"1 - A(alpha) ((d_max - d)/(d_max - d_min))^2, A = {depth_ante}..{depth_post}")
 

@@ -33,9 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
-from models.errors import CoverageError, LayoutError, ModelError
-from models.pair_map import PairMap
+from cellmap.models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
+from cellmap.models.errors import CoverageError, LayoutError, ModelError
+from cellmap.models.pair_map import PairMap
 
 RULES = ("product", "nearest", "critical")
 INFLUENCE_STAGES = 4
@@ -150,7 +150,7 @@ def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2,
 class _Reach:
     """How far a pair can be (in map units) and still be inside the critical area, per folded angle.
 
-    The critical distance d_crit(α) sampled by :func:`~models.critical.critical_area` (every 0.5°; the largest
+    The critical distance d_crit(α) sampled by :func:`~cellmap.models.critical.critical_area` (every 0.5°; the largest
     of several areas), as an envelope: each bucket of width :data:`_REACH_BUCKET_DEG` takes the largest d_crit of the samples in and
     next to it, plus :data:`_REACH_MARGIN`. A pair farther than this in both directions has ψ ≥ the threshold
     both ways, so the critical rule and the influenced state need not evaluate it.
@@ -661,7 +661,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
         That is exact when the flow has the map's Reynolds number at the cell's size (the caller's to
         check); without ``radii_um`` every cell is the map's own.
     reynolds : float, optional
-        With a :class:`~models.family.PairMapFamily` as ``pair_map``: the scene's cell Reynolds number at the
+        With a :class:`~cellmap.models.family.PairMapFamily` as ``pair_map``: the scene's cell Reynolds number at the
         family's footprint radius. Each pair is then read at its own Re, reynolds · (r_pair / r_map)², so
         crowded (smaller) cells are read at their lower Re.
     critical : CriticalArea, optional
@@ -678,7 +678,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     >>> r.psi["nearest"].round(4).tolist()   # psi_ante(20), psi_post(20) psi_ante(20), psi_post(20)
     [0.925, 0.6475, 0.7]
     """
-    from models.family import PairMapFamily
+    from cellmap.models.family import PairMapFamily
 
     family = None
     if isinstance(pair_map, PairMapFamily):

@@ -75,7 +75,7 @@ def test_concurrent_writers_of_one_key_corrupt_nothing(tmp_path):
 
 
 def test_cache_command(tmp_path, capsys):
-    import cli
+    from cellmap import cli
 
     entry = ResultCache(tmp_path).put(PARAMS, {"psi_mis": 0.9}, schema_version="1")
     assert cli.main(["cache", "list", "--cache-dir", str(tmp_path), "--json"]) == 0
@@ -92,8 +92,8 @@ def test_cache_command(tmp_path, capsys):
 def test_records_are_strict_json():
     import numpy as np
 
-    from core.jsonable import to_jsonable
+    from cellmap.core.jsonable import to_jsonable
 
-    assert doctest.testmod(__import__("core.jsonable", fromlist=["x"])).failed == 0
+    assert doctest.testmod(__import__("cellmap.core.jsonable", fromlist=["x"])).failed == 0
     text = json.dumps(to_jsonable({"a": np.array([1.0, np.inf]), "b": (np.int32(2),)}), allow_nan=False)
     assert json.loads(text) == {"a": [1.0, None], "b": [2]}

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-import cli
+from cellmap import cli
 
 
 def _subcommands(parser: argparse.ArgumentParser, prefix=()):
@@ -36,7 +36,7 @@ def test_subcommand_help_exits_zero(path, capsys):
 
 
 def test_unknown_subcommand_is_one_line_usage_error():
-    proc = subprocess.run([sys.executable, "-m", "cli", "no-such-command"], capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "cellmap.cli", "no-such-command"], capture_output=True, text=True)
     assert proc.returncode == 2
     assert len(proc.stderr.strip().splitlines()) == 1
     assert "invalid choice" in proc.stderr
@@ -49,7 +49,7 @@ def _command_parser(name):
 def test_library_errors_name_parameters_and_the_cli_says_them_as_flags():
     from cellmap.cache import CacheError, ResultCache
     from cellmap.calibration import CalibrationError, check_options
-    from core.scene import ParameterError, shape_from_arguments
+    from cellmap.core.scene import ParameterError, shape_from_arguments
 
     calibrate = _command_parser("calibrate")
     cases = [(lambda: check_options(dim=2, mesh="bogus", fidelity="auto", tolerance=0.01), CalibrationError,

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from fsi.bench import richardson
+from cellmap.fsi.bench import richardson
 
 
 @pytest.mark.parametrize("order, ratio", [(2.0, 2.0), (0.7, 2.0), (1.5, 1.4)])
@@ -31,7 +31,7 @@ def test_oscillating_sequences_give_no_order():
 
 
 def test_power_law_fit_recovers_limit_and_order_from_noisy_means():
-    from fsi.bench import fit_power_law
+    from cellmap.fsi.bench import fit_power_law
 
     rng = np.random.default_rng(7)
     h = [2.8, 2.0, 1.4, 1.0]
@@ -44,7 +44,7 @@ def test_power_law_fit_recovers_limit_and_order_from_noisy_means():
 
 
 def test_level_means_and_the_summary_of_a_non_monotone_sequence():
-    from fsi.bench import convergence_summary, level_means
+    from cellmap.fsi.bench import convergence_summary, level_means
 
     rows = []
     for level, h, values in (("coarsest", 2.8, (0.800, 0.802)), ("coarse", 2.0, (0.8062, 0.8058)),

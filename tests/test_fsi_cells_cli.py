@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from cli import main
+from cellmap.cli import main
 
 
 def run(argv, capsys):

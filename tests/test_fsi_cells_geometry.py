@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from fsi.errors import MeshError
-from fsi.problem import (CELL_VOLUME_UM3, Cell, CellShape, Fidelity, FlowBox, Fluid, Inflow, MeshLevel,
+from cellmap.fsi.errors import MeshError
+from cellmap.fsi.problem import (CELL_VOLUME_UM3, Cell, CellShape, Fidelity, FlowBox, Fluid, Inflow, MeshLevel,
                          ProblemError, Scene, cap_for_height, shape_preset)
 
 
@@ -92,7 +92,7 @@ def _assemble(expr, measure):
 def test_2d_mesh_has_named_groups_and_the_cell_areas():
     import ufl
 
-    from fsi.geometry import Tag, build_cell_mesh
+    from cellmap.fsi.geometry import Tag, build_cell_mesh
 
     scene = Scene(cells=(Cell(0, 0), Cell(30, 0, shape_preset("sphere"))), dim=2,
                   mesh=MeshLevel.named("default", 2))
@@ -115,7 +115,7 @@ def test_2d_mesh_has_named_groups_and_the_cell_areas():
 def test_3d_mesh_has_named_groups_and_the_cell_volumes():
     import ufl
 
-    from fsi.geometry import Tag, build_cell_mesh
+    from cellmap.fsi.geometry import Tag, build_cell_mesh
 
     scene = Scene(cells=(Cell(0, 0), Cell(25, 25)), dim=3, mesh=MeshLevel.named("coarse", 3))
     cm = build_cell_mesh(scene)
@@ -132,7 +132,7 @@ def test_3d_mesh_has_named_groups_and_the_cell_volumes():
 
 def test_3d_cells_abreast_at_a_position_where_an_occ_box_intersection_failed():
     # cells at box y = 87 and 113 µm: building each cap as sphere ∩ box lost the cell in OCC
-    from fsi.geometry import Tag, build_cell_mesh
+    from cellmap.fsi.geometry import Tag, build_cell_mesh
 
     scene = Scene(cells=(Cell(0, 0), Cell(0, 26)), dim=3, mesh=MeshLevel.named("coarse", 3))
     cm = build_cell_mesh(scene)
@@ -143,7 +143,7 @@ def test_3d_cells_abreast_at_a_position_where_an_occ_box_intersection_failed():
 def test_a_shared_reference_mesh_is_the_scene_mesh_with_the_other_cell_filled_with_fluid():
     import ufl
 
-    from fsi.geometry import Tag, build_cell_mesh
+    from cellmap.fsi.geometry import Tag, build_cell_mesh
 
     scene = Scene(cells=(Cell(0, 0), Cell(25, 0)), dim=2, mesh=MeshLevel.named("coarse", 2))
     pair, ref = build_cell_mesh(scene), build_cell_mesh(scene.reference_scene(0))
@@ -176,8 +176,8 @@ def _shortest_edge_um(cell_mesh) -> float:
 def test_gap_refinement_scales_with_the_mesh_level(dim):
     # d = 21 µm leaves a 1 µm gap, refined at every level: by the same fraction of the cell size, so that
     # the levels stay refinements of one another (a fixed size would refine the gap equally at all levels)
-    from fsi.geometry import build_cell_mesh
-    from fsi.problem import MESH_LEVELS
+    from cellmap.fsi.geometry import build_cell_mesh
+    from cellmap.fsi.problem import MESH_LEVELS
 
     shortest = {level: _shortest_edge_um(build_cell_mesh(
         Scene(cells=(Cell(0, 0), Cell(21, 0)), dim=dim, mesh=MeshLevel.named(level, dim))))

@@ -4,8 +4,8 @@ import dataclasses
 
 import pytest
 
-from fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene, shape_preset
-from fsi.scene import simulate
+from cellmap.fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene, shape_preset
+from cellmap.fsi.scene import simulate
 
 pytestmark = pytest.mark.slow
 

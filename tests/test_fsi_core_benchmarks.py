@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from fsi.validation import BENCHMARKS, MESH_LEVELS, run_benchmark
+from cellmap.fsi.validation import BENCHMARKS, MESH_LEVELS, run_benchmark
 
 pytestmark = pytest.mark.slow
 
@@ -39,7 +39,7 @@ def test_every_benchmark_has_three_mesh_levels_refining():
 
 
 def test_validate_command_prints_json():
-    completed = subprocess.run([sys.executable, "-m", "cli", "validate", "turek-hron-csm1", "--mesh", "coarse",
+    completed = subprocess.run([sys.executable, "-m", "cellmap.cli", "validate", "turek-hron-csm1", "--mesh", "coarse",
                                 "--json"], capture_output=True, text=True, check=True)
     payload = json.loads(completed.stdout)
     assert payload["benchmark"] == "turek-hron-csm1" and payload["passed"] is True
@@ -49,7 +49,8 @@ def test_validate_command_prints_json():
 
 
 def test_validate_command_rejects_unknown_names():
-    completed = subprocess.run([sys.executable, "-m", "cli", "validate", "dfg-9"], capture_output=True, text=True)
+    completed = subprocess.run([sys.executable, "-m", "cellmap.cli", "validate", "dfg-9"], capture_output=True,
+                               text=True)
     assert completed.returncode == 2 and "invalid choice" in completed.stderr
 
 
@@ -61,7 +62,7 @@ def test_two_mpi_ranks_reproduce_the_serial_benchmark():
     mpiexec = Path(sys.executable).with_name("mpiexec")
     if not mpiexec.exists() and shutil.which("mpiexec") is None:
         pytest.skip("mpiexec not available")
-    script = ("import dolfinx_solver, json\nfrom mpi4py import MPI\nfrom fsi.validation import run_benchmark\n"
+    script = ("import dolfinx_solver, json\nfrom mpi4py import MPI\nfrom cellmap.fsi.validation import run_benchmark\n"
               "r = run_benchmark('dfg-2d1', 'coarse')\n"
               "print(json.dumps(r.to_dict()) if MPI.COMM_WORLD.rank == 0 else '', end='')\n")
     command = [str(mpiexec if mpiexec.exists() else shutil.which("mpiexec")), "-n", "2", sys.executable, "-c", script]

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from dolfinx import fem
 
-from fsi.coupling import InterfaceLoad, SteadyFsi, check_mesh_orientation, solve_one_way, _jacobian_determinants
-from fsi.errors import InvertedElementError
-from fsi.fluid import FlowProblem, evaluate_at_points, surface_force
-from fsi.solid import displacement_space
-from fsi.validation import _turek_hron_flow_options, _turek_hron_material
-from fsi.validation_geometry import TUREK_HRON_POINT_A, TurekHronTag, turek_hron_meshes
+from cellmap.fsi.coupling import InterfaceLoad, SteadyFsi, check_mesh_orientation, solve_one_way, _jacobian_determinants
+from cellmap.fsi.errors import InvertedElementError
+from cellmap.fsi.fluid import FlowProblem, evaluate_at_points, surface_force
+from cellmap.fsi.solid import displacement_space
+from cellmap.fsi.validation import _turek_hron_flow_options, _turek_hron_material
+from cellmap.fsi.validation_geometry import TUREK_HRON_POINT_A, TurekHronTag, turek_hron_meshes
 
 pytestmark = pytest.mark.slow
 
@@ -82,7 +82,7 @@ def test_mesh_pushed_through_the_wall_raises_inverted_element_error(meshes):
 
 
 def test_coupling_out_of_iterations_raises_named_error(meshes):
-    from fsi.errors import SolverDivergedError
+    from cellmap.fsi.errors import SolverDivergedError
 
     coupled = _coupled(meshes)
     with pytest.raises(SolverDivergedError, match="coupling did not reach rtol") as caught:

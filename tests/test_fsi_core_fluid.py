@@ -6,8 +6,8 @@ import pytest
 from dolfinx import mesh as dmesh
 from mpi4py import MPI
 
-from fsi.errors import MeshError, SolverDivergedError
-from fsi.fluid import (FlowProblem, evaluate_at_points, fluid_stress, solve_flow, surface_force,
+from cellmap.fsi.errors import MeshError, SolverDivergedError
+from cellmap.fsi.fluid import (FlowProblem, evaluate_at_points, fluid_stress, solve_flow, surface_force,
                        wall_shear_stress)
 
 LENGTH_M, HEIGHT_M, U_MEAN_M_S, MU_PA_S, RHO = 2.0, 1.0, 0.5, 0.1, 2.0
@@ -61,7 +61,7 @@ def test_poiseuille_with_free_slip_top_is_exact(stokes):
 
 def test_volume_and_surface_forces_agree_on_a_body():
     """On an interior body both force methods converge to the same value (drag of the DFG cylinder)."""
-    from fsi.validation_geometry import DfgTag, dfg_2d_mesh
+    from cellmap.fsi.validation_geometry import DfgTag, dfg_2d_mesh
 
     domain = dfg_2d_mesh(0.01, 0.05, geometry_order=2)
     flow = solve_flow(domain.mesh, domain.facet_tags, density_kg_m3=1.0, viscosity_pa_s=1e-3,
@@ -118,7 +118,7 @@ def test_bad_fluid_properties_rejected():
 def test_reynolds_continuation_halves_steps_and_reaches_the_same_flow():
     """Re = 100 past the DFG cylinder: with 4 Newton iterations allowed per step, the jump from Stokes
     fails and is halved; the continued solution is the one a patient Newton finds directly."""
-    from fsi.validation_geometry import DfgTag, dfg_2d_mesh
+    from cellmap.fsi.validation_geometry import DfgTag, dfg_2d_mesh
 
     domain = dfg_2d_mesh(0.01, 0.05)
 
@@ -137,7 +137,7 @@ def test_reynolds_continuation_halves_steps_and_reaches_the_same_flow():
 
 
 def test_stokes_force_is_linear_in_the_inflow_and_navier_stokes_is_not():
-    from fsi.validation_geometry import DfgTag, dfg_2d_mesh
+    from cellmap.fsi.validation_geometry import DfgTag, dfg_2d_mesh
 
     domain = dfg_2d_mesh(0.01, 0.05)
 

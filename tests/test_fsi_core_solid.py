@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from scipy import integrate, optimize
 
-from fsi.fluid import evaluate_at_points
-from fsi.solid import (SolidMaterial, SolidProblem, max_displacement_m, solve_solid, stress_function,
+from cellmap.fsi.fluid import evaluate_at_points
+from cellmap.fsi.solid import (SolidMaterial, SolidProblem, max_displacement_m, solve_solid, stress_function,
                        volume_change)
-from fsi.geometry import gmsh_session
-from fsi.validation_geometry import _to_dolfinx
+from cellmap.fsi.geometry import gmsh_session
+from cellmap.fsi.validation_geometry import _to_dolfinx
 
 INNER_M, OUTER_M = 1.0, 2.0
 INNER, OUTER, X0, Y0 = 1, 2, 3, 4

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SIMULATE = [sys.executable, "-m", "cli", "simulate", "--dim", "2", "--mesh", "coarsest", "--cells", "0,0", "25,0",
-            "--json"]
+SIMULATE = [sys.executable, "-m", "cellmap.cli", "simulate", "--dim", "2", "--mesh", "coarsest", "--cells", "0,0",
+            "25,0", "--json"]
 
 
 def _unfinished(jit_dir: Path) -> list[Path]:
@@ -21,7 +21,7 @@ def _unfinished(jit_dir: Path) -> list[Path]:
 
 
 def _mass_form(cache_dir: Path):
-    import fsi.jit  # noqa: F401  (first)
+    import cellmap.fsi.jit  # noqa: F401  (first)
     import ufl
     from dolfinx import fem, mesh
     from mpi4py import MPI
@@ -33,12 +33,12 @@ def _mass_form(cache_dir: Path):
 
 
 def test_the_jit_cache_is_cellmaps_own_folder(monkeypatch):
-    import fsi.jit  # first: it imports dolfinx_solver
+    import cellmap.fsi.jit  # first: it imports dolfinx_solver
     import dolfinx.jit
 
-    assert dolfinx.jit.get_options()["cache_dir"] == fsi.jit.jit_cache_dir()
-    monkeypatch.setenv(fsi.jit.JIT_DIR_ENV_VAR, "/some/where")
-    assert fsi.jit.jit_cache_dir() == Path("/some/where")
+    assert dolfinx.jit.get_options()["cache_dir"] == cellmap.fsi.jit.jit_cache_dir()
+    monkeypatch.setenv(cellmap.fsi.jit.JIT_DIR_ENV_VAR, "/some/where")
+    assert cellmap.fsi.jit.jit_cache_dir() == Path("/some/where")
 
 
 @pytest.mark.slow

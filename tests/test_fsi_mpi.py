@@ -7,10 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from fsi.parallel import find_mpiexec
+from cellmap.fsi.parallel import find_mpiexec
 
 MPIEXEC = find_mpiexec()
-SCENE = ["-m", "cli", "simulate", "--dim", "2", "--mesh", "coarse", "--cells", "0,0", "25,0",
+SCENE = ["-m", "cellmap.cli", "simulate", "--dim", "2", "--mesh", "coarse", "--cells", "0,0", "25,0",
          "--velocity-at-height-m-s", "0.2", "--height-um", "10", "--json"]
 
 
@@ -32,7 +32,7 @@ def test_two_ranks_reproduce_the_serial_scene():
 
 _ONE_RANK_FAILS = """
 from mpi4py import MPI
-from fsi.parallel import abort_all_ranks, rank_label
+from cellmap.fsi.parallel import abort_all_ranks, rank_label
 if MPI.COMM_WORLD.rank == 1:
     try:
         raise RuntimeError("only rank 1 fails")

@@ -6,9 +6,9 @@ for 10 µm cells) and so is the mesh."""
 
 import pytest
 
-import fsi.jit  # noqa: F401  (first)
-from fsi.problem import Cell, CellShape, Fidelity, FlowBox, Inflow, MeshLevel, Scene
-from fsi.scene import simulate
+import cellmap.fsi.jit  # noqa: F401  (first)
+from cellmap.fsi.problem import Cell, CellShape, Fidelity, FlowBox, Inflow, MeshLevel, Scene
+from cellmap.fsi.scene import simulate
 
 pytestmark = pytest.mark.slow
 

@@ -15,7 +15,8 @@ sys.path.insert(0, str(ROOT / "examples"))
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=ROOT, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "cellmap.cli", *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True)
 
 
 @pytest.fixture(scope="module")

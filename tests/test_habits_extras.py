@@ -38,10 +38,10 @@ def test_image_commands_run_and_import_nothing_of_the_solver(example):
         ["analyze", str(example / "ex.tif"), "--no-simulate", "-o", str(example / "a")],
         ["--help"],
     ]
-    script = (f"from cli import main\ncodes = []\nfor argv in {commands!r}:\n"
+    script = (f"from cellmap.cli import main\ncodes = []\nfor argv in {commands!r}:\n"
               "    try:\n        codes.append(main(argv))\n    except SystemExit as e:\n        codes.append(e.code)\n"
-              "loaded = sorted(m for m, v in sys.modules.items() if v is not None and m.split('.')[0] in "
-              f"{('fsi', *SOLVER_MODULES)!r})\n"
+              "loaded = sorted(m for m, v in sys.modules.items() if v is not None and (m.split('.')[0] in "
+              f"{SOLVER_MODULES!r} or m.split('.')[:2] == ['cellmap', 'fsi']))\n"
               "import json\nprint(json.dumps({'codes': codes, 'loaded': loaded}))")
     done = _without_solver(script)
     assert done.returncode == 0, done.stderr
@@ -60,7 +60,7 @@ def test_image_commands_run_and_import_nothing_of_the_solver(example):
 ])
 def test_commands_that_need_the_solver_say_so_in_one_line(example, tmp_path, argv, what):
     argv = [a.format(tmp=tmp_path, ex=example / "ex.tif") for a in argv]
-    done = _without_solver(f"from cli import main\nsys.exit(main({argv!r}))")
+    done = _without_solver(f"from cellmap.cli import main\nsys.exit(main({argv!r}))")
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 1 and len(lines) == 1, done.stderr
     assert what in lines[0] and "pip install 'cellmap[solver]'" in lines[0]

@@ -66,10 +66,10 @@ def analyzed(tmp_path_factory):
     folder = tmp_path_factory.mktemp("fig")
     subprocess.run([sys.executable, str(ROOT / "examples" / "make_example_image.py"), str(folder / "ex.tif")],
                    check=True, capture_output=True)
-    done = subprocess.run([sys.executable, "-m", "cli", "analyze", str(folder / "ex.tif"), "--no-simulate", "-o",
-                           str(folder / "a")], cwd=ROOT, capture_output=True, text=True)
+    done = subprocess.run([sys.executable, "-m", "cellmap.cli", "analyze", str(folder / "ex.tif"), "--no-simulate",
+                           "-o", str(folder / "a")], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    done = subprocess.run([sys.executable, "-m", "cli", "overlay", str(folder / "a" / "cells.csv"),
+    done = subprocess.run([sys.executable, "-m", "cellmap.cli", "overlay", str(folder / "a" / "cells.csv"),
                            str(folder / "ex.tif"), "--column", "psi", "-o", str(folder / "ov.png")], cwd=ROOT,
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stderr

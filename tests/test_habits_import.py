@@ -24,7 +24,8 @@ def example(tmp_path_factory) -> tuple[Path, Path]:
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=ROOT, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "cellmap.cli", *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True)
 
 
 def test_analyze_takes_imported_labels_and_records_the_file(example, tmp_path):

@@ -25,7 +25,7 @@ def example(tmp_path_factory) -> tuple[Path, Path]:
 def _cli(*args, umask: int | None = None, prelude: str = ""):
     code = ("import os, sys\n" + (prelude + "\n" if prelude else "")
             + ("" if umask is None else f"os.umask({umask})\n")
-            + f"from cli import main\nsys.exit(main({[str(a) for a in args]!r}))")
+            + f"from cellmap.cli import main\nsys.exit(main({[str(a) for a in args]!r}))")
     return subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
 
 

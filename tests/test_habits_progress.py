@@ -12,8 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=ROOT, capture_output=True, text=True,
-                          **kw)
+    return subprocess.run([sys.executable, "-m", "cellmap.cli", *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +53,9 @@ def test_a_closed_pipe_ends_quietly(tmp_path):
     for k in range(1500):  # a cache list of ~180 kB, more than a pipe holds
         cache.put({"kind": "pair-point", "dim": 3, "d_um": 21.0 + k, "alpha_sim_deg": 0.0}, {"psi_mis": 1.0},
                   schema_version="test-1")
-    proc = subprocess.Popen([sys.executable, "-m", "cli", "cache", "list", "--cache-dir", str(tmp_path / "cache")],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "cellmap.cli", "cache", "list", "--cache-dir",
+                             str(tmp_path / "cache")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     first = proc.stdout.readline()  # like `| head -1`: read one line, then go away
     proc.stdout.close()
     err = proc.stderr.read()

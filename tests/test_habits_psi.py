@@ -9,9 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import cli
-from models.pair_map import PairMap
-from models.rules import influence
+from cellmap import cli
+from cellmap.models.pair_map import PairMap
+from cellmap.models.rules import influence
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -73,7 +73,7 @@ def test_links_table_is_the_counted_pairs_and_overlay_draws_it(tmp_path):
                    check=True, capture_output=True)
 
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=ROOT, capture_output=True,
+        return subprocess.run([sys.executable, "-m", "cellmap.cli", *map(str, args)], cwd=ROOT, capture_output=True,
                               text=True)
 
     assert run("segment", tmp_path / "ex.tif", "-o", tmp_path / "cells.csv").returncode == 0

@@ -19,7 +19,7 @@ def _grids():
 
 @pytest.mark.parametrize("dim", [2, 3])
 def test_render_has_triad_scale_bar_and_sane_colour_bars(dim):
-    from fsi.render import render_scene, scene_plotter
+    from cellmap.fsi.render import render_scene, scene_plotter
 
     cell, fluid = _grids()
     plotter = scene_plotter(cell, fluid, dim=dim, window_size=(700, 350))

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 import tifffile
 
-import cli
+from cellmap import cli
 from cellmap.imageio import read_image
 
 PX = 0.65

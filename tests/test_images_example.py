@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-import cli
+from cellmap import cli
 from cellmap.imageio import file_sha256, read_image
 from cellmap.importers import import_labels
 from cellmap.measure import measure_cells

@@ -8,9 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-import cli
-from models.pair_map import PairMap
-from models.rules import influence
+from cellmap import cli
+from cellmap.models.pair_map import PairMap
+from cellmap.models.rules import influence
 
 PSI_COLUMNS = "id,x_um,y_um,psi_product,psi_nearest,psi_critical,n_relevant,relevant_ids,state,psi_model"
 
@@ -106,7 +106,7 @@ def test_psi_unreadable_files_and_unknown_rule(files, capsys):
 def test_psi_subprocess_exit_code_and_single_line(files):
     tmp, cells, pmap = files
     cells.write_text("x_um\n1\n")
-    proc = subprocess.run([sys.executable, "-m", "cli", "psi", str(cells), "--pair-map", str(pmap), "-o",
+    proc = subprocess.run([sys.executable, "-m", "cellmap.cli", "psi", str(cells), "--pair-map", str(pmap), "-o",
                            str(tmp / "o.csv")], capture_output=True, text=True)
     assert proc.returncode == 1
     assert proc.stderr.strip().count("\n") == 0 and "lacks column(s) y_um" in proc.stderr

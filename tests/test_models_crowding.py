@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from models.crowding import contact_ratio_of, crowded_footprints
-from models.errors import LayoutError, ModelError
-from models.pair_map import PairMap, synthetic_pair_map
-from models.rules import influence
+from cellmap.models.crowding import contact_ratio_of, crowded_footprints
+from cellmap.models.errors import LayoutError, ModelError
+from cellmap.models.pair_map import PairMap, synthetic_pair_map
+from cellmap.models.rules import influence
 
 
 def _map(r_um=10.0):

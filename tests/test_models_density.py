@@ -6,11 +6,11 @@ import math
 import numpy as np
 import pytest
 
-from models.critical import critical_area, critical_distance_um
-from models.density import arbitrary_cell, cells_per_side, density_table, diagonal_pairs, grid_density
-from models.errors import CoverageError, ModelError
-from models.pair_map import PairMap
-from models.rules import influence
+from cellmap.models.critical import critical_area, critical_distance_um
+from cellmap.models.density import arbitrary_cell, cells_per_side, density_table, diagonal_pairs, grid_density
+from cellmap.models.errors import CoverageError, ModelError
+from cellmap.models.pair_map import PairMap
+from cellmap.models.rules import influence
 
 
 def full_map(d_max=60.0) -> PairMap:

@@ -1,13 +1,13 @@
-"""A family of pair maps over the cell Reynolds number (models.family) and its use by the rules."""
+"""A family of pair maps over the cell Reynolds number (cellmap.models.family) and its use by the rules."""
 
 import numpy as np
 import pytest
 
-from models.errors import CoverageError, ModelError
-from models.family import family_from, leave_one_out_errors, reynolds_shear
-from models.layer import layer_psi
-from models.pair_map import PairMap, synthetic_pair_map
-from models.rules import influence
+from cellmap.models.errors import CoverageError, ModelError
+from cellmap.models.family import family_from, leave_one_out_errors, reynolds_shear
+from cellmap.models.layer import layer_psi
+from cellmap.models.pair_map import PairMap, synthetic_pair_map
+from cellmap.models.rules import influence
 
 
 def _family():
@@ -76,7 +76,7 @@ def test_reynolds_shear_is_quadratic_in_size_and_linear_in_stress():
 
 
 def test_a_family_can_interpolate_in_log1p_of_re():
-    from models.family import PairMapFamily
+    from cellmap.models.family import PairMapFamily
 
     lo = PairMap.from_ante_post([20, 60], [0.80, 1.0], [0.80, 1.0], psi_reaches_one=True, produced_by="lo")
     hi = PairMap.from_ante_post([20, 60], [0.92, 1.0], [0.60, 1.0], psi_reaches_one=True, produced_by="hi")

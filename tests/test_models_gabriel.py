@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from models.errors import LayoutError
-from models.pair_map import synthetic_pair_map
-from models.rules import _KNN_FROM, _gabriel_knn, _knn_lists, _sectors_covered, first_shell_edges, influence
+from cellmap.models.errors import LayoutError
+from cellmap.models.pair_map import synthetic_pair_map
+from cellmap.models.rules import _KNN_FROM, _gabriel_knn, _knn_lists, _sectors_covered, first_shell_edges, influence
 
 
 def _grid(side, spacing=20.0):

@@ -1,18 +1,18 @@
-"""Every cell answered (models.layer): which model answers each cell, and why a cell has none."""
+"""Every cell answered (cellmap.models.layer): which model answers each cell, and why a cell has none."""
 
 import numpy as np
 import pytest
 
-from models.errors import ModelError
-from models.layer import density_psi, layer_psi
-from models.pair_map import synthetic_pair_map
+from cellmap.models.errors import ModelError
+from cellmap.models.layer import density_psi, layer_psi
+from cellmap.models.pair_map import synthetic_pair_map
 
 M = synthetic_pair_map(d_min_um=21.0, d_max_um=80.0)  # full circle, 10 µm footprints, contact ratio 2.1
 FIELD = (0.0, 0.0, 400.0, 200.0)
 
 
 def test_sparse_cells_of_the_maps_size_are_answered_by_the_pair_rules_as_before():
-    from models.rules import influence
+    from cellmap.models.rules import influence
 
     pts = np.array([[50, 100], [80, 100], [110, 130], [300, 60]], float)
     r = layer_psi(pts, 10.0, M, bounds_um=FIELD)

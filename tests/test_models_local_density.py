@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from models.density import arbitrary_cell, grid_cell_at_spacing, local_density
-from models.errors import CoverageError, ModelError
-from models.pair_map import synthetic_pair_map
+from cellmap.models.density import arbitrary_cell, grid_cell_at_spacing, local_density
+from cellmap.models.errors import CoverageError, ModelError
+from cellmap.models.pair_map import synthetic_pair_map
 
 
 def _grid(k, spacing, angle_deg=0.0, origin=(0.0, 0.0)):
@@ -72,7 +72,7 @@ def test_the_grid_model_is_continuous_in_spacing_and_shields_more_when_denser():
 
 
 def test_the_vectorised_grid_model_equals_the_one_cell_version():
-    from models.density import grid_psi_at_spacings
+    from cellmap.models.density import grid_psi_at_spacings
 
     m = synthetic_pair_map(d_min_um=10.0, d_max_um=60.0)
     spacings = np.concatenate([np.linspace(10.0, 70.0, 121), [61.0, 90.0]])
@@ -83,7 +83,7 @@ def test_the_vectorised_grid_model_equals_the_one_cell_version():
 
 
 def test_the_nearest_neighbour_density_of_a_grid_is_its_density_and_flags_the_edge():
-    from models.density import nearest_neighbour_density
+    from cellmap.models.density import nearest_neighbour_density
 
     pts = _grid(20, 15.0, origin=(7.5, 7.5))
     est = nearest_neighbour_density(pts, (0.0, 0.0, 300.0, 300.0))

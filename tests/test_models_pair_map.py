@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.interpolate import PchipInterpolator
 
-from models.errors import CoverageError, ModelError, PairMapFormatError
-from models.pair_map import PairMap, _IntervalLocator, fold_alpha_deg
+from cellmap.models.errors import CoverageError, ModelError, PairMapFormatError
+from cellmap.models.pair_map import PairMap, _IntervalLocator, fold_alpha_deg
 
 D = np.array([15.0, 20.0, 30.0, 45.0, 70.0, 100.0])
 A = np.array([0.0, 45.0, 90.0, 135.0, 180.0])
@@ -229,7 +229,7 @@ def test_the_pchip_slopes_are_scipys():
     on steps, plateaus, sign changes, uneven nodes and two-node lines."""
     from scipy.interpolate import PchipInterpolator
 
-    from models.pair_map import pchip_slopes
+    from cellmap.models.pair_map import pchip_slopes
 
     rng = np.random.default_rng(7)
     for n in (2, 3, 5, 17):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial import Delaunay
 
-from models.errors import LayoutError, ModelError
-from models.pair_map import PairMap
-from models.rules import _gabriel_knn, first_shell_edges, influence
+from cellmap.models.errors import LayoutError, ModelError
+from cellmap.models.pair_map import PairMap
+from cellmap.models.rules import _gabriel_knn, first_shell_edges, influence
 
 ROW_D = np.array([12.0, 18.0, 25.0, 40.0, 60.0, 90.0])
 ANTE = np.array([0.88, 0.92, 0.95, 0.985, 0.997, 1.0])
@@ -318,7 +318,7 @@ def test_the_critical_reach_of_a_family_skips_no_pair_inside_any_members_area():
     evaluated; the result equals the full pass."""
     from importlib.resources import files
 
-    from models.family import PairMapFamily
+    from cellmap.models.family import PairMapFamily
 
     fine = PairMap.load(files("cellmap.data") / "pair_map_3d_hemisphere_default.csv")
     stokes = PairMap.load(files("cellmap.data") / "family" / "pair_map_3d_hemisphere_re0.csv")

@@ -23,7 +23,7 @@ def example_image(tmp_path_factory) -> Path:
 
 
 def _run(args, **kw):
-    return subprocess.run([sys.executable, "-m", "cli", *args], cwd=ROOT, capture_output=True, text=True, **kw)
+    return subprocess.run([sys.executable, "-m", "cellmap.cli", *args], cwd=ROOT, capture_output=True, text=True, **kw)
 
 
 def test_an_embedded_full_circle_map_with_its_record_ships():
@@ -77,7 +77,7 @@ def test_analyze_writes_table_overlays_and_run_record(example_image, tmp_path):
 
 
 def test_the_warm_path_never_imports_dolfinx(example_image, tmp_path):
-    code = ("import sys; from cli import main; "
+    code = ("import sys; from cellmap.cli import main; "
             f"rc = main(['analyze', {str(example_image)!r}, '--no-simulate', '-o', {str(tmp_path / 'o')!r}]); "
             "assert rc == 0, rc; bad = [m for m in ('dolfinx', 'gmsh', 'petsc4py') if m in sys.modules]; "
             "assert not bad, bad; print('clean')")
@@ -143,10 +143,10 @@ def test_analyze_a_bbbc039_image(shared_data, tmp_path):
 
 def test_a_cold_scene_says_what_it_must_compute_and_how_long_before_it_starts(example_image, tmp_path):
     # 0.5 m/s at 10 µm: Re 7.7 at 10 µm, beyond the embedded family (0-3.08)
-    proc = subprocess.Popen([sys.executable, "-m", "cli", "analyze", str(example_image), "--velocity-at-height-m-s",
-                             "0.5", "--cache-dir", str(tmp_path / "cache"), "--workers", "1", "-o",
-                             str(tmp_path / "o")], cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                            text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "cellmap.cli", "analyze", str(example_image),
+                             "--velocity-at-height-m-s", "0.5", "--cache-dir", str(tmp_path / "cache"), "--workers",
+                             "1", "-o", str(tmp_path / "o")], cwd=ROOT, stderr=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, text=True)
     try:
         line = ""
         for line in proc.stderr:
@@ -177,7 +177,7 @@ def test_settings_check_the_rule_and_name_the_parameter():
 
 def test_pair_data_request_is_the_scene_as_a_3d_calibration_spec():
     from cellmap.pipeline import AnalysisSettings, pair_data_request
-    from core.scene import Inflow
+    from cellmap.core.scene import Inflow
 
     spec = pair_data_request(AnalysisSettings(shape="high-ellipsoid", young_pa=2e3, inflow=Inflow("mean", 0.05)))
     assert (spec.dim, spec.shape, spec.young_pa, spec.velocity_mean_m_s()) == (3, "high ellipsoid", 2e3, 0.05)
@@ -202,7 +202,7 @@ def test_pair_data_source_says_where_the_map_came_from(tmp_path):
 
 def test_find_pair_data_takes_the_embedded_map_made_for_the_scene_or_the_nearest():
     from cellmap.pipeline import AnalysisSettings, find_pair_data, pair_data_request
-    from core.scene import Inflow
+    from cellmap.core.scene import Inflow
 
     exact = find_pair_data(pair_data_request(AnalysisSettings()), AnalysisSettings(), say=print)
     assert exact.source.kind == "embedded" and exact.mismatch == {} and exact.computed_points == 0
@@ -233,7 +233,7 @@ def test_footprints_say_where_they_came_from_and_warn_for_nuclei():
 
 def test_compute_psi_answers_crowded_cells_and_leaves_overlaps_without_psi():
     from cellmap.pipeline import PairData, PairDataSource, compute_psi
-    from models import synthetic_pair_map
+    from cellmap.models import synthetic_pair_map
 
     pmap = synthetic_pair_map(d_min_um=21.0, d_max_um=80.0)
     record = {"flow": {"wall_shear_stress_pa": 14.8}, "isolated": {"mises_mean_pa": 100.0}}

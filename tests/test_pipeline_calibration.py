@@ -14,9 +14,9 @@ import pytest
 from cellmap.cache import ResultCache
 from cellmap.calibration import (PHYSICS_SCHEMA_VERSION, CalibrationError, CalibrationSpec, calibrate,
                                  load_invariance, solve_point, wetted_measure_um)
-from core.scene import Inflow
-from fsi.parallel import find_mpiexec
-from models.pair_map import PairMap
+from cellmap.core.scene import Inflow
+from cellmap.fsi.parallel import find_mpiexec
+from cellmap.models.pair_map import PairMap
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "cellmap" / "data"
@@ -59,12 +59,12 @@ def test_cache_key_drops_only_what_psi_does_not_depend_on():
 def test_cache_key_changes_with_a_default_of_the_scene_types(monkeypatch, scene_type, changed):
     import dataclasses
 
-    import core.scene
+    import cellmap.core.scene
     from cellmap.cache import cache_key
 
     spec = _spec()
     before = cache_key(spec.point_parameters(25.0, 0.0), schema_version=PHYSICS_SCHEMA_VERSION)
-    cls = getattr(core.scene, scene_type)
+    cls = getattr(cellmap.core.scene, scene_type)
     defaults = {f.name: f.default for f in dataclasses.fields(cls)} | changed  # the class default, edited
     monkeypatch.setattr(cls.__init__, "__defaults__", tuple(defaults.values()))
     assert dataclasses.asdict(spec.scene(25.0, 0.0)) != {}  # the scene is still valid
@@ -120,14 +120,14 @@ def test_a_spec_reads_back_from_the_old_flat_record_layout_and_the_new_one():
     assert spec == CalibrationSpec(dim=3) and spec.inflow == Inflow("at-height", 0.2, 10.0)
     assert CalibrationSpec.from_dict(spec.to_dict()) == spec
     assert spec.to_dict()["inflow"] == {"given": "at-height", "value": 0.2, "height_um": 10.0}
-    with pytest.raises(CalibrationError, match="inflow must be a core.scene.Inflow"):
+    with pytest.raises(CalibrationError, match="inflow must be a cellmap.core.scene.Inflow"):
         CalibrationSpec(dim=2, inflow="0.2 m/s")
     with pytest.raises(ValueError, match="unknown key"):
         CalibrationSpec.from_dict(old | {"inflow_velocity": 1.0})
 
 
 def test_wetted_measure_of_the_hemisphere_is_exact():
-    from fsi.problem import shape_preset
+    from cellmap.fsi.problem import shape_preset
 
     hemi = shape_preset("hemisphere")
     assert wetted_measure_um(hemi, 3) == pytest.approx(2 * np.pi * 100.0, rel=1e-6)
@@ -144,8 +144,8 @@ def test_bad_requests_are_one_clear_error(tmp_path):
 @pytest.mark.slow
 def test_stokes_linear_psi_is_independent_of_load_and_stiffness():
     """The physics behind normalising velocity and E out of the key (SPEC §7)."""
-    from fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene
-    from fsi.scene import simulate
+    from cellmap.fsi.problem import Cell, Fidelity, Inflow, Material, MeshLevel, Scene
+    from cellmap.fsi.scene import simulate
 
     def psi(velocity, young):
         scene = Scene(cells=(Cell(0, 0), Cell(25, 0)), dim=2, inflow=Inflow("mean", velocity),
@@ -163,7 +163,7 @@ def _entries(root: Path) -> dict[str, str]:
 
 
 def _calibrate_cmd(cache: Path, out: Path, distances: str) -> list[str]:
-    return [sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--mesh", "coarsest", "--fidelity",
+    return [sys.executable, "-m", "cellmap.cli", "calibrate", "--dim", "2", "--mesh", "coarsest", "--fidelity",
             "ns/linear/one-way", "--velocity-mean-m-s", "0.05", "--distances-um", distances, "--workers", "1",
             "--cache-dir", str(cache), "--no-progress", "--json", "-o", str(out)]
 
@@ -253,12 +253,12 @@ def test_the_embedded_2d_map_is_reproduced_by_the_solver():
 
 
 def test_calibrate_command_rejects_bad_output_before_any_work(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--cache-dir", str(tmp_path),
+    done = subprocess.run([sys.executable, "-m", "cellmap.cli", "calibrate", "--dim", "2", "--cache-dir", str(tmp_path),
                            "-o", str(tmp_path / "map.txt")], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 1
     assert done.stderr.strip().splitlines()[-1] == "cellmap calibrate: error: the pair map is written as MAP.csv, got map.txt"
     assert not list(tmp_path.iterdir())
-    done = subprocess.run([sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--height-um", "5",
+    done = subprocess.run([sys.executable, "-m", "cellmap.cli", "calibrate", "--dim", "2", "--height-um", "5",
                            "--cache-dir", str(tmp_path), "-o", str(tmp_path / "m.csv")], cwd=ROOT, capture_output=True,
                           text=True)
     assert done.returncode == 1 and "--height-um goes with --velocity-at-height-m-s" in done.stderr

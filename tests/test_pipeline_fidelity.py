@@ -3,7 +3,7 @@
 import pytest
 
 from cellmap.calibration import CalibrationSpec
-from core.scene import Inflow
+from cellmap.core.scene import Inflow
 from cellmap.fidelity import TOP_RUNG, choose_rung, read_error_table
 
 

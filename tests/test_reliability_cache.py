@@ -177,7 +177,7 @@ def test_an_unwritable_entry_says_cache(tmp_path, monkeypatch):
 def test_a_calibration_recomputes_a_corrupt_and_a_mis_keyed_point_and_gives_the_same_map(tmp_path):
     """The solver on the 2D coarsest mesh: damaged entries are recomputed, never used."""
     from cellmap.calibration import CalibrationSpec, calibrate
-    from core.scene import Inflow
+    from cellmap.core.scene import Inflow
 
     spec = CalibrationSpec(dim=2, inflow=Inflow("mean", 0.05), fidelity="navier-stokes/linear/one-way",
                            mesh="coarsest")

@@ -25,8 +25,8 @@ import pytest
 
 from cellmap.cache import ResultCache, cache_key
 from cellmap.calibration import CalibrationSpec, calibrate
-from core.scene import Inflow
-from models.pair_map import PairMap
+from cellmap.core.scene import Inflow
+from cellmap.models.pair_map import PairMap
 
 ROOT = Path(__file__).resolve().parents[1]
 DISTANCES = "21,24,28,34,42"
@@ -40,7 +40,7 @@ def _spec() -> CalibrationSpec:
 
 
 def _command(cache: Path, out: Path, distances: str = DISTANCES, workers: int = 2) -> list[str]:
-    return [sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--mesh", "coarsest", "--fidelity",
+    return [sys.executable, "-m", "cellmap.cli", "calibrate", "--dim", "2", "--mesh", "coarsest", "--fidelity",
             "ns/linear/one-way", "--velocity-mean-m-s", "0.05", "--distances-um", distances, "--workers",
             str(workers), "--cache-dir", str(cache), "--no-progress", "--json", "-o", str(out)]
 
@@ -145,10 +145,10 @@ def test_concurrent_calibrations_over_overlapping_points_lose_and_corrupt_nothin
 def test_solver_failures_inside_a_sweep_are_recorded_and_the_sweep_goes_on(tmp_path, monkeypatch):
     """Fault injection at the solver's boundary: the real solver everywhere except at two distances, where
     it raises the solver's own named errors (a divergence with its PETSc reason, a meshing failure)."""
-    import fsi.scene
-    from fsi.errors import MeshError, SolverDivergedError
+    import cellmap.fsi.scene
+    from cellmap.fsi.errors import MeshError, SolverDivergedError
 
-    real = fsi.scene.simulate
+    real = cellmap.fsi.scene.simulate
 
     def faulty(scene, **kw):
         d = max(abs(c.x_um - scene.cells[0].x_um) for c in scene.cells)
@@ -158,7 +158,7 @@ def test_solver_failures_inside_a_sweep_are_recorded_and_the_sweep_goes_on(tmp_p
             raise MeshError("gmsh could not mesh the gap between the cells")
         return real(scene, **kw)
 
-    monkeypatch.setattr(fsi.scene, "simulate", faulty)
+    monkeypatch.setattr(cellmap.fsi.scene, "simulate", faulty)
     lines = []
     cache = ResultCache(tmp_path / "cache")
     result = calibrate(_spec(), distances_um=[21.0, 24.0, 28.0, 34.0, 42.0], workers=1, cache=cache,
@@ -173,7 +173,7 @@ def test_solver_failures_inside_a_sweep_are_recorded_and_the_sweep_goes_on(tmp_p
     result.save(tmp_path / "m.csv")
     assert "NO DATA at d = 28 um" in PairMap.load(tmp_path / "m.csv").notes
     assert _assert_cache_intact(tmp_path / "cache") == 4  # failures are not cached
-    monkeypatch.setattr(fsi.scene, "simulate", real)
+    monkeypatch.setattr(cellmap.fsi.scene, "simulate", real)
     again = calibrate(_spec(), distances_um=[21.0, 24.0, 28.0, 34.0, 42.0], workers=1, cache=cache, progress=False)
     assert again.record["computed"] == 2 and again.record["failed_points"] == []
     assert again.pair_map.d_um.tolist() == [21.0, 24.0, 28.0, 34.0, 42.0]
@@ -181,14 +181,14 @@ def test_solver_failures_inside_a_sweep_are_recorded_and_the_sweep_goes_on(tmp_p
 
 @pytest.mark.slow
 def test_a_failed_isolated_reference_is_one_clear_error(tmp_path, monkeypatch):
-    import fsi.scene
-    from fsi.errors import SolverDivergedError
+    import cellmap.fsi.scene
+    from cellmap.fsi.errors import SolverDivergedError
     from cellmap.calibration import CalibrationError
 
     def diverge(scene, **kw):
         raise SolverDivergedError("Newton did not converge", reason=-3, iteration=50)
 
-    monkeypatch.setattr(fsi.scene, "simulate", diverge)
+    monkeypatch.setattr(cellmap.fsi.scene, "simulate", diverge)
     with pytest.raises(CalibrationError, match="isolated-cell reference run failed.*reason -3"):
         calibrate(_spec(), distances_um=[21.0, 30.0], workers=1, cache=ResultCache(tmp_path), progress=False)
 
@@ -196,7 +196,7 @@ def test_a_failed_isolated_reference_is_one_clear_error(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_a_real_divergence_of_the_reference_run_ends_the_calibration_cleanly(tmp_path):
     """No injection: a 1 Pa Neo-Hookean cell in two-way coupling really diverges (2D coarsest, ~10 s)."""
-    done = subprocess.run([sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--mesh", "coarsest",
+    done = subprocess.run([sys.executable, "-m", "cellmap.cli", "calibrate", "--dim", "2", "--mesh", "coarsest",
                            "--fidelity", "ns/nh/two-way", "--young-pa", "1", "--distances-um", "21,30",
                            "--workers", "1", "--no-progress", "--cache-dir", str(tmp_path / "cache"),
                            "-o", str(tmp_path / "m.csv")], cwd=ROOT, capture_output=True, text=True, timeout=300)
@@ -235,7 +235,7 @@ def test_an_interrupt_wrapped_by_a_c_callback_still_reads_as_an_interrupt(tmp_pa
                                                                           line):
     """petsc4py turns a Python exception raised inside a solver callback into its "error code 101": the
     signal must still end the command as an interrupt, not as an error (seen once under load)."""
-    import cli
+    from cellmap import cli
     from cellmap.cache import ResultCache as Cache
 
     def entries_interrupted_inside_c(self):
@@ -257,7 +257,7 @@ def test_an_interrupt_wrapped_by_a_c_callback_still_reads_as_an_interrupt(tmp_pa
 def test_an_interrupt_that_lands_in_a_finalizer_is_not_lost(tmp_path, capsys, monkeypatch, sig, code, line):
     """Python drops an exception raised inside __del__ (PETSc objects collected mid-solve): the signal is kept
     and raised again once the finalizer has returned, so the command still ends as interrupted, at once."""
-    import cli
+    from cellmap import cli
     from cellmap.cache import ResultCache as Cache
 
     class Finalized:

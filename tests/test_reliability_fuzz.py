@@ -151,7 +151,7 @@ def tables(draw) -> bytes:
 @FUZZ
 @given(data=tables())
 def test_fuzz_cell_table_of_psi(data):
-    import cli
+    from cellmap import cli
 
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "cells.csv"
@@ -217,7 +217,7 @@ def sidecars(draw) -> bytes:
 @FUZZ
 @given(csv=mutated([MAP_CSV]), meta=sidecars())
 def test_fuzz_pair_map_reader(csv, meta):
-    from models.pair_map import PairMap
+    from cellmap.models.pair_map import PairMap
 
     with tempfile.TemporaryDirectory() as folder:
         Path(folder, "m.csv").write_bytes(csv)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import tifffile
 
-import cli
-from models.pair_map import PairMap
+from cellmap import cli
+from cellmap.models.pair_map import PairMap
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path("/work/shared/data") if Path("/work/shared/data").is_dir() else ROOT.parent / "shared" / "data"

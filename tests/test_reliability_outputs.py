@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-import cli
-from core.atomicio import write_text_atomic
+from cellmap import cli
+from cellmap.core.atomicio import write_text_atomic
 from cellmap.cache import ResultCache
 from cellmap.outdir import OutputFolderError, check_output_folder, remove_stale_temporaries
 from cellmap.pipeline import OUTPUT_FILES
@@ -78,7 +78,7 @@ def test_a_killed_analyze_leaves_a_temporary_that_the_next_run_removes(tmp_path)
     import time
 
     image = nuclei_image(tmp_path / "n.tif", size=512)
-    cmd = [sys.executable, "-m", "cli", "analyze", str(image), "--no-simulate", "-o", str(tmp_path / "out")]
+    cmd = [sys.executable, "-m", "cellmap.cli", "analyze", str(image), "--no-simulate", "-o", str(tmp_path / "out")]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
@@ -174,9 +174,9 @@ def test_render_without_a_display_prints_no_vtk_line(tmp_path):
     """Off-screen rendering where there is no X server: the PNG, and nothing from VTK on stderr."""
     env = dict(os.environ)
     env.pop("DISPLAY", None)
-    done = subprocess.run([sys.executable, "-m", "cli", "simulate", "--dim", "2", "--mesh", "coarsest", "--cells",
-                           "0,0", "25,0", "--render", str(tmp_path / "r.png")], cwd=ROOT, capture_output=True,
-                          text=True, env=env, timeout=300)
+    done = subprocess.run([sys.executable, "-m", "cellmap.cli", "simulate", "--dim", "2", "--mesh", "coarsest",
+                           "--cells", "0,0", "25,0", "--render", str(tmp_path / "r.png")], cwd=ROOT,
+                          capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr
     assert (tmp_path / "r.png").stat().st_size > 1000
     assert "X server" not in done.stderr and "vtk" not in done.stderr.lower()

@@ -60,7 +60,7 @@ def test_baseline_segments_separated_nuclei():
 
 
 def test_missing_data_is_a_clear_error_and_writes_nothing(tmp_path, capsys):
-    from cli import main
+    from cellmap.cli import main
 
     with pytest.raises(FileNotFoundError, match="no BBBC039 or Usiigaci images"):
         load_datasets(tmp_path)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import tifffile
 
-import cli
+from cellmap import cli
 from cellmap.metrics import evaluate, read_ground_truth
 from cellmap.segmentation import segment
 from cellmap.segmentation_cnn import CnnModel, labels_from_maps, normalised_distance, run_network

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import tifffile
 
-import cli
+from cellmap import cli
 from cellmap.metrics import evaluate, read_ground_truth
 from cellmap.segmentation import choose_method, segment
 from cellmap.segmentation_learned import (FOREST_MODEL_PATH, ModelError, load_model, pixel_classes,

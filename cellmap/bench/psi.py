@@ -2,7 +2,7 @@
 
 Layouts of 1e3 … 1e6 cells at confluent-like density (SPEC §5: 2500 cells/mm², a square grid of 20 µm
 spacing with each cell jittered uniformly by up to ±25 % of the spacing), evaluated with the synthetic
-full-circle pair map of :func:`models.pair_map.synthetic_pair_map` (reach 60 µm, so about 28 partners per
+full-circle pair map of :func:`cellmap.models.pair_map.synthetic_pair_map` (reach 60 µm, so about 28 partners per
 cell for the product rule). Each (size, rule) runs in its own subprocess so that its peak resident memory
 (``ru_maxrss``) is its own; the wall time is the median of the repeats. Writes ``psi_bench.csv``,
 ``psi_bench.png`` (time against n, log-log, with an n log n guide) and ``psi_bench.json`` (machine and
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.progress import Progress, report
+from cellmap.core.progress import Progress, report
 
 RULES = ("product", "nearest", "critical", "all")
 """Benchmarked runs: each rule alone (``nearest`` without the critical-area state, which it does not need;
@@ -56,8 +56,8 @@ def confluent_layout(n_cells: int, *, density_per_mm2: float = DENSITY_PER_MM2,
 
 def _child(n_cells: int, rule: str, repeats: int) -> dict:
     """One (size, rule) measurement; runs inside its own process."""
-    from models.pair_map import synthetic_pair_map
-    from models.rules import influence
+    from cellmap.models.pair_map import synthetic_pair_map
+    from cellmap.models.rules import influence
 
     pair_map = synthetic_pair_map()
     positions = confluent_layout(n_cells)
@@ -127,9 +127,9 @@ def run_benchmark(*, out_dir: str | os.PathLike = "bench-out/psi", max_cells: in
                   repeats: int = 3, progress: Progress | None = None) -> list[str]:
     """Measure every rule at every size up to ``max_cells``; write CSV, PNG and JSON; return summary lines.
 
-    ``progress`` (:class:`core.progress.Progress`) is told of every finished run (one size and rule).
+    ``progress`` (:class:`cellmap.core.progress.Progress`) is told of every finished run (one size and rule).
     """
-    from core.atomicio import atomic_path, write_text_atomic
+    from cellmap.core.atomicio import atomic_path, write_text_atomic
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -173,7 +173,7 @@ def run_benchmark(*, out_dir: str | os.PathLike = "bench-out/psi", max_cells: in
     with atomic_path(out / "psi_bench.png") as tmp:
         fig.savefig(tmp, dpi=110)
     meta = {"density_per_mm2": DENSITY_PER_MM2, "jitter_fraction": JITTER_FRACTION, "repeats": repeats,
-            "pair_map": "models.pair_map.synthetic_pair_map() (reach 60 µm, 7 angle nodes, 11 distance nodes)",
+            "pair_map": "cellmap.models.pair_map.synthetic_pair_map() (reach 60 µm, 7 angle nodes, 11 distance nodes)",
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
             "goals": {"seconds_at_1e6": GOAL_SECONDS, "memory_mb": GOAL_MEMORY_MB}, "fits": fits}
     write_text_atomic(out / "psi_bench.json", json.dumps(meta, indent=2) + "\n")

@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from core.atomicio import atomic_path, write_bytes_atomic, write_text_atomic
+from cellmap.core.atomicio import atomic_path, write_bytes_atomic, write_text_atomic
 from cellmap.metrics import evaluate, read_ground_truth
 from cellmap.segmentation import NUCLEI_DEFAULTS, PHASE_DEFAULTS, segment_nuclei, segment_phase
 from cellmap.segmentation_synthetic import (add_blur, add_noise, add_uneven_illumination, nuclei_scene,

@@ -39,7 +39,7 @@ def warm_runs(image: Path, repeats: int) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(repeats):
             cpu0, t0 = _cpu_of_children(), time.perf_counter()
-            subprocess.run([sys.executable, "-m", "cli", "analyze", str(image), "--no-simulate", "-o",
+            subprocess.run([sys.executable, "-m", "cellmap.cli", "analyze", str(image), "--no-simulate", "-o",
                             f"{tmp}/out"], cwd=ROOT, check=True, capture_output=True)
             rows.append({"case": "warm", "image": image.name, "repeat": i, "wall_s": time.perf_counter() - t0,
                          "cpu_s": _cpu_of_children() - cpu0, "load_1min": os.getloadavg()[0]})
@@ -49,7 +49,7 @@ def warm_runs(image: Path, repeats: int) -> list[dict]:
 def cold_run(image: Path) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "cli", "analyze", str(image), "--velocity-at-height-m-s",
+        proc = subprocess.Popen([sys.executable, "-m", "cellmap.cli", "analyze", str(image), "--velocity-at-height-m-s",
                                  "0.5", "--height-um", "10", "--cache-dir", f"{tmp}/cache", "--workers", "1",
                                  "-o", f"{tmp}/out"], cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                 text=True)
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from core.atomicio import write_bytes_atomic, write_text_atomic
+    from cellmap.core.atomicio import write_bytes_atomic, write_text_atomic
 
     image = IMAGES / args.image
     rows = warm_runs(image, args.repeats)

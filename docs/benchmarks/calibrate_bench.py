@@ -24,7 +24,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.atomicio import write_text_atomic  # noqa: E402
+from cellmap.core.atomicio import write_text_atomic  # noqa: E402
 from cellmap.cache import ResultCache  # noqa: E402
 from cellmap.calibration import RUNG_ORDER, physics_schema_version  # noqa: E402
 
@@ -89,7 +89,7 @@ def main() -> int:
 
     buf = BytesIO()
     fig.savefig(buf, format="png", dpi=150)
-    from core.atomicio import write_bytes_atomic
+    from cellmap.core.atomicio import write_bytes_atomic
 
     write_bytes_atomic(HERE / "calibrate_point_times.png", buf.getvalue())
     speed_accuracy_chart(plt)
@@ -101,7 +101,7 @@ def speed_accuracy_chart(plt) -> None:
     """Error against the top rung vs time per point, per rung and load (cellmap/data/fidelity_errors.csv)."""
     from io import BytesIO
 
-    from core.atomicio import write_bytes_atomic
+    from cellmap.core.atomicio import write_bytes_atomic
     from cellmap.fidelity import read_error_table
 
     rows = read_error_table()

@@ -42,7 +42,7 @@ def main() -> None:
     import pandas as pd
 
     from cellmap.pipeline import AnalysisSettings, analyze
-    from core.scene import Inflow
+    from cellmap.core.scene import Inflow
 
     if not DATA.exists():
         raise SystemExit(f"the shared images are not at {DATA}")

@@ -3,7 +3,7 @@
 Reads the ``cellmap simulate --json`` results of crowded layouts (``row4_s<spacing>.json``: an aligned row of
 four cells at one spacing, flow along the row, each cell a hemisphere scaled to the crowded model's footprint
 r = min(10 µm, spacing / 2.1)) and evaluates, on the same layout, what ``cellmap analyze`` would answer: the
-crowded model through :func:`models.layer.layer_psi` with the embedded family read at each pair's Re, for the
+crowded model through :func:`cellmap.models.layer.layer_psi` with the embedded family read at each pair's Re, for the
 critical, nearest and product rules and the density model. Writes ``dense_bench.csv`` (every cell of every
 layout: the direct ψ_Mis and each rule's, and the error) and ``dense_bench.png`` (error against spacing) here.
 
@@ -25,9 +25,9 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cellmap.pipeline import embedded_family, embedded_maps, scene_reynolds  # noqa: E402
-from core.atomicio import write_rows_csv_atomic  # noqa: E402
-from core.scene import DEFAULT_INFLOW, FlowBox, Fluid  # noqa: E402
-from models.layer import layer_psi  # noqa: E402
+from cellmap.core.atomicio import write_rows_csv_atomic  # noqa: E402
+from cellmap.core.scene import DEFAULT_INFLOW, FlowBox, Fluid  # noqa: E402
+from cellmap.models.layer import layer_psi  # noqa: E402
 
 RULES = ("critical", "nearest", "product", "density")
 

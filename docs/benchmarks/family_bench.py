@@ -23,9 +23,9 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.scene import Fluid  # noqa: E402
-from models.family import family_from, leave_one_out_errors, reynolds_shear  # noqa: E402
-from models.pair_map import PairMap  # noqa: E402
+from cellmap.core.scene import Fluid  # noqa: E402
+from cellmap.models.family import family_from, leave_one_out_errors, reynolds_shear  # noqa: E402
+from cellmap.models.pair_map import PairMap  # noqa: E402
 
 
 def load_family(folder: Path):

@@ -1,7 +1,7 @@
 """Is the multi-fidelity correction of a family member right? A 2D test against direct default-mesh maps.
 
 The embedded 3D family makes its members at other Re from coarse-mesh maps, corrected by the default-mesh
-map at the anchor's Re (:func:`models.family.corrected_member`). In 2D every member can also be calibrated on
+map at the anchor's Re (:func:`cellmap.models.family.corrected_member`). In 2D every member can also be calibrated on
 the default mesh directly (a 2D point takes seconds), so the correction can be checked: for each Re, the
 largest |Δψ| over the distance nodes (α = 0° and 180°) of
 
@@ -27,9 +27,9 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.atomicio import write_rows_csv_atomic  # noqa: E402
-from models.family import PairMapFamily, corrected_member  # noqa: E402
-from models.pair_map import PairMap  # noqa: E402
+from cellmap.core.atomicio import write_rows_csv_atomic  # noqa: E402
+from cellmap.models.family import PairMapFamily, corrected_member  # noqa: E402
+from cellmap.models.pair_map import PairMap  # noqa: E402
 
 MEMBERS = {0.0: "stokes", 1.0: "re1", 2.0: "re2", 3.08: "re3.08"}
 ANCHOR_RE = 3.08

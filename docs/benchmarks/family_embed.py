@@ -1,8 +1,9 @@
 """Make the embedded 3D pair-map family of a shape: the default-mesh map at its Re plus corrected members.
 
 A member at another Re is the coarse-mesh map there, corrected by the default-mesh map at the anchor's Re
-(:func:`models.family.corrected_member`: ψ_fine(Re) ≈ ψ_fine(Re₀) + ψ_coarse(Re) − ψ_coarse(Re₀)). Its isolated
-cell's stresses are corrected alike, as ratios: σ_fine(Re)/τ = σ_fine(Re₀)/τ₀ · [σ_coarse(Re)/τ] / [σ_coarse(Re₀)/τ₀].
+(:func:`cellmap.models.family.corrected_member`: ψ_fine(Re) ≈ ψ_fine(Re₀) + ψ_coarse(Re) − ψ_coarse(Re₀)). Its
+isolated cell's stresses are corrected alike, as ratios:
+σ_fine(Re)/τ = σ_fine(Re₀)/τ₀ · [σ_coarse(Re)/τ] / [σ_coarse(Re₀)/τ₀].
 Writes each member (``MAP.csv`` + ``.json`` + ``.calibration.json``) and ``family_3d_<shape>.json`` (the index
 ``cellmap analyze`` reads: members, Re, how they were made, the SHA-256 of every input) into ``--out-dir``.
 
@@ -25,10 +26,10 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.atomicio import write_text_atomic  # noqa: E402
-from core.scene import Fluid  # noqa: E402
-from models.family import corrected_member, reynolds_shear  # noqa: E402
-from models.pair_map import PairMap  # noqa: E402
+from cellmap.core.atomicio import write_text_atomic  # noqa: E402
+from cellmap.core.scene import Fluid  # noqa: E402
+from cellmap.models.family import corrected_member, reynolds_shear  # noqa: E402
+from cellmap.models.pair_map import PairMap  # noqa: E402
 
 STRESS_KEYS = ("mises_mean_pa", "mises_surface_integral", "sigma_zz_ap_pa", "sigma_zz_bp_pa",
                "wall_shear_stress_mean_pa")

@@ -32,13 +32,13 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cellmap.cache import ResultCache  # noqa: E402
-from models.pair_map import PairMap  # noqa: E402
+from cellmap.models.pair_map import PairMap  # noqa: E402
 
 SIGNALS = [signal.SIGKILL, signal.SIGTERM, signal.SIGINT]
 
 
 def calibrate_command(cache: Path, out: Path) -> list[str]:
-    return [sys.executable, "-m", "cli", "calibrate", "--dim", "2", "--mesh", "coarsest", "--fidelity",
+    return [sys.executable, "-m", "cellmap.cli", "calibrate", "--dim", "2", "--mesh", "coarsest", "--fidelity",
             "ns/linear/one-way", "--velocity-mean-m-s", "0.05", "--distances-um", "21,30", "--workers", "1",
             "--cache-dir", str(cache), "--no-progress", "--json", "-o", str(out)]
 

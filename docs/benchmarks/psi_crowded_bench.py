@@ -2,7 +2,7 @@
 
 Layouts: a jittered square grid at 10 000 cells/mm² (10 µm spacing, each cell moved by up to ±2.5 µm), every
 cell a 10 µm hemisphere whose footprint the crowded model limits by its nearest neighbour
-(:func:`models.layer.layer_psi`, the critical rule, the embedded 3D map). Each run is a fresh process (its peak
+(:func:`cellmap.models.layer.layer_psi`, the critical rule, the embedded 3D map). Each run is a fresh process (its peak
 resident memory is its own); trees alternate run by run so that the load of a shared machine falls on both
 alike. Writes ``psi_crowded_bench.csv`` and ``psi_crowded_bench.png`` here.
 
@@ -23,15 +23,15 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.atomicio import write_rows_csv_atomic  # noqa: E402
+from cellmap.core.atomicio import write_rows_csv_atomic  # noqa: E402
 
 CHILD = r"""
 import json, os, resource, sys, time
 import numpy as np
 from importlib.resources import files
 from cellmap.bench.psi import confluent_layout
-from models.layer import layer_psi, layout_bounds
-from models.pair_map import PairMap
+from cellmap.models.layer import layer_psi, layout_bounds
+from cellmap.models.pair_map import PairMap
 n = int(sys.argv[1])
 pm = PairMap.load(files("cellmap.data") / "pair_map_3d_hemisphere_default.csv")
 pts = confluent_layout(n, density_per_mm2=10_000.0)
