@@ -476,7 +476,8 @@ class PointRunner:
     scheduler : str, optional
         Address of a Dask distributed scheduler (``tcp://host:8786``); overrides ``workers``.
     progress : cellmap.core.progress.Progress, optional
-        Told of every finished point (done, total points asked for so far, ``"point"``).
+        Told of every finished point: (done, total, ``"point"``). The total is what :meth:`plan` announced
+        (points asked for beyond it are added as they come); a new plan says why in ``what``.
     mpi_processes : int
         MPI ranks per point (> 1: every point is solved under ``mpiexec -n``).
     """
@@ -487,6 +488,7 @@ class PointRunner:
         self.mpi_processes = max(1, int(mpi_processes))
         self.progress = progress
         self.done = self.total = 0
+        self.planned = 0  # points announced by plan() and not asked for yet
         self.computed: list[str] = []
         self.from_cache: list[str] = []
         self.duplicated: list[str] = []
@@ -507,6 +509,13 @@ class PointRunner:
         if self._client is not None:
             self._client.close()
 
+    def plan(self, points: int, what: str) -> None:
+        """The work ahead is ``points`` more points: the total becomes the points done plus these, so that a
+        plan's points that will not be asked for leave it, and ``what`` says why it changed."""
+        self.planned = max(0, int(points))
+        self.total = self.done + self.planned
+        report(self.progress, self.done, self.total, what)
+
     def run(self, points: Sequence[tuple[float, float]]) -> dict[tuple[float, float], dict]:
         """Results of ``points`` (pairs of d_um, alpha_sim_deg), computing the missing ones.
 
@@ -514,8 +523,11 @@ class PointRunner:
         """
         results: dict[tuple[float, float], dict] = {}
         missing = []
-        self.total += len(points)  # the total grows with every batch the sweep asks for
-        report(self.progress, self.done, self.total, "point")
+        unplanned = max(0, len(points) - self.planned)
+        self.planned = max(0, self.planned - len(points))
+        if unplanned:  # asked for without a plan: the total grows
+            self.total += unplanned
+            report(self.progress, self.done, self.total, "point")
         for d, a in points:
             params = self.spec.point_parameters(d, a)
             entry = self.cache.get(params, schema_version=physics_schema_version(self.spec.fidelity))
@@ -881,6 +893,8 @@ def refine_angles(runner: PointRunner, sweep: DistanceSweep, plan: SweepPlan, *,
                          produced_by="refinement", psi_reaches_one=False)
         new_sim = sorted({a + step / 2 for a in sim_angles if a + step / 2 <= 90.0 + 1e-9})
         new_sim = [a for a in new_sim if a not in sim_angles]
+        runner.plan(len(used) * len(new_sim), f"alpha step {step:g}° -> {step / 2:g}°: "
+                                              f"{len(used) * len(new_sim)} more points")
         points.update(runner.run([(d, a) for d in used for a in new_sim]))
         sim_angles = sorted(sim_angles + new_sim)
         used = [d for d in used if all((d, a) in points for a in sim_angles)]  # drop failed rows
@@ -995,8 +1009,10 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         Dask scheduler address.
     cache : ResultCache, optional
     progress : cellmap.core.progress.Progress, optional
-        Told of every finished point: (done, points asked for so far, ``"point"``); the total grows as the
-        sweep goes outwards and refines.
+        Told of every finished point: (done, total, ``"point"``). The total is known before the first solve:
+        the isolated cell and every distance of the sweep at every starting angle. When the sweep stops early
+        (ψ has reached 1) the total drops to the points done, and each α refinement step adds its points; both
+        say so in ``what``.
     log : callable, optional
         Receives one line per stage.
     mpi_processes : int
@@ -1014,10 +1030,14 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
     started = time.perf_counter()
     with PointRunner(spec, cache, workers=workers, scheduler=scheduler, progress=progress,
                      mpi_processes=mpi_processes) as runner:
+        runner.plan(1 + len(plan.distances_um) * len(plan.sim_angles_deg), "point")  # the sweep at the most
         isolated_point = isolated_reference(runner)
         sweep = sweep_distances(runner, plan, tolerance=tolerance, batch=max(1, workers if not scheduler else 4))
         say(f"distances {sweep.distances_um[0]:g}..{sweep.distances_um[-1]:g} µm ({len(sweep.distances_um)} "
             f"nodes){'; psi reached 1' if sweep.reached_one else ''}")
+        if runner.planned and not plan.refine_alpha:  # (a refinement's own plan replaces what is left)
+            runner.plan(0, f"psi reached 1 at {sweep.distances_um[-1]:g} µm: {runner.planned} planned points "
+                           "not needed")
         refined = refine_angles(runner, sweep, plan, tolerance=tolerance, say=say)
         stats = _runner_record(runner)
         for f in stats["failed_points"]:
