@@ -618,6 +618,251 @@ def _check_min_scaled_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray,
                           f"{int(bad.sum())} such pairs); the map never extrapolates")
 
 
+@dataclass(frozen=True, eq=False)
+class _Layout:
+    """The cells as the rules see them: exact duplicates merged into one position, with its KD-tree.
+
+    ``representative`` holds, for every input row, the first row with exactly its position; ``unique_rows``
+    the input rows of the distinct positions; ``to_unique`` every input row's index among them; ``scale``
+    each distinct cell's footprint radius over the map's (None: every cell is the map's own) and
+    ``reach_factor`` its largest value, by which the map's reach grows.
+    """
+
+    positions_um: np.ndarray
+    representative: np.ndarray
+    unique_rows: np.ndarray
+    to_unique: np.ndarray
+    points_um: np.ndarray
+    tree: cKDTree
+    scale: np.ndarray | None
+    reach_factor: float
+    notes: tuple[str, ...]
+
+    @property
+    def size(self) -> int:
+        """Number of distinct positions."""
+        return self.points_um.shape[0]
+
+
+@dataclass(frozen=True, eq=False)
+class _Answer:
+    """What one step of :func:`influence` finds per distinct position: psi and neighbour lists by rule."""
+
+    psi: dict[str, np.ndarray]
+    neighbours: dict[str, Neighbours]
+    notes: tuple[str, ...] = ()
+    n_relevant: np.ndarray | None = None
+
+
+def _check_request(pair_map: PairMap, *, flow_angle_deg: float, threshold: float, rules: Sequence[str],
+                   neighbours_for: Sequence[str], measurand: str, critical: CriticalArea | None,
+                   family) -> float:
+    """ModelError for a request :func:`influence` cannot answer; the checked threshold."""
+    threshold = _check_threshold(threshold)
+    if not np.isfinite(flow_angle_deg):
+        raise ModelError(f"flow angle must be finite, got {flow_angle_deg}")
+    unknown = [r for r in (*rules, *neighbours_for) if r not in RULES]
+    if unknown:
+        raise ModelError(f"unknown rule {unknown[0]!r}; expected one of {', '.join(RULES)}")
+    if measurand not in pair_map.psi:
+        raise ModelError(f"the pair map has no {measurand!r}; it holds {', '.join(pair_map.measurands)}")
+    if critical is not None and critical.threshold != threshold:
+        raise ModelError(f"the critical area given is for threshold {critical.threshold}, not {threshold}")
+    if critical is not None and family is not None:
+        raise ModelError("a family of pair maps is read at the scene's Re: its critical area is computed here")
+    return threshold
+
+
+def _layout(pts_in: np.ndarray, pair_map: PairMap, *, radii_um, with_knn: bool, workers: int,
+            min_distance_um: float | None, needs_pairs: bool) -> tuple[_Layout, tuple | None]:
+    """The distinct positions, checked against the map's smallest distance, and the first-shell neighbour
+    lists when ``with_knn`` (made with the duplicate search; None otherwise)."""
+    rep, tree, knn = _merge_duplicates(pts_in, with_knn, workers, apart=bool(min_distance_um and min_distance_um > 0))
+    unique_rows = np.flatnonzero(rep == np.arange(rep.size))
+    notes = ()
+    if unique_rows.size < rep.size:
+        notes = (f"{rep.size - unique_rows.size} cell(s) share the exact position of another cell and were merged "
+                 f"with it (same result for every copy), e.g. row {int(np.flatnonzero(rep != np.arange(rep.size))[0])}",)
+    to_unique = np.searchsorted(unique_rows, rep) if unique_rows.size < rep.size else unique_rows
+    pts = pts_in[unique_rows]
+    if pts.shape[0] < rep.size:
+        tree = cKDTree(pts)
+    scale = _radius_scale(radii_um, pair_map, rep.size)
+    reach_factor = 1.0
+    if scale is None:
+        if min_distance_um is None or min_distance_um < pair_map.d_min_um * (1 - 1e-9):
+            _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
+                                np.inf if knn is None else knn[2])
+    else:
+        scale = scale[unique_rows]
+        reach_factor = float(scale.max())
+        if not needs_pairs:  # else the pass over the pairs within reach checks every close pair
+            _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
+    return _Layout(pts_in, rep, unique_rows, to_unique, pts, tree, scale, reach_factor, notes), knn
+
+
+def _critical_area_if_any(pair_map: PairMap, critical: CriticalArea | None, *, threshold: float, measurand: str,
+                          rules: Sequence[str], neighbours_for: Sequence[str]) -> tuple[CriticalArea | None, str]:
+    """The critical area (the given one, or computed), or None with the reason when the map cannot give one
+    and no asked rule needs it (e.g. a map that has not reached the threshold: the other rules still answer)."""
+    if critical is not None:
+        return critical, ""
+    try:
+        return critical_area(pair_map, threshold=threshold, measurand=measurand), ""
+    except CoverageError as exc:
+        if "critical" in rules or "critical" in neighbours_for:
+            raise
+        return None, f"no critical area, so no n_relevant or influenced state: {exc}"
+
+
+def _cat(parts: list[np.ndarray], dtype) -> np.ndarray:
+    return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
+
+
+class _PairSums:
+    """What the product and critical rules keep of the streamed pair factors, accumulated in pair order.
+
+    Per chunk ``(sl, fwd, bwd)`` of the pairs ``(i, j)``: the log sums of the product rule, the count of
+    relevant neighbours (factor below the threshold) and, when wanted, the lists of the critical and product
+    neighbours. Accumulating in pair order makes every sum equal, bit for bit, its whole-list form:
+    log_sum = bincount(i, log fwd) + bincount(j, log bwd), n_relevant = bincount(i_r) + bincount(j_r).
+    """
+
+    def __init__(self, i: np.ndarray, j: np.ndarray, m: int, *, threshold: float, product: bool,
+                 product_lists: bool, critical: bool) -> None:
+        self.i, self.j, self.threshold = i, j, threshold
+        self.product, self.product_lists, self.critical = product, product_lists, critical
+        self.log_i, self.log_j = np.zeros(m), np.zeros(m)
+        self.rel_i, self.rel_j = np.zeros(m, dtype=np.intp), np.zeros(m, dtype=np.intp)
+        # critical: observers and factors below the threshold, both directions, and the neighbour seen
+        self.crit_obs_fwd, self.crit_obs_bwd, self.crit_fwd, self.crit_bwd = [], [], [], []
+        self.crit_nb_fwd, self.crit_nb_bwd = [], []
+        # product: observers with a factor other than 1, both directions, and the neighbour seen
+        self.prod_obs_fwd, self.prod_obs_bwd, self.prod_nb_fwd, self.prod_nb_bwd = [], [], [], []
+
+    def __call__(self, sl: slice, fwd: np.ndarray, bwd: np.ndarray) -> None:
+        ii, jj = self.i[sl], self.j[sl]
+        if self.product:
+            np.add.at(self.log_i, ii, np.log(fwd))
+            np.add.at(self.log_j, jj, np.log(bwd))
+            if self.product_lists:
+                df, db = fwd != 1.0, bwd != 1.0
+                self.prod_obs_fwd.append(ii[df])
+                self.prod_obs_bwd.append(jj[db])
+                self.prod_nb_fwd.append(jj[df])
+                self.prod_nb_bwd.append(ii[db])
+        rf, rb = fwd < self.threshold, bwd < self.threshold
+        ir, jr = ii[rf], jj[rb]
+        np.add.at(self.rel_i, ir, 1)
+        np.add.at(self.rel_j, jr, 1)
+        if self.critical:
+            self.crit_obs_fwd.append(ir)
+            self.crit_obs_bwd.append(jr)
+            self.crit_fwd.append(fwd[rf])
+            self.crit_bwd.append(bwd[rb])
+            self.crit_nb_fwd.append(jj[rf])
+            self.crit_nb_bwd.append(ii[rb])
+
+    def product_neighbours(self, m: int) -> Neighbours:
+        i, j = self.i, self.j
+        return _csr(np.concatenate([_cat(self.prod_obs_fwd, i.dtype), _cat(self.prod_obs_bwd, j.dtype)]),
+                    np.concatenate([_cat(self.prod_nb_fwd, j.dtype), _cat(self.prod_nb_bwd, i.dtype)]), m)
+
+    def critical_observers(self) -> np.ndarray:
+        return np.concatenate([_cat(self.crit_obs_fwd, self.i.dtype), _cat(self.crit_obs_bwd, self.j.dtype)])
+
+    def critical_psi(self, m: int) -> np.ndarray:
+        return _exact_products(self.critical_observers(),
+                               np.concatenate([_cat(self.crit_fwd, float), _cat(self.crit_bwd, float)]), m)
+
+    def critical_neighbours(self, m: int) -> Neighbours:
+        return _csr(self.critical_observers(),
+                    np.concatenate([_cat(self.crit_nb_fwd, self.j.dtype), _cat(self.crit_nb_bwd, self.i.dtype)]), m)
+
+
+def _pair_rules(layout: _Layout, evaluate: _PairEvaluator, pair_map: PairMap, family, area: CriticalArea | None, *,
+                threshold: float, measurand: str, rules: Sequence[str], neighbours_for: Sequence[str],
+                beyond: str) -> _Answer:
+    """The product rule and the critical area (rule and influenced state) in one pass over the pairs within
+    reach."""
+    m = layout.size
+    if area is None:  # no critical area (see the note): the product rule alone, over the map's reach
+        areas = []
+        crit_radius = pair_map.d_max_um * layout.reach_factor
+    else:
+        # pairs at their own Re have the critical area of their own Re: between the members' areas (ψ at any
+        # Re of the family lies between two members' ψ, so it is below the threshold only where one of them is)
+        areas = [area] if family is None or layout.scale is None else \
+            [critical_area(member, threshold=threshold, measurand=measurand) for member in family.members]
+        crit_radius = min(pair_map.d_max_um, max(a.d_crit_max_um for a in areas) * 1.05) * layout.reach_factor
+    want_product = "product" in rules
+    radius = pair_map.d_max_um * layout.reach_factor if want_product else crit_radius
+    pairs = layout.tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
+    i, j = pairs[:, 0], pairs[:, 1]
+    if not want_product and pair_map.alpha_coverage == "interval":
+        evaluate.reach = _Reach(areas)  # only pairs that can lie inside the critical area are evaluated
+    sums = _PairSums(i, j, m, threshold=threshold, product=want_product,
+                     product_lists=want_product and "product" in neighbours_for,
+                     critical="critical" in rules or "critical" in neighbours_for)
+    evaluate.stream(i, j, sums, beyond=beyond)  # one streamed pass (no whole-list copies of the factors)
+
+    psi: dict[str, np.ndarray] = {}
+    neighbours: dict[str, Neighbours] = {}
+    notes = []
+    if want_product:
+        # sum of logs per cell, from both sides of every pair (no concatenated copies of the pair list)
+        psi_product = np.exp(sums.log_i + sums.log_j)
+        if not pair_map.reaches_one_everywhere:
+            partners_within = np.bincount(i, minlength=m) + np.bincount(j, minlength=m)
+            unknown_cells = partners_within < m - 1
+            if np.any(unknown_cells):
+                psi_product[unknown_cells] = np.nan
+                notes.append(f"psi_product is unknown (NaN) for {int(unknown_cells.sum())} cell(s): the pair map "
+                             f"has not reached psi = 1 at its largest distance {pair_map.d_max_um:g} µm, so "
+                             "partners beyond it have unknown factors (use a map that reaches 1, or the "
+                             "neighbourhood rule)")
+        psi["product"] = psi_product
+        if "product" in neighbours_for:
+            neighbours["product"] = sums.product_neighbours(m)
+    if "critical" in rules:
+        psi["critical"] = sums.critical_psi(m)
+    if "critical" in neighbours_for:
+        neighbours["critical"] = sums.critical_neighbours(m)
+    return _Answer(psi, neighbours, tuple(notes), n_relevant=sums.rel_i + sums.rel_j if area is not None else None)
+
+
+def _nearest_rule(layout: _Layout, evaluate: _PairEvaluator, edges: np.ndarray, pair_map: PairMap, *,
+                  lists: bool) -> _Answer:
+    """psi by the neighbourhood rule over the first shell ``edges`` (pairs of distinct positions)."""
+    m = layout.size
+    ei, ej = edges[:, 0], edges[:, 1]
+    fwd, bwd = evaluate(ei, ej, beyond="nan")
+    obs_n = np.concatenate([ei, ej])
+    psi_nearest = _exact_products(obs_n, np.concatenate([fwd, bwd]), m)
+    notes = ()
+    if np.any(np.isnan(psi_nearest)):
+        notes = (f"psi_nearest is unknown (NaN) for {int(np.isnan(psi_nearest).sum())} cell(s): a first-shell "
+                 f"neighbour lies beyond the pair map's largest distance {pair_map.d_max_um:g} µm where the map "
+                 "has not reached psi = 1",)
+    neighbours = {"nearest": _csr(obs_n, np.concatenate([ej, ei]), m)} if lists else {}
+    return _Answer({"nearest": psi_nearest}, neighbours, notes)
+
+
+def _to_input_rows(layout: _Layout, lists: Neighbours) -> Neighbours:
+    """Neighbour lists of the distinct positions for every input row, neighbours named by the representative
+    row of their position."""
+    rep, unique_rows, to_unique = layout.representative, layout.unique_rows, layout.to_unique
+    counts = lists.counts()[to_unique]
+    indptr = np.zeros(rep.size + 1, dtype=np.intp)
+    np.cumsum(counts, out=indptr[1:])
+    if unique_rows.size == rep.size:
+        rows = unique_rows[lists.rows]
+    else:
+        rows = np.concatenate([unique_rows[lists.of(u)] for u in to_unique]) if counts.sum() else \
+            np.empty(0, dtype=np.intp)
+    return Neighbours(indptr=indptr, rows=rows)
+
+
 def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               threshold: float = DEFAULT_THRESHOLD, rules: Sequence[str] = RULES, measurand: str = "psi_mis",
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
@@ -686,189 +931,62 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
             raise ModelError("a family of pair maps needs the scene's reynolds number")
         family, pair_map = pair_map, pair_map.at(reynolds)
     pts_in = _validate_positions(positions_um)
-    threshold = _check_threshold(threshold)
-    if not np.isfinite(flow_angle_deg):
-        raise ModelError(f"flow angle must be finite, got {flow_angle_deg}")
-    unknown = [r for r in (*rules, *neighbours_for) if r not in RULES]
-    if unknown:
-        raise ModelError(f"unknown rule {unknown[0]!r}; expected one of {', '.join(RULES)}")
-    if measurand not in pair_map.psi:
-        raise ModelError(f"the pair map has no {measurand!r}; it holds {', '.join(pair_map.measurands)}")
-    if critical is not None and critical.threshold != threshold:
-        raise ModelError(f"the critical area given is for threshold {critical.threshold}, not {threshold}")
-    if critical is not None and family is not None:
-        raise ModelError("a family of pair maps is read at the scene's Re: its critical area is computed here")
-    notes: list[str] = []
+    threshold = _check_request(pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold, rules=rules,
+                               neighbours_for=neighbours_for, measurand=measurand, critical=critical, family=family)
     step = progress or (lambda stage: None)
     step("layout")
     want_nearest = "nearest" in rules or "nearest" in neighbours_for
+    needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
     # the first shell starts from nearest-neighbour lists: made at once, they also show duplicates and
     # the smallest distance
-    with_knn = want_nearest and first_shell == "gabriel" and pts_in.shape[0] >= _KNN_FROM
-    rep, tree, knn = _merge_duplicates(pts_in, with_knn, workers, apart=bool(min_distance_um and min_distance_um > 0))
-    unique_rows = np.flatnonzero(rep == np.arange(rep.size))
-    if unique_rows.size < rep.size:
-        notes.append(f"{rep.size - unique_rows.size} cell(s) share the exact position of another cell and were merged "
-                     f"with it (same result for every copy), e.g. row {int(np.flatnonzero(rep != np.arange(rep.size))[0])}")
-    to_unique = np.searchsorted(unique_rows, rep) if unique_rows.size < rep.size else unique_rows
-    pts = pts_in[unique_rows]
-    m = pts.shape[0]
-    if m < rep.size:
-        tree = cKDTree(pts)
-    scale = _radius_scale(radii_um, pair_map, rep.size)
-    reach_factor = 1.0
-    needs_pairs = state or bool({"product", "critical"} & {*rules, *neighbours_for})
-    if scale is None:
-        if min_distance_um is None or min_distance_um < pair_map.d_min_um * (1 - 1e-9):
-            _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
-                                np.inf if knn is None else knn[2])
-    else:
-        scale = scale[unique_rows]
-        reach_factor = float(scale.max())
-        if not needs_pairs:  # else the pass over the pairs within reach checks every close pair
-            _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
-    evaluate = _PairEvaluator(pts, pair_map, flow_angle_deg, measurand, workers, scale, family, reynolds,
-                              rows=unique_rows)
-    beyond_reach = "raise" if scale is None else "nan"  # scaled pairs found within reach may lie beyond the map
-    psi_u: dict[str, np.ndarray] = {}
-    nb_u: dict[str, Neighbours] = {}
+    layout, knn = _layout(pts_in, pair_map, radii_um=radii_um,
+                          with_knn=want_nearest and first_shell == "gabriel" and pts_in.shape[0] >= _KNN_FROM,
+                          workers=workers, min_distance_um=min_distance_um, needs_pairs=needs_pairs)
+    evaluate = _PairEvaluator(layout.points_um, pair_map, flow_angle_deg, measurand, workers, layout.scale, family,
+                              reynolds, rows=layout.unique_rows)
     edges = None
     if knn is not None and needs_pairs:
         # the first shell at once, so that its neighbour lists (11 per cell) do not outlive the pair pass
-        edges = first_shell_edges(pts, method=first_shell, tree=tree, knn=knn, workers=workers)
+        edges = first_shell_edges(layout.points_um, method=first_shell, tree=layout.tree, knn=knn, workers=workers)
         knn = None
 
-    # product rule and critical area share one pass over the pairs within reach
     step("pairs")
+    notes = list(layout.notes)
+    answers: list[_Answer] = []
     n_relevant = None
-    area = critical
-    if needs_pairs and area is None:
-        try:
-            area = critical_area(pair_map, threshold=threshold, measurand=measurand)
-        except CoverageError as exc:  # e.g. a map that has not reached the threshold: the other rules still answer
-            if "critical" in rules or "critical" in neighbours_for:
-                raise
-            notes.append(f"no critical area, so no n_relevant or influenced state: {exc}")
+    if needs_pairs:
+        area, why_not = _critical_area_if_any(pair_map, critical, threshold=threshold, measurand=measurand,
+                                              rules=rules, neighbours_for=neighbours_for)
+        if why_not:
+            notes.append(why_not)
             needs_pairs = "product" in rules
     if needs_pairs:
-        if area is None:  # no critical area (see the note): the product rule alone, over the map's reach
-            areas = []
-            crit_radius = pair_map.d_max_um * reach_factor
-        else:
-            # pairs at their own Re have the critical area of their own Re: between the members' areas (ψ at any
-            # Re of the family lies between two members' ψ, so it is below the threshold only where one of them is)
-            areas = [area] if family is None or scale is None else \
-                [critical_area(member, threshold=threshold, measurand=measurand) for member in family.members]
-            crit_radius = min(pair_map.d_max_um, max(a.d_crit_max_um for a in areas) * 1.05) * reach_factor
-        radius = pair_map.d_max_um * reach_factor if "product" in rules else crit_radius
-        pairs = tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
-        i, j = pairs[:, 0], pairs[:, 1]
-        want_product = "product" in rules
-        if not want_product and pair_map.alpha_coverage == "interval":
-            evaluate.reach = _Reach(areas)  # only pairs that can lie inside the critical area are evaluated
-        want_product_nb = want_product and "product" in neighbours_for
-        want_critical = "critical" in rules or "critical" in neighbours_for
-        # one streamed pass; the accumulations below run in pair order, so they equal (bit for bit) the
-        # whole-list forms: log_sum = bincount(i, log fwd) + bincount(j, log bwd), n_relevant = bincount(i_r)
-        # + bincount(j_r), and the lists of the critical / product neighbours in pair order
-        log_i, log_j = np.zeros(m), np.zeros(m)
-        rel_i, rel_j = np.zeros(m, dtype=np.intp), np.zeros(m, dtype=np.intp)
-        crit = {"i_r": [], "j_r": [], "f_r": [], "b_r": [], "j_f": [], "i_b": []}
-        prod_nb = {"i_d": [], "j_d": [], "j_f": [], "i_b": []}
-
-        def consume(sl, fwd, bwd):
-            ii, jj = i[sl], j[sl]
-            if want_product:
-                np.add.at(log_i, ii, np.log(fwd))
-                np.add.at(log_j, jj, np.log(bwd))
-                if want_product_nb:
-                    df, db = fwd != 1.0, bwd != 1.0
-                    prod_nb["i_d"].append(ii[df])
-                    prod_nb["j_d"].append(jj[db])
-                    prod_nb["j_f"].append(jj[df])
-                    prod_nb["i_b"].append(ii[db])
-            rf, rb = fwd < threshold, bwd < threshold
-            ir, jr = ii[rf], jj[rb]
-            np.add.at(rel_i, ir, 1)
-            np.add.at(rel_j, jr, 1)
-            if want_critical:
-                crit["i_r"].append(ir)
-                crit["j_r"].append(jr)
-                crit["f_r"].append(fwd[rf])
-                crit["b_r"].append(bwd[rb])
-                crit["j_f"].append(jj[rf])
-                crit["i_b"].append(ii[rb])
-
-        evaluate.stream(i, j, consume, beyond=beyond_reach)
-
-        def cat(parts, dtype):
-            return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
-
-        if want_product:
-            # sum of logs per cell, from both sides of every pair (no concatenated copies of the pair list)
-            psi_product = np.exp(log_i + log_j)
-            if not pair_map.reaches_one_everywhere:
-                partners_within = np.bincount(i, minlength=m) + np.bincount(j, minlength=m)
-                unknown_cells = partners_within < m - 1
-                if np.any(unknown_cells):
-                    psi_product[unknown_cells] = np.nan
-                    notes.append(f"psi_product is unknown (NaN) for {int(unknown_cells.sum())} cell(s): the pair map "
-                                 f"has not reached psi = 1 at its largest distance {pair_map.d_max_um:g} µm, so "
-                                 "partners beyond it have unknown factors (use a map that reaches 1, or the "
-                                 "neighbourhood rule)")
-            psi_u["product"] = psi_product
-            if want_product_nb:
-                nb_u["product"] = _csr(np.concatenate([cat(prod_nb["i_d"], i.dtype), cat(prod_nb["j_d"], j.dtype)]),
-                                       np.concatenate([cat(prod_nb["j_f"], j.dtype), cat(prod_nb["i_b"], i.dtype)]),
-                                       m)
-        n_relevant = rel_i + rel_j if area is not None else None
-        if want_critical:
-            i_r, j_r = cat(crit["i_r"], i.dtype), cat(crit["j_r"], j.dtype)
-            if "critical" in rules:
-                psi_u["critical"] = _exact_products(np.concatenate([i_r, j_r]),
-                                                    np.concatenate([cat(crit["f_r"], float), cat(crit["b_r"], float)]),
-                                                    m)
-            if "critical" in neighbours_for:
-                nb_u["critical"] = _csr(np.concatenate([i_r, j_r]),
-                                        np.concatenate([cat(crit["j_f"], j.dtype), cat(crit["i_b"], i.dtype)]), m)
-        del crit, prod_nb, pairs, i, j
+        by_pairs = _pair_rules(layout, evaluate, pair_map, family, area, threshold=threshold, measurand=measurand,
+                               rules=rules, neighbours_for=neighbours_for,
+                               # scaled pairs found within reach may lie beyond the map
+                               beyond="raise" if layout.scale is None else "nan")
+        answers.append(by_pairs)
+        n_relevant = by_pairs.n_relevant
 
     step("first shell")
     if want_nearest:
         if edges is None:
-            edges = first_shell_edges(pts, method=first_shell, tree=tree, knn=knn, workers=workers)
+            edges = first_shell_edges(layout.points_um, method=first_shell, tree=layout.tree, knn=knn,
+                                      workers=workers)
             knn = None
-        ei, ej = edges[:, 0], edges[:, 1]
-        fwd, bwd = evaluate(ei, ej, beyond="nan")
-        obs_n = np.concatenate([ei, ej])
-        val_n = np.concatenate([fwd, bwd])
-        psi_nearest = _exact_products(obs_n, val_n, m)
-        if np.any(np.isnan(psi_nearest)):
-            notes.append(f"psi_nearest is unknown (NaN) for {int(np.isnan(psi_nearest).sum())} cell(s): a first-shell "
-                         f"neighbour lies beyond the pair map's largest distance {pair_map.d_max_um:g} µm where the map "
-                         "has not reached psi = 1")
-        psi_u["nearest"] = psi_nearest
-        if "nearest" in neighbours_for:
-            nb_u["nearest"] = _csr(obs_n, np.concatenate([ej, ei]), m)
+        answers.append(_nearest_rule(layout, evaluate, edges, pair_map, lists="nearest" in neighbours_for))
 
     step("output")
     # back to the input rows; neighbours are named by the representative row of their position
-    neighbours = {}
-    for rule, lists in nb_u.items():
-        counts = lists.counts()[to_unique]
-        indptr = np.zeros(rep.size + 1, dtype=np.intp)
-        np.cumsum(counts, out=indptr[1:])
-        if unique_rows.size == rep.size:
-            rows = unique_rows[lists.rows]
-        else:
-            rows = np.concatenate([unique_rows[lists.of(u)] for u in to_unique]) if counts.sum() else \
-                np.empty(0, dtype=np.intp)
-        neighbours[rule] = Neighbours(indptr=indptr, rows=rows)
+    psi_u = {rule: psi for answer in answers for rule, psi in answer.psi.items()}
+    notes += [note for answer in answers for note in answer.notes]
+    to_unique = layout.to_unique
     n_rel = n_relevant[to_unique] if n_relevant is not None else None
     return InfluenceResult(positions_um=pts_in, flow_angle_deg=float(flow_angle_deg), threshold=threshold,
                            measurand=measurand, psi={r: psi_u[r][to_unique] for r in RULES if r in rules},
-                           neighbours=neighbours, n_relevant=n_rel, influenced=None if n_rel is None else n_rel > 0,
-                           notes=tuple(notes))
+                           neighbours={rule: _to_input_rows(layout, lists) for answer in answers
+                                       for rule, lists in answer.neighbours.items()},
+                           n_relevant=n_rel, influenced=None if n_rel is None else n_rel > 0, notes=tuple(notes))
 
 
 __all__ = ["RULES", "InfluenceResult", "Neighbours", "first_shell_edges", "influence"]
