@@ -31,6 +31,16 @@ def _float_list(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _rule_list(text: str) -> tuple[str, ...]:
+    """Parse ``"critical,product"`` into pair-rule names (for ``psi --rules``)."""
+    names = tuple(v.strip() for v in text.split(",") if v.strip())
+    unknown = [v for v in names if v not in ("product", "nearest", "critical")]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"expected comma-separated rules among product, nearest, critical, got "
+                                         f"{text!r}")
+    return names
+
+
 def _xy_pair(text: str) -> tuple[float, float]:
     """Parse ``"X,Y"`` (µm) into a pair of floats."""
     parts = text.split(",")
@@ -140,6 +150,9 @@ def _add_models_commands(sub, bench_sub) -> None:
                    help="flow direction, counterclockwise from the +x axis, degrees (default 0)")
     p.add_argument("--measurand", choices=("psi_mis", "psi_sz_ap", "psi_sz_bp"), default="psi_mis",
                    help="which measurand of the map (default psi_mis)")
+    p.add_argument("--rules", type=_rule_list, default=None, metavar="RULE[,RULE...]",
+                   help="the rules whose psi_<rule> columns are computed, --rule always among them (default: "
+                   "product,nearest,critical); on large crowded layers --rules critical is several times quicker")
     p.add_argument("--first-shell", choices=("gabriel", "delaunay"), default="gabriel",
                    help="first shell of the nearest rule: Delaunay edges with no cell on their diametral circle "
                    "(gabriel, default) or every Delaunay edge")
@@ -231,10 +244,10 @@ def _run_psi(args) -> int:
 
     import numpy as np
     from cellmap.psi_table import layout_psi, links_table, psi_table
-    from cellmap.tables import table_format, write_table
+    from cellmap.tables import table_format, write_csv_exact, write_table
     from core.atomicio import atomic_paths
     from models import PairMap
-    from models.rules import INFLUENCE_STAGES
+    from models.rules import INFLUENCE_STAGES, RULES
 
     _check_output_folders(args.output, args.critical_area_out, args.links_out,
                           _psi_params_path(args.output) if args.output else None)
@@ -251,7 +264,7 @@ def _run_psi(args) -> int:
         stages = itertools.count(1)  # the rules name each of their stages as they pass it
         result = layout_psi(positions, pair_map, rule=args.rule, threshold=args.threshold,
                             flow_angle_deg=args.flow_angle_deg, measurand=args.measurand, first_shell=args.first_shell,
-                            cell_radius_um=args.cell_radius_um,
+                            cell_radius_um=args.cell_radius_um, rules=args.rules or RULES,
                             progress=lambda stage: progress(min(next(stages), INFLUENCE_STAGES), INFLUENCE_STAGES,
                                                             stage))
     table = psi_table(ids, positions, result)
@@ -282,7 +295,7 @@ def _run_psi(args) -> int:
             if isinstance(content, str):
                 tmp.write_text(content, encoding="utf-8")
             elif content[0] == "csv":  # floats as repr: they read back exactly
-                content[1].to_csv(tmp, index=False, lineterminator="\n")
+                write_csv_exact(content[1], tmp)
             else:
                 frame = content[1]
                 if "relevant_ids" in frame:  # a real list column in Parquet

@@ -1,6 +1,7 @@
 """``cellmap psi``: ψ of a cell layout given as a table, as ``analyze`` answers it, and the links behind it.
 
-:func:`layout_psi` gives every cell its ψ by the three pair rules where the map can answer them:
+:func:`layout_psi` gives every cell its ψ by the pair rules asked (by default all three) where the map can answer
+them:
 
 * a map that records its footprint radius and reaches below two radii answers crowded cells by the crowded
   model (:func:`models.layer.layer_psi`), as ``analyze`` does;
@@ -47,33 +48,42 @@ class LayoutPsi:
 
 def layout_psi(positions_um: np.ndarray, pair_map, *, rule: str, threshold: float, flow_angle_deg: float,
                measurand: str, first_shell: str = "gabriel", cell_radius_um: float | None = None,
-               progress: Callable[[str], None] | None = None) -> LayoutPsi:
-    """ψ of every cell at ``positions_um`` by each pair rule (see the module docstring)."""
+               progress: Callable[[str], None] | None = None, rules: Sequence[str] = RULES) -> LayoutPsi:
+    """ψ of every cell at ``positions_um`` by ``rule`` and the other pair ``rules`` (see the module docstring).
+
+    Only the rules asked are computed: on a crowded layer of a million cells the product rule alone costs
+    several times the critical rule (it reads every pair out to where ψ reaches 1).
+    """
     from models import CoverageError, ModelError
 
     if rule not in RULES:
         raise ModelError(f"unknown rule {rule!r}; expected one of {', '.join(RULES)}")
+    unknown = [r for r in rules if r not in RULES]
+    if unknown:
+        raise ModelError(f"unknown rule {unknown[0]!r}; expected one of {', '.join(RULES)}")
+    rules = tuple(r for r in RULES if r in rules or r == rule)
     r_map = pair_map.footprint_radius_um
     notes: list[str] = []
     if r_map is not None and pair_map.d_min_um > 2.0 * r_map:
         try:
             return _crowded_layout(positions_um, pair_map, rule=rule, threshold=threshold,
                                    flow_angle_deg=flow_angle_deg, measurand=measurand,
-                                   cell_radius_um=cell_radius_um or r_map)
+                                   cell_radius_um=cell_radius_um or r_map, rules=rules)
         except (CoverageError, ModelError) as exc:
             if "critical area" not in str(exc) or rule == "critical":
                 raise
             notes.append(f"the crowded and density models need the critical area, which this map cannot give "
                          f"({exc}); ψ by the pair rules as calibrated")
     return _calibrated_layout(positions_um, pair_map, rule=rule, threshold=threshold, flow_angle_deg=flow_angle_deg,
-                              measurand=measurand, first_shell=first_shell, progress=progress, notes=notes)
+                              measurand=measurand, first_shell=first_shell, progress=progress, notes=notes,
+                              rules=rules)
 
 
-def _crowded_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, measurand, cell_radius_um):
+def _crowded_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, measurand, cell_radius_um, rules):
     from models.layer import layer_psi
 
     layer = layer_psi(positions_um, cell_radius_um, pair_map, bounds_um=None, rule=rule,
-                      flow_angle_deg=flow_angle_deg, threshold=threshold, measurand=measurand, also=RULES)
+                      flow_angle_deg=flow_angle_deg, threshold=threshold, measurand=measurand, also=rules)
     state = np.where(np.isfinite(layer.psi), np.where(layer.influenced, "influenced", "isolated"), "no-psi")
     extra = {"footprint_radius_um": layer.footprint_radius_um, "density_per_mm2": layer.density_per_mm2,
              "density_at_border": layer.density_at_border, "psi_density": layer.psi_density}
@@ -83,7 +93,7 @@ def _crowded_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, 
 
 
 def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, measurand, first_shell, progress,
-                       notes: list[str]) -> LayoutPsi:
+                       notes: list[str], rules: tuple[str, ...]) -> LayoutPsi:
     """The pair rules as calibrated, cells closer than the map's smallest distance flagged and left out."""
     from scipy.spatial import cKDTree
 
@@ -110,11 +120,11 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
     if too_close.any():
         notes.append(f"{int(too_close.sum())} cell(s) have a neighbour closer than the pair map's smallest distance "
                      f"{pair_map.d_min_um:g} µm: no ψ (psi_model says so), and their neighbours' ψ leaves them out")
-    psi_by_rule: dict = {r: None for r in RULES}
+    psi_by_rule: dict = {r: None for r in rules}
     neighbours = Neighbours(indptr=np.zeros(n + 1, dtype=np.intp), rows=np.empty(0, dtype=np.intp))
     state = None
     if keep.size:
-        rules = RULES
+        asked_rules = rules
         try:
             result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold, rules=rules,
                                measurand=measurand, neighbours_for=(rule,), first_shell=first_shell,
@@ -122,7 +132,7 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
         except CoverageError as exc:
             if rule == "critical":
                 raise
-            rules = tuple(r for r in RULES if r != "critical")
+            rules = tuple(r for r in asked_rules if r != "critical")
             notes.append(f"psi_critical is not available: {exc}")
             result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold, rules=rules,
                                measurand=measurand, neighbours_for=(rule,), first_shell=first_shell)
@@ -150,15 +160,17 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
 
 
 def psi_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi) -> pd.DataFrame:
-    """The table of ``cellmap psi``: one row per cell, ``relevant_ids`` a JSON list of the counted neighbours."""
+    """The table of ``cellmap psi``: one row per cell, ``relevant_ids`` a JSON list of the counted neighbours,
+    a ``psi_<rule>`` column per rule computed (NaN where the map could not answer it)."""
     id_values = list(ids)
     bounds = result.neighbours.indptr
-    rows = result.neighbours.rows
-    relevant = [json.dumps([_plain(id_values[k]) for k in rows[bounds[r]:bounds[r + 1]]]) for r in range(len(ids))]
+    relevant = json_lists(ids, bounds, result.neighbours.rows)
     n = len(id_values)
     columns = {"id": id_values, "x_um": positions_um[:, 0], "y_um": positions_um[:, 1]}
     for r in RULES:
-        values = result.psi_by_rule.get(r)
+        if r not in result.psi_by_rule:
+            continue
+        values = result.psi_by_rule[r]
         columns[f"psi_{r}"] = np.full(n, np.nan) if values is None else values
     columns.update({"n_relevant": np.diff(bounds), "relevant_ids": relevant,
                     "state": result.state if result.state is not None else np.full(n, "", dtype=object),
@@ -202,6 +214,36 @@ def _pair_or_nan(pair_map, d_um: float, alpha_folded_deg: float, measurand: str)
                                               beyond="nan")[0])
     except CoverageError:
         return float("nan")
+
+
+def json_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray) -> list[str]:
+    """Per row ``r``, the JSON list of ``ids[rows[indptr[r]:indptr[r + 1]]]`` (``json.dumps`` of each list).
+
+    Built as one string and split, not one ``json.dumps`` per row: a second instead of ten for 1e6 cells.
+
+    >>> json_lists(["a", "b", "c"], np.array([0, 2, 2, 3]), np.array([1, 2, 0]))
+    ['["b", "c"]', '[]', '["a"]']
+    """
+    ids_array = np.asarray(ids)
+    texts = np.empty(ids_array.shape[0], dtype=object)
+    if ids_array.dtype.kind in "iu":  # integers print as JSON does
+        texts[:] = list(map(str, ids_array.tolist()))
+    else:
+        texts[:] = [json.dumps(_plain(v)) for v in ids]
+    n = len(indptr) - 1
+    counts = np.diff(indptr)
+    filled = counts > 0
+    out = np.empty(n, dtype=object)
+    if not filled.all():
+        out[~filled] = "[]"
+    if filled.any():
+        tokens = texts[np.asarray(rows, dtype=np.intp)]
+        separators = np.full(tokens.size, ", ", dtype=object)
+        separators[indptr[1:][filled] - 1] = "]\x00["  # after each row's last id
+        pieces = np.empty(2 * tokens.size, dtype=object)
+        pieces[0::2], pieces[1::2] = tokens, separators
+        out[filled] = ("[" + "".join(pieces.tolist())[:-2]).split("\x00")
+    return out.tolist()
 
 
 def _plain(value):

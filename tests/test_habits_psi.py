@@ -108,3 +108,36 @@ def test_json_lists_and_parquet_list_column(tmp_path, capsys):
                      str(tmp_path / "o.parquet")]) == 0
     back = pd.read_parquet(tmp_path / "o.parquet")
     assert [list(v) for v in back["relevant_ids"]] == [r["relevant_ids"] for r in rows]
+
+
+def test_only_the_rules_asked_are_computed_and_a_large_table_reads_back_exactly(tmp_path):
+    """--rules critical: the psi_critical column of the all-rules run, and no other rule's column; a table of
+    more than 10 000 rows (Arrow's writer where pyarrow is installed) reads back to the last bit."""
+    from cellmap.bench.psi import confluent_layout
+    from importlib.resources import files
+
+    pts = confluent_layout(12_000, density_per_mm2=10_000.0)
+    pd.DataFrame({"id": np.arange(len(pts)), "x_um": pts[:, 0], "y_um": pts[:, 1]}).to_csv(tmp_path / "c.csv",
+                                                                                           index=False)
+    pair_map = str(files("cellmap.data") / "pair_map_3d_hemisphere_default.csv")
+    outputs = {}
+    for name, extra in (("all", []), ("critical", ["--rules", "critical"])):
+        assert cli.main(["psi", str(tmp_path / "c.csv"), "--pair-map", pair_map, "-o", str(tmp_path / f"{name}.csv"),
+                         *extra]) == 0
+        outputs[name] = pd.read_csv(tmp_path / f"{name}.csv")
+    assert {"psi_product", "psi_nearest", "psi_critical"} <= set(outputs["all"].columns)
+    assert "psi_product" not in outputs["critical"] and "psi_nearest" not in outputs["critical"]
+    np.testing.assert_array_equal(outputs["critical"]["psi_critical"], outputs["all"]["psi_critical"])
+    assert outputs["critical"]["relevant_ids"].tolist() == outputs["all"]["relevant_ids"].tolist()
+    assert outputs["critical"]["density_at_border"].dtype == bool
+    # exact floats: the positions written are the positions read
+    np.testing.assert_array_equal(outputs["critical"]["x_um"].to_numpy(), pts[:, 0])
+    lists = [json.loads(v) for v in outputs["critical"]["relevant_ids"]]
+    assert [len(v) for v in lists] == outputs["critical"]["n_relevant"].tolist()
+
+
+def test_psi_rules_flag_refuses_unknown_rules(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["psi", str(tmp_path / "c.csv"), "--pair-map", "m.csv", "--rules", "critical,median"])
+    assert exc.value.code == 2
+    assert "expected comma-separated rules among product, nearest, critical" in capsys.readouterr().err
