@@ -190,6 +190,16 @@ def _add_models_commands(sub, bench_sub) -> None:
     b.add_argument("--max-cells", type=float, default=1e6, help="largest layout (default 1e6)")
     b.add_argument("--repeats", type=int, default=3, help="repeats per size and rule; the median is kept")
 
+    dense = add_command(bench_sub, "dense", "crowded layouts (rows, a 3 x 3 patch, a real cluster): the rules and "
+                        "the density model against direct 3D simulations, error against spacing", _run_bench_dense)
+    dense.add_argument("--results", default="docs/benchmarks/dense",
+                       help="folder of the layouts' simulation results NAME.json (default docs/benchmarks/dense)")
+    dense.add_argument("--simulate", action="store_true",
+                       help="solve the layouts whose result is missing first (3D coarse mesh, 5-15 min a solve)")
+    dense.add_argument("--layouts", type=lambda t: [v for v in t.split(",") if v], default=None,
+                       metavar="NAME[,NAME...]", help="with --simulate: only these layouts")
+    dense.add_argument("--out-dir", default="bench-out/dense", help="output folder (default bench-out/dense)")
+
 
 def _psi_params_path(output):
     from pathlib import Path
@@ -928,6 +938,20 @@ def _run_bench_fsi(args) -> int:
     for line in run_fsi_bench(args.out, dims=dims, levels_2d=args.levels_2d.split(","),
                               levels_3d=args.levels_3d.split(","), distance_um=args.distance_um,
                               run_mpi=not args.skip_mpi, mesh_samples=args.mesh_samples):
+        print(line)
+    return 0
+
+
+def _run_bench_dense(args) -> int:
+    from pathlib import Path
+
+    from cellmap.bench.dense import LAYOUTS, run_dense_bench
+
+    unknown = [n for n in args.layouts or () if n not in LAYOUTS]
+    if unknown:
+        raise ValueError(f"--layouts: unknown layout {unknown[0]!r}; expected some of {', '.join(LAYOUTS)}")
+    for line in run_dense_bench(Path(args.results), Path(args.out_dir), simulate=args.simulate, names=args.layouts,
+                                say=lambda line: print(line, file=sys.stderr)):
         print(line)
     return 0
 
