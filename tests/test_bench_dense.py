@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import cli
+from cellmap import cli
 from cellmap.bench.dense import LAYOUTS, boundaries, compare
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "benchmarks" / "dense"

@@ -3,7 +3,7 @@
 Direct 3D simulations of crowded layouts (:data:`LAYOUTS`: aligned rows of four cells from near contact to
 60 µm, a 3 × 3 square patch, and a real cluster of five nuclei cut from BBBC039 K12_s7) against what
 ``cellmap analyze`` answers on the same cell centres: the crowded model (footprints limited by the nearest
-neighbour, r = min(10 µm, d_nn / 2.1), the hemisphere scaled down; :mod:`models.crowding`), the embedded
+neighbour, r = min(10 µm, d_nn / 2.1), the hemisphere scaled down; :mod:`cellmap.models.crowding`), the embedded
 family read at each pair's own Re, and the critical, nearest and product rules and the density model.
 
 The simulated cells are the crowded model's own footprints (scaled hemispheres, each cell its own radius), so
@@ -49,7 +49,7 @@ class Layout:
 
     def footprints_um(self) -> np.ndarray:
         """The crowded model's footprint radius of each cell (µm), as ``analyze`` gives them."""
-        from models.crowding import crowded_footprints
+        from cellmap.models.crowding import crowded_footprints
 
         return crowded_footprints(np.array(self.centres_um), PRESET_RADIUS_UM, contact_ratio=2.1).radius_um
 
@@ -83,13 +83,13 @@ def simulate_layouts(folder: Path, names: Sequence[str] | None = None, *, mesh: 
                      say: Callable[[str], None] = print) -> list[Path]:
     """Solve the layouts ``names`` (default all) whose ``NAME.json`` is not in ``folder`` yet; return the
     paths written. Each result is the ``cellmap simulate --json`` record of the layout."""
-    from core.atomicio import write_text_atomic
-    from core.extras import require
+    from cellmap.core.atomicio import write_text_atomic
+    from cellmap.core.extras import require
 
     require("solver", "cellmap bench dense --simulate")
-    from core.scene import MeshLevel, shape_from_arguments
-    from fsi.problem import Cell, Scene
-    from fsi.scene import simulate
+    from cellmap.core.scene import MeshLevel, shape_from_arguments
+    from cellmap.fsi.problem import Cell, Scene
+    from cellmap.fsi.scene import simulate
 
     folder.mkdir(parents=True, exist_ok=True)
     written = []
@@ -113,8 +113,8 @@ def simulate_layouts(folder: Path, names: Sequence[str] | None = None, *, mesh: 
 def compare(folder: Path) -> list[dict]:
     """Rows of every cell of every simulated layout in ``folder``: the direct ψ_Mis, each rule's and the error."""
     from cellmap.pipeline import embedded_family, embedded_maps, scene_reynolds
-    from core.scene import DEFAULT_INFLOW, FlowBox, Fluid
-    from models.layer import layer_psi
+    from cellmap.core.scene import DEFAULT_INFLOW, FlowBox, Fluid
+    from cellmap.models.layer import layer_psi
 
     the_map = [p for p in embedded_maps() if "3d_hemisphere_default" in p.name][0]
     family = embedded_family(the_map, "psi_mis")
@@ -212,7 +212,7 @@ def run_dense_bench(results: Path, out_dir: Path, *, simulate: bool = False, nam
     """Simulate what is missing (with ``simulate``), compare, write ``dense_bench.csv``, ``dense_bench.json``
     (the boundaries) and ``dense_bench.png`` into ``out_dir``; return the lines to print."""
     from cellmap.overlay import save_figure
-    from core.atomicio import write_rows_csv_atomic, write_text_atomic
+    from cellmap.core.atomicio import write_rows_csv_atomic, write_text_atomic
 
     if simulate:
         simulate_layouts(results, names, say=say)

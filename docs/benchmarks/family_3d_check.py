@@ -19,9 +19,9 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.atomicio import write_rows_csv_atomic  # noqa: E402
-from models.family import PairMapFamily  # noqa: E402
-from models.pair_map import PairMap  # noqa: E402
+from cellmap.core.atomicio import write_rows_csv_atomic  # noqa: E402
+from cellmap.models.family import PairMapFamily  # noqa: E402
+from cellmap.models.pair_map import PairMap  # noqa: E402
 
 COARSE = HERE / "family_3d_hemisphere_coarse"
 EMBEDDED = ROOT / "cellmap" / "data" / "family"
