@@ -41,3 +41,24 @@ def test_an_asked_for_rung_is_used_and_recorded():
     assert choice["rung"] == "stokes/linear/one-way" and "asked for" in choice["why"]
     with pytest.raises(ValueError, match="fidelity"):
         choose_rung(_spec(0.2, 10e3), requested="fast")
+
+
+@pytest.mark.parametrize("tolerance", [0.01, 0.05])
+def test_auto_chooses_the_cheapest_rung_measured_within_tolerance_at_every_measured_load(tolerance):
+    """At each load of the 2D table (examples/repro_10_fidelity_2d.py), auto takes the first rung of the ladder
+    whose measured error there is within the tolerance, and every cheaper rung's measured error is not."""
+    from cellmap.calibration import RUNG_ORDER
+
+    rows = [r for r in read_error_table() if int(r["dim"]) == 2]
+    loads = sorted({(r["velocity_at_10um_m_s"], r["young_pa"]) for r in rows})
+    assert len(loads) >= 6
+    chosen = set()
+    for v, e in loads:
+        errors = {r["rung"]: r["psi_mis_error_max"] for r in rows
+                  if (r["velocity_at_10um_m_s"], r["young_pa"]) == (v, e)}
+        choice = choose_rung(_spec(v, e), tolerance=tolerance, table=rows)
+        position = RUNG_ORDER.index(choice["rung"])
+        assert all(errors.get(rung, 1.0) > tolerance for rung in RUNG_ORDER[:position]), (v, e, choice["why"])
+        assert errors[choice["rung"]] <= tolerance
+        chosen.add(choice["rung"])
+    assert len(chosen) >= 2  # the table separates the loads: no single rung answers every scene

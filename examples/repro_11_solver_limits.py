@@ -1,0 +1,178 @@
+"""Solver limits (issue 15): the smallest gap between two cells, and how far two-way coupling converges (2D).
+
+Three sweeps on the aligned 2D hemisphere pair (default mesh), each from a safe value towards the limit:
+
+* gap between the footprints, 2 µm down to 0.05 µm (Navier–Stokes, linear, one-way, 0.2 m/s at 10 µm).
+  cellmap refuses gaps below :data:`fsi.problem.MIN_GAP_UM` before meshing; below it the sweep lowers that
+  guard *in this process only* to see whether gmsh and the solver would in fact fail there, and whether ψ
+  still behaves (the guard's value is then checked against a measurement, not a guess);
+* velocity at 10 µm height for two-way coupling (Neo-Hookean) at E = 10 kPa, 0.2 m/s upwards, doubling;
+* Young's modulus for two-way coupling at 0.2 m/s, 625 Pa downwards, halving.
+
+Each point solves the pair scene once (:func:`fsi.scene.solve_scene`) and records whether it converged, the
+coupling iterations, the largest displacement, the wall time, or the first line of the error. A sweep stops
+after its first two failures. ``--quick``: the coarse mesh and three points per sweep.
+
+Run: ``python examples/repro_11_solver_limits.py [--quick] [--out DIR]``
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from repro_common import figure_style, parse_args, resolution_label, save_figure, save_record, save_rows, say  # noqa: E402
+
+STEM = "repro_11_solver_limits"
+GAPS_UM = (2.0, 1.0, 0.5, 0.4, 0.25, 0.1, 0.05)
+VELOCITIES_M_S = (0.2, 0.4, 0.8, 1.6, 3.2, 6.4)
+YOUNGS_PA = (625.0, 312.5, 156.25, 78.125, 39.0625, 19.53125)
+QUICK = {"gap": (1.0, 0.5, 0.25), "velocity": (0.2, 0.8, 3.2), "young": (625.0, 156.25, 39.0625)}
+TWO_WAY = "navier-stokes/neo-hookean/two-way"
+ONE_WAY = "navier-stokes/linear/one-way"
+
+
+def pair_scene(*, gap_um: float = 5.0, velocity_m_s: float = 0.2, young_pa: float = 10e3, fidelity: str, mesh: str):
+    from core.scene import Fidelity, Inflow, Material, MeshLevel
+    from fsi.problem import Cell, Scene
+
+    d = 20.0 + gap_um
+    return Scene(cells=(Cell(0.0, 0.0), Cell(d, 0.0)), dim=2, inflow=Inflow("at-height", velocity_m_s, 10.0),
+                 material=Material(young_pa, 0.49), fidelity=Fidelity.parse(fidelity), mesh=MeshLevel.named(mesh, 2))
+
+
+def try_solve(build, **record) -> dict:
+    """Build the scene and solve it; the record of what happened (never raises for a solver or mesh failure)."""
+    from fsi.errors import FsiError
+    from fsi.scene import solve_scene
+
+    started = time.perf_counter()
+    row = dict(record, converged=False, coupling_iterations=0, displacement_max_um=math.nan,
+               mises_surface_integral_pa_m_cell1=math.nan, error="")
+    try:
+        solution = solve_scene(build())
+    except (FsiError, RuntimeError, ValueError, IndexError) as exc:  # what a user would see, first line
+        text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        row["error"] = f"{type(exc).__name__}: {text}"
+    else:
+        row.update(converged=True, coupling_iterations=solution.run["coupling_iterations"],
+                   displacement_max_um=1e6 * max(m["displacement_max_m"] for m in solution.measurands),
+                   mises_surface_integral_pa_m_cell1=solution.measurands[1]["mises_surface_integral_pa_m"])
+    row["wall_time_s"] = time.perf_counter() - started
+    say(f"{record}: {'ok' if row['converged'] else row['error']}")
+    return row
+
+
+def gap_sweep(gaps, mesh: str) -> list[dict]:
+    """Pairs at shrinking gaps; below the guard the guard is lowered in this process to measure the real limit."""
+    import fsi.problem as problem
+
+    guard = problem.MIN_GAP_UM
+    rows, failures = [], 0
+    for gap in gaps:
+        below = gap < guard
+        refused = try_solve(lambda: pair_scene(gap_um=gap, fidelity=ONE_WAY, mesh=mesh), sweep="gap", gap_um=gap,
+                            guard="on") if below else None
+        problem.MIN_GAP_UM = min(guard, 0.5 * gap) if below else guard
+        try:
+            row = try_solve(lambda: pair_scene(gap_um=gap, fidelity=ONE_WAY, mesh=mesh), sweep="gap", gap_um=gap,
+                            guard="lowered" if below else "on")
+        finally:
+            problem.MIN_GAP_UM = guard
+        row["refused_with_guard"] = refused["error"] if refused else ""
+        rows.append(row)
+        failures += not row["converged"]
+        if failures >= 2:
+            break
+    return rows
+
+
+def coupling_sweep(name: str, values, mesh: str) -> list[dict]:
+    """Two-way coupling at increasing load (velocity) or decreasing stiffness (E), until two failures."""
+    rows, failures = [], 0
+    for value in values:
+        kwargs = {"velocity_m_s": value} if name == "velocity" else {"young_pa": value}
+        row = try_solve(lambda: pair_scene(fidelity=TWO_WAY, mesh=mesh, **kwargs), sweep=name,
+                        **({"velocity_at_10um_m_s": value, "young_pa": 10e3} if name == "velocity"
+                           else {"velocity_at_10um_m_s": 0.2, "young_pa": value}))
+        rows.append(row)
+        failures += not row["converged"]
+        if failures >= 2:
+            break
+    return rows
+
+
+def limits(rows: list[dict]) -> dict:
+    """The last converged and first failed value of each sweep."""
+    out = {}
+    for sweep, key, better in (("gap", "gap_um", max), ("velocity", "velocity_at_10um_m_s", min),
+                               ("young", "young_pa", max)):
+        mine = [r for r in rows if r["sweep"] == sweep]
+        ok = [r[key] for r in mine if r["converged"]]
+        bad = [r[key] for r in mine if not r["converged"]]
+        out[sweep] = {"last_converged": (min(ok) if sweep in ("gap", "young") else max(ok)) if ok else None,
+                      "first_failed": better(bad) if bad else None,
+                      "first_error": next((r["error"] for r in mine if not r["converged"]), "")}
+    return out
+
+
+def limits_figure(rows: list[dict], note: str):
+    """Per sweep: coupling iterations (or the gap's ψ proxy) against the swept value, failures marked."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(7.4, 2.6))
+    specs = (("gap", "gap_um", "footprint gap (µm)", "mises_surface_integral_pa_m_cell1",
+              "∫σ_Mis of cell 2 (Pa·m)"),
+             ("velocity", "velocity_at_10um_m_s", "velocity at 10 µm (m/s), E = 10 kPa", "coupling_iterations",
+              "two-way coupling iterations"),
+             ("young", "young_pa", "Young's modulus E (Pa), 0.2 m/s", "coupling_iterations",
+              "two-way coupling iterations"))
+    for ax, (sweep, key, xlabel, ykey, ylabel) in zip(axes, specs):
+        mine = sorted((r for r in rows if r["sweep"] == sweep), key=lambda r: r[key])
+        ok = [r for r in mine if r["converged"]]
+        bad = [r for r in mine if not r["converged"]]
+        ax.plot([r[key] for r in ok], [r[ykey] for r in ok], "o-", color="tab:blue", label="converged")
+        if bad:
+            y0 = min([r[ykey] for r in ok], default=1.0)
+            ax.plot([r[key] for r in bad], [y0] * len(bad), "x", color="tab:red", markersize=7, label="failed")
+        if sweep == "gap":
+            ax.axvline(0.5, color="0.4", linestyle="--", linewidth=0.8, label="guard MIN_GAP_UM")
+        ax.set_xscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=6)
+    fig.text(0.01, -0.06, note, fontsize=6, color="0.3")
+    fig.tight_layout()
+    return fig
+
+
+def main(argv=None) -> int:
+    args = parse_args(__doc__.splitlines()[0], argv)
+    figure_style()
+    import fsi.jit  # noqa: F401  (dolfinx_solver before dolfinx)
+
+    mesh = "coarse" if args.quick else "default"
+    grid = QUICK if args.quick else {"gap": GAPS_UM, "velocity": VELOCITIES_M_S, "young": YOUNGS_PA}
+    rows = gap_sweep(grid["gap"], mesh)
+    rows += coupling_sweep("velocity", grid["velocity"], mesh)
+    rows += coupling_sweep("young", grid["young"], mesh)
+    columns = ("sweep", "gap_um", "velocity_at_10um_m_s", "young_pa", "guard", "converged", "coupling_iterations",
+               "displacement_max_um", "mises_surface_integral_pa_m_cell1", "wall_time_s", "error",
+               "refused_with_guard")
+    table = [{c: r.get(c, "") for c in columns} for r in rows]
+    found = limits(rows)
+    note = resolution_label(args.quick, f"2D {mesh} mesh, aligned hemisphere pair (d = 25 µm unless swept)")
+    save_rows(table, args.out, STEM)
+    save_figure(limits_figure(rows, note), args.out, STEM)
+    save_record({"item": "solver-limits", "mesh": mesh, "quick": args.quick, "limits": found}, args.out, STEM)
+    for sweep, lim in found.items():
+        say(f"{sweep}: last converged {lim['last_converged']}, first failed {lim['first_failed']} {lim['first_error']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
