@@ -32,6 +32,7 @@ import numpy as np
 
 from core.progress import Progress, report
 from core.scene import ParameterError
+from fsi.errors import FsiError
 from fsi.geometry import CellMesh, Tag, build_cell_mesh
 from fsi.problem import Cell, Scene
 
@@ -218,6 +219,26 @@ def solid_measurands(scene: Scene, cell_mesh: CellMesh, solid_sub, solution) -> 
     return rows
 
 
+#: Where steady two-way coupling was measured to converge (examples/repro_11_solver_limits.py: the 2D aligned
+#: hemisphere pair at d = 25 µm, default mesh, Neo-Hookean): down to E = 625 Pa at 0.2 m/s at 10 µm (at
+#: 312.5 Pa the moved fluid mesh inverts) and up to 1.6 m/s at E = 10 kPa (at 3.2 m/s the Neo-Hookean Newton
+#: solve diverges).
+TWO_WAY_LOWEST_YOUNG_PA_AT_0_2_M_S = 625.0
+TWO_WAY_HIGHEST_VELOCITY_M_S_AT_10_KPA = 1.6
+
+
+def two_way_failure_message(scene: Scene, exc: Exception) -> str:
+    """One line: the two-way solve failed at this load, why, and the measured convergence limit."""
+    top = scene.inflow.velocity_at_height_m_s(max(c.shape.height_um for c in scene.cells), scene.box, scene.fluid)
+    at10 = scene.inflow.velocity_at_height_m_s(10.0, scene.box, scene.fluid)
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return (f"two-way coupling failed at E = {scene.material.young_pa:g} Pa and {at10:.3g} m/s at 10 µm "
+            f"({top:.3g} m/s at the cell top): {first}; beyond the measured limit of two-way coupling (2D pair, "
+            f"default mesh: E >= {TWO_WAY_LOWEST_YOUNG_PA_AT_0_2_M_S:g} Pa at 0.2 m/s, velocity <= "
+            f"{TWO_WAY_HIGHEST_VELOCITY_M_S_AT_10_KPA:g} m/s at 10 kPa); use a stiffer cell, a smaller load or "
+            f"one-way coupling")
+
+
 def solve_scene(scene: Scene, *, keep_fields: bool = False, comm=None) -> SceneSolution:
     """Solve one scene at its fidelity rung: measurands of every cell, no ψ.
 
@@ -259,7 +280,11 @@ def solve_scene(scene: Scene, *, keep_fields: bool = False, comm=None) -> SceneS
         fsi = SteadyFsi(fluid_sub.mesh, fluid_sub.facet_tags, solid_sub.mesh, solid_sub.facet_tags,
                         flow_options=flow_options(scene, len(cell_mesh.cells)), material=material,
                         clamped_tags=clamped, fluid_interface_tags=interfaces, solid_interface_tags=interfaces)
-        coupled = fsi.solve(rtol=1e-5)  # the fluid mesh stays deformed: forces on the deformed cells
+        try:
+            coupled = fsi.solve(rtol=1e-5)  # the fluid mesh stays deformed: forces on the deformed cells
+        except FsiError as exc:  # name the load and the measured limit, keep the error's type and facts
+            exc.args = (two_way_failure_message(scene, exc),)
+            raise
         flow, solid = coupled.flow, coupled.solid
         flow_time, solid_time = coupled.wall_time_s, 0.0
         coupling_iterations = coupled.coupling_iterations

@@ -85,3 +85,52 @@ def test_2d_rows_script_compares_direct_rows_with_the_rules(tmp_path):
     record = json.loads((tmp_path / "repro_07_2d_rows.json").read_text())
     assert record["mesh"] == "coarse" and record["quick"] is True
     assert_figure(tmp_path, "repro_07_2d_rows")
+
+
+@pytest.mark.slow
+def test_fidelity_script_measures_the_planes_and_auto_chooses_from_its_table(tmp_path):
+    from cellmap.calibration import CalibrationSpec, RUNG_ORDER
+    from cellmap.fidelity import choose_rung, read_error_table
+    from core.scene import Inflow
+
+    run_script("repro_10_fidelity_2d.py", tmp_path)
+    errors = read_csv(tmp_path / "repro_10_fidelity_2d.csv")
+    stokes = sorted((float(r["reynolds_cell"]), float(r["error"])) for r in errors
+                    if r["cheap"] == "stokes/linear/one-way")
+    assert len(stokes) == 2 and stokes[1][1] > 3 * stokes[0][1]  # inertia: Stokes errs more at higher Re
+    table = read_error_table(tmp_path / "repro_10_fidelity_2d_fidelity_errors.csv")
+    assert {r["rung"] for r in table} == set(RUNG_ORDER)
+    for row in table:  # auto at each measured load: the cheapest rung whose measured error there is in tolerance
+        spec = CalibrationSpec(dim=2, young_pa=row["young_pa"], inflow=Inflow("at-height", row["velocity_at_10um_m_s"], 10.0))
+        here = {r["rung"]: r["psi_mis_error_max"] for r in table
+                if (r["velocity_at_10um_m_s"], r["young_pa"]) == (row["velocity_at_10um_m_s"], row["young_pa"])}
+        chosen = choose_rung(spec, tolerance=0.01, table=table)["rung"]
+        expected = next(r for r in RUNG_ORDER if here.get(r, 1.0) <= 0.01)
+        assert chosen == expected
+    assert_figure(tmp_path, "repro_10_fidelity_2d")
+
+
+@pytest.mark.slow
+def test_limits_script_finds_the_gap_guard_and_the_two_way_limits(tmp_path):
+    run_script("repro_11_solver_limits.py", tmp_path)
+    rows = read_csv(tmp_path / "repro_11_solver_limits.csv")
+    gap = {float(r["gap_um"]): r for r in rows if r["sweep"] == "gap"}
+    assert gap[1.0]["converged"] == "True"
+    assert "at least 0.5 µm is needed" in gap[0.25]["refused_with_guard"]  # one line naming the guard
+    young = [r for r in rows if r["sweep"] == "young"]
+    assert young[0]["converged"] == "True"  # 625 Pa at 0.2 m/s converges
+    assert any(r["converged"] == "False" and "two-way coupling failed at E =" in r["error"] for r in young)
+    assert_figure(tmp_path, "repro_11_solver_limits")
+
+
+@pytest.mark.slow
+def test_two_way_beyond_its_measured_limit_is_one_line_naming_the_limit(tmp_path):
+    env = os.environ | {"CELLMAP_CACHE_DIR": str(tmp_path / "cache")}
+    done = subprocess.run([sys.executable, "-m", "cli", "simulate", "--dim", "2", "--cells", "0,0", "25,0",
+                           "--young-pa", "150", "--fidelity", "navier-stokes/neo-hookean/two-way", "--json"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+    assert done.returncode != 0 and done.stdout == ""
+    assert "Traceback" not in done.stderr
+    errors = [line for line in done.stderr.splitlines() if line.startswith("cellmap simulate: error:")]
+    assert len(errors) == 1, done.stderr[-2000:]
+    assert "two-way coupling failed at E = 150 Pa" in errors[0] and "E >= 625 Pa at 0.2 m/s" in errors[0]

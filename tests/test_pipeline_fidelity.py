@@ -21,7 +21,7 @@ def test_the_measured_table_shows_the_physics_of_the_ladder():
     assert errors == sorted(errors) and errors[-1] > 10 * errors[0]  # inertia matters more at higher Re
     ns = {r["young_pa"]: r["psi_mis_error_max"] for r in rows
           if r["rung"] == "navier-stokes/linear/one-way" and r["velocity_at_10um_m_s"] == 0.2}
-    assert ns[1e3] > ns[10e3]  # soft cells at high load need the deformation
+    assert ns[625.0] > 5 * ns[10e3]  # soft cells at high load need the deformation
 
 
 def test_the_lowest_rung_within_the_tolerance_answers():
@@ -30,7 +30,9 @@ def test_the_lowest_rung_within_the_tolerance_answers():
     assert headline["rung"] == "navier-stokes/linear/one-way"
     assert "measured" in headline["why"] and headline["estimated_error"] <= 0.01
     assert choose_rung(_spec(0.2, 1e3), tolerance=0.01)["rung"] == TOP_RUNG
-    assert choose_rung(_spec(0.2, 1e3), tolerance=0.05)["rung"] == "navier-stokes/linear/one-way"
+    # measured at 625 Pa, 0.2 m/s: linear one-way is 0.052 off the top rung, Neo-Hookean one-way 0.028
+    assert choose_rung(_spec(0.2, 1e3), tolerance=0.05)["rung"] == "navier-stokes/neo-hookean/one-way"
+    assert choose_rung(_spec(0.2, 2e3), tolerance=0.06)["rung"] == "navier-stokes/linear/one-way"
     # a load beyond everything measured gets the top rung, and says why
     beyond = choose_rung(_spec(1.0, 10e3), tolerance=0.01)
     assert beyond["rung"] == TOP_RUNG and "no lower rung" in beyond["why"]
