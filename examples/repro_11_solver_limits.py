@@ -121,16 +121,17 @@ def limits(rows: list[dict]) -> dict:
 
 
 def limits_figure(rows: list[dict], note: str):
-    """Per sweep: coupling iterations (or the gap's ψ proxy) against the swept value, failures marked."""
+    """Per sweep: a response that grows towards the limit against the swept value; failures marked, limit shaded."""
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter, NullLocator
 
-    fig, axes = plt.subplots(1, 3, figsize=(7.4, 2.6))
-    specs = (("gap", "gap_um", "footprint gap (µm)", "mises_surface_integral_pa_m_cell1",
-              "∫σ_Mis of cell 2 (Pa·m)"),
-             ("velocity", "velocity_at_10um_m_s", "velocity at 10 µm (m/s), E = 10 kPa", "coupling_iterations",
-              "two-way coupling iterations"),
-             ("young", "young_pa", "Young's modulus E (Pa), 0.2 m/s", "coupling_iterations",
-              "two-way coupling iterations"))
+    fig, axes = plt.subplots(1, 3, figsize=(7.4, 2.7))
+    specs = (("gap", "gap_um", "footprint gap (µm), 0.2 m/s, 10 kPa", "mises_surface_integral_pa_m_cell1",
+              "∫σ_Mis over cell 2 (Pa·m)"),
+             ("velocity", "velocity_at_10um_m_s", "velocity at 10 µm (m/s), E = 10 kPa", "displacement_max_um",
+              "largest displacement (µm)"),
+             ("young", "young_pa", "Young's modulus E (Pa), 0.2 m/s", "displacement_max_um",
+              "largest displacement (µm)"))
     for ax, (sweep, key, xlabel, ykey, ylabel) in zip(axes, specs):
         mine = sorted((r for r in rows if r["sweep"] == sweep), key=lambda r: r[key])
         ok = [r for r in mine if r["converged"]]
@@ -138,12 +139,22 @@ def limits_figure(rows: list[dict], note: str):
         ax.plot([r[key] for r in ok], [r[ykey] for r in ok], "o-", color="tab:blue", label="converged")
         if bad:
             y0 = min([r[ykey] for r in ok], default=1.0)
-            ax.plot([r[key] for r in bad], [y0] * len(bad), "x", color="tab:red", markersize=7, label="failed")
+            ax.plot([r[key] for r in bad], [y0] * len(bad), "x", color="tab:red", markersize=7,
+                    label="failed (solver error)")
+            failed = [r[key] for r in bad]  # beyond the limit: upwards in velocity, downwards in E
+            span = (min(failed), 1.25 * max(failed)) if sweep == "velocity" else (0.8 * min(failed), max(failed))
+            ax.axvspan(*span, color="tab:red", alpha=0.08)
         if sweep == "gap":
-            ax.axvline(0.5, color="0.4", linestyle="--", linewidth=0.8, label="guard MIN_GAP_UM")
+            ax.axvline(0.5, color="0.4", linestyle="--", linewidth=0.8, label="guard MIN_GAP_UM (refused below)")
         ax.set_xscale("log")
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel)
+        values = [r[key] for r in mine]
+        ax.xaxis.set_minor_locator(NullLocator())
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xticks(values, [f"{v:.3g}" for v in values], rotation=45, fontsize=6.5)
+        if sweep != "gap":
+            ax.set_yscale("log")
+        ax.set_xlabel(xlabel, fontsize=8)
+        ax.set_ylabel(ylabel, fontsize=8)
         ax.legend(fontsize=6)
     fig.text(0.01, -0.06, note, fontsize=6, color="0.3")
     fig.tight_layout()
