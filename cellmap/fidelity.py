@@ -31,7 +31,7 @@ TOP_RUNG = RUNG_ORDER[-1]
 #: Loads of the measured table: velocity at 10 µm height (m/s) and Young's modulus (Pa); Re 0.014-5.7 and
 #: strain estimates 7e-6 to 0.04 (examples/repro_10_fidelity_2d.py measures them and charts the boundaries).
 TABLE_VELOCITIES_AT_10UM_M_S = (0.001, 0.01, 0.05, 0.2, 0.4)
-TABLE_YOUNG_PA = (625.0, 10e3)
+TABLE_YOUNG_PA = (625.0, 2500.0, 10e3)
 #: Aligned-pair distance of the table as a footprint gap (µm): the embedded maps' pair at d = 25 µm.
 TABLE_GAPS_UM = (5.0,)
 COLUMNS = ("rung", "dim", "shape", "mesh", "velocity_at_10um_m_s", "young_pa", "reynolds_cell", "strain_estimate",

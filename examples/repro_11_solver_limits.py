@@ -120,18 +120,34 @@ def limits(rows: list[dict]) -> dict:
     return out
 
 
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a CSV this script wrote, with numbers and flags typed again (for ``--replot``)."""
+    import csv
+
+    def typed(key, value):
+        if key == "converged":
+            return value == "True"
+        if key in ("sweep", "guard", "error", "refused_with_guard"):
+            return value
+        return float(value) if value != "" else math.nan
+
+    with open(path, newline="", encoding="utf-8") as fh:
+        return [{k: typed(k, v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
 def limits_figure(rows: list[dict], note: str):
     """Per sweep: a response that grows towards the limit against the swept value; failures marked, limit shaded."""
     import matplotlib.pyplot as plt
     from matplotlib.ticker import NullFormatter, NullLocator
 
     fig, axes = plt.subplots(1, 3, figsize=(7.4, 2.7))
-    specs = (("gap", "gap_um", "footprint gap (µm), 0.2 m/s, 10 kPa", "mises_surface_integral_pa_m_cell1",
-              "∫σ_Mis over cell 2 (Pa·m)"),
+    specs = (("gap", "gap_um", "footprint gap (µm), 0.2 m/s, 10 kPa", "mises_surface_integral_mpa_m_cell1",
+              "∫σ_Mis over cell 2 (mPa·m)"),
              ("velocity", "velocity_at_10um_m_s", "velocity at 10 µm (m/s), E = 10 kPa", "displacement_max_um",
               "largest displacement (µm)"),
              ("young", "young_pa", "Young's modulus E (Pa), 0.2 m/s", "displacement_max_um",
               "largest displacement (µm)"))
+    rows = [dict(r, mises_surface_integral_mpa_m_cell1=1e3 * r["mises_surface_integral_pa_m_cell1"]) for r in rows]
     for ax, (sweep, key, xlabel, ykey, ylabel) in zip(axes, specs):
         mine = sorted((r for r in rows if r["sweep"] == sweep), key=lambda r: r[key])
         ok = [r for r in mine if r["converged"]]
@@ -145,9 +161,9 @@ def limits_figure(rows: list[dict], note: str):
             span = (min(failed), 1.25 * max(failed)) if sweep == "velocity" else (0.8 * min(failed), max(failed))
             ax.axvspan(*span, color="tab:red", alpha=0.08)
         if sweep == "gap":
-            ax.axvline(0.5, color="0.4", linestyle="--", linewidth=0.8, label="guard MIN_GAP_UM (refused below)")
+            ax.axvline(0.5, color="0.4", linestyle="--", linewidth=0.8, label="guard (refused below)")
         ax.set_xscale("log")
-        values = [r[key] for r in mine]
+        values = [r[key] for r in mine if not (sweep == "gap" and r[key] == 0.4)]  # 0.4 would overprint 0.5
         ax.xaxis.set_minor_locator(NullLocator())
         ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xticks(values, [f"{v:.3g}" for v in values], rotation=45, fontsize=6.5)
@@ -155,18 +171,22 @@ def limits_figure(rows: list[dict], note: str):
             ax.set_yscale("log")
         ax.set_xlabel(xlabel, fontsize=8)
         ax.set_ylabel(ylabel, fontsize=8)
-        ax.legend(fontsize=6)
+        ax.legend(fontsize=6, loc="upper left" if sweep == "gap" else "best")
     fig.text(0.01, -0.06, note, fontsize=6, color="0.3")
     fig.tight_layout()
     return fig
 
 
 def main(argv=None) -> int:
-    args = parse_args(__doc__.splitlines()[0], argv)
+    args = parse_args(__doc__.splitlines()[0], argv, replot=True)
     figure_style()
+    mesh = "coarse" if args.quick else "default"
+    note = resolution_label(args.quick, f"2D {mesh} mesh, aligned hemisphere pair (d = 25 µm unless swept)")
+    if args.replot:
+        save_figure(limits_figure(read_rows(args.out / f"{STEM}.csv"), note), args.out, STEM)
+        return 0
     import fsi.jit  # noqa: F401  (dolfinx_solver before dolfinx)
 
-    mesh = "coarse" if args.quick else "default"
     grid = QUICK if args.quick else {"gap": GAPS_UM, "velocity": VELOCITIES_M_S, "young": YOUNGS_PA}
     rows = gap_sweep(grid["gap"], mesh)
     rows += coupling_sweep("velocity", grid["velocity"], mesh)
@@ -176,7 +196,6 @@ def main(argv=None) -> int:
                "refused_with_guard")
     table = [{c: r.get(c, "") for c in columns} for r in rows]
     found = limits(rows)
-    note = resolution_label(args.quick, f"2D {mesh} mesh, aligned hemisphere pair (d = 25 µm unless swept)")
     save_rows(table, args.out, STEM)
     save_figure(limits_figure(rows, note), args.out, STEM)
     save_record({"item": "solver-limits", "mesh": mesh, "quick": args.quick, "limits": found}, args.out, STEM)

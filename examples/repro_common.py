@@ -18,9 +18,12 @@ DEFAULT_OUT = HERE / "output"
 FIGURE_DPI = 300
 
 
-def parse_args(description: str, argv: Sequence[str] | None = None) -> argparse.Namespace:
-    """``--quick`` and ``--out DIR``: the arguments every reproduction script takes."""
+def parse_args(description: str, argv: Sequence[str] | None = None, *, replot: bool = False) -> argparse.Namespace:
+    """``--quick`` and ``--out DIR``: the arguments every reproduction script takes (``--replot`` if asked for)."""
     parser = argparse.ArgumentParser(description=description)
+    if replot:
+        parser.add_argument("--replot", action="store_true",
+                            help="redraw the figure from the CSV already in --out (no solving)")
     parser.add_argument("--quick", action="store_true",
                         help="reduced resolution (coarser mesh, fewer points): for the slow tests")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
