@@ -11,7 +11,8 @@ Three sweeps on the aligned 2D hemisphere pair (default mesh), each from a safe 
 
 Each point solves the pair scene once (:func:`fsi.scene.solve_scene`) and records whether it converged, the
 coupling iterations, the largest displacement, the wall time, or the first line of the error. A sweep stops
-after its first two failures. ``--quick``: the coarse mesh and three points per sweep.
+after its first two failures. ``--quick``: the coarse mesh and three points per sweep. ``--check-3d`` adds a
+3D coarse pair at the guard's 0.5 µm gap and at 0.25 µm (guard lowered): rows ``gap-3d`` of the CSV, not drawn.
 
 Run: ``python examples/repro_11_solver_limits.py [--quick] [--out DIR]``
 """
@@ -31,24 +32,26 @@ STEM = "repro_11_solver_limits"
 GAPS_UM = (2.0, 1.0, 0.5, 0.4, 0.25, 0.1, 0.05)
 VELOCITIES_M_S = (0.2, 0.4, 0.8, 1.6, 3.2, 6.4)
 YOUNGS_PA = (625.0, 312.5, 156.25, 78.125, 39.0625, 19.53125)
+GAPS_3D_UM = (0.5, 0.25)
 QUICK = {"gap": (1.0, 0.5, 0.25), "velocity": (0.2, 0.8, 3.2), "young": (625.0, 156.25, 39.0625)}
 TWO_WAY = "navier-stokes/neo-hookean/two-way"
 ONE_WAY = "navier-stokes/linear/one-way"
 
 
-def pair_scene(*, gap_um: float = 5.0, velocity_m_s: float = 0.2, young_pa: float = 10e3, fidelity: str, mesh: str):
+def pair_scene(*, gap_um: float = 5.0, velocity_m_s: float = 0.2, young_pa: float = 10e3, fidelity: str, mesh: str,
+               dim: int = 2):
     from core.scene import Fidelity, Inflow, Material, MeshLevel
     from fsi.problem import Cell, Scene
 
     d = 20.0 + gap_um
-    return Scene(cells=(Cell(0.0, 0.0), Cell(d, 0.0)), dim=2, inflow=Inflow("at-height", velocity_m_s, 10.0),
-                 material=Material(young_pa, 0.49), fidelity=Fidelity.parse(fidelity), mesh=MeshLevel.named(mesh, 2))
+    return Scene(cells=(Cell(0.0, 0.0), Cell(d, 0.0)), dim=dim, inflow=Inflow("at-height", velocity_m_s, 10.0),
+                 material=Material(young_pa, 0.49), fidelity=Fidelity.parse(fidelity), mesh=MeshLevel.named(mesh, dim))
 
 
 def try_solve(build, **record) -> dict:
     """Build the scene and solve it; the record of what happened (never raises for a solver or mesh failure)."""
     from fsi.errors import FsiError
-    from fsi.scene import solve_scene
+    from fsi.scene import solve_scene, unit_keys
 
     started = time.perf_counter()
     row = dict(record, converged=False, coupling_iterations=0, displacement_max_um=math.nan,
@@ -61,13 +64,15 @@ def try_solve(build, **record) -> dict:
     else:
         row.update(converged=True, coupling_iterations=solution.run["coupling_iterations"],
                    displacement_max_um=1e6 * max(m["displacement_max_m"] for m in solution.measurands),
-                   mises_surface_integral_pa_m_cell1=solution.measurands[1]["mises_surface_integral_pa_m"])
+                   # per metre of depth in 2D, the integral itself (Pa·m²) in 3D
+                   mises_surface_integral_pa_m_cell1=solution.measurands[1][
+                       unit_keys(solution.scene.dim)["mises_surface_integral"]])
     row["wall_time_s"] = time.perf_counter() - started
     say(f"{record}: {'ok' if row['converged'] else row['error']}")
     return row
 
 
-def gap_sweep(gaps, mesh: str) -> list[dict]:
+def gap_sweep(gaps, mesh: str, dim: int = 2) -> list[dict]:
     """Pairs at shrinking gaps; below the guard the guard is lowered in this process to measure the real limit."""
     import fsi.problem as problem
 
@@ -75,12 +80,13 @@ def gap_sweep(gaps, mesh: str) -> list[dict]:
     rows, failures = [], 0
     for gap in gaps:
         below = gap < guard
-        refused = try_solve(lambda: pair_scene(gap_um=gap, fidelity=ONE_WAY, mesh=mesh), sweep="gap", gap_um=gap,
-                            guard="on") if below else None
+        sweep = "gap" if dim == 2 else "gap-3d"
+        refused = try_solve(lambda: pair_scene(gap_um=gap, fidelity=ONE_WAY, mesh=mesh, dim=dim), sweep=sweep,
+                            gap_um=gap, guard="on") if below else None
         problem.MIN_GAP_UM = min(guard, 0.5 * gap) if below else guard
         try:
-            row = try_solve(lambda: pair_scene(gap_um=gap, fidelity=ONE_WAY, mesh=mesh), sweep="gap", gap_um=gap,
-                            guard="lowered" if below else "on")
+            row = try_solve(lambda: pair_scene(gap_um=gap, fidelity=ONE_WAY, mesh=mesh, dim=dim), sweep=sweep,
+                            gap_um=gap, guard="lowered" if below else "on")
         finally:
             problem.MIN_GAP_UM = guard
         row["refused_with_guard"] = refused["error"] if refused else ""
@@ -178,7 +184,7 @@ def limits_figure(rows: list[dict], note: str):
 
 
 def main(argv=None) -> int:
-    args = parse_args(__doc__.splitlines()[0], argv, replot=True)
+    args = parse_args(__doc__.splitlines()[0], argv, replot=True, check_3d=True)
     figure_style()
     mesh = "coarse" if args.quick else "default"
     note = resolution_label(args.quick, f"2D {mesh} mesh, aligned hemisphere pair (d = 25 µm unless swept)")
@@ -191,6 +197,8 @@ def main(argv=None) -> int:
     rows = gap_sweep(grid["gap"], mesh)
     rows += coupling_sweep("velocity", grid["velocity"], mesh)
     rows += coupling_sweep("young", grid["young"], mesh)
+    if args.check_3d:  # one 3D coarse look at the gap guard: at it, and below it with the guard lowered
+        rows += gap_sweep(GAPS_3D_UM, "coarse", dim=3)
     columns = ("sweep", "gap_um", "velocity_at_10um_m_s", "young_pa", "guard", "converged", "coupling_iterations",
                "displacement_max_um", "mises_surface_integral_pa_m_cell1", "wall_time_s", "error",
                "refused_with_guard")

@@ -18,9 +18,12 @@ DEFAULT_OUT = HERE / "output"
 FIGURE_DPI = 300
 
 
-def parse_args(description: str, argv: Sequence[str] | None = None, *, replot: bool = False) -> argparse.Namespace:
-    """``--quick`` and ``--out DIR``: the arguments every reproduction script takes (``--replot`` if asked for)."""
+def parse_args(description: str, argv: Sequence[str] | None = None, *, replot: bool = False,
+               check_3d: bool = False) -> argparse.Namespace:
+    """``--quick`` and ``--out DIR``: the arguments every reproduction script takes (and the options asked for)."""
     parser = argparse.ArgumentParser(description=description)
+    if check_3d:
+        parser.add_argument("--check-3d", action="store_true", help="add the 3D coarse checks (slow, ~2 GB)")
     if replot:
         parser.add_argument("--replot", action="store_true",
                             help="redraw the figure from the CSV already in --out (no solving)")
