@@ -56,6 +56,7 @@ def test_density_script_draws_both_diagonal_counts_and_denser_is_more_shielded(t
 
 
 @pytest.mark.slow
+@pytest.mark.data
 def test_overlay_script_analyzes_a_real_nuclei_image(tmp_path, shared_data):
     run_script("repro_09_overlays.py", tmp_path)
     summary = read_csv(tmp_path / "repro_09_overlays.csv")
