@@ -23,8 +23,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from cellmap.calibration import RUNG_ORDER, CalibrationSpec, compute_point
-from core.progress import Progress, report
-from core.scene import Inflow
+from cellmap.core.progress import Progress, report
+from cellmap.core.scene import Inflow
 
 ERROR_TABLE = Path(__file__).with_name("data") / "fidelity_errors.csv"
 TOP_RUNG = RUNG_ORDER[-1]
@@ -81,7 +81,7 @@ def choose_rung(spec: CalibrationSpec, *, tolerance: float = 0.01, requested: st
     dict
         ``{"rung", "why", "estimated_error", "load", "table"}``.
     """
-    from core.scene import Fidelity
+    from cellmap.core.scene import Fidelity
 
     load = scene_load(spec)
     if requested != "auto":
@@ -177,7 +177,7 @@ def error_rows(results: dict[tuple[float, float, str, float], dict[str, Any]], *
 def write_error_table(rows: Sequence[dict[str, Any]], out_path: str | Path = ERROR_TABLE, *,
                       keep_other_dims: bool = True) -> None:
     """Write ``rows`` as the error table (atomically); rows of other dimensions already there are kept."""
-    from core.atomicio import write_text_atomic
+    from cellmap.core.atomicio import write_text_atomic
 
     dims = {int(r["dim"]) for r in rows}
     kept = []
@@ -194,7 +194,7 @@ def measure_error_table(out_path: str | Path = ERROR_TABLE, *, velocities_at_10u
                         progress: Progress | None = None) -> list[dict[str, Any]]:
     """Solve aligned pairs at every rung and load of the table and write the errors against the top rung.
 
-    ``progress`` (:class:`core.progress.Progress`) is told of every finished point.
+    ``progress`` (:class:`cellmap.core.progress.Progress`) is told of every finished point.
     """
     loads = [(v, e) for v in velocities_at_10um_m_s for e in youngs_pa]
     results = measure_points(loads, gaps_um=gaps_um, dim=dim, mesh=mesh, shape=shape, cache=cache,

@@ -52,8 +52,8 @@ def row_positions_um(spacings_um) -> np.ndarray:
 def pair_map_for(velocity_m_s: float, mesh: str):
     """The pair map the rules read: the embedded one at 0.2 m/s, else a 2D calibration at this velocity (cached)."""
     from cellmap.calibration import CalibrationSpec, calibrate
-    from core.scene import Inflow
-    from models import PairMap
+    from cellmap.core.scene import Inflow
+    from cellmap.models import PairMap
 
     if velocity_m_s == EMBEDDED_VELOCITY_M_S:
         return PairMap.load(MAP_PATH), MAP_PATH.name
@@ -64,10 +64,10 @@ def pair_map_for(velocity_m_s: float, mesh: str):
 
 
 def simulate_row(xs_um, mesh: str, velocity_m_s: float) -> dict:
-    """Direct 2D simulation of cells at ``xs_um`` (aligned, y = 0): the result of :func:`fsi.scene.simulate`."""
-    from core.scene import Fidelity, Inflow, MeshLevel
-    from fsi.problem import Cell, Scene
-    from fsi.scene import simulate
+    """Direct 2D simulation of cells at ``xs_um`` (aligned, y = 0): the result of :func:`cellmap.fsi.scene.simulate`."""
+    from cellmap.core.scene import Fidelity, Inflow, MeshLevel
+    from cellmap.fsi.problem import Cell, Scene
+    from cellmap.fsi.scene import simulate
 
     scene = Scene(cells=tuple(Cell(float(x), 0.0) for x in xs_um), dim=2,
                   inflow=Inflow("at-height", velocity_m_s, 10.0),
@@ -93,7 +93,7 @@ def pair_rows(pair_map, distances, mesh: str, velocity_m_s: float) -> list[dict]
 
 def rule_rows(pair_map, rows_spacings, mesh: str, velocity_m_s: float) -> list[dict]:
     """Every cell of every row: direct ψ and the three rules' ψ (on the map), with each rule's error."""
-    from models import influence
+    from cellmap.models import influence
 
     out = []
     for spacings in rows_spacings:

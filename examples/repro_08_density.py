@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from repro_common import figure_style, parse_args, resolution_label, save_figure, save_record, save_rows, say  # noqa: E402
 
-from models import DIAG_COUNTS, PairMap, arbitrary_cell, grid_density  # noqa: E402
+from cellmap.models import DIAG_COUNTS, PairMap, arbitrary_cell, grid_density  # noqa: E402
 
 MAP_PATH = Path(__file__).resolve().parents[1] / "cellmap" / "data" / "pair_map_3d_hemisphere_default.csv"
 THRESHOLD = 0.95

@@ -52,7 +52,7 @@ def data_dir() -> Path:
 
 def analyze_image(image: Path, flags: list[str], out_dir: Path) -> Path:
     """``cellmap analyze`` of one image into ``out_dir``; the analysis folder."""
-    command = [sys.executable, "-m", "cli", "analyze", str(image), *flags, *COMMON_FLAGS, "-o", str(out_dir)]
+    command = [sys.executable, "-m", "cellmap.cli", "analyze", str(image), *flags, *COMMON_FLAGS, "-o", str(out_dir)]
     say("$ cellmap " + " ".join(command[3:]))
     subprocess.run(command, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
     return out_dir

@@ -61,7 +61,7 @@ def point_rows(results: dict, loads_by_rung: dict) -> list[dict]:
     """One row per measured (rung, v, E): ψ_ante, ψ_post, load numbers, wall time, or the failure."""
     from cellmap.calibration import CalibrationSpec
     from cellmap.fidelity import scene_load
-    from core.scene import Inflow
+    from cellmap.core.scene import Inflow
 
     rows = []
     for (v, e, rung, _gap), point in sorted(results.items()):

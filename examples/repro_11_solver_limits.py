@@ -3,13 +3,13 @@
 Three sweeps on the aligned 2D hemisphere pair (default mesh), each from a safe value towards the limit:
 
 * gap between the footprints, 2 µm down to 0.05 µm (Navier–Stokes, linear, one-way, 0.2 m/s at 10 µm).
-  cellmap refuses gaps below :data:`fsi.problem.MIN_GAP_UM` before meshing; below it the sweep lowers that
+  cellmap refuses gaps below :data:`cellmap.fsi.problem.MIN_GAP_UM` before meshing; below it the sweep lowers that
   guard *in this process only* to see whether gmsh and the solver would in fact fail there, and whether ψ
   still behaves (the guard's value is then checked against a measurement, not a guess);
 * velocity at 10 µm height for two-way coupling (Neo-Hookean) at E = 10 kPa, 0.2 m/s upwards, doubling;
 * Young's modulus for two-way coupling at 0.2 m/s, 625 Pa downwards, halving.
 
-Each point solves the pair scene once (:func:`fsi.scene.solve_scene`) and records whether it converged, the
+Each point solves the pair scene once (:func:`cellmap.fsi.scene.solve_scene`) and records whether it converged, the
 coupling iterations, the largest displacement, the wall time, or the first line of the error. A sweep stops
 after its first two failures. ``--quick``: the coarse mesh and three points per sweep. ``--check-3d`` adds a
 3D coarse pair at the guard's 0.5 µm gap and at 0.25 µm (guard lowered): rows ``gap-3d`` of the CSV, not drawn.
@@ -40,8 +40,8 @@ ONE_WAY = "navier-stokes/linear/one-way"
 
 def pair_scene(*, gap_um: float = 5.0, velocity_m_s: float = 0.2, young_pa: float = 10e3, fidelity: str, mesh: str,
                dim: int = 2):
-    from core.scene import Fidelity, Inflow, Material, MeshLevel
-    from fsi.problem import Cell, Scene
+    from cellmap.core.scene import Fidelity, Inflow, Material, MeshLevel
+    from cellmap.fsi.problem import Cell, Scene
 
     d = 20.0 + gap_um
     return Scene(cells=(Cell(0.0, 0.0), Cell(d, 0.0)), dim=dim, inflow=Inflow("at-height", velocity_m_s, 10.0),
@@ -50,8 +50,8 @@ def pair_scene(*, gap_um: float = 5.0, velocity_m_s: float = 0.2, young_pa: floa
 
 def try_solve(build, **record) -> dict:
     """Build the scene and solve it; the record of what happened (never raises for a solver or mesh failure)."""
-    from fsi.errors import FsiError
-    from fsi.scene import solve_scene, unit_keys
+    from cellmap.fsi.errors import FsiError
+    from cellmap.fsi.scene import solve_scene, unit_keys
 
     started = time.perf_counter()
     row = dict(record, converged=False, coupling_iterations=0, displacement_max_um=math.nan,
@@ -74,7 +74,7 @@ def try_solve(build, **record) -> dict:
 
 def gap_sweep(gaps, mesh: str, dim: int = 2) -> list[dict]:
     """Pairs at shrinking gaps; below the guard the guard is lowered in this process to measure the real limit."""
-    import fsi.problem as problem
+    import cellmap.fsi.problem as problem
 
     guard = problem.MIN_GAP_UM
     rows, failures = [], 0
@@ -191,7 +191,7 @@ def main(argv=None) -> int:
     if args.replot:
         save_figure(limits_figure(read_rows(args.out / f"{STEM}.csv"), note), args.out, STEM)
         return 0
-    import fsi.jit  # noqa: F401  (dolfinx_solver before dolfinx)
+    import cellmap.fsi.jit  # noqa: F401  (dolfinx_solver before dolfinx)
 
     grid = QUICK if args.quick else {"gap": GAPS_UM, "velocity": VELOCITIES_M_S, "young": YOUNGS_PA}
     rows = gap_sweep(grid["gap"], mesh)

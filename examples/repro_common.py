@@ -53,7 +53,7 @@ def save_figure(fig, out_dir: Path, stem: str) -> list[Path]:
     """Write ``fig`` as ``stem.png`` (300 dpi) and ``stem.pdf`` atomically; close it; return the paths."""
     import matplotlib.pyplot as plt
 
-    from core.atomicio import atomic_path
+    from cellmap.core.atomicio import atomic_path
 
     paths = []
     for ext in ("png", "pdf"):
@@ -67,7 +67,7 @@ def save_figure(fig, out_dir: Path, stem: str) -> list[Path]:
 
 def save_rows(rows: Sequence[dict[str, Any]], out_dir: Path, stem: str) -> Path:
     """Write ``rows`` as ``stem.csv`` atomically (columns of the first row) and return the path."""
-    from core.atomicio import write_rows_csv_atomic
+    from cellmap.core.atomicio import write_rows_csv_atomic
 
     path = out_dir / f"{stem}.csv"
     write_rows_csv_atomic(path, rows)
@@ -76,7 +76,7 @@ def save_rows(rows: Sequence[dict[str, Any]], out_dir: Path, stem: str) -> Path:
 
 def save_record(record: dict[str, Any], out_dir: Path, stem: str) -> Path:
     """Write the run's parameters and summary numbers as ``stem.json`` (what reproduces the run)."""
-    from core.atomicio import write_text_atomic
+    from cellmap.core.atomicio import write_text_atomic
 
     path = out_dir / f"{stem}.json"
     write_text_atomic(path, json.dumps(record, indent=2, sort_keys=True, default=float) + "\n")

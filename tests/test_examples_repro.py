@@ -92,7 +92,7 @@ def test_2d_rows_script_compares_direct_rows_with_the_rules(tmp_path):
 def test_fidelity_script_measures_the_planes_and_auto_chooses_from_its_table(tmp_path):
     from cellmap.calibration import CalibrationSpec, RUNG_ORDER
     from cellmap.fidelity import choose_rung, read_error_table
-    from core.scene import Inflow
+    from cellmap.core.scene import Inflow
 
     run_script("repro_10_fidelity_2d.py", tmp_path)
     errors = read_csv(tmp_path / "repro_10_fidelity_2d.csv")
@@ -127,7 +127,7 @@ def test_limits_script_finds_the_gap_guard_and_the_two_way_limits(tmp_path):
 @pytest.mark.slow
 def test_two_way_beyond_its_measured_limit_is_one_line_naming_the_limit(tmp_path):
     env = os.environ | {"CELLMAP_CACHE_DIR": str(tmp_path / "cache")}
-    done = subprocess.run([sys.executable, "-m", "cli", "simulate", "--dim", "2", "--cells", "0,0", "25,0",
+    done = subprocess.run([sys.executable, "-m", "cellmap.cli", "simulate", "--dim", "2", "--cells", "0,0", "25,0",
                            "--young-pa", "150", "--fidelity", "navier-stokes/neo-hookean/two-way", "--json"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
     assert done.returncode != 0 and done.stdout == ""
