@@ -1,0 +1,137 @@
+"""The reproduction scripts of issue 15 (examples/repro_*.py) run in their --quick mode and say what they should.
+
+Each runs as a user runs it (a subprocess, its own outputs in a temporary folder, a temporary result cache).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+
+
+def run_script(name: str, out: Path, *extra: str, cache: Path | None = None) -> None:
+    env = os.environ | {"CELLMAP_CACHE_DIR": str(cache or out / "cache"), "MPLBACKEND": "Agg"}
+    done = subprocess.run([sys.executable, str(EXAMPLES / name), "--quick", "--out", str(out), *extra], cwd=ROOT,
+                          env=env, capture_output=True, text=True, timeout=1800)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path, newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))
+
+
+def assert_figure(out: Path, stem: str) -> None:
+    from PIL import Image
+
+    png, pdf = out / f"{stem}.png", out / f"{stem}.pdf"
+    assert pdf.read_bytes()[:5] == b"%PDF-"
+    with Image.open(png) as image:
+        assert round(image.info["dpi"][0]) == 300
+        assert image.width > 1000
+
+
+@pytest.mark.slow
+def test_density_script_draws_both_diagonal_counts_and_denser_is_more_shielded(tmp_path):
+    run_script("repro_08_density.py", tmp_path)
+    rows = read_csv(tmp_path / "repro_08_density.csv")
+    assert {r["diag_count"] for r in rows} == {"paper", "exact"}
+    for count in ("paper", "exact"):
+        mine = sorted((r for r in rows if r["diag_count"] == count), key=lambda r: float(r["n_per_mm2"]))
+        post = [float(r["psi_mis_alpha180_at_d_mean"]) for r in mine]
+        assert all(b <= a + 1e-12 for a, b in zip(post, post[1:]))  # denser grid, closer pairs, more shielding
+        assert post[-1] < 0.95 and post[0] == pytest.approx(1.0)
+    by = {(r["n_per_mm2"], r["diag_count"]): float(r["d_mean_um"]) for r in rows}
+    assert all(by[(n, "exact")] > by[(n, "paper")] for n, _ in by)  # more diagonal pairs, longer mean distance
+    assert_figure(tmp_path, "repro_08_density")
+
+
+@pytest.mark.slow
+@pytest.mark.data
+def test_overlay_script_analyzes_a_real_nuclei_image(tmp_path, shared_data):
+    run_script("repro_09_overlays.py", tmp_path)
+    summary = read_csv(tmp_path / "repro_09_overlays.csv")
+    cells = read_csv(tmp_path / "repro_09_bbbc039_A02_s1_cells.csv")
+    assert len(summary) == 1 and int(summary[0]["n_cells"]) == len(cells) > 50
+    psi = [float(c["psi"]) for c in cells]
+    assert all(0 < p <= 1.0 + 1e-9 for p in psi) and min(psi) < 0.9
+    assert_figure(tmp_path, "repro_09_overlays")
+    assert (tmp_path / "repro_09_bbbc039_A02_s1_overlay.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_2d_rows_script_compares_direct_rows_with_the_rules(tmp_path):
+    run_script("repro_07_2d_rows.py", tmp_path)
+    pairs = {r["side"]: r for r in read_csv(tmp_path / "repro_07_2d_rows_pairs.csv")}
+    # inertia at 0.2 m/s (Re ~ 3): the posterior cell is shielded far more than the anterior one (SPEC §7)
+    assert float(pairs["post"]["psi_mis_direct"]) < float(pairs["ante"]["psi_mis_direct"]) - 0.1
+    for side in pairs.values():  # the coarse direct pair against the embedded (default-mesh) map
+        assert float(side["psi_mis_direct"]) == pytest.approx(float(side["psi_mis_map"]), abs=0.03)
+    cells = read_csv(tmp_path / "repro_07_2d_rows.csv")
+    assert [int(c["cell"]) for c in cells] == [1, 2, 3]
+    for c in cells:
+        for rule in ("product", "nearest", "critical"):
+            error = float(c[f"psi_mis_{rule}"]) - float(c["psi_mis_direct"])
+            assert float(c[f"psi_mis_{rule}_error"]) == pytest.approx(error)
+            assert abs(error) < 0.15  # first-order superposition: errors of several per cent, not tens
+    record = json.loads((tmp_path / "repro_07_2d_rows.json").read_text())
+    assert record["mesh"] == "coarse" and record["quick"] is True
+    assert_figure(tmp_path, "repro_07_2d_rows")
+
+
+@pytest.mark.slow
+def test_fidelity_script_measures_the_planes_and_auto_chooses_from_its_table(tmp_path):
+    from cellmap.calibration import CalibrationSpec, RUNG_ORDER
+    from cellmap.fidelity import choose_rung, read_error_table
+    from cellmap.core.scene import Inflow
+
+    run_script("repro_10_fidelity_2d.py", tmp_path)
+    errors = read_csv(tmp_path / "repro_10_fidelity_2d.csv")
+    stokes = sorted((float(r["reynolds_cell"]), float(r["error"])) for r in errors
+                    if r["cheap"] == "stokes/linear/one-way")
+    assert len(stokes) == 2 and stokes[1][1] > 3 * stokes[0][1]  # inertia: Stokes errs more at higher Re
+    table = read_error_table(tmp_path / "repro_10_fidelity_2d_fidelity_errors.csv")
+    assert {r["rung"] for r in table} == set(RUNG_ORDER)
+    for row in table:  # auto at each measured load: the cheapest rung whose measured error there is in tolerance
+        spec = CalibrationSpec(dim=2, young_pa=row["young_pa"], inflow=Inflow("at-height", row["velocity_at_10um_m_s"], 10.0))
+        here = {r["rung"]: r["psi_mis_error_max"] for r in table
+                if (r["velocity_at_10um_m_s"], r["young_pa"]) == (row["velocity_at_10um_m_s"], row["young_pa"])}
+        chosen = choose_rung(spec, tolerance=0.01, table=table)["rung"]
+        expected = next(r for r in RUNG_ORDER if here.get(r, 1.0) <= 0.01)
+        assert chosen == expected
+    assert_figure(tmp_path, "repro_10_fidelity_2d")
+
+
+@pytest.mark.slow
+def test_limits_script_finds_the_gap_guard_and_the_two_way_limits(tmp_path):
+    run_script("repro_11_solver_limits.py", tmp_path)
+    rows = read_csv(tmp_path / "repro_11_solver_limits.csv")
+    gap = {float(r["gap_um"]): r for r in rows if r["sweep"] == "gap"}
+    assert gap[1.0]["converged"] == "True"
+    assert "at least 0.5 µm is needed" in gap[0.25]["refused_with_guard"]  # one line naming the guard
+    young = [r for r in rows if r["sweep"] == "young"]
+    assert young[0]["converged"] == "True"  # 625 Pa at 0.2 m/s converges
+    assert any(r["converged"] == "False" and "two-way coupling failed at E =" in r["error"] for r in young)
+    assert_figure(tmp_path, "repro_11_solver_limits")
+
+
+@pytest.mark.slow
+def test_two_way_beyond_its_measured_limit_is_one_line_naming_the_limit(tmp_path):
+    env = os.environ | {"CELLMAP_CACHE_DIR": str(tmp_path / "cache")}
+    done = subprocess.run([sys.executable, "-m", "cellmap.cli", "simulate", "--dim", "2", "--cells", "0,0", "25,0",
+                           "--young-pa", "150", "--fidelity", "navier-stokes/neo-hookean/two-way", "--json"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+    assert done.returncode != 0 and done.stdout == ""
+    assert "Traceback" not in done.stderr
+    errors = [line for line in done.stderr.splitlines() if line.startswith("cellmap simulate: error:")]
+    assert len(errors) == 1, done.stderr[-2000:]
+    assert "two-way coupling failed at E = 150 Pa" in errors[0] and "E >= 625 Pa at 0.2 m/s" in errors[0]
