@@ -135,3 +135,40 @@ def test_two_way_beyond_its_measured_limit_is_one_line_naming_the_limit(tmp_path
     errors = [line for line in done.stderr.splitlines() if line.startswith("cellmap simulate: error:")]
     assert len(errors) == 1, done.stderr[-2000:]
     assert "two-way coupling failed at E = 150 Pa" in errors[0] and "E >= 625 Pa at 0.2 m/s" in errors[0]
+
+
+@pytest.mark.slow
+def test_distance_script_posterior_more_shielded_and_both_tend_to_one(tmp_path):
+    run_script("repro_01_distance.py", tmp_path)
+    rows = read_csv(tmp_path / "repro_01_distance.csv")
+    up = sorted((r for r in rows if r["cell"] == "upstream"), key=lambda r: float(r["d_um"]))
+    down = sorted((r for r in rows if r["cell"] == "downstream"), key=lambda r: float(r["d_um"]))
+    assert float(up[0]["d_um"]) == 25.0 and float(up[-1]["d_um"]) == 80.0
+    for cell in (up, down):  # shielding fades with distance (SPEC §7: ψ → 1 as d → ∞)
+        psi = [float(r["psi_mis"]) for r in cell]
+        assert all(b >= a - 1e-9 for a, b in zip(psi, psi[1:])) and psi[-1] > 0.97
+    # inertia at Re 3: the cell in the lee is shielded more than the one in front
+    assert all(float(d["psi_mis"]) < float(u["psi_mis"]) for u, d in zip(up, down))
+    assert_figure(tmp_path, "repro_01_distance")
+
+
+@pytest.mark.slow
+def test_angle_script_is_mirror_symmetric_strongest_behind(tmp_path):
+    run_script("repro_02_angle.py", tmp_path)
+    rows = {float(r["alpha_deg"]): float(r["psi_mis"]) for r in read_csv(tmp_path / "repro_02_angle.csv")}
+    assert all(rows[a] == pytest.approx(rows[(360.0 - a) % 360.0], abs=1e-12) for a in rows)
+    assert min(rows, key=rows.get) == 180.0
+    record = json.loads((tmp_path / "repro_02_angle.json").read_text())
+    lo, hi = record["critical_sector_deg"]
+    assert lo < 180.0 < hi and all(rows[a] >= 0.9 for a in rows if a < lo or a > hi)
+    assert_figure(tmp_path, "repro_02_angle")
+
+
+@pytest.mark.slow
+def test_velocity_script_fore_aft_asymmetry_grows_with_velocity(tmp_path):
+    run_script("repro_06_velocity.py", tmp_path)
+    by = json.loads((tmp_path / "repro_06_velocity.json").read_text())["by_velocity_m_s"]
+    asymmetry = [by[v]["fore_aft_difference"] for v in sorted(by, key=float)]
+    assert abs(asymmetry[0]) < 0.01  # near the Stokes limit the pair is nearly fore-aft symmetric (SPEC §7)
+    assert all(b > a for a, b in zip(asymmetry, asymmetry[1:]))  # inertia breaks it, more with velocity
+    assert_figure(tmp_path, "repro_06_velocity")
