@@ -951,7 +951,8 @@ def _run_bench_dense(args) -> int:
     if unknown:
         raise ValueError(f"--layouts: unknown layout {unknown[0]!r}; expected some of {', '.join(LAYOUTS)}")
     for line in run_dense_bench(Path(args.results), Path(args.out_dir), simulate=args.simulate, names=args.layouts,
-                                say=lambda line: print(line, file=sys.stderr)):
+                                say=lambda line: print(line, file=sys.stderr),
+                                progress_bar=lambda name: progress_bar(f"bench dense {name}", "run", leave=False)):
         print(line)
     return 0
 

@@ -80,9 +80,12 @@ LAYOUTS: dict[str, Layout] = {layout.name: layout for layout in
 
 
 def simulate_layouts(folder: Path, names: Sequence[str] | None = None, *, mesh: str = "coarse",
-                     say: Callable[[str], None] = print) -> list[Path]:
+                     say: Callable[[str], None] = print, progress_bar=None) -> list[Path]:
     """Solve the layouts ``names`` (default all) whose ``NAME.json`` is not in ``folder`` yet; return the
-    paths written. Each result is the ``cellmap simulate --json`` record of the layout."""
+    paths written. Each result is the ``cellmap simulate --json`` record of the layout. ``progress_bar(name)``,
+    if given, is a context manager yielding the :class:`cellmap.core.progress.Progress` of one layout's runs."""
+    import contextlib
+
     from cellmap.core.atomicio import write_text_atomic
     from cellmap.core.extras import require
 
@@ -103,7 +106,8 @@ def simulate_layouts(folder: Path, names: Sequence[str] | None = None, *, mesh: 
                                                       cell_height_um=float(r)))
                       for (x, y), r in zip(layout.centres_um, radii))
         say(f"simulating {name}: {layout.description}, footprints {radii.min():.2f}-{radii.max():.2f} µm")
-        result = simulate(Scene(cells=cells, dim=3, mesh=MeshLevel.named(mesh, 3)))
+        with (progress_bar(name) if progress_bar else contextlib.nullcontext()) as progress:
+            result = simulate(Scene(cells=cells, dim=3, mesh=MeshLevel.named(mesh, 3)), progress=progress)
         result.pop("_solution", None)
         write_text_atomic(path, json.dumps(result, indent=2) + "\n")
         written.append(path)
@@ -208,14 +212,14 @@ def plot_errors(rows: Sequence[dict]):
 
 
 def run_dense_bench(results: Path, out_dir: Path, *, simulate: bool = False, names: Sequence[str] | None = None,
-                    say: Callable[[str], None] = print) -> list[str]:
+                    say: Callable[[str], None] = print, progress_bar=None) -> list[str]:
     """Simulate what is missing (with ``simulate``), compare, write ``dense_bench.csv``, ``dense_bench.json``
     (the boundaries) and ``dense_bench.png`` into ``out_dir``; return the lines to print."""
     from cellmap.overlay import save_figure
     from cellmap.core.atomicio import write_rows_csv_atomic, write_text_atomic
 
     if simulate:
-        simulate_layouts(results, names, say=say)
+        simulate_layouts(results, names, say=say, progress_bar=progress_bar)
     rows = compare(results)
     if not rows:
         raise FileNotFoundError(f"no layout results (NAME.json for {', '.join(LAYOUTS)}) in {results}; run with "
