@@ -31,6 +31,16 @@ def _float_list(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _rule_list(text: str) -> tuple[str, ...]:
+    """Parse ``"critical,product"`` into pair-rule names (for ``psi --rules``)."""
+    names = tuple(v.strip() for v in text.split(",") if v.strip())
+    unknown = [v for v in names if v not in ("product", "nearest", "critical")]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"expected comma-separated rules among product, nearest, critical, got "
+                                         f"{text!r}")
+    return names
+
+
 def _xy_pair(text: str) -> tuple[float, float]:
     """Parse ``"X,Y"`` (µm) into a pair of floats."""
     parts = text.split(",")
@@ -140,6 +150,9 @@ def _add_models_commands(sub, bench_sub) -> None:
                    help="flow direction, counterclockwise from the +x axis, degrees (default 0)")
     p.add_argument("--measurand", choices=("psi_mis", "psi_sz_ap", "psi_sz_bp"), default="psi_mis",
                    help="which measurand of the map (default psi_mis)")
+    p.add_argument("--rules", type=_rule_list, default=None, metavar="RULE[,RULE...]",
+                   help="the rules whose psi_<rule> columns are computed, --rule always among them (default: "
+                   "product,nearest,critical); on large crowded layers --rules critical is several times quicker")
     p.add_argument("--first-shell", choices=("gabriel", "delaunay"), default="gabriel",
                    help="first shell of the nearest rule: Delaunay edges with no cell on their diametral circle "
                    "(gabriel, default) or every Delaunay edge")
@@ -176,6 +189,16 @@ def _add_models_commands(sub, bench_sub) -> None:
     b.add_argument("--out-dir", default="bench-out/psi", help="output folder (default bench-out/psi)")
     b.add_argument("--max-cells", type=float, default=1e6, help="largest layout (default 1e6)")
     b.add_argument("--repeats", type=int, default=3, help="repeats per size and rule; the median is kept")
+
+    dense = add_command(bench_sub, "dense", "crowded layouts (rows, a 3 x 3 patch, a real cluster): the rules and "
+                        "the density model against direct 3D simulations, error against spacing", _run_bench_dense)
+    dense.add_argument("--results", default="docs/benchmarks/dense",
+                       help="folder of the layouts' simulation results NAME.json (default docs/benchmarks/dense)")
+    dense.add_argument("--simulate", action="store_true",
+                       help="solve the layouts whose result is missing first (3D coarse mesh, 5-15 min a solve)")
+    dense.add_argument("--layouts", type=lambda t: [v for v in t.split(",") if v], default=None,
+                       metavar="NAME[,NAME...]", help="with --simulate: only these layouts")
+    dense.add_argument("--out-dir", default="bench-out/dense", help="output folder (default bench-out/dense)")
 
 
 def _psi_params_path(output):
@@ -231,10 +254,10 @@ def _run_psi(args) -> int:
 
     import numpy as np
     from cellmap.psi_table import layout_psi, links_table, psi_table
-    from cellmap.tables import table_format, write_table
+    from cellmap.tables import table_format, write_csv_exact, write_table
     from cellmap.core.atomicio import atomic_paths
     from cellmap.models import PairMap
-    from cellmap.models.rules import INFLUENCE_STAGES
+    from cellmap.models.rules import INFLUENCE_STAGES, RULES
 
     _check_output_folders(args.output, args.critical_area_out, args.links_out,
                           _psi_params_path(args.output) if args.output else None)
@@ -251,7 +274,7 @@ def _run_psi(args) -> int:
         stages = itertools.count(1)  # the rules name each of their stages as they pass it
         result = layout_psi(positions, pair_map, rule=args.rule, threshold=args.threshold,
                             flow_angle_deg=args.flow_angle_deg, measurand=args.measurand, first_shell=args.first_shell,
-                            cell_radius_um=args.cell_radius_um,
+                            cell_radius_um=args.cell_radius_um, rules=args.rules or RULES,
                             progress=lambda stage: progress(min(next(stages), INFLUENCE_STAGES), INFLUENCE_STAGES,
                                                             stage))
     table = psi_table(ids, positions, result)
@@ -282,7 +305,7 @@ def _run_psi(args) -> int:
             if isinstance(content, str):
                 tmp.write_text(content, encoding="utf-8")
             elif content[0] == "csv":  # floats as repr: they read back exactly
-                content[1].to_csv(tmp, index=False, lineterminator="\n")
+                write_csv_exact(content[1], tmp)
             else:
                 frame = content[1]
                 if "relevant_ids" in frame:  # a real list column in Parquet
@@ -915,6 +938,21 @@ def _run_bench_fsi(args) -> int:
     for line in run_fsi_bench(args.out, dims=dims, levels_2d=args.levels_2d.split(","),
                               levels_3d=args.levels_3d.split(","), distance_um=args.distance_um,
                               run_mpi=not args.skip_mpi, mesh_samples=args.mesh_samples):
+        print(line)
+    return 0
+
+
+def _run_bench_dense(args) -> int:
+    from pathlib import Path
+
+    from cellmap.bench.dense import LAYOUTS, run_dense_bench
+
+    unknown = [n for n in args.layouts or () if n not in LAYOUTS]
+    if unknown:
+        raise ValueError(f"--layouts: unknown layout {unknown[0]!r}; expected some of {', '.join(LAYOUTS)}")
+    for line in run_dense_bench(Path(args.results), Path(args.out_dir), simulate=args.simulate, names=args.layouts,
+                                say=lambda line: print(line, file=sys.stderr),
+                                progress_bar=lambda name: progress_bar(f"bench dense {name}", "run", leave=False)):
         print(line)
     return 0
 
