@@ -45,18 +45,42 @@ CNN_DEFAULTS: dict[str, float] = {
     "seed_threshold": 0.5,
     "min_seed_area_um2": 20.0,
     "min_area_um2": 100.0,
+    "input_percentile": 0.5,
+    "test_time_flips": 0.0,
 }
 
 #: The settings fixed by training (the network saw its inputs so); the others may be changed per run.
-CNN_FIXED = ("working_pixel_um", "flatten_um")
+CNN_FIXED = ("working_pixel_um", "flatten_um", "input_percentile")
+
+#: Settings of version-1 models (before ``input_percentile`` existed): their inputs were scaled by the
+#: median absolute deviation, which ``input_percentile`` 0 selects.
+CNN_V1_SETTINGS: dict[str, float] = {"input_percentile": 0.0}
+
+#: Settings that may be 0 (an option switched off), with their upper bounds (exclusive).
+_ZERO_ALLOWED = {"input_percentile": 50.0, "test_time_flips": 8.0 + 1e-9}
 
 #: The network's input size must be a multiple of this (its depth: three 2x poolings).
 SIZE_MULTIPLE = 8
 
 
 def resolve_cnn_settings(overrides: dict) -> dict:
-    """:data:`CNN_DEFAULTS` with ``overrides``; unknown keys and non-positive values are errors."""
-    return resolve_model_settings(CNN_DEFAULTS, overrides, "network-model")
+    """:data:`CNN_DEFAULTS` with ``overrides``; unknown keys and non-positive values are errors.
+
+    ``input_percentile`` (0 or in (0, 50)) and ``test_time_flips`` (0, 2, 4 or 8) may be 0: switched off.
+    """
+    optional = {}
+    for key, upper in _ZERO_ALLOWED.items():
+        value = overrides.get(key)
+        if value is None:
+            continue
+        value = float(value)
+        if not (math.isfinite(value) and 0 <= value < upper):
+            raise SegmentationError(f"network-model setting {key} must lie in [0, {upper:g}), got {value}")
+        optional[key] = value
+    if optional.get("test_time_flips", 0) not in (0, 1, 2, 4, 8):
+        raise SegmentationError(f"test_time_flips must be 0, 1, 2, 4 or 8, got {optional['test_time_flips']:g}")
+    rest = {k: v for k, v in overrides.items() if k not in _ZERO_ALLOWED}
+    return {**resolve_model_settings(CNN_DEFAULTS, rest, "network-model"), **optional}
 
 
 def resolve_model_settings(defaults: dict, overrides: dict, what: str) -> dict:
@@ -129,8 +153,13 @@ def working_shape(shape: tuple[int, int], pixel_size_um: float, working_pixel_um
 
 
 def network_input(image: np.ndarray, *, pixel_size_um: float, settings: dict | None = None) -> np.ndarray:
-    """The network's input: the image flattened by its own wide blur, resampled to the working pixel size
-    and scaled by its robust spread (median absolute deviation), float32 on the working grid.
+    """The network's input: the image flattened by its own wide blur, resampled to the working pixel size,
+    centred on its median and scaled, float32 on the working grid.
+
+    The scale is the image's own contrast range, from the ``input_percentile`` to the
+    ``100 - input_percentile`` percentile (x 1/10, clipped to ±20), so that sparse high-contrast fields
+    and crowded low-contrast fields reach the network on one range; with ``input_percentile`` 0 (models of
+    version 1) it is the median absolute deviation, which is the background noise where cells are sparse.
 
     Examples
     --------
@@ -148,8 +177,13 @@ def network_input(image: np.ndarray, *, pixel_size_um: float, settings: dict | N
     shape = working_shape(flat.shape, px, s["working_pixel_um"])
     interpolation = cv2.INTER_AREA if shape[0] < flat.shape[0] else cv2.INTER_LINEAR
     flat = cv2.resize(flat, (shape[1], shape[0]), interpolation=interpolation)
-    spread = float(np.median(np.abs(flat - np.median(flat)))) * 1.4826
-    return np.clip(flat / max(spread, 1e-12), -20, 20).astype(np.float32)
+    centre = float(np.median(flat))
+    if s["input_percentile"] > 0:
+        low, high = np.percentile(flat, [s["input_percentile"], 100 - s["input_percentile"]])
+        spread = float(high - low) / 10.0
+    else:
+        spread = float(np.median(np.abs(flat - centre))) * 1.4826
+    return np.clip((flat - centre) / max(spread, 1e-12), -20, 20).astype(np.float32)
 
 
 def normalised_distance(labels: np.ndarray) -> np.ndarray:
@@ -189,10 +223,45 @@ def normalised_distance(labels: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 
 
-def predict_maps(image: np.ndarray, *, pixel_size_um: float, model: CnnModel) -> np.ndarray:
-    """Foreground probability and normalised distance on the working grid, shape (2, P, Q) float32."""
+def predict_maps(image: np.ndarray, *, pixel_size_um: float, model: CnnModel,
+                 test_time_flips: int | None = None) -> np.ndarray:
+    """Foreground probability and normalised distance on the working grid, shape (2, P, Q) float32.
+
+    ``test_time_flips``: see :func:`flipped_maps` (default: the model's setting).
+    """
     x = network_input(image, pixel_size_um=pixel_size_um, settings=model.settings)
-    return run_network(model, x)
+    flips = model.settings.get("test_time_flips", 0) if test_time_flips is None else test_time_flips
+    return flipped_maps(model, x, int(flips))
+
+
+def flipped_maps(model: CnnModel, x: np.ndarray, flips: int) -> np.ndarray:
+    """The network's maps for a working-grid input ``x``, averaged over ``flips`` orientations.
+
+    With ``flips`` 2 (mirror), 4 (90° rotations) or 8 (both) the maps are the mean over that many of the
+    input's flips and rotations, each mapped back; 0 or 1: the input as it is. The network's errors differ
+    between orientations, so the mean is smoother and its distance ridges are more even.
+
+    Examples
+    --------
+    >>> [_orientation(k, 8) for k in (0, 3, 4)]
+    [(0, False), (3, False), (0, True)]
+    """
+    if flips <= 1:
+        return run_network(model, x)
+    total = np.zeros((2, *x.shape), np.float32)
+    for k in range(flips):
+        rotations, mirror = _orientation(k, flips)
+        view = np.ascontiguousarray(np.rot90(x[:, ::-1] if mirror else x, rotations))
+        maps = np.rot90(run_network(model, view), -rotations, axes=(1, 2))
+        total += maps[:, :, ::-1] if mirror else maps
+    return total / flips
+
+
+def _orientation(k: int, flips: int) -> tuple[int, bool]:
+    """The ``k``-th of ``flips`` orientations: (quarter turns, mirrored first)."""
+    if flips == 2:
+        return 0, k == 1
+    return k % 4, k >= 4
 
 
 def run_network(model: CnnModel, x: np.ndarray) -> np.ndarray:
@@ -273,12 +342,13 @@ def cnn_model_from_file(path: str, payload: bytes, meta: dict) -> CnnModel:
     if hashlib.sha256(payload).hexdigest() != meta.get("model_sha256"):
         raise SegmentationError(f"model {Path(path).name} does not match the checksum in its sidecar "
                                 "(changed or truncated)")
-    settings = resolve_cnn_settings({k: v for k, v in meta.get("settings", {}).items() if k in CNN_DEFAULTS})
+    stored = {k: v for k, v in meta.get("settings", {}).items() if k in CNN_DEFAULTS}
+    settings = resolve_cnn_settings({**(CNN_V1_SETTINGS if meta.get("version") == 1 else {}), **stored})
     model = CnnModel(onnx=payload, settings=settings, metadata=meta, path=path)
     _ = model.net   # a file OpenCV cannot read is an error at load time, not at the first image
     return model
 
 
-__all__ = ["CNN_DEFAULTS", "CNN_FIXED", "CNN_KIND", "CnnModel", "labels_from_maps", "network_input",
+__all__ = ["CNN_DEFAULTS", "CNN_FIXED", "CNN_V1_SETTINGS", "CNN_KIND", "CnnModel", "flipped_maps", "labels_from_maps", "network_input",
            "normalised_distance", "predict_maps", "resolve_cnn_settings", "run_network", "save_cnn_model",
            "working_shape"]

@@ -46,7 +46,9 @@ MODEL_FORMAT = "cellmap-phase-model"
 #: Version of the pixel classifier's file layout and feature definition: bump when either changes.
 MODEL_VERSION = 1
 #: Version of the network's file layout, input scaling and output maps (:mod:`cellmap.segmentation_cnn`).
-CNN_MODEL_VERSION = 1
+CNN_MODEL_VERSION = 2
+#: Older network versions this cellmap still reads (version 1: inputs scaled by the median absolute deviation).
+CNN_MODEL_VERSIONS_READ = (1, 2)
 
 #: The model shipped with cellmap (trained on usiigaci-train by ``cellmap train``; command in its sidecar).
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "phase_usiigaci.onnx"
@@ -446,7 +448,7 @@ def segment_learned(image: np.ndarray, *, pixel_size_um: float, model: PhaseMode
         overlapping tiles stitched across the seams (bounded memory).
     **settings
         Overrides of the model's post-processing settings (``foreground_threshold``, ``seed_threshold``,
-        ``min_seed_area_um2``, ``min_area_um2``).
+        ``min_seed_area_um2``, ``min_area_um2``; for a network also ``test_time_flips``).
 
     Returns
     -------
@@ -491,7 +493,7 @@ def _segment_cnn(image: np.ndarray, px: float, model: CnnModel, *, tile_px: int 
         threads = cv2.getNumThreads()
         cv2.setNumThreads(int(n_jobs))
         try:
-            maps = predict_maps(tile, pixel_size_um=px, model=model)
+            maps = predict_maps(tile, pixel_size_um=px, model=model, test_time_flips=int(s["test_time_flips"]))
         finally:
             cv2.setNumThreads(threads)
         return resample_labels(labels_from_maps(maps, settings=s), tile.shape).astype(np.int32)
@@ -613,7 +615,8 @@ def _load_model_cached(path: str, model_stat: tuple, sidecar_stat: tuple | None)
     if meta.get("format") != MODEL_FORMAT:
         raise ModelError(f"{side.name} is not a cellmap phase model (format {meta.get('format')!r}, "
                          f"expected {MODEL_FORMAT!r})")
-    if meta.get("version") != (CNN_MODEL_VERSION if meta.get("kind") == CNN_KIND else MODEL_VERSION):
+    readable = CNN_MODEL_VERSIONS_READ if meta.get("kind") == CNN_KIND else (MODEL_VERSION,)
+    if meta.get("version") not in readable:
         raise ModelError(f"model {name} has version {meta.get('version')}, this cellmap reads version "
                          f"{CNN_MODEL_VERSION if meta.get('kind') == CNN_KIND else MODEL_VERSION}: train it again "
                          f"with the command in {side.name}")

@@ -112,10 +112,11 @@ def tune_post_processing(model: CnnModel, pairs) -> tuple[dict, list[dict]]:
     seed threshold is chosen for each network on its own training data, never on evaluation data.
     """
     from cellmap.metrics import evaluate
-    from cellmap.segmentation_cnn import labels_from_maps, run_network
+    from cellmap.segmentation_cnn import flipped_maps, labels_from_maps
 
     chosen = np.unique(np.linspace(0, len(pairs) - 1, min(TUNING_IMAGES, len(pairs))).round().astype(int))
-    maps = [(run_network(model, pairs[k][0]), pairs[k][2]) for k in chosen]
+    flips = int(model.settings.get("test_time_flips", 0))   # chosen on the maps that inference will see
+    maps = [(flipped_maps(model, pairs[k][0], flips), pairs[k][2]) for k in chosen]
     table = []
     for threshold in SEED_THRESHOLDS:
         for area in SEED_AREAS_UM2:

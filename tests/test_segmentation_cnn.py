@@ -189,3 +189,65 @@ def test_train_without_torch_is_one_line_and_writes_nothing(tmp_path, scenes):
     assert run.returncode == 1
     assert "needs torch" in run.stderr and "cellmap[train]" in run.stderr and len(run.stderr.strip().splitlines()) == 1
     assert not model.exists() and not sidecar_path(model).exists() and not list(tmp_path.glob(".m.onnx*"))
+
+
+# ------------------------------------------------------------------------------------------------
+# input scaling (version 2) and test-time flips
+# ------------------------------------------------------------------------------------------------
+
+
+def test_percentile_input_scaling_is_blind_to_contrast_and_version_1_models_keep_theirs(tmp_path):
+    from cellmap.segmentation_cnn import network_input
+
+    scene = phase_scene(shape=(200, 220), pixel_size_um=PX, n_cells=6, seed=4)
+    image = scene.image.astype(np.float64) + 100.0
+    # The flattened image is a ratio to its own blur; a stretch about that blur (more contrast, same
+    # illumination) scales it, and the percentile scaling takes the scale out.
+    blur = cv2_blur(image)
+    stretched = blur + 2.5 * (image - blur)
+    percentile = {"input_percentile": 0.5}
+    a, b = (network_input(im, pixel_size_um=PX, settings=percentile) for im in (image, stretched))
+    assert np.abs(np.percentile(a, 99.5) - np.percentile(a, 0.5) - 10) < 0.5   # the range is 10 wide
+    np.testing.assert_allclose(a, b, atol=0.05 * np.abs(a).max())
+    # a version-1 sidecar (no input_percentile) reads as the median-absolute-deviation scaling it was made with
+    path = tmp_path / "v1.onnx"
+    path.write_bytes(DEFAULT_MODEL_PATH.read_bytes())
+    meta = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
+    settings = {k: v for k, v in meta["settings"].items() if k != "input_percentile"}
+    sidecar_path(path).write_text(json.dumps({**meta, "version": 1, "settings": settings}))
+    assert load_model(path).settings["input_percentile"] == 0
+    sidecar_path(path).write_text(json.dumps({**meta, "version": 2, "settings": {**settings, "input_percentile": 1}}))
+    assert load_model(path).settings["input_percentile"] == 1
+
+
+def cv2_blur(image):
+    from cellmap.segmentation import _blur
+    from cellmap.segmentation_cnn import CNN_DEFAULTS
+
+    return _blur(image.astype(np.float32), CNN_DEFAULTS["flatten_um"] / PX).astype(np.float64)
+
+
+def test_test_time_flips_make_the_maps_turn_with_the_image():
+    from cellmap.segmentation_cnn import flipped_maps
+
+    model = load_model()
+    x = np.random.default_rng(1).normal(size=(64, 96)).astype(np.float32)
+    np.testing.assert_array_equal(flipped_maps(model, x, 0), run_network(model, x))
+    # one network alone is not equivariant; the mean over the 8 orientations is, exactly
+    plain = run_network(model, x)
+    assert np.abs(np.rot90(plain, 1, axes=(1, 2)) - run_network(model, np.ascontiguousarray(np.rot90(x)))).max() > 1e-3
+    mean = flipped_maps(model, x, 8)
+    np.testing.assert_allclose(np.rot90(mean, 1, axes=(1, 2)), flipped_maps(model, np.ascontiguousarray(np.rot90(x)), 8),
+                               atol=1e-5)
+    np.testing.assert_allclose(mean[:, :, ::-1], flipped_maps(model, np.ascontiguousarray(x[:, ::-1]), 8), atol=1e-5)
+    assert mean.shape == plain.shape and 0 <= mean.min() and mean.max() <= 1
+
+
+@pytest.mark.parametrize("bad, message", [({"test_time_flips": 3}, "test_time_flips"),
+                                          ({"input_percentile": 50}, "input_percentile"),
+                                          ({"input_percentile": -1}, "input_percentile")])
+def test_bad_flip_and_scaling_settings_are_one_clear_error(bad, message):
+    from cellmap.segmentation_cnn import resolve_cnn_settings
+
+    with pytest.raises(ValueError, match=message):
+        resolve_cnn_settings(bad)
