@@ -10,7 +10,8 @@ optional ``cellmap[train]`` extra with torch) predicts two maps on a grid of ``w
   thin elongated cells of phase contrast a seed each (a pixel classifier's "interior" class misses them).
 
 Instances: seeds are the connected regions where the normalised distance exceeds ``seed_threshold``
-(within the foreground), grown by a watershed on the negative distance over the foreground
+(within the foreground; with ``seed_prominence`` > 0 only the caps of its peaks that rise that much above
+the saddle to a higher peak), grown by a watershed on the negative distance over the foreground
 (``p_foreground > foreground_threshold``); objects smaller than ``min_area_um2`` are dropped.
 
 The network file is ONNX (``MODEL.onnx``), read by ``cv2.dnn`` (opencv-python-headless is a dependency
@@ -47,6 +48,7 @@ CNN_DEFAULTS: dict[str, float] = {
     "min_area_um2": 100.0,
     "input_percentile": 0.5,
     "test_time_flips": 0.0,
+    "seed_prominence": 0.0,
 }
 
 #: The settings fixed by training (the network saw its inputs so); the others may be changed per run.
@@ -57,7 +59,7 @@ CNN_FIXED = ("working_pixel_um", "flatten_um", "input_percentile")
 CNN_V1_SETTINGS: dict[str, float] = {"input_percentile": 0.0}
 
 #: Settings that may be 0 (an option switched off), with their upper bounds (exclusive).
-_ZERO_ALLOWED = {"input_percentile": 50.0, "test_time_flips": 8.0 + 1e-9}
+_ZERO_ALLOWED = {"input_percentile": 50.0, "test_time_flips": 8.0 + 1e-9, "seed_prominence": 1.0}
 
 #: The network's input size must be a multiple of this (its depth: three 2x poolings).
 SIZE_MULTIPLE = 8
@@ -66,7 +68,8 @@ SIZE_MULTIPLE = 8
 def resolve_cnn_settings(overrides: dict) -> dict:
     """:data:`CNN_DEFAULTS` with ``overrides``; unknown keys and non-positive values are errors.
 
-    ``input_percentile`` (0 or in (0, 50)) and ``test_time_flips`` (0, 2, 4 or 8) may be 0: switched off.
+    ``input_percentile`` (0 or in (0, 50)), ``test_time_flips`` (0, 2, 4 or 8) and ``seed_prominence``
+    ([0, 1)) may be 0: switched off.
     """
     optional = {}
     for key, upper in _ZERO_ALLOWED.items():
@@ -296,6 +299,12 @@ def labels_from_maps(maps: np.ndarray, *, settings: dict | None = None) -> np.nd
     p_foreground, distance = maps[0], maps[1]
     foreground = p_foreground > s["foreground_threshold"]
     seeds = (distance > s["seed_threshold"]) & foreground
+    if s["seed_prominence"] > 0:
+        # two touching cells whose ridges meet above the threshold get a seed each when the valley between
+        # their peaks is at least seed_prominence deep
+        from skimage.morphology import h_maxima
+
+        seeds &= h_maxima(distance, s["seed_prominence"]).astype(bool)
     n, markers, stats, _ = cv2.connectedComponentsWithStats(seeds.astype(np.uint8), connectivity=8)
     keep = stats[:, cv2.CC_STAT_AREA] >= s["min_seed_area_um2"] / area_px
     keep[0] = False

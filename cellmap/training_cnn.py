@@ -100,12 +100,15 @@ def prepare_pair(image: np.ndarray, labels: np.ndarray, *, pixel_size_um: float,
 #: Seed thresholds and smallest seed areas (µm²) tried by :func:`tune_post_processing`.
 SEED_THRESHOLDS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5, 0.6)
 SEED_AREAS_UM2 = (20.0, 50.0)
+#: Seed prominences tried (0: seeds are whole threshold regions), each with :data:`PROMINENCE_THRESHOLDS`.
+SEED_PROMINENCES = (0.05, 0.1)
+PROMINENCE_THRESHOLDS = (0.2, 0.3, 0.4)
 #: At most this many training images are used to choose the post-processing (evenly spread).
 TUNING_IMAGES = 16
 
 
 def tune_post_processing(model: CnnModel, pairs) -> tuple[dict, list[dict]]:
-    """The seed threshold and smallest seed area that score best (mean of centroid F1 and AP@0.5) on the
+    """The seed threshold, smallest seed area and seed prominence that score best (mean of centroid F1 and AP@0.5) on the
     training images, on the working grid; returns ``(settings, table of every combination)``.
 
     The network's distance ridge is lower than 1 where it is unsure (thin cells, short training), so the
@@ -117,18 +120,21 @@ def tune_post_processing(model: CnnModel, pairs) -> tuple[dict, list[dict]]:
     chosen = np.unique(np.linspace(0, len(pairs) - 1, min(TUNING_IMAGES, len(pairs))).round().astype(int))
     flips = int(model.settings.get("test_time_flips", 0))   # chosen on the maps that inference will see
     maps = [(flipped_maps(model, pairs[k][0], flips), pairs[k][2]) for k in chosen]
+    trials = ([(threshold, area, 0.0) for threshold in SEED_THRESHOLDS for area in SEED_AREAS_UM2]
+              + [(threshold, area, prominence) for prominence in SEED_PROMINENCES
+                 for threshold in PROMINENCE_THRESHOLDS for area in SEED_AREAS_UM2])
     table = []
-    for threshold in SEED_THRESHOLDS:
-        for area in SEED_AREAS_UM2:
-            trial = {**model.settings, "seed_threshold": threshold, "min_seed_area_um2": area}
-            scores = [evaluate(labels_from_maps(m, settings=trial), truth) for m, truth in maps]
-            f1 = float(np.mean([sc["centroid_f1"] for sc in scores]))
-            ap50 = float(np.mean([sc["ap50"] for sc in scores]))
-            table.append({"seed_threshold": threshold, "min_seed_area_um2": area, "centroid_f1": round(f1, 4),
-                          "ap50": round(ap50, 4)})
+    for threshold, area, prominence in trials:
+        trial = {**model.settings, "seed_threshold": threshold, "min_seed_area_um2": area,
+                 "seed_prominence": prominence}
+        scores = [evaluate(labels_from_maps(m, settings=trial), truth) for m, truth in maps]
+        f1 = float(np.mean([sc["centroid_f1"] for sc in scores]))
+        ap50 = float(np.mean([sc["ap50"] for sc in scores]))
+        table.append({"seed_threshold": threshold, "min_seed_area_um2": area, "seed_prominence": prominence,
+                      "centroid_f1": round(f1, 4), "ap50": round(ap50, 4)})
     best = max(table, key=lambda row: row["centroid_f1"] + row["ap50"])
     return {**model.settings, "seed_threshold": best["seed_threshold"],
-            "min_seed_area_um2": best["min_seed_area_um2"]}, table
+            "min_seed_area_um2": best["min_seed_area_um2"], "seed_prominence": best["seed_prominence"]}, table
 
 
 def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):

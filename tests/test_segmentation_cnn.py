@@ -251,3 +251,15 @@ def test_bad_flip_and_scaling_settings_are_one_clear_error(bad, message):
 
     with pytest.raises(ValueError, match=message):
         resolve_cnn_settings(bad)
+
+
+def test_seed_prominence_splits_two_cells_whose_ridges_meet_above_the_threshold():
+    # one foreground strip whose distance ridge has two peaks (0.8 and 0.79) joined by a saddle of 0.6: a
+    # seed threshold of 0.5 sees one seed; a prominence of 0.1 (the valley is 0.19 deep) two, 0.3 one again
+    along = np.linspace(0, 1, 200)
+    distance = np.zeros((40, 200), np.float32)
+    distance[15:25] = 0.6 + 0.2 * np.abs(np.sin(2 * np.pi * along)) * np.where(along > 0.5, 0.95, 1.0)
+    maps = np.stack([(distance > 0).astype(np.float32), distance])
+    base = {"seed_threshold": 0.5, "min_seed_area_um2": 1, "min_area_um2": 1, "working_pixel_um": 1}
+    counts = [labels_from_maps(maps, settings={**base, "seed_prominence": h}).max() for h in (0, 0.1, 0.3)]
+    assert counts == [1, 2, 1]
