@@ -47,7 +47,7 @@ CNN_DEFAULTS: dict[str, float] = {
     "min_seed_area_um2": 20.0,
     "min_area_um2": 100.0,
     "input_percentile": 0.5,
-    "test_time_flips": 0.0,
+    "test_time_flips": 4.0,
     "seed_prominence": 0.0,
 }
 
