@@ -215,7 +215,8 @@ def test_percentile_input_scaling_is_blind_to_contrast_and_version_1_models_keep
     meta = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
     settings = {k: v for k, v in meta["settings"].items() if k != "input_percentile"}
     sidecar_path(path).write_text(json.dumps({**meta, "version": 1, "settings": settings}))
-    assert load_model(path).settings["input_percentile"] == 0
+    v1 = load_model(path).settings
+    assert v1["input_percentile"] == 0 and v1["test_time_flips"] == 0 and v1["seed_prominence"] == 0
     sidecar_path(path).write_text(json.dumps({**meta, "version": 2, "settings": {**settings, "input_percentile": 1}}))
     assert load_model(path).settings["input_percentile"] == 1
 
