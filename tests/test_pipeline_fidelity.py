@@ -3,7 +3,7 @@
 import pytest
 
 from cellmap.calibration import CalibrationSpec
-from core.scene import Inflow
+from cellmap.core.scene import Inflow
 from cellmap.fidelity import TOP_RUNG, choose_rung, read_error_table
 
 
@@ -21,7 +21,7 @@ def test_the_measured_table_shows_the_physics_of_the_ladder():
     assert errors == sorted(errors) and errors[-1] > 10 * errors[0]  # inertia matters more at higher Re
     ns = {r["young_pa"]: r["psi_mis_error_max"] for r in rows
           if r["rung"] == "navier-stokes/linear/one-way" and r["velocity_at_10um_m_s"] == 0.2}
-    assert ns[1e3] > ns[10e3]  # soft cells at high load need the deformation
+    assert ns[625.0] > 5 * ns[10e3]  # soft cells at high load need the deformation
 
 
 def test_the_lowest_rung_within_the_tolerance_answers():
@@ -30,7 +30,9 @@ def test_the_lowest_rung_within_the_tolerance_answers():
     assert headline["rung"] == "navier-stokes/linear/one-way"
     assert "measured" in headline["why"] and headline["estimated_error"] <= 0.01
     assert choose_rung(_spec(0.2, 1e3), tolerance=0.01)["rung"] == TOP_RUNG
-    assert choose_rung(_spec(0.2, 1e3), tolerance=0.05)["rung"] == "navier-stokes/linear/one-way"
+    # measured at 625 Pa, 0.2 m/s: linear one-way is 0.052 off the top rung, Neo-Hookean one-way 0.028
+    assert choose_rung(_spec(0.2, 1e3), tolerance=0.05)["rung"] == "navier-stokes/neo-hookean/one-way"
+    assert choose_rung(_spec(0.2, 2e3), tolerance=0.06)["rung"] == "navier-stokes/linear/one-way"
     # a load beyond everything measured gets the top rung, and says why
     beyond = choose_rung(_spec(1.0, 10e3), tolerance=0.01)
     assert beyond["rung"] == TOP_RUNG and "no lower rung" in beyond["why"]
@@ -41,3 +43,24 @@ def test_an_asked_for_rung_is_used_and_recorded():
     assert choice["rung"] == "stokes/linear/one-way" and "asked for" in choice["why"]
     with pytest.raises(ValueError, match="fidelity"):
         choose_rung(_spec(0.2, 10e3), requested="fast")
+
+
+@pytest.mark.parametrize("tolerance", [0.01, 0.05])
+def test_auto_chooses_the_cheapest_rung_measured_within_tolerance_at_every_measured_load(tolerance):
+    """At each load of the 2D table (examples/repro_10_fidelity_2d.py), auto takes the first rung of the ladder
+    whose measured error there is within the tolerance, and every cheaper rung's measured error is not."""
+    from cellmap.calibration import RUNG_ORDER
+
+    rows = [r for r in read_error_table() if int(r["dim"]) == 2]
+    loads = sorted({(r["velocity_at_10um_m_s"], r["young_pa"]) for r in rows})
+    assert len(loads) >= 6
+    chosen = set()
+    for v, e in loads:
+        errors = {r["rung"]: r["psi_mis_error_max"] for r in rows
+                  if (r["velocity_at_10um_m_s"], r["young_pa"]) == (v, e)}
+        choice = choose_rung(_spec(v, e), tolerance=tolerance, table=rows)
+        position = RUNG_ORDER.index(choice["rung"])
+        assert all(errors.get(rung, 1.0) > tolerance for rung in RUNG_ORDER[:position]), (v, e, choice["why"])
+        assert errors[choice["rung"]] <= tolerance
+        chosen.add(choice["rung"])
+    assert len(chosen) >= 2  # the table separates the loads: no single rung answers every scene
