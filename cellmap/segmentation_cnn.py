@@ -40,13 +40,13 @@ CNN_KIND = "unet normalised distance + seeded watershed"
 
 #: Settings of the input scaling and the post-processing (lengths in µm, areas in µm²); stored in every model.
 CNN_DEFAULTS: dict[str, float] = {
-    "working_pixel_um": 1.0,
+    "working_pixel_um": 1.5,
     "flatten_um": 60.0,
     "foreground_threshold": 0.5,
     "seed_threshold": 0.5,
     "min_seed_area_um2": 20.0,
     "min_area_um2": 100.0,
-    "input_percentile": 0.0,
+    "input_percentile": 0.5,
     "test_time_flips": 4.0,
     "seed_prominence": 0.0,
 }
@@ -161,15 +161,15 @@ def network_input(image: np.ndarray, *, pixel_size_um: float, settings: dict | N
 
     The scale is the image's own contrast range, from the ``input_percentile`` to the
     ``100 - input_percentile`` percentile (x 1/10, clipped to ±20), so that sparse high-contrast fields
-    and crowded low-contrast fields reach the network on one range; with ``input_percentile`` 0 (the
-    default, and every model of version 1) it is the median absolute deviation, the background noise
-    where cells are sparse (measured on CV fold 0, the percentile scaling did not score better).
+    and crowded low-contrast fields reach the network on one range (the median absolute deviation, which
+    ``input_percentile`` 0 selects and every model of version 1 used, measures the background noise, so
+    sparse fields reached the network clipped).
 
     Examples
     --------
     >>> from cellmap.segmentation_synthetic import phase_scene
     >>> scene = phase_scene(shape=(120, 100), pixel_size_um=0.87, n_cells=3, seed=0)
-    >>> network_input(scene.image, pixel_size_um=0.87, settings={"working_pixel_um": 1.5}).shape
+    >>> network_input(scene.image, pixel_size_um=0.87).shape
     (70, 58)
     """
     image = _check_image(image)

@@ -9,7 +9,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-FITS, DOCS = Path("/tmp/cnn2/fits"), Path(__file__).resolve().parents[1]
+FITS, DOCS = Path(__file__).resolve().parent, Path(__file__).resolve().parents[1]   # the scores CSVs beside this script (copied from /tmp/cnn2/fits)
 SMALL_CELL_FIELDS = {13, 14, 15, 16, 19, 30, 31, 32, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 48, 49, 20, 50}
 v1 = pd.read_csv(DOCS / "segmentation_learned_cv.csv").query("fold == 0")
 frames = [v1.assign(recipe="v1: 1.5 µm, MAD scaling, no flips")]
@@ -20,7 +20,7 @@ for (name, flips), label in names.items():
     frames.append(scores[scores.flips == flips].assign(recipe=label))
 retuned = FITS / "A_pct_retuned.csv"
 if retuned.is_file():
-    frames.append(pd.read_csv(retuned).assign(recipe="A + 4 flips, seeds chosen with flips and prominence (shipped v2)"))
+    frames.append(pd.read_csv(retuned).assign(recipe="A + 4 flips, seeds chosen on the flipped maps (new default)"))
 rows = pd.concat(frames, ignore_index=True)
 rows["field"] = np.where(rows.image.str.removeprefix("set").astype(int).isin(SMALL_CELL_FIELDS), "small cells", "large cells")
 table = pd.concat([rows.groupby(["recipe", "field"], sort=False)[["centroid_f1", "ap50"]].mean().reset_index(),
@@ -34,7 +34,7 @@ for ax, metric, label in zip(axes, ("centroid_f1", "ap50"), ("centroid F1", "AP@
     for k, field in enumerate(("large cells", "small cells", "all 9")):
         sub = table[table.field == field].set_index("recipe").reindex(recipes)
         ax.bar(np.arange(len(recipes)) + (k - 1) * 0.27, sub[metric], width=0.27, label=field)
-    ax.set_xticks(np.arange(len(recipes)), [r.replace(": ", ":\n").replace(", seeds", ",\nseeds") for r in recipes],
+    ax.set_xticks(np.arange(len(recipes)), [r.replace(": ", ":\n").replace(", seeds", ",\nseeds").replace(" on the", "\non the") for r in recipes],
                   fontsize=6.5, rotation=20, ha="right")
     ax.axhline(0.80 if metric == "centroid_f1" else 0.60, color="black", ls=":", lw=1)
     ax.set_ylim(0, 1)
