@@ -253,7 +253,7 @@ def _run_psi(args) -> int:
     from pathlib import Path
 
     import numpy as np
-    from cellmap.psi_table import layout_psi, links_table, psi_table
+    from cellmap.psi_table import layout_psi, links_table, psi_table, relevant_id_lists
     from cellmap.tables import table_format, write_csv_exact, write_table
     from cellmap.core.atomicio import atomic_paths
     from cellmap.models import PairMap
@@ -308,8 +308,9 @@ def _run_psi(args) -> int:
                 write_csv_exact(content[1], tmp)
             else:
                 frame = content[1]
-                if "relevant_ids" in frame:  # a real list column in Parquet
-                    frame = frame.assign(relevant_ids=[json.loads(v) for v in frame["relevant_ids"]])
+                if frame is table:  # relevant_ids as a real list column in Parquet
+                    frame = frame.assign(relevant_ids=relevant_id_lists(ids, result.neighbours.indptr,
+                                                                        result.neighbours.rows))
                 write_table(frame, tmp, fmt=content[0])
     if args.json:
         records = table.astype(object).where(table.notna(), None).to_dict("records")

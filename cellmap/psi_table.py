@@ -246,6 +246,19 @@ def json_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray) -> list[str]
     return out.tolist()
 
 
+def relevant_id_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
+    """Per row, the list of ``ids[rows[indptr[r]:indptr[r + 1]]]`` as a column for Parquet: an Arrow list array
+    built from the offsets for integer ids (no Python list per cell), else lists of plain values."""
+    ids_array = np.asarray(ids)
+    if ids_array.dtype.kind in "iu":
+        import pyarrow
+
+        lists = pyarrow.ListArray.from_arrays(pyarrow.array(np.asarray(indptr, dtype=np.int64)),
+                                              pyarrow.array(ids_array[np.asarray(rows, dtype=np.intp)]))
+        return pd.arrays.ArrowExtensionArray(lists)
+    return [json.loads(v) for v in json_lists(ids, indptr, rows)]
+
+
 def _plain(value):
     """A table value as a JSON-able Python scalar (numpy ints and floats included)."""
     return value.item() if hasattr(value, "item") else value

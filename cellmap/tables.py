@@ -53,9 +53,14 @@ def write_table(table: pd.DataFrame, path: str | os.PathLike, *, fmt: str | None
         table.to_csv(path, index=False, float_format=CSV_FLOAT_FORMAT, lineterminator="\n")
     elif fmt == "parquet":
         # the metadata travel in the JSON sidecar (as for CSV), not in pandas' private Parquet key
+        # and no pandas dtype key either: the Arrow schema holds the types, list columns included
+        import pyarrow
+        import pyarrow.parquet
+
         plain = table.copy(deep=False)
         plain.attrs = {}
-        plain.to_parquet(path, index=False, engine="pyarrow")
+        arrow = pyarrow.Table.from_pandas(plain, preserve_index=False)
+        pyarrow.parquet.write_table(arrow.replace_schema_metadata(None), str(path))
     else:
         raise TableFormatError(f"unknown table format {fmt!r}")
 
