@@ -15,14 +15,6 @@ from cellmap.pipeline import AnalysisSettings, AnalyzeError, analyze
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def example(tmp_path_factory) -> tuple[Path, Path]:
-    folder = tmp_path_factory.mktemp("example")
-    subprocess.run([sys.executable, str(ROOT / "examples" / "make_example_image.py"), str(folder / "example.tif")],
-                   check=True, capture_output=True)
-    return folder / "example.tif", folder / "example_labels.tif"
-
-
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "cellmap.cli", *map(str, args)], cwd=ROOT, capture_output=True,
                           text=True)

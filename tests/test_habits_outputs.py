@@ -14,14 +14,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def example(tmp_path_factory) -> tuple[Path, Path]:
-    folder = tmp_path_factory.mktemp("example")
-    subprocess.run([sys.executable, str(ROOT / "examples" / "make_example_image.py"), str(folder / "example.tif")],
-                   check=True, capture_output=True)
-    return folder / "example.tif", folder / "example_labels.tif"
-
-
 def _cli(*args, umask: int | None = None, prelude: str = ""):
     code = ("import os, sys\n" + (prelude + "\n" if prelude else "")
             + ("" if umask is None else f"os.umask({umask})\n")
