@@ -137,11 +137,10 @@ def compare(folder: Path) -> list[dict]:
         direct = np.array([c["psi_mis"] for c in result["cells"]])
         pad = 200.0
         bounds = (xy[:, 0].min() - pad, xy[:, 1].min() - pad, xy[:, 0].max() + pad, xy[:, 1].max() + pad)
-        answers, models_used = {}, None
-        for rule in COMPARED_RULES:
-            layer = layer_psi(xy, PRESET_RADIUS_UM, family.family, bounds_um=bounds, rule=rule, reynolds=re10)
-            answers[rule] = layer.psi
-            models_used = layer.psi_model if rule == "critical" else models_used
+        layers = {rule: layer_psi(xy, PRESET_RADIUS_UM, family.family, bounds_um=bounds, rule=rule, reynolds=re10)
+                  for rule in COMPARED_RULES}
+        answers = {rule: layer.psi for rule, layer in layers.items()}
+        models_used = layers["critical"].psi_model
         radii = layout.footprints_um()
         for k in range(len(xy)):
             row = {"layout": layout.name, "kind": layout.kind, "spacing_um": layout.spacing_um,
