@@ -163,7 +163,7 @@ def network_input(image: np.ndarray, *, pixel_size_um: float, settings: dict | N
     ``100 - input_percentile`` percentile (x 1/10, clipped to ±20), so that sparse high-contrast fields
     and crowded low-contrast fields reach the network on one range (the median absolute deviation, which
     ``input_percentile`` 0 selects and every model of version 1 used, measures the background noise, so
-    sparse fields reached the network clipped).
+    sparse fields reached the network clipped; as in version 1, that scaling does not centre the image).
 
     Examples
     --------
@@ -185,8 +185,9 @@ def network_input(image: np.ndarray, *, pixel_size_um: float, settings: dict | N
     if s["input_percentile"] > 0:
         low, high = np.percentile(flat, [s["input_percentile"], 100 - s["input_percentile"]])
         spread = float(high - low) / 10.0
-    else:
+    else:   # version 1 exactly: scaled by the MAD but not centred (the network was trained so)
         spread = float(np.median(np.abs(flat - centre))) * 1.4826
+        centre = 0.0
     return np.clip((flat - centre) / max(spread, 1e-12), -20, 20).astype(np.float32)
 
 

@@ -221,6 +221,21 @@ def test_percentile_input_scaling_is_blind_to_contrast_and_version_1_models_keep
     assert load_model(path).settings["input_percentile"] == 1
 
 
+def test_version_1_input_is_the_uncentred_mad_scaling_it_was_trained_with():
+    from cellmap.segmentation import _blur
+    from cellmap.segmentation_cnn import network_input
+
+    # at the working pixel size there is no resampling, so the version-1 formula can be written out
+    scene = phase_scene(shape=(160, 176), pixel_size_um=1.5, n_cells=5, seed=3)
+    image = scene.image.astype(np.float32) + 100.0
+    flat = image / _blur(image, 60.0 / 1.5) - 1.0
+    spread = 1.4826 * np.median(np.abs(flat - np.median(flat)))
+    expected = np.clip(flat / spread, -20, 20)
+    assert abs(np.median(flat) / spread) > 0.05      # centring would change this input visibly
+    x = network_input(image, pixel_size_um=1.5, settings={"input_percentile": 0})
+    np.testing.assert_allclose(x, expected, atol=1e-4)
+
+
 def cv2_blur(image):
     from cellmap.segmentation import _blur
     from cellmap.segmentation_cnn import CNN_DEFAULTS
