@@ -45,7 +45,7 @@ METHODS = ("nuclei", "phase", "phase-classical")
 #: Centroid F1 on the held-out Usiigaci sets (set1, set20, set50; never trained or tuned on), measured by
 #: ``cellmap bench segmentation`` (docs/benchmarks/segmentation.md): ``auto`` takes the shipped learned model
 #: for phase contrast only while it beats the classical pipeline here.
-HELD_OUT_PHASE_F1 = {"phase": 0.585, "phase-classical": 0.531}
+HELD_OUT_PHASE_F1 = {"phase": 0.653, "phase-classical": 0.531}
 
 #: Defaults of :func:`segment_nuclei` (lengths in µm, areas in µm²). Chosen once on all 9 BBBC039 images.
 NUCLEI_DEFAULTS: dict[str, float] = {

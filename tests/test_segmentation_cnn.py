@@ -117,12 +117,13 @@ def test_shipped_network_on_held_out_usiigaci(shared_data):
     result = segment(image, method="auto", pixel_size_um=PX)
     assert result.method == "phase" and "network" in result.reason
     score = evaluate(result.labels, truth)
-    # Measured on held-out set1: centroid F1 0.839, AP@0.5 0.699 (set20 0.468 / 0.297, set50 0.449 / 0.343:
-    # docs/benchmarks/segmentation.md). The floors sit a little below the measured values.
+    # Measured for the shipped version-2 model on held-out set1: centroid F1 0.879, AP@0.5 0.808 (set20 0.551 /
+    # 0.476, set50 0.530 / 0.393: docs/benchmarks/segmentation.md). The floors sit a little below the measured
+    # values (the version-1 model, 0.839 / 0.699, fails the AP floor).
     assert score["centroid_f1"] >= SET1_F1_FLOOR and score["ap50"] >= SET1_AP_FLOOR
 
 
-SET1_F1_FLOOR, SET1_AP_FLOOR = 0.80, 0.65
+SET1_F1_FLOOR, SET1_AP_FLOOR = 0.85, 0.77
 
 
 # ------------------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ import pandas as pd
 
 FITS, DOCS = Path(__file__).resolve().parent, Path(__file__).resolve().parents[1]   # the scores CSVs beside this script (copied from /tmp/cnn2/fits)
 SMALL_CELL_FIELDS = {13, 14, 15, 16, 19, 30, 31, 32, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 48, 49, 20, 50}
-v1 = pd.read_csv(DOCS / "segmentation_learned_cv.csv").query("fold == 0")
+v1 = pd.read_csv(DOCS / "segmentation_learned_cv_v1.csv").query("fold == 0")
 frames = [v1.assign(recipe="v1: 1.5 µm, MAD scaling, no flips")]
 names = {("A_pct", 0): "A: 1.5 µm, percentile scaling, no flips", ("A_pct", 4): "A + 4 flips",
          ("B_fine", 0): "B: 1.0 µm, MAD scaling, no flips", ("B_fine", 4): "B + 4 flips"}
