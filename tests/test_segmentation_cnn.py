@@ -210,11 +210,13 @@ def test_percentile_input_scaling_is_blind_to_contrast_and_version_1_models_keep
     a, b = (network_input(im, pixel_size_um=PX, settings=percentile) for im in (image, stretched))
     assert np.abs(np.percentile(a, 99.5) - np.percentile(a, 0.5) - 10) < 0.5   # the range is 10 wide
     np.testing.assert_allclose(a, b, atol=0.05 * np.abs(a).max())
-    # a version-1 sidecar (no input_percentile) reads as the median-absolute-deviation scaling it was made with
+    # a version-1 sidecar (no input_percentile, flips or prominence: they came with version 2) reads as the
+    # median-absolute-deviation scaling it was made with
     path = tmp_path / "v1.onnx"
     path.write_bytes(DEFAULT_MODEL_PATH.read_bytes())
     meta = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
-    settings = {k: v for k, v in meta["settings"].items() if k != "input_percentile"}
+    settings = {k: v for k, v in meta["settings"].items()
+                if k not in ("input_percentile", "test_time_flips", "seed_prominence")}
     sidecar_path(path).write_text(json.dumps({**meta, "version": 1, "settings": settings}))
     v1 = load_model(path).settings
     assert v1["input_percentile"] == 0 and v1["test_time_flips"] == 0 and v1["seed_prominence"] == 0
