@@ -32,7 +32,9 @@ def _float_list(text: str) -> list[float]:
 
 
 def _rule_list(text: str) -> tuple[str, ...]:
-    """Parse ``"critical,product"`` into pair-rule names (for ``psi --rules``)."""
+    """Parse ``"critical,product"`` (or ``"all"``) into pair-rule names (for ``psi --rules``)."""
+    if text.strip() == "all":
+        return ("product", "nearest", "critical")
     names = tuple(v.strip() for v in text.split(",") if v.strip())
     unknown = [v for v in names if v not in ("product", "nearest", "critical")]
     if not names or unknown:
@@ -151,8 +153,8 @@ def _add_models_commands(sub, bench_sub) -> None:
     p.add_argument("--measurand", choices=("psi_mis", "psi_sz_ap", "psi_sz_bp"), default="psi_mis",
                    help="which measurand of the map (default psi_mis)")
     p.add_argument("--rules", type=_rule_list, default=None, metavar="RULE[,RULE...]",
-                   help="the rules whose psi_<rule> columns are computed, --rule always among them (default: "
-                   "product,nearest,critical); on large crowded layers --rules critical is several times quicker")
+                   help="further rules whose psi_<rule> columns are computed besides --rule, or all (default: "
+                   "--rule alone; on large crowded layers the product rule costs several times the others)")
     p.add_argument("--first-shell", choices=("gabriel", "delaunay"), default="gabriel",
                    help="first shell of the nearest rule: Delaunay edges with no cell on their diametral circle "
                    "(gabriel, default) or every Delaunay edge")
@@ -208,13 +210,33 @@ def _psi_params_path(output):
     return out.with_suffix(".json") if out.suffix != ".json" else out.with_name(out.name + ".params.json")
 
 
+def _read_csv_quickly(path):
+    """pandas.read_csv; a large file by Arrow's multithreaded reader when pyarrow is installed (a file it
+    cannot read goes to pandas' own reader, whose errors name the problem)."""
+    import importlib.util
+    import os
+
+    import pandas as pd
+
+    try:
+        large = os.path.getsize(path) > 4_000_000
+    except OSError:
+        large = False
+    if large and importlib.util.find_spec("pyarrow") is not None:
+        try:
+            return pd.read_csv(path, engine="pyarrow")
+        except Exception:  # noqa: BLE001 - pandas' reader below says what is wrong, or reads it
+            pass
+    return pd.read_csv(path)
+
+
 def _models_read_cells(path):
     """CELLS.csv -> (ids, positions (n, 2) in µm), checked; one clear error line otherwise."""
     import numpy as np
     import pandas as pd
 
     try:
-        table = pd.read_csv(path)
+        table = _read_csv_quickly(path)
     except FileNotFoundError:
         raise FileNotFoundError(f"cell table not found: {path}") from None
     except (OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
@@ -257,7 +279,7 @@ def _run_psi(args) -> int:
     from cellmap.tables import table_format, write_csv_exact, write_table
     from cellmap.core.atomicio import atomic_paths
     from cellmap.models import PairMap
-    from cellmap.models.rules import INFLUENCE_STAGES, RULES
+    from cellmap.models.rules import INFLUENCE_STAGES
 
     _check_output_folders(args.output, args.critical_area_out, args.links_out,
                           _psi_params_path(args.output) if args.output else None)
@@ -274,7 +296,7 @@ def _run_psi(args) -> int:
         stages = itertools.count(1)  # the rules name each of their stages as they pass it
         result = layout_psi(positions, pair_map, rule=args.rule, threshold=args.threshold,
                             flow_angle_deg=args.flow_angle_deg, measurand=args.measurand, first_shell=args.first_shell,
-                            cell_radius_um=args.cell_radius_um, rules=args.rules or RULES,
+                            cell_radius_um=args.cell_radius_um, rules=args.rules or (args.rule,),
                             progress=lambda stage: progress(min(next(stages), INFLUENCE_STAGES), INFLUENCE_STAGES,
                                                             stage))
     table = psi_table(ids, positions, result)

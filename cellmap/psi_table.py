@@ -18,6 +18,7 @@ factor (``id_a,id_b,d_um,alpha_deg,psi_pair``), the format ``cellmap overlay --l
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 from collections.abc import Callable, Sequence
 
@@ -27,6 +28,7 @@ import pandas as pd
 from cellmap.models.rules import RULES
 
 _CLOSE_RTOL = 1e-9  # as cellmap.models.rules: a pair at the map's smallest distance (to rounding) is covered
+_ARROW_FROM_ROWS = 10_000  # from this many cells the text columns are built by Arrow (pyarrow installed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,10 +163,14 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
 
 def psi_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi) -> pd.DataFrame:
     """The table of ``cellmap psi``: one row per cell, ``relevant_ids`` a JSON list of the counted neighbours,
-    a ``psi_<rule>`` column per rule computed (NaN where the map could not answer it)."""
+    a ``psi_<rule>`` column per rule computed (NaN where the map could not answer it).
+
+    The text columns of large layouts are built without a Python string per cell: ``state`` and ``psi_model``
+    as categoricals, ``relevant_ids`` by Arrow (:func:`relevant_id_texts`); the values are the same.
+    """
     id_values = list(ids)
     bounds = result.neighbours.indptr
-    relevant = json_lists(ids, bounds, result.neighbours.rows)
+    relevant = relevant_id_texts(ids, bounds, result.neighbours.rows)
     n = len(id_values)
     columns = {"id": id_values, "x_um": positions_um[:, 0], "y_um": positions_um[:, 1]}
     for r in RULES:
@@ -172,10 +178,38 @@ def psi_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi) -> pd.
             continue
         values = result.psi_by_rule[r]
         columns[f"psi_{r}"] = np.full(n, np.nan) if values is None else values
-    columns.update({"n_relevant": np.diff(bounds), "relevant_ids": relevant,
-                    "state": result.state if result.state is not None else np.full(n, "", dtype=object),
-                    "psi_model": result.psi_model, **result.extra})
+    state = result.state if result.state is not None else np.full(n, "", dtype=object)
+    columns.update({"n_relevant": np.diff(bounds), "relevant_ids": relevant, "state": few_values(state),
+                    "psi_model": few_values(result.psi_model), **result.extra})
     return pd.DataFrame(columns)
+
+
+def few_values(values, *, at_most: int = 16):
+    """``values`` as a categorical when it holds at most ``at_most`` distinct values and is large (one
+    vectorised comparison per distinct value instead of hashing a million strings); else unchanged.
+
+    >>> few_values(np.array(["b", "a", "b"]))
+    array(['b', 'a', 'b'], dtype='<U1')
+    >>> list(few_values(np.array(["b", "a"] * 10_000)).categories)
+    ['a', 'b']
+    """
+    values = np.asarray(values)
+    if values.shape[0] < _ARROW_FROM_ROWS:
+        return values
+    codes = np.empty(values.shape[0], dtype=np.int8)
+    found: list = []
+    todo = np.arange(values.shape[0])
+    while todo.size and len(found) < at_most:
+        hit = values[todo] == values[todo[0]]
+        codes[todo[hit]] = len(found)
+        found.append(values[todo[0]])
+        todo = todo[~hit]
+    if todo.size:
+        return values
+    order = np.argsort(np.asarray(found, dtype=object).astype(str))
+    rank = np.empty(len(found), dtype=np.int8)
+    rank[order] = np.arange(len(found), dtype=np.int8)
+    return pd.Categorical.from_codes(rank[codes], [str(found[k]) for k in order])
 
 
 def links_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi, pair_map, *, flow_angle_deg: float,
@@ -244,6 +278,22 @@ def json_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray) -> list[str]
         pieces[0::2], pieces[1::2] = tokens, separators
         out[filled] = ("[" + "".join(pieces.tolist())[:-2]).split("\x00")
     return out.tolist()
+
+
+def relevant_id_texts(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
+    """:func:`json_lists` as a table column: for integer ids of large layouts built by Arrow's string kernels
+    (pyarrow installed; the same text, a fraction of the time), else the list of :func:`json_lists`."""
+    ids_array = np.asarray(ids)
+    if ids_array.dtype.kind not in "iu" or len(indptr) <= _ARROW_FROM_ROWS or \
+            importlib.util.find_spec("pyarrow") is None:
+        return json_lists(ids, indptr, rows)
+    import pyarrow
+    import pyarrow.compute
+
+    tokens = pyarrow.compute.cast(pyarrow.array(ids_array[np.asarray(rows, dtype=np.intp)]), pyarrow.string())
+    lists = pyarrow.ListArray.from_arrays(pyarrow.array(np.asarray(indptr, dtype=np.int64)), tokens)
+    texts = pyarrow.compute.binary_join_element_wise("[", pyarrow.compute.binary_join(lists, ", "), "]", "")
+    return pd.arrays.ArrowExtensionArray(texts)
 
 
 def relevant_id_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):

@@ -59,7 +59,7 @@ def write_table(table: pd.DataFrame, path: str | os.PathLike, *, fmt: str | None
 
         plain = table.copy(deep=False)
         plain.attrs = {}
-        arrow = pyarrow.Table.from_pandas(plain, preserve_index=False)
+        arrow = _plain_text(pyarrow.Table.from_pandas(plain, preserve_index=False))
         pyarrow.parquet.write_table(arrow.replace_schema_metadata(None), str(path))
     else:
         raise TableFormatError(f"unknown table format {fmt!r}")
@@ -82,10 +82,23 @@ def write_csv_exact(table: pd.DataFrame, path: str | os.PathLike) -> None:
 
     plain = table.copy(deep=False)
     plain.attrs = {}
-    for name in plain.columns[plain.dtypes == bool]:
-        plain[name] = np.where(plain[name].to_numpy(), "True", "False")
-    pyarrow.csv.write_csv(pyarrow.Table.from_pandas(plain, preserve_index=False), str(path),
-                          write_options=pyarrow.csv.WriteOptions(quoting_header="none"))
+    arrow = pyarrow.Table.from_pandas(plain, preserve_index=False)
+    for k, field in enumerate(arrow.schema):
+        if pyarrow.types.is_boolean(field.type):  # as pandas writes them: True/False, not true/false
+            flags = np.asarray(plain[field.name].to_numpy(), dtype=np.int8)
+            arrow = arrow.set_column(k, field.name, pyarrow.DictionaryArray.from_arrays(flags, ["False", "True"]))
+    pyarrow.csv.write_csv(arrow, str(path), write_options=pyarrow.csv.WriteOptions(quoting_header="none"))
+
+
+def _plain_text(arrow):
+    """Dictionary (categorical) columns of an Arrow table as plain strings: Parquet readers get text, as from
+    the CSV."""
+    import pyarrow
+
+    for k, field in enumerate(arrow.schema):
+        if pyarrow.types.is_dictionary(field.type):
+            arrow = arrow.set_column(k, field.name, arrow.column(k).cast(field.type.value_type))
+    return arrow
 
 
 def read_table(path: str | os.PathLike) -> pd.DataFrame:

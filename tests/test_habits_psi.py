@@ -28,7 +28,7 @@ def test_a_pair_closer_than_the_map_is_flagged_not_fatal(tmp_path, capsys):
     xy = [[0, 0], [21, 0], [30, 18], [200, 0], [203, 0], [120, 0]]
     pd.DataFrame(xy, columns=["x_um", "y_um"]).to_csv(tmp_path / "c.csv", index=False)
     assert cli.main(["psi", str(tmp_path / "c.csv"), "--pair-map", str(tmp_path / "map.csv"),
-                     "-o", str(tmp_path / "o.csv")]) == 0
+                     "-o", str(tmp_path / "o.csv"), "--rules", "all"]) == 0
     err = capsys.readouterr().err
     assert "2 cell(s) have a neighbour closer than the pair map's smallest distance 10 µm" in err
     assert "2 of 6 cells have no ψ" in err
@@ -50,7 +50,7 @@ def test_the_product_rule_on_a_map_that_has_not_reached_one(tmp_path, capsys):
     table_one.save(tmp_path / "t1.csv")
     pd.DataFrame({"x_um": [0.0, 20.0, 40.0], "y_um": [0.0, 0.0, 0.0]}).to_csv(tmp_path / "row.csv", index=False)
     args = ["psi", str(tmp_path / "row.csv"), "--pair-map", str(tmp_path / "t1.csv")]
-    assert cli.main([*args, "--rule", "product", "-o", str(tmp_path / "o.csv")]) == 0
+    assert cli.main([*args, "--rule", "product", "--rules", "all", "-o", str(tmp_path / "o.csv")]) == 0
     err = capsys.readouterr().err
     assert "note: psi_critical is not available" in err
     out = pd.read_csv(tmp_path / "o.csv")
@@ -121,7 +121,7 @@ def test_only_the_rules_asked_are_computed_and_a_large_table_reads_back_exactly(
                                                                                            index=False)
     pair_map = str(files("cellmap.data") / "pair_map_3d_hemisphere_default.csv")
     outputs = {}
-    for name, extra in (("all", []), ("critical", ["--rules", "critical"])):
+    for name, extra in (("all", ["--rules", "all"]), ("critical", [])):  # the default: --rule critical alone
         assert cli.main(["psi", str(tmp_path / "c.csv"), "--pair-map", pair_map, "-o", str(tmp_path / f"{name}.csv"),
                          *extra]) == 0
         outputs[name] = pd.read_csv(tmp_path / f"{name}.csv")

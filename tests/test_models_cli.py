@@ -13,6 +13,7 @@ from cellmap.models.pair_map import PairMap
 from cellmap.models.rules import influence
 
 PSI_COLUMNS = "id,x_um,y_um,psi_product,psi_nearest,psi_critical,n_relevant,relevant_ids,state,psi_model"
+ASKED_COLUMNS = "id,x_um,y_um,psi_critical,n_relevant,relevant_ids,state,psi_model"  # the default: --rule alone
 
 
 def _full_map() -> PairMap:
@@ -38,7 +39,8 @@ def _read(path):
 def test_psi_writes_the_documented_table(files, capsys):
     tmp, cells, pmap = files
     out = tmp / "out.csv"
-    assert cli.main(["psi", str(cells), "--pair-map", str(pmap), "-o", str(out), "--flow-angle-deg", "15"]) == 0
+    assert cli.main(["psi", str(cells), "--pair-map", str(pmap), "-o", str(out), "--flow-angle-deg", "15",
+                     "--rules", "all"]) == 0
     assert out.read_text().splitlines()[0] == PSI_COLUMNS
     rows = _read(out)
     ref = influence([[0, 0], [21, 0], [30, 18], [200, 0]], _full_map(), flow_angle_deg=15,
@@ -56,7 +58,7 @@ def test_psi_writes_the_documented_table(files, capsys):
 
 def test_psi_json_and_rule_choice(files, capsys):
     _, cells, pmap = files
-    assert cli.main(["psi", str(cells), "--pair-map", str(pmap), "--rule", "nearest", "--json"]) == 0
+    assert cli.main(["psi", str(cells), "--pair-map", str(pmap), "--rule", "nearest", "--rules", "all", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert list(rows[0]) == PSI_COLUMNS.split(",")
     assert rows[0]["relevant_ids"] == [8]  # 9 hides behind 8 (inside the circle over 7-9)
@@ -68,7 +70,7 @@ def test_psi_default_ids_and_csv_on_stdout(tmp_path, capsys):
     (tmp_path / "c.csv").write_text("x_um,y_um\n0,0\n20,0\n")
     assert cli.main(["psi", str(tmp_path / "c.csv"), "--pair-map", str(tmp_path / "map.csv")]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0] == PSI_COLUMNS and lines[1].startswith("1,") and lines[2].startswith("2,")
+    assert lines[0] == ASKED_COLUMNS and lines[1].startswith("1,") and lines[2].startswith("2,")
 
 
 @pytest.mark.parametrize("content, match", [
