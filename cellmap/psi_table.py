@@ -106,7 +106,7 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
     n = len(pts)
     limit = pair_map.d_min_um * (1 - _CLOSE_RTOL)
     tree = cKDTree(pts)
-    nearest = tree.query(pts, k=2)[0][:, 1] if n > 1 else np.full(n, np.inf)
+    nearest = tree.query(pts, k=2, workers=2)[0][:, 1] if n > 1 else np.full(n, np.inf)
     # exact duplicates are merged by the rules (one cell, noted), so distance 0 is no "too close"
     too_close = (nearest < limit) & (nearest > 0)
     if np.any(nearest == 0) and too_close.any():
@@ -127,10 +127,12 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
     state = None
     if keep.size:
         asked_rules = rules
+        # what the search above knows: no two kept cells closer than their nearest distances; the same tree
+        apart = float(nearest[keep].min()) if keep.size > 1 and nearest[keep].min() > 0 else None
         try:
             result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold, rules=rules,
                                measurand=measurand, neighbours_for=(rule,), first_shell=first_shell,
-                               progress=progress)
+                               progress=progress, min_distance_um=apart, tree=tree if keep.size == n else None)
         except CoverageError as exc:
             if rule == "critical":
                 raise

@@ -205,8 +205,9 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
     r_map = float(pair_map.footprint_radius_um)
     c = contact_ratio_of(pair_map.d_min_um, r_map)
     n = pts.shape[0]
-    # one search for the nearest neighbours of every cell serves the footprints, the densities and the field
-    knn = _nearest_four(pts, workers)
+    # one KD-tree and one search for the nearest neighbours of every cell serve the footprints, the densities,
+    # the field and the pair rules
+    tree, knn = _nearest_four(pts, workers)
     if bounds_um is None:
         bounds_um = layout_bounds(pts, None if knn is None else knn[:, 0])
     feet = crowded_footprints(pts, preset_radius_um, contact_ratio=c, min_radius_um=min_radius_um,
@@ -231,7 +232,8 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
             result = influence(pts[keep], pair_map, flow_angle_deg=flow_angle_deg, threshold=threshold,
                                rules=rules, measurand=measurand, neighbours_for=(pair_rule,),
                                radii_um=feet.radius_um[keep], workers=workers, reynolds=reynolds,
-                               min_distance_um=2.0 * min_radius_um)  # nearer cells are overlaps, left out
+                               min_distance_um=2.0 * min_radius_um,  # nearer cells are overlaps, left out
+                               tree=tree if keep.size == n else None)
         except CoverageError as exc:
             raise ModelError(f"the pair data do not cover this layout: {exc}") from None
         for r in rules:
@@ -279,13 +281,15 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
                     neighbours=neighbours)
 
 
-def _nearest_four(pts: np.ndarray, workers: int) -> np.ndarray | None:
-    """Distances (n, 4) of every cell's four nearest neighbours (None for layouts of five cells or fewer)."""
+def _nearest_four(pts: np.ndarray, workers: int):
+    """The KD-tree of the cells and the distances (n, 4) of every cell's four nearest neighbours (both None
+    for layouts of five cells or fewer)."""
     from scipy.spatial import cKDTree
 
     if pts.ndim != 2 or pts.shape[0] <= 5 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
-        return None  # the functions it feeds check the layout and handle small ones themselves
-    return cKDTree(pts).query(pts, k=5, workers=max(1, workers))[0][:, 1:]
+        return None, None  # the functions it feeds check the layout and handle small ones themselves
+    tree = cKDTree(pts)
+    return tree, tree.query(pts, k=5, workers=max(1, workers))[0][:, 1:]
 
 
 __all__ = ["DENSITY_TABLE_RTOL", "LAYER_RULES", "LayerPsi", "density_psi", "layer_psi", "layout_bounds"]

@@ -39,7 +39,7 @@ from cellmap.models.pair_map import PairMap
 
 RULES = ("product", "nearest", "critical")
 INFLUENCE_STAGES = 4
-_PAIR_CHUNK = 1 << 16
+_PAIR_CHUNK = 1 << 18
 _RIGHT_ANGLE_TOL = 1e-9
 _COLLINEAR_RTOL = 1e-10
 _KNN_FROM = 20_000
@@ -124,16 +124,17 @@ def _validate_positions(positions_um) -> np.ndarray:
     return pts
 
 
-def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2, apart: bool = False):
+def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2, apart: bool = False,
+                      tree: cKDTree | None = None):
     """Representative row of each position (the first row with exactly that position), the KD-tree, and
     the first-shell neighbour lists of :func:`_knn_lists` when ``with_knn`` and no two positions are equal
     (else None).
 
     Nearest-neighbour lists show duplicates as well (a position's copy is listed at distance 0), so when
     they are wanted anyway (the first shell) the pair search for duplicates is skipped, as it is when the caller
-    knows that no two cells coincide (``apart``).
+    knows that no two cells coincide (``apart``). ``tree``: a KD-tree of ``pts`` the caller has already.
     """
-    tree = cKDTree(pts)
+    tree = cKDTree(pts) if tree is None else tree
     if apart and not with_knn:
         return np.arange(pts.shape[0]), tree, None
     if with_knn and pts.shape[0] > _KNN_START + 1:
@@ -559,8 +560,16 @@ def _exact_products(obs: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+def _csr_order(obs: np.ndarray, nb: np.ndarray, n: int) -> np.ndarray:
+    """The order sorting (obs, nb) pairs by observer, then neighbour (rows below ``n``): one sort of a
+    combined key, quicker than a two-key lexsort."""
+    if n < 1 << 31:
+        return np.argsort(np.asarray(obs, dtype=np.int64) * n + nb, kind="stable")
+    return np.lexsort((nb, obs))
+
+
 def _csr(obs: np.ndarray, nb: np.ndarray, n: int) -> Neighbours:
-    order = np.lexsort((nb, obs))
+    order = _csr_order(obs, nb, n)
     indptr = np.zeros(n + 1, dtype=np.intp)
     np.cumsum(np.bincount(obs, minlength=n), out=indptr[1:])
     return Neighbours(indptr=indptr, rows=nb[order])
@@ -674,10 +683,11 @@ def _check_request(pair_map: PairMap, *, flow_angle_deg: float, threshold: float
 
 
 def _layout(pts_in: np.ndarray, pair_map: PairMap, *, radii_um, with_knn: bool, workers: int,
-            min_distance_um: float | None, needs_pairs: bool) -> tuple[_Layout, tuple | None]:
+            min_distance_um: float | None, needs_pairs: bool, tree: cKDTree | None = None) -> tuple[_Layout, tuple | None]:
     """The distinct positions, checked against the map's smallest distance, and the first-shell neighbour
     lists when ``with_knn`` (made with the duplicate search; None otherwise)."""
-    rep, tree, knn = _merge_duplicates(pts_in, with_knn, workers, apart=bool(min_distance_um and min_distance_um > 0))
+    rep, tree, knn = _merge_duplicates(pts_in, with_knn, workers, apart=bool(min_distance_um and min_distance_um > 0),
+                                       tree=tree)
     unique_rows = np.flatnonzero(rep == np.arange(rep.size))
     notes = ()
     if unique_rows.size < rep.size:
@@ -868,7 +878,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
               neighbours_for: Sequence[str] = (), first_shell: str = "gabriel", workers: int = 2,
               progress: Callable[[str], None] | None = None, state: bool = True,
               radii_um=None, reynolds: float | None = None, critical: CriticalArea | None = None,
-              min_distance_um: float | None = None) -> InfluenceResult:
+              min_distance_um: float | None = None, tree: cKDTree | None = None) -> InfluenceResult:
     """psi of every cell by the product and neighbourhood rules (SPEC §4).
 
     Parameters
@@ -915,6 +925,8 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     min_distance_um : float, optional
         A lower bound of the distance between any two cells, when the caller knows one (µm): above 0 no two
         cells coincide, so the search for duplicate positions is skipped.
+    tree : scipy.spatial.cKDTree, optional
+        A KD-tree of ``positions_um`` when the caller has built one (a million cells: a second of building).
 
     Examples
     --------
@@ -941,7 +953,7 @@ def influence(positions_um, pair_map: PairMap, *, flow_angle_deg: float = 0.0,
     # the smallest distance
     layout, knn = _layout(pts_in, pair_map, radii_um=radii_um,
                           with_knn=want_nearest and first_shell == "gabriel" and pts_in.shape[0] >= _KNN_FROM,
-                          workers=workers, min_distance_um=min_distance_um, needs_pairs=needs_pairs)
+                          workers=workers, min_distance_um=min_distance_um, needs_pairs=needs_pairs, tree=tree)
     evaluate = _PairEvaluator(layout.points_um, pair_map, flow_angle_deg, measurand, workers, layout.scale, family,
                               reynolds, rows=layout.unique_rows)
     edges = None
