@@ -308,7 +308,9 @@ def _run_psi(args) -> int:
     files: dict = {}  # every output file, written together at the end or not at all
     if args.output:
         params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
-                  "pair_map_metadata": pair_map.metadata(), "rule": args.rule, "threshold": args.threshold,
+                  "pair_map_metadata": pair_map.metadata(), "rule": args.rule,
+                  "rules_computed": [r for r in ("product", "nearest", "critical") if r in result.psi_by_rule],
+                  "threshold": args.threshold,
                   "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
                   "first_shell": args.first_shell, "cell_radius_um": args.cell_radius_um,
                   "n_without_psi": int((~answered).sum()), "notes": list(result.notes)}

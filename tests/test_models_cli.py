@@ -54,6 +54,7 @@ def test_psi_writes_the_documented_table(files, capsys):
     assert rows[3]["state"] == "isolated" and rows[0]["state"] == "influenced"
     params = json.loads((tmp / "out.json").read_text())
     assert params["rule"] == "critical" and params["pair_map_metadata"]["produced_by"] == "test values"
+    assert params["rules_computed"] == ["product", "nearest", "critical"]
 
 
 def test_psi_json_and_rule_choice(files, capsys):

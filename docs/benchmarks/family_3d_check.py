@@ -2,7 +2,8 @@
 
 Leave-one-out on the coarse-mesh 3D maps (``family_3d_hemisphere_coarse/``: Stokes, Re 1.00, Re 3.08, same
 nodes, same mesh): the family of Stokes and Re 3.08 read at Re 1.00 against the map calibrated at Re 1.00,
-interpolated linearly in Re and in ln(1 + Re). Also the embedded (corrected) members: the two-member
+interpolated linearly in Re and in ln(1 + Re); likewise Re 3.08 read between Re 1.00 and Re 6.9 (the member
+above the source's flow, ``hemi_coarse_v0.45.csv``). Also the embedded (corrected) members: the two-member
 family the session before embedded, read at Re 1.00, against the corrected Re 1.00 member now embedded.
 Writes ``family_3d_check.csv``; run from the project root: ``.venv/bin/python docs/benchmarks/family_3d_check.py``
 """
@@ -57,7 +58,11 @@ def main() -> None:
     re_mid, re_top = _reynolds(mid), _reynolds(top)
     rows = compare(PairMap.load(stokes), PairMap.load(top), 0.0, re_top, PairMap.load(mid), re_mid,
                    "coarse maps, leave Re 1 out")
-    embedded_mid = sorted(EMBEDDED.glob("pair_map_3d_hemisphere_re1*.csv"))[0]
+    high = COARSE / "hemi_coarse_v0.45.csv"
+    if high.exists():  # the member above the source's flow: read Re 3.08 between Re 1.00 and 6.9
+        rows += compare(PairMap.load(mid), PairMap.load(high), re_mid, _reynolds(high), PairMap.load(top), re_top,
+                        "coarse maps, leave Re 3.08 out")
+    embedded_mid = sorted(EMBEDDED.glob("pair_map_3d_hemisphere_re1.*.csv"))[0]
     rows += compare(PairMap.load(EMBEDDED / "pair_map_3d_hemisphere_re0.csv"),
                     PairMap.load(ROOT / "cellmap" / "data" / "pair_map_3d_hemisphere_default.csv"), 0.0, re_top,
                     PairMap.load(embedded_mid), re_mid, "embedded members, leave Re 1 out")
