@@ -172,3 +172,22 @@ def test_velocity_script_fore_aft_asymmetry_grows_with_velocity(tmp_path):
     assert abs(asymmetry[0]) < 0.01  # near the Stokes limit the pair is nearly fore-aft symmetric (SPEC §7)
     assert all(b > a for a, b in zip(asymmetry, asymmetry[1:]))  # inertia breaks it, more with velocity
     assert_figure(tmp_path, "repro_06_velocity")
+
+
+@pytest.mark.slow
+def test_shapes_script_maps_what_is_computed_and_says_what_is_not(tmp_path):
+    run_script("repro_03_05_shapes.py", tmp_path)
+    rows = read_csv(tmp_path / "repro_03_05_shapes.csv")
+    record = json.loads((tmp_path / "repro_03_05_shapes.json").read_text())
+    assert "hemisphere" in record["maps"] and set(record["maps"]) | set(record["missing"]) == {
+        "sphere", "hemisphere", "high ellipsoid", "flat ellipsoid"}
+    assert all("cellmap calibrate --dim 3" in command for command in record["missing"].values())
+    hemi = {(float(r["d_um"]), float(r["alpha_deg"])): r for r in rows if r["shape"] == "hemisphere"}
+    # mirror symmetry, the strongest shielding behind the neighbour, and the state from the threshold
+    assert all(hemi[(d, a)]["psi_mis"] == hemi[(d, (360.0 - a) % 360.0)]["psi_mis"] for d, a in hemi)
+    near = [k for k in hemi if k[0] == 25.0]
+    assert min(near, key=lambda k: float(hemi[k]["psi_mis"]))[1] == 180.0
+    assert all((r["state"] == "influenced") == (float(r["psi_mis"]) < 0.97) for r in hemi.values()
+               if float(r["d_um"]) >= 21.0)
+    assert all(r["state"].startswith("no data") for r in hemi.values() if float(r["d_um"]) < 21.0)
+    assert_figure(tmp_path, "repro_03_05_shapes")
