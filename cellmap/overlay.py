@@ -426,8 +426,6 @@ def _stretch(image: np.ndarray) -> np.ndarray:
 def _label_layer(labels, ids, values, colormap, norm, style, fill_alpha, halo=None) -> np.ndarray:
     """RGBA image: each cell's pixels (or a 2-pixel outline) in its value's colour; grey where NaN; with
     ``halo`` (RGB), the background pixels around every cell in that colour, so dark outlines show on black."""
-    from skimage.segmentation import expand_labels, find_boundaries
-
     max_id = int(max(labels.max(initial=0), ids.max(initial=0)))
     lut = np.zeros((max_id + 1, 4), dtype=np.uint8)  # uint8 RGBA: a quarter of float32's memory
     colours = colormap(norm(np.nan_to_num(values, nan=1.0)))
@@ -443,11 +441,14 @@ def _label_layer(labels, ids, values, colormap, norm, style, fill_alpha, halo=No
         gaps = _no_value_stripes(labels, ids, values, max_id)
         if gaps is not None:  # no value: diagonal grey stripes, unmistakable for any colour of the map
             layer[gaps, 3] = 0
-        layer[find_boundaries(labels, mode="inner") & known, 3] = 255
-        if halo is not None:
-            ring = (labels == 0) & find_boundaries(labels, mode="outer")
+        edges = label_edges(labels)
+        layer[edges & (labels != 0) & known, 3] = 255  # skimage's find_boundaries(mode="inner")
+        if halo is not None:  # background pixels of find_boundaries(mode="outer")
+            ring = (labels == 0) & edges
             layer[ring] = (*np.round(np.asarray(halo) * 255).astype(np.uint8), 140)
         return layer
+    from skimage.segmentation import expand_labels, find_boundaries
+
     # Outlines two pixels wide (one inside, one outside each cell), so they stay visible when printed.
     grown = expand_labels(labels, distance=1)
     layer = lut[grown]
@@ -459,6 +460,28 @@ def _label_layer(labels, ids, values, colormap, norm, style, fill_alpha, halo=No
         ring = (grown == 0) & find_boundaries(grown, mode="outer")
         layer[ring] = (*np.round(np.asarray(halo) * 255).astype(np.uint8), 180)
     return layer
+
+
+def label_edges(labels: np.ndarray) -> np.ndarray:
+    """Pixels with a 4-neighbour of another label (the image's edge pixels repeated outwards).
+
+    The same as ``skimage.segmentation.find_boundaries(labels, mode="thick")``; ``& (labels != 0)`` gives its
+    ``mode="inner"``, ``& (labels == 0)`` the background pixels of its ``mode="outer"``. In numpy, so that the
+    plotting process need not import scikit-image (and scipy.ndimage) for it.
+
+    Examples
+    --------
+    >>> label_edges(np.array([[0, 0, 0], [0, 1, 1], [0, 1, 2]])).astype(int)
+    array([[0, 1, 1],
+           [1, 1, 1],
+           [1, 1, 1]])
+    """
+    labels = np.asarray(labels)
+    padded = np.pad(labels, 1, mode="edge")
+    n_rows, n_cols = labels.shape
+    neighbours = [padded[1 + dr:1 + dr + n_rows, 1 + dc:1 + dc + n_cols]
+                  for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1))]
+    return np.maximum.reduce(neighbours + [labels]) != np.minimum.reduce(neighbours + [labels])
 
 
 def _no_value_stripes(labels, ids, values, max_id: int):

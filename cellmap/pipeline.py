@@ -735,9 +735,13 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
 
     settings = dataclasses.replace(settings or AnalysisSettings(), **overrides)
     say = say or (lambda line: print(line, file=sys.stderr))
-    # matplotlib takes about as long to import as the image takes to segment: import it alongside
-    prefetch = threading.Thread(target=_import_plotting, daemon=True)
-    prefetch.start()
+    # matplotlib takes about as long to import as the image takes to segment: import it beside, in a forked
+    # process, once pandas is imported (both need it; the child inherits it)
+    import pandas  # noqa: F401
+
+    from cellmap.plotting_process import PlottingProcess
+
+    plotter = PlottingProcess(_import_plotting)
     try:
         clock = _Stopwatch()
 
@@ -784,19 +788,22 @@ def analyze(image_path: str | os.PathLike, out_dir: str | os.PathLike, settings:
         summary = summarize(image_path, image, cells, table, feet, result, pair_data, settings, warnings)
         run = run_record(image_path, image, cells, pair_data, wanted, settings, summary, argv)
         run["timings"] = write_analysis(out_dir, image, cells, table, settings, run, clock=clock,
-                                        before_overlay=prefetch.join)
+                                        plot=plotter.call)
         summary["timings"] = run["timings"]
         summary["written"] = [str(out_dir / n) for n in OUTPUT_FILES]
         return summary
-    finally:  # a daemon thread still importing at interpreter exit can crash it (seen as SIGSEGV)
-        prefetch.join()
+    finally:  # a process never called (an error before the overlay) ends; a warm-up thread is joined
+        plotter.close()
 
 
 def write_analysis(out_dir: Path, image, cells: FoundCells, table, settings: AnalysisSettings,
                    run: Mapping[str, Any], *, clock: _Stopwatch | None = None,
-                   before_overlay: Callable[[], None] = lambda: None) -> dict[str, float]:
+                   plot: Callable[..., None] | None = None) -> dict[str, float]:
     """Write ``cells.csv`` (+ sidecar), the overlay and ``run.json`` (with the timings) into a temporary
-    sibling of ``out_dir`` that replaces ``out_dir`` only when all succeeded; return the timings."""
+    sibling of ``out_dir`` that replaces ``out_dir`` only when all succeeded; return the timings.
+
+    ``plot(function, *args)`` runs the overlay's drawing (default: here; :func:`analyze` passes
+    :meth:`cellmap.plotting_process.PlottingProcess.call`)."""
     from cellmap.measure import write_cells_csv
 
     clock = clock or _Stopwatch()
@@ -809,9 +816,8 @@ def write_analysis(out_dir: Path, image, cells: FoundCells, table, settings: Ana
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the output folder is an ordinary one
         write_cells_csv(table, tmp / "cells.csv")
         clock.lap("table")
-        before_overlay()
-        _write_overlay(image.data, cells.labels, table, image.pixel_size_um, settings.flow_angle_deg, settings.rule,
-                       tmp, settings.measurand)
+        (plot or _call)(_write_overlay, image.data, cells.labels, table, image.pixel_size_um,
+                        settings.flow_angle_deg, settings.rule, tmp, settings.measurand)
         clock.lap("overlay")
         timings = clock.total()
         record = dict(run) | {"timings": timings}
@@ -824,6 +830,10 @@ def write_analysis(out_dir: Path, image, cells: FoundCells, table, settings: Ana
     return timings
 
 
+def _call(function: Callable[..., None], *args: Any) -> None:
+    function(*args)
+
+
 def _import_plotting() -> None:
     import matplotlib
 
@@ -832,6 +842,7 @@ def _import_plotting() -> None:
     import matplotlib.pyplot  # noqa: F401
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from PIL import Image, PngImagePlugin  # noqa: F401  (the PNG writer)
 
     import cellmap.overlay  # noqa: F401
 
