@@ -168,7 +168,9 @@ def plot_overlay(image: np.ndarray, labels: np.ndarray | None, cells: pd.DataFra
         rgb = grey[..., None] * (1 - alpha) + layer[..., :3].astype(np.float32) / 255 * alpha
         # "none": PNG is drawn as with "nearest"; SVG and PDF embed the image at its own pixels (crisp, and
         # about a second less to write than resampled to 300 dpi)
-        ax.imshow(np.round(rgb * 255).astype(np.uint8), extent=extent, origin="upper", interpolation="none")
+        from cellmap.overlay_image import show_rgb
+
+        show_rgb(ax, np.round(rgb * 255).astype(np.uint8), extent=extent)  # imshow's, drawn quicker in PNG
     else:
         ax.imshow(grey, cmap="gray", extent=extent, origin="upper", interpolation="none", vmin=0, vmax=1)
     if labels is None:

@@ -845,6 +845,7 @@ def _import_plotting() -> None:
     from PIL import Image, PngImagePlugin  # noqa: F401  (the PNG writer)
 
     import cellmap.overlay  # noqa: F401
+    import cellmap.overlay_image  # noqa: F401
 
     # the first text drawn loads the fonts and builds the glyph caches: do it here, off the main thread's
     # path (a private figure, no pyplot state)

@@ -59,14 +59,23 @@ def package_folder(checkout: Path, folder: Path) -> Path:
 
 
 def warm_runs(image: Path, repeats: int, codes: dict[str, Path]) -> list[dict]:
-    """``repeats`` warm analyses of ``image`` by each code (name → folder to run in), alternately."""
+    """``repeats`` warm analyses of ``image`` by each code (name → folder to run in), alternately, after one
+    untimed run of each (it fills the caches: Python's bytecode of cellmap, matplotlib's font list).
+
+    The runs may write bytecode (``PYTHONDONTWRITEBYTECODE`` is dropped from their environment): a user's
+    second run finds cellmap compiled, as pip compiles an installed package; without it every run compiles
+    cellmap's modules again (about 0.4 s here).
+    """
     rows = []
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     with tempfile.TemporaryDirectory() as tmp:
-        for i in range(repeats):
+        for i in range(-1, repeats):
             for code, cwd in codes.items():
                 cpu0, t0 = _cpu_of_children(), time.perf_counter()
                 subprocess.run([sys.executable, "-m", "cellmap.cli", "analyze", str(image), "--no-simulate", "-o",
-                                f"{tmp}/out-{code}"], cwd=cwd, check=True, capture_output=True)
+                                f"{tmp}/out-{code}"], cwd=cwd, check=True, capture_output=True, env=env)
+                if i < 0:
+                    continue
                 wall, cpu = time.perf_counter() - t0, _cpu_of_children() - cpu0
                 timings = json.loads(Path(f"{tmp}/out-{code}/run.json").read_text(encoding="utf-8"))["timings"]
                 rows.append({"case": "warm", "code": code, "image": image.name, "repeat": i, "wall_s": wall,
