@@ -214,3 +214,59 @@ def test_uncertain_cells_are_marked_and_explained_in_a_legend():
     assert texts == ["neighbour link", "uncertain (critical area past the border)"]
     plain = plot_overlay(image, labels, cells, column="psi_critical", pixel_size_um=PX, mark_uncertain=False)
     assert plain.axes[0].get_legend() is None
+
+
+def _segmented_real_or_synthetic():
+    """Image and labels of a real BBBC039 image when the shared data are there (touching nuclei, cells at the
+    border), else a random layout of touching blocks."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "shared" / "data" / "bbbc039" / "images" / "K12_s7.tif"
+    if path.exists():
+        from cellmap.cells import find_cells
+        from cellmap.imageio import read_image
+
+        image = read_image(path)
+        return image.data, find_cells(image, method="auto").labels
+    rng = np.random.default_rng(3)
+    labels = np.kron(rng.integers(0, 6, (30, 40)), np.ones((4, 4), int)).astype(np.int32)
+    return rng.normal(100, 5, labels.shape).astype(np.float32) + 40 * (labels > 0), labels
+
+
+def test_label_edges_are_scikit_images_boundaries():
+    from skimage.segmentation import find_boundaries
+
+    from cellmap.overlay import label_edges
+    rng = np.random.default_rng(0)
+    real = _segmented_real_or_synthetic()[1]
+    cases = [real, real.astype(np.uint16), rng.integers(0, 4, (40, 50)), np.zeros((5, 5), np.int32),
+             np.ones((1, 7), np.int32), np.eye(6, dtype=np.int32) * 3]
+    for labels in cases:
+        edges = label_edges(labels)
+        np.testing.assert_array_equal(edges, find_boundaries(labels, mode="thick"))
+        np.testing.assert_array_equal(edges & (labels != 0), find_boundaries(labels, mode="inner"))
+        np.testing.assert_array_equal(edges & (labels == 0), find_boundaries(labels, mode="outer") & (labels == 0))
+
+
+@pytest.mark.parametrize("dpi", [100, 300])
+def test_overlay_image_drawn_from_8_bit_pixels_is_matplotlibs_picture(dpi):
+    """The PNG canvas of the overlay's RGB image (NearestRGBImage) has exactly the pixels of imshow's."""
+    import matplotlib.image as mimage
+
+    from cellmap.overlay_image import NearestRGBImage
+    image, labels = _segmented_real_or_synthetic()
+    cells = measure_cells(labels, pixel_size_um=PX)
+    cells["psi"] = np.linspace(0.6, 1.05, len(cells))
+    cells.loc[cells.index[::7], "psi"] = np.nan
+    pictures = []
+    for artist in (NearestRGBImage, mimage.AxesImage):
+        fig = plot_overlay(image, labels, cells, column="psi", pixel_size_um=PX, title="t")
+        shown = fig.axes[0].images[0]
+        assert type(shown) is NearestRGBImage
+        shown.__class__ = artist  # the same artist drawn by matplotlib's own code
+        canvas = FigureCanvasAgg(fig)
+        fig.dpi = dpi
+        canvas.draw()
+        pictures.append(np.asarray(canvas.buffer_rgba()).copy())
+    assert pictures[0].shape == pictures[1].shape
+    np.testing.assert_array_equal(pictures[0], pictures[1])
