@@ -18,7 +18,8 @@ tested alone:
    cell's value for that flow, Pa), the summary and ``run.json``.
 8. :func:`write_analysis` — ``cells.csv``, ``overlay.png``, ``overlay.svg`` and ``run.json`` in OUTDIR, all
    written into a temporary sibling folder that replaces OUTDIR only when everything succeeded (a failure
-   leaves no partial OUTDIR content).
+   leaves no partial OUTDIR content). The overlay is drawn by a plotting process forked at the start, which
+   imports matplotlib while this one segments (:mod:`cellmap.plotting_process`).
 
 Errors are :class:`AnalyzeError` naming the parameters (``no_simulate``), which a front end maps to its own
 names. The warm path (a map is at hand) never imports dolfinx: the solver is imported only to compute a
