@@ -279,7 +279,7 @@ def _run_psi(args) -> int:
     from cellmap.tables import table_format, write_csv_exact, write_table
     from cellmap.core.atomicio import atomic_paths
     from cellmap.models import PairMap
-    from cellmap.models.rules import INFLUENCE_STAGES
+    from cellmap.models.rules import INFLUENCE_STAGES, RULES
 
     _check_output_folders(args.output, args.critical_area_out, args.links_out,
                           _psi_params_path(args.output) if args.output else None)
@@ -309,7 +309,7 @@ def _run_psi(args) -> int:
     if args.output:
         params = {"command": "psi", "cells": str(args.cells), "pair_map": str(args.pair_map),
                   "pair_map_metadata": pair_map.metadata(), "rule": args.rule,
-                  "rules_computed": [r for r in ("product", "nearest", "critical") if r in result.psi_by_rule],
+                  "rules_computed": [r for r in RULES if r in result.psi_by_rule],
                   "threshold": args.threshold,
                   "flow_angle_deg": args.flow_angle_deg, "measurand": args.measurand,
                   "first_shell": args.first_shell, "cell_radius_um": args.cell_radius_um,

@@ -292,10 +292,18 @@ def relevant_id_texts(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
     import pyarrow
     import pyarrow.compute
 
-    tokens = pyarrow.compute.cast(pyarrow.array(ids_array[np.asarray(rows, dtype=np.intp)]), pyarrow.string())
-    lists = pyarrow.ListArray.from_arrays(pyarrow.array(np.asarray(indptr, dtype=np.int64)), tokens)
-    texts = pyarrow.compute.binary_join_element_wise("[", pyarrow.compute.binary_join(lists, ", "), "]", "")
+    lists = _arrow_id_lists(ids_array, indptr, rows)
+    tokens = pyarrow.ListArray.from_arrays(lists.offsets, pyarrow.compute.cast(lists.values, pyarrow.string()))
+    texts = pyarrow.compute.binary_join_element_wise("[", pyarrow.compute.binary_join(tokens, ", "), "]", "")
     return pd.arrays.ArrowExtensionArray(texts)
+
+
+def _arrow_id_lists(ids_array: np.ndarray, indptr: np.ndarray, rows: np.ndarray):
+    """Per row, ``ids_array[rows[indptr[r]:indptr[r + 1]]]`` as an Arrow list array, built from the offsets."""
+    import pyarrow
+
+    return pyarrow.ListArray.from_arrays(pyarrow.array(np.asarray(indptr, dtype=np.int64)),
+                                         pyarrow.array(ids_array[np.asarray(rows, dtype=np.intp)]))
 
 
 def relevant_id_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
@@ -303,11 +311,7 @@ def relevant_id_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
     built from the offsets for integer ids (no Python list per cell), else lists of plain values."""
     ids_array = np.asarray(ids)
     if ids_array.dtype.kind in "iu":
-        import pyarrow
-
-        lists = pyarrow.ListArray.from_arrays(pyarrow.array(np.asarray(indptr, dtype=np.int64)),
-                                              pyarrow.array(ids_array[np.asarray(rows, dtype=np.intp)]))
-        return pd.arrays.ArrowExtensionArray(lists)
+        return pd.arrays.ArrowExtensionArray(_arrow_id_lists(ids_array, indptr, rows))
     return [json.loads(v) for v in json_lists(ids, indptr, rows)]
 
 
