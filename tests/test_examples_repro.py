@@ -191,3 +191,33 @@ def test_shapes_script_maps_what_is_computed_and_says_what_is_not(tmp_path):
                if float(r["d_um"]) >= 21.0)
     assert all(r["state"].startswith("no data") for r in hemi.values() if float(r["d_um"]) < 21.0)
     assert_figure(tmp_path, "repro_03_05_shapes")
+
+
+@pytest.mark.slow
+def test_young_script_two_way_moves_psi_only_for_soft_cells(tmp_path):
+    run_script("repro_04_young.py", tmp_path)
+    rows = read_csv(tmp_path / "repro_04_young.csv")
+    youngs = (625.0, 10000.0, 40000.0)
+    rungs = ("navier-stokes/neo-hookean/two-way", "navier-stokes/neo-hookean/one-way", "navier-stokes/linear/one-way")
+    assert len(rows) == len(youngs) * len(rungs) * 2  # every E, rung and cell has a row
+    assert all(r["failed"] == "" for r in rows)  # 625 Pa at 0.2 m/s is inside the measured two-way limit
+    by = {(float(r["young_pa"]), r["rung"], r["cell"]): r for r in rows}
+    assert set(by) == {(e, rung, cell) for e in youngs for rung in rungs for cell in ("upstream", "downstream")}
+    for r in rows:
+        assert all(0.0 < float(r[m]) < 1.2 for m in ("psi_mis", "psi_sz_ap", "psi_sz_bp"))
+    for key in by:  # inertia at Re 3: the cell in the lee is shielded, and more than the one in front
+        if key[2] == "downstream":
+            assert float(by[key]["psi_mis"]) < 0.9 < float(by[key[:2] + ("upstream",)]["psi_mis"])
+    linear = {float(by[(e, rungs[2], "downstream")]["psi_mis"]) for e in youngs}
+    assert len(linear) == 1  # linear one-way is E-invariant: one point serves every E
+
+    def coupling_effect(e):  # |two-way - one-way| of the downstream cell, the same Neo-Hookean material
+        return abs(float(by[(e, rungs[0], "downstream")]["psi_mis"]) - float(by[(e, rungs[1], "downstream")]["psi_mis"]))
+
+    assert coupling_effect(40000.0) < 0.01 and coupling_effect(625.0) > 2 * coupling_effect(40000.0)
+    disp = {e: float(by[(e, rungs[0], "upstream")]["lone_displacement_max_um"]) for e in youngs}
+    assert disp[625.0] > 20 * disp[40000.0] > 0  # the deformation through which E acts, ~1/E
+    record = json.loads((tmp_path / "repro_04_young.json").read_text())
+    assert record["quick"] is True and record["runs"] == [{"dim": 2, "mesh": "coarse", "youngs_pa": list(youngs)}]
+    assert record["summary"]["2D"]["failed"] == []
+    assert_figure(tmp_path, "repro_04_young")
