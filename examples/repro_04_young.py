@@ -94,7 +94,8 @@ def sweep(dim: int, mesh: str, youngs_pa, cache) -> list[dict]:
                 row.update({m: point[side][m] if ok else math.nan for m in MEASURANDS})
                 row.update({
                     # the upstream (observed) cell alone at its own position: the deformation and stresses
-                    # that ψ divides by
+                    # that ψ divides by, solved at solved_at_young_pa (10 kPa for the E-invariant linear rung)
+                    "solved_at_young_pa": point["load"]["young_pa"] if ok else e,
                     "lone_displacement_max_um": 1e6 * lone["displacement_max_m"] if ok else math.nan,
                     "lone_sigma_zz_ap_pa": lone.get("sigma_zz_ap_pa", math.nan),
                     "lone_sigma_zz_bp_pa": lone.get("sigma_zz_bp_pa", math.nan),
@@ -158,7 +159,7 @@ def plot(rows: list[dict], notes: dict[int, str]):
         for rung, (ls, marker, label) in styles.items():
             series = sorted((r for r in mine if r["rung"] == rung and r["cell"] == "upstream" and not r["failed"]),
                             key=lambda r: r["young_pa"])
-            if rung != LINEAR_ONE_WAY:
+            if rung != LINEAR_ONE_WAY:  # solved at 10 kPa for every E: its displacement is not at E
                 ax.plot([r["young_pa"] for r in series], [r["lone_displacement_max_um"] for r in series], ls=ls,
                         marker=marker, color="0.25", markersize=3, label=label)
         ax.set_yscale("log")

@@ -210,6 +210,8 @@ def test_young_script_two_way_moves_psi_only_for_soft_cells(tmp_path):
             assert float(by[key]["psi_mis"]) < 0.9 < float(by[key[:2] + ("upstream",)]["psi_mis"])
     linear = {float(by[(e, rungs[2], "downstream")]["psi_mis"]) for e in youngs}
     assert len(linear) == 1  # linear one-way is E-invariant: one point serves every E
+    assert all(float(r["solved_at_young_pa"]) == (10000.0 if r["rung"] == rungs[2] else float(r["young_pa"]))
+               for r in rows)
 
     def coupling_effect(e):  # |two-way - one-way| of the downstream cell, the same Neo-Hookean material
         return abs(float(by[(e, rungs[0], "downstream")]["psi_mis"]) - float(by[(e, rungs[1], "downstream")]["psi_mis"]))
