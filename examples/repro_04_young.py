@@ -154,29 +154,33 @@ def plot(rows: list[dict], notes: dict[int, str]):
                     ax.plot([r["young_pa"] for r in series], [r[m] for r in series], ls=ls, marker=marker,
                             color=colour, markersize=3, linewidth=1.0 if rung != TWO_WAY else 1.4,
                             label=f"{cell} cell, {label}")
-            ax.set_ylabel(f"{MEASURANDS[m]} (1)")
+            ax.set_ylabel(f"{MEASURANDS[m]} (1)", labelpad=1)
         ax = axrow[3]
         for rung, (ls, marker, label) in styles.items():
             series = sorted((r for r in mine if r["rung"] == rung and r["cell"] == "upstream" and not r["failed"]),
                             key=lambda r: r["young_pa"])
             if rung != LINEAR_ONE_WAY:  # solved at 10 kPa for every E: its displacement is not at E
                 ax.plot([r["young_pa"] for r in series], [r["lone_displacement_max_um"] for r in series], ls=ls,
-                        marker=marker, color="0.25", markersize=3, label=label)
+                        marker=marker, color="0.25", markersize=3, label=label.split(" (")[0])
         ax.set_yscale("log")
-        ax.set_ylabel("largest displacement of\nthe cell alone (µm)")
+        ax.set_ylabel("lone cell's largest\ndisplacement (µm)")
+        ax.legend(fontsize=5.5, loc="upper right")
         failed = sorted({(r["young_pa"], r["rung"]) for r in mine if r["failed"]})
         for a in axrow:
             a.set_xscale("log")
-            a.set_xlabel("Young's modulus E (Pa)")
-            a.set_xticks([625, 2500, 10000, 40000], ["625", "2.5k", "10k", "40k"])
+            a.set_xlabel("Young's modulus E (kPa)", fontsize=8)
+            a.set_xticks([625, 2500, 10000, 40000], ["0.625", "2.5", "10", "40"])
+            a.minorticks_off()
             for e, rung in failed:  # a cross at the bottom edge: solved, failed, no number
                 a.plot([e], [0.0], "x", color="k", markersize=6, transform=a.get_xaxis_transform(), clip_on=False)
-        axrow[0].set_title(f"{dim}D: {notes[dim]}", fontsize=7, loc="left")
     handles, labels = axes[0][0].get_legend_handles_labels()
     if any(r["failed"] for r in rows):
         handles.append(plt.Line2D([], [], ls="", marker="x", color="k"))
         labels.append("solver failed (reason in the CSV)")
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.tight_layout(rect=(0, 0.1 if len(dims) > 1 else 0.16, 1, 0.97), w_pad=0.4, h_pad=2.0)
+    for axrow, dim in zip(axes, dims):  # after the layout: a long title would squeeze the panels
+        box = axrow[0].get_position()
+        fig.text(box.x0, box.y1 + 0.012, f"{dim}D: {notes[dim]}", fontsize=7, va="bottom")
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=6.2, frameon=False)
     return fig
 
