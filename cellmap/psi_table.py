@@ -100,16 +100,21 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
     from scipy.spatial import cKDTree
 
     from cellmap.models import CoverageError, influence
+    from cellmap.models.grid_search import nearest_distances
     from cellmap.models.rules import Neighbours
 
     pts = np.asarray(positions_um, dtype=float)
     n = len(pts)
     limit = pair_map.d_min_um * (1 - _CLOSE_RTOL)
-    tree = cKDTree(pts)
-    nearest = tree.query(pts, k=2, workers=2)[0][:, 1] if n > 1 else np.full(n, np.inf)
+    # many cells: the compiled grid search (then no tree is needed), else one KD-tree for both searches
+    on_grid = nearest_distances(pts, 1) if n > 1 else None
+    tree = cKDTree(pts) if on_grid is None else None
+    nearest = on_grid[:, 0] if on_grid is not None else \
+        tree.query(pts, k=2, workers=2)[0][:, 1] if n > 1 else np.full(n, np.inf)
     # exact duplicates are merged by the rules (one cell, noted), so distance 0 is no "too close"
     too_close = (nearest < limit) & (nearest > 0)
     if np.any(nearest == 0) and too_close.any():
+        tree = cKDTree(pts) if tree is None else tree
         pairs = tree.query_pairs(limit, output_type="ndarray")
         d = np.hypot(*(pts[pairs[:, 1]] - pts[pairs[:, 0]]).T)
         too_close = np.zeros(n, dtype=bool)

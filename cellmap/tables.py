@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pandas as pd
@@ -87,7 +88,21 @@ def write_csv_exact(table: pd.DataFrame, path: str | os.PathLike) -> None:
         if pyarrow.types.is_boolean(field.type):  # as pandas writes them: True/False, not true/false
             flags = np.asarray(plain[field.name].to_numpy(), dtype=np.int8)
             arrow = arrow.set_column(k, field.name, pyarrow.DictionaryArray.from_arrays(flags, ["False", "True"]))
-    pyarrow.csv.write_csv(arrow, str(path), write_options=pyarrow.csv.WriteOptions(quoting_header="none"))
+    # the rows in two halves formatted on two threads (Arrow lets go of the interpreter lock), then joined: the
+    # same bytes as one write, in about half the time
+    halves = [arrow.slice(0, len(arrow) // 2), arrow.slice(len(arrow) // 2)]
+
+    def formatted(part: int):
+        sink = pyarrow.BufferOutputStream()
+        pyarrow.csv.write_csv(halves[part], sink, write_options=pyarrow.csv.WriteOptions(
+            include_header=part == 0, quoting_header="none"))
+        return sink.getvalue()
+
+    with ThreadPoolExecutor(2) as pool:
+        parts = list(pool.map(formatted, range(2)))
+    with open(path, "wb") as out:
+        for part in parts:
+            out.write(memoryview(part))
 
 
 def _plain_text(arrow):

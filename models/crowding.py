@@ -26,7 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from cellmap.models.errors import ModelError
 
@@ -105,6 +104,8 @@ def crowded_footprints(positions_um, preset_radius_um, *, contact_ratio: float,
     elif n < 2:
         nearest = np.full(n, np.inf)
     else:
+        from scipy.spatial import cKDTree
+
         nearest = cKDTree(pts).query(pts, k=2, workers=2)[0][:, 1]
     limit = nearest / contact_ratio
     overlapping = nearest < 2.0 * min_radius_um

@@ -278,8 +278,6 @@ def nearest_neighbour_density(positions_um, bounds_um, *, k: int = 4, neighbour_
     >>> float(est.density_per_mm2[14]), bool(est.at_border[14]), bool(est.at_border[0])
     (2500.0, False, True)
     """
-    from scipy.spatial import cKDTree
-
     pts, (x0, y0, x1, y1) = _layout_and_field(positions_um, bounds_um)
     n = pts.shape[0]
     if n <= k:
@@ -290,6 +288,8 @@ def nearest_neighbour_density(positions_um, bounds_um, *, k: int = 4, neighbour_
         if dist.shape != (n, k):
             raise ModelError(f"neighbour_distances_um must be ({n}, >= {k}), got shape {np.shape(neighbour_distances_um)}")
     else:
+        from scipy.spatial import cKDTree
+
         dist = cKDTree(pts).query(pts, k=k + 1, workers=2)[0][:, 1:]
     if np.any(dist[:, 0] <= 0):
         raise ModelError("two cells share one position: no spacing to read a density from (merge duplicates first)")

@@ -42,6 +42,7 @@ from cellmap.models.crowding import MIN_FOOTPRINT_RADIUS_UM, contact_ratio_of, c
 from cellmap.models.density import grid_psi_at_spacings, nearest_neighbour_density
 from cellmap.models.errors import CoverageError, ModelError
 from cellmap.models.family import PairMapFamily
+from cellmap.models.grid_search import nearest_distances
 from cellmap.models.pair_map import PairMap
 from cellmap.models.rules import RULES, Neighbours, influence
 
@@ -111,10 +112,10 @@ def layout_bounds(positions_um, nearest_um=None) -> tuple[float, float, float, f
     >>> layout_bounds([[0, 0], [10, 0], [0, 10], [10, 10]])
     (-5.0, -5.0, 15.0, 15.0)
     """
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(positions_um, dtype=float)
     if len(pts) > 1 and nearest_um is None:
+        from scipy.spatial import cKDTree
+
         nearest_um = cKDTree(pts).query(pts, k=2, workers=2)[0][:, 1]
     half = 0.5 * float(np.median(nearest_um)) if len(pts) > 1 else 1.0
     lo, hi = pts.min(axis=0) - half, pts.max(axis=0) + half
@@ -283,11 +284,14 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
 
 def _nearest_four(pts: np.ndarray, workers: int):
     """The KD-tree of the cells and the distances (n, 4) of every cell's four nearest neighbours (both None
-    for layouts of five cells or fewer)."""
-    from scipy.spatial import cKDTree
-
+    for layouts of five cells or fewer; the tree None when the grid search found them)."""
     if pts.ndim != 2 or pts.shape[0] <= 5 or pts.shape[1] != 2 or not np.all(np.isfinite(pts)):
         return None, None  # the functions it feeds check the layout and handle small ones themselves
+    on_grid = nearest_distances(pts, 4)
+    if on_grid is not None:  # many cells: the compiled grid search, and no tree (none is needed then)
+        return None, on_grid
+    from scipy.spatial import cKDTree
+
     tree = cKDTree(pts)
     return tree, tree.query(pts, k=5, workers=max(1, workers))[0][:, 1:]
 

@@ -28,14 +28,19 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from cellmap.models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
 from cellmap.models.errors import CoverageError, LayoutError, ModelError
+from cellmap.models.grid_search import grid_available, pairs_within
 from cellmap.models.pair_map import PairMap
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 RULES = ("product", "nearest", "critical")
 INFLUENCE_STAGES = 4
@@ -107,6 +112,13 @@ class InfluenceResult:
 MAX_COORDINATE_UM = 1e9
 
 
+def _kdtree(pts: np.ndarray) -> cKDTree:
+    """scipy's KD-tree of ``pts`` (scipy.spatial imported here: on the grid path a run needs none)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(pts)
+
+
 def _validate_positions(positions_um) -> np.ndarray:
     pts = np.asarray(positions_um, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2:
@@ -126,17 +138,17 @@ def _validate_positions(positions_um) -> np.ndarray:
 
 def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2, apart: bool = False,
                       tree: cKDTree | None = None):
-    """Representative row of each position (the first row with exactly that position), the KD-tree, and
-    the first-shell neighbour lists of :func:`_knn_lists` when ``with_knn`` and no two positions are equal
+    """Representative row of each position (the first row with exactly that position), the KD-tree (None
+    when none was given and none was needed), and the first-shell neighbour lists of :func:`_knn_lists` when ``with_knn`` and no two positions are equal
     (else None).
 
     Nearest-neighbour lists show duplicates as well (a position's copy is listed at distance 0), so when
     they are wanted anyway (the first shell) the pair search for duplicates is skipped, as it is when the caller
     knows that no two cells coincide (``apart``). ``tree``: a KD-tree of ``pts`` the caller has already.
     """
-    tree = cKDTree(pts) if tree is None else tree
-    if apart and not with_knn:
+    if apart and not with_knn:  # the tree is built when something asks for it
         return np.arange(pts.shape[0]), tree, None
+    tree = _kdtree(pts) if tree is None else tree
     if with_knn and pts.shape[0] > _KNN_START + 1:
         knn = _knn_lists(tree, pts, workers)
         if knn[0][:, 1].min() > 0.0:
@@ -330,6 +342,8 @@ def first_shell_edges(points_um, *, method: str = "gabriel", algorithm: str = "a
         edges = _gabriel_knn(pts, tree, knn=knn, workers=workers)
         if edges is not None:
             return edges
+    from scipy.spatial import Delaunay, QhullError
+
     try:
         tri = Delaunay(pts, qhull_options="Qbb Qz Q12")
     except QhullError:
@@ -463,7 +477,7 @@ def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None, knn: tuple | None
     from scipy.spatial import ConvexHull
 
     n = pts.shape[0]
-    tree = cKDTree(pts) if tree is None else tree
+    tree = _kdtree(pts) if tree is None else tree
     px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
     hull = None
     pending = np.arange(n)
@@ -642,7 +656,7 @@ class _Layout:
     unique_rows: np.ndarray
     to_unique: np.ndarray
     points_um: np.ndarray
-    tree: cKDTree
+    given_tree: cKDTree | None
     scale: np.ndarray | None
     reach_factor: float
     notes: tuple[str, ...]
@@ -651,6 +665,11 @@ class _Layout:
     def size(self) -> int:
         """Number of distinct positions."""
         return self.points_um.shape[0]
+
+    @functools.cached_property
+    def tree(self) -> cKDTree:
+        """The KD-tree of the distinct positions, built when first asked for (the grid search needs none)."""
+        return _kdtree(self.points_um) if self.given_tree is None else self.given_tree
 
 
 @dataclass(frozen=True, eq=False)
@@ -696,17 +715,19 @@ def _layout(pts_in: np.ndarray, pair_map: PairMap, *, radii_um, with_knn: bool, 
     to_unique = np.searchsorted(unique_rows, rep) if unique_rows.size < rep.size else unique_rows
     pts = pts_in[unique_rows]
     if pts.shape[0] < rep.size:
-        tree = cKDTree(pts)
+        tree = None  # of the distinct positions, when asked for
     scale = _radius_scale(radii_um, pair_map, rep.size)
     reach_factor = 1.0
     if scale is None:
         if min_distance_um is None or min_distance_um < pair_map.d_min_um * (1 - 1e-9):
+            tree = _kdtree(pts) if tree is None else tree
             _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
                                 np.inf if knn is None else knn[2])
     else:
         scale = scale[unique_rows]
         reach_factor = float(scale.max())
         if not needs_pairs:  # else the pass over the pairs within reach checks every close pair
+            tree = _kdtree(pts) if tree is None else tree
             _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
     return _Layout(pts_in, rep, unique_rows, to_unique, pts, tree, scale, reach_factor, notes), knn
 
@@ -790,6 +811,25 @@ class _PairSums:
                     np.concatenate([_cat(self.crit_nb_fwd, self.j.dtype), _cat(self.crit_nb_bwd, self.i.dtype)]), m)
 
 
+def _pairs_within_reach(layout: _Layout, evaluate: _PairEvaluator, pair_map: PairMap,
+                        radius_um: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs (i, j), i < j, at most ``radius_um`` apart: on the compiled grid for many cells (which also drops
+    the pairs outside the evaluator's reach, keeping those too close for the map so that the pass reports them),
+    else by the KD-tree."""
+    if layout.size > 1 and grid_available(layout.size):
+        reach = evaluate.reach
+        found = pairs_within(layout.points_um, radius_um, scale=layout.scale,
+                             reach_table=None if reach is None else reach.table, reach_bucket_deg=_REACH_BUCKET_DEG,
+                             flow_unit=evaluate.flow_unit,
+                             too_close=-np.inf if layout.scale is None else pair_map.d_min_um * (1 - 1e-9))
+        if found is not None:
+            return found
+    if layout.size < 2:
+        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
+    pairs = layout.tree.query_pairs(radius_um, output_type="ndarray")
+    return pairs[:, 0], pairs[:, 1]
+
+
 def _pair_rules(layout: _Layout, evaluate: _PairEvaluator, pair_map: PairMap, family, area: CriticalArea | None, *,
                 threshold: float, measurand: str, rules: Sequence[str], neighbours_for: Sequence[str],
                 beyond: str) -> _Answer:
@@ -807,10 +847,9 @@ def _pair_rules(layout: _Layout, evaluate: _PairEvaluator, pair_map: PairMap, fa
         crit_radius = min(pair_map.d_max_um, max(a.d_crit_max_um for a in areas) * 1.05) * layout.reach_factor
     want_product = "product" in rules
     radius = pair_map.d_max_um * layout.reach_factor if want_product else crit_radius
-    pairs = layout.tree.query_pairs(radius, output_type="ndarray") if m > 1 else np.empty((0, 2), dtype=np.intp)
-    i, j = pairs[:, 0], pairs[:, 1]
     if not want_product and pair_map.alpha_coverage == "interval":
         evaluate.reach = _Reach(areas)  # only pairs that can lie inside the critical area are evaluated
+    i, j = _pairs_within_reach(layout, evaluate, pair_map, radius)
     sums = _PairSums(i, j, m, threshold=threshold, product=want_product,
                      product_lists=want_product and "product" in neighbours_for,
                      critical="critical" in rules or "critical" in neighbours_for)

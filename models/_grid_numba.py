@@ -1,0 +1,130 @@
+"""Compiled kernels of :mod:`cellmap.models.grid_search` (numba; imported only when numba is installed).
+
+The points come sorted by the cell of a uniform grid they fall in (``start[c]:start[c + 1]`` are the sorted
+points of grid cell ``c = cy * nx + cx``), so that the points of neighbouring cells lie close in memory.
+Distances are ``sqrt(dx * dx + dy * dy)`` as scipy's KD-tree computes them (no fused multiply-add), so the
+two give the same floats.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(inline="always")
+def _scan_cell(xs, ys, start, c, x, y, best):
+    """Insert the distances from (x, y) to the points of grid cell ``c`` into the ascending list ``best``."""
+    k = best.size - 1
+    for q in range(start[c], start[c + 1]):
+        dx = xs[q] - x
+        dy = ys[q] - y
+        d = np.sqrt(dx * dx + dy * dy)
+        if d < best[k]:
+            m = k
+            while m > 0 and best[m - 1] > d:
+                best[m] = best[m - 1]
+                m -= 1
+            best[m] = d
+
+
+@njit(cache=True, nogil=True)
+def nearest_distances(xs, ys, cx, cy, start, nx, ny, h, k, first_point, end_point, out):
+    """(n, k) distances from every sorted point to its k nearest other points, ascending (inf where the grid
+    holds fewer than k others), by rings of grid cells around the point's own cell."""
+    for p in range(first_point, end_point):
+        best = np.full(k + 1, np.inf)  # the point itself is found too, at distance 0: k + 1 kept
+        x, y = xs[p], ys[p]
+        px, py = cx[p], cy[p]
+        last_ring = max(px, py, nx - 1 - px, ny - 1 - py)
+        ring = 0
+        while True:
+            for gy in range(max(py - ring, 0), min(py + ring, ny - 1) + 1):
+                if gy == py - ring or gy == py + ring:  # the ring's bottom and top rows: every column
+                    for gx in range(max(px - ring, 0), min(px + ring, nx - 1) + 1):
+                        _scan_cell(xs, ys, start, gy * nx + gx, x, y, best)
+                else:  # the rows between: the ring's first and last columns only
+                    if px - ring >= 0:
+                        _scan_cell(xs, ys, start, gy * nx + px - ring, x, y, best)
+                    if px + ring <= nx - 1:
+                        _scan_cell(xs, ys, start, gy * nx + px + ring, x, y, best)
+            # every point beyond this ring is at least ring * h away
+            if best[k] <= ring * h or ring >= last_ring:
+                break
+            ring += 1
+        for m in range(k):  # drop the point itself (one zero; a duplicate position keeps its own zero)
+            out[p, m] = best[m + 1]
+
+
+@njit(inline="always")
+def _keep_pair(xs, ys, scale, a, b, radius, reach_by_cos, reach_max, fx, fy, too_close):
+    """Whether the pair (a, b) lies within ``radius`` and, with a reach table (``reach_by_cos``: the largest reach
+    in either direction over each bucket of the cosine of the angle to the flow), within it or closer than
+    ``too_close`` (distances in units of the mean footprint radius with ``scale``)."""
+    dx = xs[b] - xs[a]
+    dy = ys[b] - ys[a]
+    d2 = dx * dx + dy * dy
+    if d2 > radius * radius:  # as the KD-tree compares: squared distances
+        return False
+    if reach_by_cos.size == 0:
+        return True
+    d = np.sqrt(d2)
+    d_scaled = d / (0.5 * (scale[a] + scale[b])) if scale.size else d
+    if d_scaled < too_close:
+        return True  # kept so that the pass over the pairs reports it
+    if d_scaled > reach_max:
+        return False
+    if d == 0.0:
+        return True
+    cos = (fx * dx + fy * dy) / d
+    last = reach_by_cos.size - 1
+    bucket = min(max(int((cos + 1.0) * 0.5 * reach_by_cos.size), 0), last)
+    return d_scaled <= reach_by_cos[bucket]
+
+
+# the grid cells after a cell (dx, dy): with the cell itself, every pair of neighbouring cells is visited once
+_FORWARD = np.array([[1, 0], [-1, 1], [0, 1], [1, 1]])
+
+
+@njit(cache=True, nogil=True)
+def pair_counts(xs, ys, cx, cy, start, nx, ny, radius, scale, reach_by_cos, reach_max, fx, fy, too_close, first_point,
+                end_point, counts):
+    """How many kept pairs each sorted point forms with the points after it (its own grid cell's later points
+    and those of the four grid cells after its cell)."""
+    for p in range(first_point, end_point):
+        c_here = 0
+        own = cy[p] * nx + cx[p]
+        for q in range(p + 1, start[own + 1]):
+            if _keep_pair(xs, ys, scale, p, q, radius, reach_by_cos, reach_max, fx, fy, too_close):
+                c_here += 1
+        for f in range(4):
+            gx, gy = cx[p] + _FORWARD[f, 0], cy[p] + _FORWARD[f, 1]
+            if gx < 0 or gx >= nx or gy >= ny:
+                continue
+            c = gy * nx + gx
+            for q in range(start[c], start[c + 1]):
+                if _keep_pair(xs, ys, scale, p, q, radius, reach_by_cos, reach_max, fx, fy, too_close):
+                    c_here += 1
+        counts[p] = c_here
+
+
+@njit(cache=True, nogil=True)
+def pair_fill(xs, ys, ids, cx, cy, start, nx, ny, radius, scale, reach_by_cos, reach_max, fx, fy, too_close,
+              first_point, end_point, offsets, first, second):
+    """Write the kept pairs of :func:`pair_counts` at its ``offsets``, as input ids (the smaller first)."""
+    for p in range(first_point, end_point):
+        at = offsets[p]
+        own = cy[p] * nx + cx[p]
+        for q in range(p + 1, start[own + 1]):
+            if _keep_pair(xs, ys, scale, p, q, radius, reach_by_cos, reach_max, fx, fy, too_close):
+                first[at], second[at] = min(ids[p], ids[q]), max(ids[p], ids[q])
+                at += 1
+        for f in range(4):
+            gx, gy = cx[p] + _FORWARD[f, 0], cy[p] + _FORWARD[f, 1]
+            if gx < 0 or gx >= nx or gy >= ny:
+                continue
+            c = gy * nx + gx
+            for q in range(start[c], start[c + 1]):
+                if _keep_pair(xs, ys, scale, p, q, radius, reach_by_cos, reach_max, fx, fy, too_close):
+                    first[at], second[at] = min(ids[p], ids[q]), max(ids[p], ids[q])
+                    at += 1

@@ -1,0 +1,121 @@
+"""The compiled grid searches (numba) against scipy's KD-tree, and the ψ of large layouts with and without them."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import cellmap.data
+from cellmap.bench.psi import confluent_layout
+from cellmap.models import PairMap, grid_search
+from cellmap.models.critical import critical_area
+from cellmap.models.layer import layer_psi
+from cellmap.models.rules import _REACH_BUCKET_DEG, _Reach, influence
+
+pytest.importorskip("numba")
+
+N = grid_search.GRID_FROM_CELLS + 5_000
+PAIR_MAP = PairMap.load(Path(cellmap.data.__path__[0]) / "pair_map_3d_hemisphere_default.csv")
+
+
+def _layouts():
+    rng = np.random.default_rng(3)
+    uniform = rng.uniform(0, 3000, (N, 2))
+    with_copies = uniform.copy()
+    with_copies[::1000] = with_copies[1::1000]  # exact duplicates, 105 of them
+    side = int(np.ceil(np.sqrt(N)))
+    grid = np.stack(np.meshgrid(np.arange(side) * 10.0, np.arange(side) * 10.0), -1).reshape(-1, 2)[:N]  # ties
+    row = np.column_stack([np.arange(N) * 2.5, np.zeros(N)])  # one grid row
+    return {"uniform": uniform, "with copies": with_copies, "square grid": grid, "row": row,
+            "confluent": confluent_layout(N, density_per_mm2=10_000.0)}
+
+
+LAYOUTS = _layouts()
+
+
+@pytest.mark.parametrize("name", list(LAYOUTS))
+def test_nearest_distances_are_the_kd_tree_distances(name):
+    pts = LAYOUTS[name]
+    got = grid_search.nearest_distances(pts, 4)
+    want = cKDTree(pts).query(pts, k=5)[0][:, 1:]
+    assert got is not None
+    np.testing.assert_array_equal(got, want)
+
+
+def test_clustered_layouts_and_small_ones_are_left_to_the_kd_tree(monkeypatch):
+    rng = np.random.default_rng(0)
+    clusters = np.concatenate([rng.normal(0, 1.0, (N // 2, 2)), rng.normal(1e5, 1.0, (N - N // 2, 2))])
+    assert grid_search.nearest_distances(clusters, 4) is None  # thousands of cells in one grid cell
+    assert grid_search.nearest_distances(LAYOUTS["uniform"][:1000], 4) is None
+    monkeypatch.setenv("CELLMAP_NUMBA", "0")
+    assert grid_search.nearest_distances(LAYOUTS["uniform"], 4) is None
+    assert grid_search.pairs_within(LAYOUTS["uniform"], 20.0) is None
+
+
+def _keys(i, j, n):
+    return np.sort(np.asarray(i, np.int64) * n + j)
+
+
+@pytest.mark.parametrize("name", ["uniform", "with copies", "square grid", "confluent"])
+@pytest.mark.parametrize("radius_um", [10.0, 33.4])
+def test_pairs_within_are_the_kd_tree_pairs(name, radius_um):
+    pts = LAYOUTS[name]
+    i, j = grid_search.pairs_within(pts, radius_um)
+    want = cKDTree(pts).query_pairs(radius_um, output_type="ndarray")
+    assert np.all(i < j)
+    np.testing.assert_array_equal(_keys(i, j, N), _keys(want[:, 0], want[:, 1], N))
+
+
+def test_pairs_within_reach_keep_every_pair_inside_it_and_the_too_close_ones():
+    pts = LAYOUTS["confluent"]
+    rng = np.random.default_rng(1)
+    scale = rng.uniform(0.25, 0.6, N)
+    reach = _Reach([critical_area(PAIR_MAP, threshold=0.95)])
+    flow = (np.cos(0.3), np.sin(0.3))
+    too_close = 21.0
+    radius = 33.4
+    i, j = grid_search.pairs_within(pts, radius, scale=scale, reach_table=reach.table,
+                                    reach_bucket_deg=_REACH_BUCKET_DEG, flow_unit=flow, too_close=too_close)
+    # the numpy test of the pass over the pairs (rules._PairEvaluator): inside the reach either way
+    every = cKDTree(pts).query_pairs(radius, output_type="ndarray")
+    a, b = every[:, 0], every[:, 1]
+    dx, dy = pts[b, 0] - pts[a, 0], pts[b, 1] - pts[a, 1]
+    d = np.sqrt(dx * dx + dy * dy) / (0.5 * (scale[a] + scale[b]))
+    folded = np.degrees(np.arctan2(np.abs(flow[0] * dy - flow[1] * dx), flow[0] * dx + flow[1] * dy))
+    inside = (d <= reach(folded)) | (d <= reach(180.0 - folded))
+    close = d < too_close
+    kept = set(_keys(i, j, N).tolist())
+    must = _keys(a[inside | close], b[inside | close], N)
+    assert close.sum() > 0 and inside.sum() > 1000
+    assert all(k in kept for k in must.tolist())
+    # and only a few more than that (the cosine buckets' slack), far fewer than all pairs within the radius
+    assert len(kept) <= 1.05 * must.size < 0.5 * every.shape[0]
+
+
+def test_psi_of_a_large_crowded_layer_is_the_same_with_and_without_the_grid(monkeypatch):
+    pts = LAYOUTS["confluent"]
+    on = layer_psi(pts, 10.0, PAIR_MAP, bounds_um=None, rule="critical")
+    monkeypatch.setenv("CELLMAP_NUMBA", "0")
+    off = layer_psi(pts, 10.0, PAIR_MAP, bounds_um=None, rule="critical")
+    assert np.isfinite(on.psi).mean() > 0.99 and (on.psi < 1).mean() > 0.5
+    # the same factors multiplied in another pair order: equal to rounding
+    np.testing.assert_allclose(on.psi, off.psi, rtol=1e-14, atol=0)
+    for field in ("n_relevant", "footprint_radius_um", "density_per_mm2", "psi_density", "psi_model"):
+        np.testing.assert_array_equal(getattr(on, field), getattr(off, field))
+    np.testing.assert_array_equal(on.neighbours.indptr, off.neighbours.indptr)
+    np.testing.assert_array_equal(on.neighbours.rows, off.neighbours.rows)
+
+
+def test_product_rule_of_a_large_layout_is_the_same_with_and_without_the_grid(monkeypatch):
+    from cellmap.models.pair_map import synthetic_pair_map
+
+    pts = confluent_layout(N)
+    m = synthetic_pair_map()
+    on = influence(pts, m, rules=("product", "critical"), neighbours_for=("critical",))
+    monkeypatch.setenv("CELLMAP_NUMBA", "0")
+    off = influence(pts, m, rules=("product", "critical"), neighbours_for=("critical",))
+    for rule in ("product", "critical"):
+        np.testing.assert_allclose(on.psi[rule], off.psi[rule], rtol=1e-13, atol=0)
+    np.testing.assert_array_equal(on.n_relevant, off.n_relevant)
+    np.testing.assert_array_equal(on.neighbours["critical"].rows, off.neighbours["critical"].rows)
