@@ -263,9 +263,9 @@ def _models_read_cells(path):
             raise ValueError(f"cell table {path}: id is empty in some row")
         if ids.duplicated().any():
             raise ValueError(f"cell table {path}: id {ids[ids.duplicated()].iloc[0]} appears twice (ids must be unique)")
-        ids = ids.tolist()
+        ids = ids.to_numpy()  # an array: a million ids as Python objects cost a second in the table
     else:
-        ids = list(range(1, len(table) + 1))
+        ids = np.arange(1, len(table) + 1)
     return ids, coords
 
 

@@ -97,10 +97,8 @@ def _crowded_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, 
 def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_deg, measurand, first_shell, progress,
                        notes: list[str], rules: tuple[str, ...]) -> LayoutPsi:
     """The pair rules as calibrated, cells closer than the map's smallest distance flagged and left out."""
-    from scipy.spatial import cKDTree
-
     from cellmap.models import CoverageError, influence
-    from cellmap.models.grid_search import nearest_distances
+    from cellmap.models.grid_search import kd_tree, nearest_distances
     from cellmap.models.rules import Neighbours
 
     pts = np.asarray(positions_um, dtype=float)
@@ -108,13 +106,13 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
     limit = pair_map.d_min_um * (1 - _CLOSE_RTOL)
     # many cells: the compiled grid search (then no tree is needed), else one KD-tree for both searches
     on_grid = nearest_distances(pts, 1) if n > 1 else None
-    tree = cKDTree(pts) if on_grid is None else None
+    tree = kd_tree(pts) if on_grid is None else None
     nearest = on_grid[:, 0] if on_grid is not None else \
         tree.query(pts, k=2, workers=2)[0][:, 1] if n > 1 else np.full(n, np.inf)
     # exact duplicates are merged by the rules (one cell, noted), so distance 0 is no "too close"
     too_close = (nearest < limit) & (nearest > 0)
     if np.any(nearest == 0) and too_close.any():
-        tree = cKDTree(pts) if tree is None else tree
+        tree = kd_tree(pts) if tree is None else tree
         pairs = tree.query_pairs(limit, output_type="ndarray")
         d = np.hypot(*(pts[pairs[:, 1]] - pts[pairs[:, 0]]).T)
         too_close = np.zeros(n, dtype=bool)
@@ -175,7 +173,7 @@ def psi_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi) -> pd.
     The text columns of large layouts are built without a Python string per cell: ``state`` and ``psi_model``
     as categoricals, ``relevant_ids`` by Arrow (:func:`relevant_id_texts`); the values are the same.
     """
-    id_values = list(ids)
+    id_values = ids if isinstance(ids, np.ndarray) else list(ids)
     bounds = result.neighbours.indptr
     relevant = relevant_id_texts(ids, bounds, result.neighbours.rows)
     n = len(id_values)
@@ -297,6 +295,11 @@ def relevant_id_texts(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
     import pyarrow
     import pyarrow.compute
 
+    from cellmap.models.grid_search import id_list_texts
+
+    compiled = id_list_texts(ids_array, indptr, rows)  # with numba: one compiled pass
+    if compiled is not None:
+        return pd.arrays.ArrowExtensionArray(compiled)
     lists = _arrow_id_lists(ids_array, indptr, rows)
     tokens = pyarrow.ListArray.from_arrays(lists.offsets, pyarrow.compute.cast(lists.values, pyarrow.string()))
     texts = pyarrow.compute.binary_join_element_wise("[", pyarrow.compute.binary_join(tokens, ", "), "]", "")

@@ -128,3 +128,76 @@ def pair_fill(xs, ys, ids, cx, cy, start, nx, ny, radius, scale, reach_by_cos, r
                 if _keep_pair(xs, ys, scale, p, q, radius, reach_by_cos, reach_max, fx, fy, too_close):
                     first[at], second[at] = min(ids[p], ids[q]), max(ids[p], ids[q])
                     at += 1
+
+
+@njit(cache=True, nogil=True)
+def sorted_rows(obs, nb, indptr, rows):
+    """Neighbour lists in CSR form: ``rows[indptr[o]:indptr[o + 1]]`` the neighbours ``nb`` of observer ``o``,
+    ascending (a counting sort by observer, then each short list sorted in place)."""
+    fill = indptr[:-1].copy()
+    for e in range(obs.size):
+        o = obs[e]
+        rows[fill[o]] = nb[e]
+        fill[o] += 1
+    for o in range(indptr.size - 1):
+        a, b = indptr[o], indptr[o + 1]
+        if b - a > 32:
+            rows[a:b] = np.sort(rows[a:b])
+            continue
+        for m in range(a + 1, b):
+            v = rows[m]
+            q = m
+            while q > a and rows[q - 1] > v:
+                rows[q] = rows[q - 1]
+                q -= 1
+            rows[q] = v
+
+
+@njit(inline="always")
+def _digits(magnitude):
+    """Decimal digits of the unsigned integer ``magnitude``."""
+    ten = np.uint64(10)  # an unsigned constant: uint64 with a signed int would be float64
+    count = 1
+    while magnitude >= ten:
+        magnitude //= ten
+        count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
+def id_list_texts(values, indptr):
+    """The text ``[a, b, c]`` of every row's integers ``values[indptr[r]:indptr[r + 1]]`` (``json.dumps`` of the
+    list), as the byte buffer and the offsets of an Arrow string array."""
+    n = indptr.size - 1
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    widths = np.empty(values.size, dtype=np.int64)
+    magnitudes = np.empty(values.size, dtype=np.uint64)
+    for m in range(values.size):  # unsigned: division by 10 compiles to a multiplication
+        v = values[m]
+        magnitudes[m] = np.uint64(v) if v >= 0 else np.uint64(-(v + 1)) + np.uint64(1)
+        widths[m] = _digits(magnitudes[m]) + (1 if v < 0 else 0)
+    for r in range(n):
+        length = 2
+        for m in range(indptr[r], indptr[r + 1]):
+            length += widths[m] + (2 if m > indptr[r] else 0)
+        offsets[r + 1] = offsets[r] + length
+    data = np.empty(offsets[n], dtype=np.uint8)
+    ten = np.uint64(10)
+    for r in range(n):
+        at = offsets[r]
+        data[at] = 91  # [
+        at += 1
+        for m in range(indptr[r], indptr[r + 1]):
+            if m > indptr[r]:
+                data[at] = 44  # ,
+                data[at + 1] = 32
+                at += 2
+            if values[m] < 0:
+                data[at] = 45  # -
+            u = magnitudes[m]
+            for q in range(at + widths[m] - 1, at + (1 if values[m] < 0 else 0) - 1, -1):
+                data[q] = np.uint8(np.uint64(48) + u % ten)
+                u //= ten
+            at += widths[m]
+        data[at] = 93  # ]
+    return offsets, data

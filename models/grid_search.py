@@ -75,6 +75,14 @@ def _grid(pts: np.ndarray, h: float) -> _Grid:
                  nx, ny, h)
 
 
+def kd_tree(points_um):
+    """scipy's KD-tree of the points, imported here: a run on the grid needs no scipy.spatial at all (about a
+    second of start-up)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(points_um)
+
+
 def nearest_distances(points_um, k: int) -> np.ndarray | None:
     """Distances (n, k) from every cell to its ``k`` nearest other cells, ascending, as
     ``cKDTree(points).query(points, k=k + 1)[0][:, 1:]`` gives them; None when the grid does not serve this layout
@@ -166,6 +174,48 @@ def pairs_within(points_um, radius_um: float, *, scale: np.ndarray | None = None
     return first, second
 
 
+def neighbour_rows(obs: np.ndarray, nb: np.ndarray, indptr: np.ndarray) -> np.ndarray | None:
+    """The neighbours ``nb`` of each observer ``obs`` sorted by observer, then neighbour (the ``rows`` of a CSR
+    list with ``indptr``), by a counting sort: what ``nb[np.lexsort((nb, obs))]`` gives. None when numba is not
+    there or the lists are short (then the caller sorts)."""
+    if not grid_available(obs.size):
+        return None
+    from cellmap.models import _grid_numba
+
+    rows = np.empty(obs.size, dtype=np.intp)
+    _grid_numba.sorted_rows(np.asarray(obs, dtype=np.intp), np.asarray(nb, dtype=np.intp),
+                            np.asarray(indptr, dtype=np.intp), rows)
+    return rows
+
+
+def id_list_texts(ids: np.ndarray, indptr: np.ndarray, rows: np.ndarray):
+    """Per row ``r`` the text ``[a, b]`` of the integer ``ids[rows[indptr[r]:indptr[r + 1]]]`` (what ``json.dumps``
+    writes) as an Arrow string array, made in one compiled pass; None without numba, for few rows, or for ids
+    that are not integers.
+
+    Examples
+    --------
+    >>> n = GRID_FROM_CELLS
+    >>> indptr = np.r_[0, np.arange(n) * 2 + 1]            # row 0: one id; then two each
+    >>> texts = id_list_texts(np.arange(-3, 2 * n), indptr, np.arange(2 * n))
+    >>> texts is None or texts[:3].to_pylist() == ["[-3]", "[-2, -1]", "[0, 1]"]
+    True
+    """
+    ids = np.asarray(ids)
+    if ids.dtype.kind not in "iu" or not grid_available(indptr.size - 1):
+        return None
+    import pyarrow
+
+    from cellmap.models import _grid_numba
+
+    # gathered first, in numpy: the kernel then reads them in order
+    values = np.ascontiguousarray(ids[np.asarray(rows, dtype=np.intp)], dtype=np.int64)
+    offsets, data = _grid_numba.id_list_texts(values, np.asarray(indptr, dtype=np.intp))
+    kind = pyarrow.string() if offsets[-1] < 2**31 else pyarrow.large_string()
+    offsets = offsets.astype(np.int32) if kind == pyarrow.string() else offsets
+    return pyarrow.Array.from_buffers(kind, indptr.size - 1, [None, pyarrow.py_buffer(offsets), pyarrow.py_buffer(data)])
+
+
 def _on_threads(kernel, n_points: int, *args, after: tuple) -> None:
     """Run ``kernel(*args, first_point, end_point, *after)`` over the sorted points in slices on two threads
     (the kernels let go of the interpreter lock; each slice writes only its own points' output)."""
@@ -175,4 +225,5 @@ def _on_threads(kernel, n_points: int, *args, after: tuple) -> None:
             done.result()
 
 
-__all__ = ["GRID_FROM_CELLS", "MAX_PER_GRID_CELL", "grid_available", "nearest_distances", "pairs_within"]
+__all__ = ["GRID_FROM_CELLS", "MAX_PER_GRID_CELL", "grid_available", "id_list_texts", "kd_tree", "nearest_distances",
+           "neighbour_rows", "pairs_within"]

@@ -36,7 +36,7 @@ import numpy as np
 
 from cellmap.models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
 from cellmap.models.errors import CoverageError, LayoutError, ModelError
-from cellmap.models.grid_search import grid_available, pairs_within
+from cellmap.models.grid_search import grid_available, kd_tree, neighbour_rows, pairs_within
 from cellmap.models.pair_map import PairMap
 
 if TYPE_CHECKING:
@@ -112,13 +112,6 @@ class InfluenceResult:
 MAX_COORDINATE_UM = 1e9
 
 
-def _kdtree(pts: np.ndarray) -> cKDTree:
-    """scipy's KD-tree of ``pts`` (scipy.spatial imported here: on the grid path a run needs none)."""
-    from scipy.spatial import cKDTree
-
-    return cKDTree(pts)
-
-
 def _validate_positions(positions_um) -> np.ndarray:
     pts = np.asarray(positions_um, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2:
@@ -148,7 +141,7 @@ def _merge_duplicates(pts: np.ndarray, with_knn: bool = False, workers: int = 2,
     """
     if apart and not with_knn:  # the tree is built when something asks for it
         return np.arange(pts.shape[0]), tree, None
-    tree = _kdtree(pts) if tree is None else tree
+    tree = kd_tree(pts) if tree is None else tree
     if with_knn and pts.shape[0] > _KNN_START + 1:
         knn = _knn_lists(tree, pts, workers)
         if knn[0][:, 1].min() > 0.0:
@@ -477,7 +470,7 @@ def _gabriel_knn(pts: np.ndarray, tree: cKDTree | None = None, knn: tuple | None
     from scipy.spatial import ConvexHull
 
     n = pts.shape[0]
-    tree = _kdtree(pts) if tree is None else tree
+    tree = kd_tree(pts) if tree is None else tree
     px, py = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
     hull = None
     pending = np.arange(n)
@@ -583,10 +576,10 @@ def _csr_order(obs: np.ndarray, nb: np.ndarray, n: int) -> np.ndarray:
 
 
 def _csr(obs: np.ndarray, nb: np.ndarray, n: int) -> Neighbours:
-    order = _csr_order(obs, nb, n)
     indptr = np.zeros(n + 1, dtype=np.intp)
     np.cumsum(np.bincount(obs, minlength=n), out=indptr[1:])
-    return Neighbours(indptr=indptr, rows=nb[order])
+    rows = neighbour_rows(obs, nb, indptr)  # long lists: a compiled counting sort
+    return Neighbours(indptr=indptr, rows=nb[_csr_order(obs, nb, n)] if rows is None else rows)
 
 
 def _check_min_distance(tree: cKDTree, pts: np.ndarray, rows: np.ndarray, pair_map: PairMap,
@@ -669,7 +662,7 @@ class _Layout:
     @functools.cached_property
     def tree(self) -> cKDTree:
         """The KD-tree of the distinct positions, built when first asked for (the grid search needs none)."""
-        return _kdtree(self.points_um) if self.given_tree is None else self.given_tree
+        return kd_tree(self.points_um) if self.given_tree is None else self.given_tree
 
 
 @dataclass(frozen=True, eq=False)
@@ -720,14 +713,14 @@ def _layout(pts_in: np.ndarray, pair_map: PairMap, *, radii_um, with_knn: bool, 
     reach_factor = 1.0
     if scale is None:
         if min_distance_um is None or min_distance_um < pair_map.d_min_um * (1 - 1e-9):
-            tree = _kdtree(pts) if tree is None else tree
+            tree = kd_tree(pts) if tree is None else tree
             _check_min_distance(tree, pts, unique_rows, pair_map, None if knn is None else knn[0][:, 1],
                                 np.inf if knn is None else knn[2])
     else:
         scale = scale[unique_rows]
         reach_factor = float(scale.max())
         if not needs_pairs:  # else the pass over the pairs within reach checks every close pair
-            tree = _kdtree(pts) if tree is None else tree
+            tree = kd_tree(pts) if tree is None else tree
             _check_min_scaled_distance(tree, pts, unique_rows, pair_map, scale)
     return _Layout(pts_in, rep, unique_rows, to_unique, pts, tree, scale, reach_factor, notes), knn
 

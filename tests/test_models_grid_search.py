@@ -119,3 +119,31 @@ def test_product_rule_of_a_large_layout_is_the_same_with_and_without_the_grid(mo
         np.testing.assert_allclose(on.psi[rule], off.psi[rule], rtol=1e-13, atol=0)
     np.testing.assert_array_equal(on.n_relevant, off.n_relevant)
     np.testing.assert_array_equal(on.neighbours["critical"].rows, off.neighbours["critical"].rows)
+
+
+def test_neighbour_rows_are_the_lexsorted_lists():
+    rng = np.random.default_rng(5)
+    n = N
+    obs = np.concatenate([rng.integers(0, n, 400_000), np.full(100, 7)])  # one observer with a long list
+    nb = rng.integers(0, n, obs.size)
+    indptr = np.zeros(n + 1, dtype=np.intp)
+    np.cumsum(np.bincount(obs, minlength=n), out=indptr[1:])
+    rows = grid_search.neighbour_rows(obs, nb, indptr)
+    np.testing.assert_array_equal(rows, nb[np.lexsort((nb, obs))])
+
+
+def test_id_list_texts_are_the_json_lists():
+    from cellmap.psi_table import json_lists
+
+    rng = np.random.default_rng(6)
+    ids = rng.integers(-10**12, 10**12, N)
+    ids[:3] = [0, -1, 9]
+    counts = rng.integers(0, 4, N)
+    counts[:5] = [0, 1, 2, 0, 3]
+    indptr = np.r_[0, np.cumsum(counts)]
+    rows = rng.integers(0, N, int(indptr[-1]))
+    rows[:6] = [0, 1, 2, 0, 1, 2]
+    texts = grid_search.id_list_texts(ids, indptr, rows).to_pylist()
+    assert texts[:5] == ["[]", "[0]", "[-1, 9]", "[]", "[0, -1, 9]"]
+    assert texts == json_lists(ids, indptr, rows)
+    assert grid_search.id_list_texts(ids.astype(str), indptr, rows) is None  # text ids: the caller's way
