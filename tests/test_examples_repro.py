@@ -191,3 +191,22 @@ def test_shapes_script_maps_what_is_computed_and_says_what_is_not(tmp_path):
                if float(r["d_um"]) >= 21.0)
     assert all(r["state"].startswith("no data") for r in hemi.values() if float(r["d_um"]) < 21.0)
     assert_figure(tmp_path, "repro_03_05_shapes")
+
+
+@pytest.mark.slow
+def test_2d_against_3d_script_finds_2d_far_off_behind_the_neighbour(tmp_path):
+    run_script("repro_12_fidelity_2d_3d.py", tmp_path)
+    rows = read_csv(tmp_path / "repro_12_fidelity_2d_3d.csv")
+    bounds = {(float(b["reynolds_cell"]), b["alpha_deg"]): b
+              for b in read_csv(tmp_path / "repro_12_fidelity_2d_3d_boundaries.csv")}
+    reynolds = sorted({float(r["reynolds_cell"]) for r in rows})
+    assert len(reynolds) == 4 and reynolds[0] == 0.0 and 3.0 < reynolds[2] < 3.2  # the 3D family's members
+    # the error is the difference of the two maps' values, and both maps tend to 1 far apart
+    assert all(abs(abs(float(r["psi_mis_2d"]) - float(r["psi_mis_3d"])) - float(r["error_2d"])) < 1e-12 for r in rows)
+    # Stokes: fore-aft symmetric in both dimensions, so the same error for both cells
+    stokes = bounds[(0.0, "0.0")], bounds[(0.0, "180.0")]
+    assert abs(float(stokes[0]["error_at_25um"]) - float(stokes[1]["error_at_25um"])) < 0.005
+    # with inertia the 2D wake (a cylinder's) shields the cell behind far more than the 3D one: beyond 5 %
+    inertial = [b for (re, a), b in bounds.items() if re > 0 and a == "180.0"]
+    assert inertial and all(float(b["error_at_25um"]) > 0.05 for b in inertial)
+    assert_figure(tmp_path, "repro_12_fidelity_2d_3d")
