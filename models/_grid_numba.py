@@ -201,3 +201,39 @@ def id_list_texts(values, indptr):
             at += widths[m]
         data[at] = 93  # ]
     return offsets, data
+
+
+@njit(inline="always")
+def _locate(x, nodes, ext, inv_width, inv_bucket, table):
+    """Interval index and local coordinate of ``x`` (``pair_map._IntervalLocator``, the same operations)."""
+    b = min(max(int((x - nodes[0]) * inv_bucket), 0), table.size - 1)
+    i = table[b]
+    if x >= ext[i + 1]:
+        i += 1
+    if x < nodes[i]:
+        i -= 1
+    return i, (x - nodes[i]) * inv_width[i]
+
+
+@njit(cache=True, nogil=True)
+def patch_values_both(d, a, d_nodes, d_ext, d_inv_width, d_inv_bucket, d_table, a_nodes, a_ext, a_inv_width,
+                      a_inv_bucket, a_table, coef, first_point, end_point, fwd, bwd):
+    """ψ at (d, α) and (d, 180° − α) on the bicubic patches of an interval map (``PairMap._patch_values``, the
+    same operations in the same order), for the queries ``first_point:end_point``."""
+    n_alpha = a_nodes.size
+    lo, hi = a_nodes[0], a_nodes[-1]
+    for k in range(first_point, end_point):
+        i, t = _locate(max(d[k], d_nodes[0]), d_nodes, d_ext, d_inv_width, d_inv_bucket, d_table)
+        for direction in range(2):
+            angle = a[k] if direction == 0 else 180.0 - a[k]
+            j, u = _locate(min(max(angle, lo), hi), a_nodes, a_ext, a_inv_width, a_inv_bucket, a_table)
+            patch = i * n_alpha + j
+            r0 = ((coef[0, 3, patch] * u + coef[0, 2, patch]) * u + coef[0, 1, patch]) * u + coef[0, 0, patch]
+            r1 = ((coef[1, 3, patch] * u + coef[1, 2, patch]) * u + coef[1, 1, patch]) * u + coef[1, 0, patch]
+            r2 = ((coef[2, 3, patch] * u + coef[2, 2, patch]) * u + coef[2, 1, patch]) * u + coef[2, 0, patch]
+            r3 = ((coef[3, 3, patch] * u + coef[3, 2, patch]) * u + coef[3, 1, patch]) * u + coef[3, 0, patch]
+            value = ((r3 * t + r2) * t + r1) * t + r0
+            if direction == 0:
+                fwd[k] = value
+            else:
+                bwd[k] = value

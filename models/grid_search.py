@@ -216,6 +216,26 @@ def id_list_texts(ids: np.ndarray, indptr: np.ndarray, rows: np.ndarray):
     return pyarrow.Array.from_buffers(kind, indptr.size - 1, [None, pyarrow.py_buffer(offsets), pyarrow.py_buffer(data)])
 
 
+def patch_values_both(d_um: np.ndarray, alpha_folded_deg: np.ndarray, coef: np.ndarray, d_locator,
+                      alpha_locator) -> tuple[np.ndarray, np.ndarray] | None:
+    """ψ of both cells of each pair on the bicubic patches of an interval pair map, in one compiled pass on two
+    threads: the values of ``PairMap.evaluate_both_directions`` bit for bit (the same operations in the same
+    order). ``d_locator`` / ``alpha_locator``: the map's interval locators; the caller has checked the range.
+    None when the grid searches are not available or the queries are few."""
+    if not grid_available(d_um.size):
+        return None
+    from cellmap.models import _grid_numba
+
+    fwd, bwd = np.empty(d_um.size), np.empty(d_um.size)
+    locators = []
+    for loc in (d_locator, alpha_locator):
+        locators += [loc.nodes, loc.ext, loc.inv_width, float(loc.inv_bucket), np.asarray(loc.table, dtype=np.intp)]
+    _on_threads(_grid_numba.patch_values_both, d_um.size, np.ascontiguousarray(d_um, dtype=float),
+                np.ascontiguousarray(alpha_folded_deg, dtype=float), *locators, np.ascontiguousarray(coef),
+                after=(fwd, bwd))
+    return fwd, bwd
+
+
 def _on_threads(kernel, n_points: int, *args, after: tuple) -> None:
     """Run ``kernel(*args, first_point, end_point, *after)`` over the sorted points in slices on two threads
     (the kernels let go of the interpreter lock; each slice writes only its own points' output)."""
@@ -226,4 +246,4 @@ def _on_threads(kernel, n_points: int, *args, after: tuple) -> None:
 
 
 __all__ = ["GRID_FROM_CELLS", "MAX_PER_GRID_CELL", "grid_available", "id_list_texts", "kd_tree", "nearest_distances",
-           "neighbour_rows", "pairs_within"]
+           "neighbour_rows", "pairs_within", "patch_values_both"]

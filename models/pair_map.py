@@ -41,6 +41,7 @@ from typing import Literal
 import numpy as np
 
 from cellmap.models.errors import CoverageError, ModelError, PairMapFormatError
+from cellmap.models.grid_search import patch_values_both
 
 MEASURANDS = ("psi_mis", "psi_sz_ap", "psi_sz_bp", "psi_wall_shear_stress")
 """Measurands a map may hold (SPEC §3); ``psi_mis`` is required and the default."""
@@ -331,9 +332,15 @@ class PairMap:
             raise CoverageError(f"distance {d.min():.6g} µm is below the pair map's smallest calibrated distance "
                                 f"{self.d_min_um:g} µm (the map never extrapolates; coverage: "
                                 f"{self.describe_coverage()})")
-        fwd, bwd = np.empty(d.size), np.empty(d.size)
         d_locator = self._cached("d_locator", lambda: _IntervalLocator(self.d_um))
         coef = self._coefficients(measurand)
+        if self.alpha_coverage == "interval" and self.alpha_deg[0] == 0.0 and self.alpha_deg[-1] == 180.0:
+            # many pairs with numba: one compiled pass, the same values (a map over 0-180° covers every angle)
+            compiled = patch_values_both(d, a, coef, d_locator,
+                                         self._cached("alpha_locator", lambda: _IntervalLocator(self.alpha_deg)))
+            if compiled is not None:
+                return compiled
+        fwd, bwd = np.empty(d.size), np.empty(d.size)
         for start in range(0, d.size, _CHUNK):
             sl = slice(start, start + _CHUNK)
             i, t = d_locator(np.maximum(d[sl], self.d_um[0]))

@@ -147,3 +147,17 @@ def test_id_list_texts_are_the_json_lists():
     assert texts[:5] == ["[]", "[0]", "[-1, 9]", "[]", "[0, -1, 9]"]
     assert texts == json_lists(ids, indptr, rows)
     assert grid_search.id_list_texts(ids.astype(str), indptr, rows) is None  # text ids: the caller's way
+
+
+@pytest.mark.parametrize("measurand", ["psi_mis", "psi_sz_bp"])
+def test_compiled_patch_values_are_the_numpy_values_bit_for_bit(monkeypatch, measurand):
+    rng = np.random.default_rng(7)
+    d = rng.uniform(PAIR_MAP.d_min_um, PAIR_MAP.d_max_um, N)
+    d[:4] = [PAIR_MAP.d_min_um, PAIR_MAP.d_max_um, 26.0, 36.0]  # on nodes
+    a = rng.uniform(0.0, 180.0, N)
+    a[:4] = [0.0, 180.0, 11.25, 90.0]
+    on = PAIR_MAP.evaluate_both_directions(d, a, measurand)
+    monkeypatch.setenv("CELLMAP_NUMBA", "0")
+    off = PAIR_MAP.evaluate_both_directions(d, a, measurand)
+    np.testing.assert_array_equal(on[0], off[0])
+    np.testing.assert_array_equal(on[1], off[1])
