@@ -70,6 +70,9 @@ def main() -> None:
     parser.add_argument("--n-cells", type=int, default=1_000_000)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--baseline", type=Path, help="a checkout of older code (its `python -m cellmap.cli psi --rules critical`)")
+    parser.add_argument("--only", default="", help="run only the variants whose name contains one of these "
+                        "texts, separated by ';' (e.g. 'default (critical), CSV;baseline')")
+    parser.add_argument("--out", type=Path, default=HERE / "psi_command_bench.csv", help="the CSV written")
     args = parser.parse_args()
     import numpy as np
 
@@ -91,6 +94,8 @@ def main() -> None:
             if args.baseline:
                 variants[f"{layout}: baseline --rules critical, CSV"] = (
                     [*psi, "--rules", "critical", "-o", f"{tmp}/{layout}_d.csv"], args.baseline.resolve())
+        wanted = [w for w in args.only.split(";") if w] or [""]
+        variants = {name: v for name, v in variants.items() if any(w in name for w in wanted)}
         rows = []
         for rep in range(args.repeats):
             for name, (command, cwd) in variants.items():
@@ -98,7 +103,7 @@ def main() -> None:
                 rows.append(row)
                 print(f"{name:42s} wall {row['wall_s']:7.2f} s  cpu {row['cpu_s']:7.2f} s  peak "
                       f"{row['peak_rss_mb']:6.0f} MB  load {row['load_1min']:.1f}", file=sys.stderr)
-    write_rows_csv_atomic(HERE / "psi_command_bench.csv", rows)
+    write_rows_csv_atomic(args.out, rows)
     for name in variants:
         wall = np.median([r["wall_s"] for r in rows if r["variant"] == name])
         cpu = np.median([r["cpu_s"] for r in rows if r["variant"] == name])
