@@ -161,7 +161,7 @@ def plot(rows: list[dict], notes: dict[int, str]):
                             key=lambda r: r["young_pa"])
             if rung != LINEAR_ONE_WAY:  # solved at 10 kPa for every E: its displacement is not at E
                 ax.plot([r["young_pa"] for r in series], [r["lone_displacement_max_um"] for r in series], ls=ls,
-                        marker=marker, color="0.25", markersize=3, label=label.split(" (")[0])
+                        marker=marker, color="0.25", markersize=3, label=label.split(" (")[0].replace(", Neo-Hookean", " NH"))
         ax.set_yscale("log")
         ax.set_ylabel("lone cell's largest\ndisplacement (µm)")
         ax.legend(fontsize=5.5, loc="upper right")
