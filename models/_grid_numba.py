@@ -82,7 +82,9 @@ def _keep_pair(xs, ys, scale, a, b, radius, reach_by_cos, reach_max, fx, fy, too
     return d_scaled <= reach_by_cos[bucket]
 
 
-# the grid cells after a cell (dx, dy): with the cell itself, every pair of neighbouring cells is visited once
+# the grid cells after a cell (dx, dy): with the cell itself, every pair of neighbouring cells is visited once.
+# pair_counts and pair_fill walk the same pairs on purpose: one kernel with a count/fill flag ran 7x slower
+# (4.3-4.7 s against 0.62 s for 13 M pairs), the flag keeping numba from specialising the counting loop
 _FORWARD = np.array([[1, 0], [-1, 1], [0, 1], [1, 1]])
 
 
