@@ -30,7 +30,12 @@ CNN_TRAIN_DEFAULTS: dict[str, float] = {
     "crop_px": 128,
     "learning_rate": 3e-3,
     "weight_decay": 1e-4,
+    "boundary_weight": 0.0,
+    "boundary_sigma_um": 3.0,
 }
+
+#: Training settings that may be 0 (switched off) and their value that means "off".
+TRAIN_OFF = {"boundary_weight": 0.0}
 
 
 class TorchMissingError(ImportError):
@@ -46,6 +51,55 @@ def import_torch():
                                 "(CPU wheels: --extra-index-url https://download.pytorch.org/whl/cpu), or "
                                 "train a pixel classifier with --kind forest") from None
     return torch
+
+
+def touching_weight(labels: np.ndarray, *, sigma_px: float) -> np.ndarray:
+    """The U-Net loss weight that makes the network learn the gap between touching cells (Ronneberger 2015).
+
+    ``exp(-(d1 + d2)² / (2 sigma²))`` where ``d1`` and ``d2`` are a pixel's distances to its nearest and its
+    second-nearest cell (a cell pixel's own cell is at distance 0), set to 0 where ``d1 + d2 > 3 sigma``: so
+    the weight is close to 1 on the shared outline of two touching cells and in narrow gaps between cells,
+    and exactly 0 in an isolated cell, in the background away from any two cells, and in a cell's interior
+    farther than 3 sigma from any other cell.
+
+    Parameters
+    ----------
+    labels : (P, Q) int array
+        Instance labels (0: background).
+    sigma_px : float
+        Width of the weighted band, in pixels.
+
+    Examples
+    --------
+    >>> labels = np.zeros((5, 12), int); labels[1:4, 1:6] = 1; labels[1:4, 6:11] = 2
+    >>> w = touching_weight(labels, sigma_px=1.0)
+    >>> round(float(w[2, 5]), 2), round(float(w[2, 6]), 2), float(w[2, 1])
+    (0.61, 0.61, 0.0)
+    """
+    import cv2
+
+    labels = np.asarray(labels)
+    reach = 3.0 * float(sigma_px)
+    margin = int(math.ceil(reach)) + 1
+    rows, cols = labels.shape
+    nearest = np.full(labels.shape, np.inf, np.float32)
+    second = np.full(labels.shape, np.inf, np.float32)
+    from scipy import ndimage as ndi
+
+    for k, box in enumerate(ndi.find_objects(labels), start=1):
+        if box is None:
+            continue
+        r0, r1 = max(box[0].start - margin, 0), min(box[0].stop + margin, rows)
+        c0, c1 = max(box[1].start - margin, 0), min(box[1].stop + margin, cols)
+        outside = (labels[r0:r1, c0:c1] != k).astype(np.uint8)
+        d = cv2.distanceTransform(outside, cv2.DIST_L2, 5)   # 0 in the cell, distance to it elsewhere
+        d[d > reach] = np.inf
+        n, s2 = nearest[r0:r1, c0:c1], second[r0:r1, c0:c1]
+        s2[...] = np.minimum(s2, np.maximum(n, d))
+        n[...] = np.minimum(n, d)
+    total = nearest + second
+    weight = np.exp(-np.square(np.minimum(total, reach + 1.0)) / (2.0 * float(sigma_px) ** 2))
+    return np.where(total <= reach, weight, 0.0).astype(np.float32)
 
 
 def _build_unet(torch, base: int):
@@ -196,7 +250,15 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
     optimiser = torch.optim.AdamW(net.parameters(), lr=t["learning_rate"], weight_decay=t["weight_decay"])
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=t["learning_rate"], total_steps=steps,
                                                    pct_start=0.1)
-    loss_of = torch.nn.BCEWithLogitsLoss()
+    boundary_weight = float(t["boundary_weight"])
+    if boundary_weight > 0:   # the weight plane rides with the target through the crops and flips
+        sigma_px = float(t["boundary_sigma_um"]) / s["working_pixel_um"]
+        pairs = [(p[0], np.concatenate([p[1][:2], 1.0 + boundary_weight * touching_weight(p[2], sigma_px=sigma_px)[None]]),
+                  p[2]) for p in pairs]
+
+    def loss_of(logits, target, weight):
+        return torch.nn.functional.binary_cross_entropy_with_logits(logits, target, weight=weight)
+
     # Images are drawn in proportion to their area, so each pixel is seen about equally often.
     weights = np.array([p[0].size for p in pairs], float)
     weights /= weights.sum()
@@ -209,7 +271,8 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
         x = torch.from_numpy(np.stack(xs)[:, None]).to(memory_format=torch.channels_last)
         y = torch.from_numpy(np.stack(ys))
         logits = net(x)
-        loss = loss_of(logits[:, 0], y[:, 0]) + loss_of(logits[:, 1], y[:, 1])
+        weight = y[:, 2] if boundary_weight > 0 else None
+        loss = loss_of(logits[:, 0], y[:, 0], weight) + loss_of(logits[:, 1], y[:, 1], weight)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
@@ -239,6 +302,8 @@ def resolve_train_settings(overrides: dict) -> dict:
                          f"{', '.join(CNN_TRAIN_DEFAULTS)}")
     t = {**CNN_TRAIN_DEFAULTS, **{k: v for k, v in overrides.items() if v is not None}}
     for key, value in t.items():
+        if key in TRAIN_OFF and math.isfinite(float(value)) and float(value) == TRAIN_OFF[key]:
+            continue
         if not (math.isfinite(float(value)) and float(value) > 0):
             raise ModelError(f"network training setting {key} must be > 0, got {value}")
     if int(t["crop_px"]) % SIZE_MULTIPLE:

@@ -49,6 +49,30 @@ def test_instances_from_perfect_maps_recover_thin_touching_cells():
     assert score["centroid_f1"] == 1.0 and score["ap50"] == 1.0
 
 
+def test_touching_weight_is_nonzero_exactly_between_touching_cells():
+    from cellmap.training_cnn import touching_weight
+
+    labels = _thin_touching_cells()
+    labels[60:70, 100:110] = 5        # a square far from every other cell
+    weight = touching_weight(labels, sigma_px=1.0)
+    assert weight.min() == 0 and weight.max() <= 1
+    # the shared outlines of the three touching thin cells (rows 13/14 and 17/18) carry the weight ...
+    for row in (13, 14, 17, 18):
+        assert (weight[row, 12:98] > 0.5).all()
+    # ... and nothing else does: the isolated round cell and square, their background, the outer edges of
+    # the thin stack and the background far from two cells are all 0
+    assert (weight[labels == 4] == 0).all() and (weight[labels == 5] == 0).all()
+    assert (weight[:8] == 0).all() and (weight[25:] == 0).all()
+    assert (weight[10, 12:98] == 0).all() and (weight[21, 12:98] == 0).all()
+    # a narrow gap between two cells is weighted too (the network must learn it as background)
+    gap = np.zeros((20, 30), np.int32)
+    gap[5:15, 2:13], gap[5:15, 14:28] = 1, 2
+    w = touching_weight(gap, sigma_px=1.0)
+    assert w[10, 13] > 0.1 and (w[10, 3:10] == 0).all() and (w[10, 17:26] == 0).all()
+    # a wider band reaches farther into each cell
+    assert (touching_weight(labels, sigma_px=3.0) > 0).sum() > (weight > 0).sum()
+
+
 def test_shipped_model_is_a_small_versioned_onnx_network_with_a_sidecar():
     meta = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
     assert DEFAULT_MODEL_PATH.suffix == ".onnx" and DEFAULT_MODEL_PATH.stat().st_size <= 20e6

@@ -338,10 +338,13 @@ def _fit_key(train: list[int], items: list[dict], *, seed: int) -> str:
     import hashlib
 
     from cellmap.segmentation_cnn import CNN_DEFAULTS
-    from cellmap.training_cnn import CNN_TRAIN_DEFAULTS
+    from cellmap.training_cnn import CNN_TRAIN_DEFAULTS, TRAIN_OFF
 
+    # settings switched off are left out, so fits kept before they existed still match
+    train_settings = {k: v for k, v in CNN_TRAIN_DEFAULTS.items()
+                      if k not in TRAIN_OFF and not k.startswith("boundary_") or CNN_TRAIN_DEFAULTS.get("boundary_weight")}
     return hashlib.sha256(json.dumps({"images": [items[k]["image"] for k in train], "seed": seed,
-                                      "train": CNN_TRAIN_DEFAULTS, "settings": CNN_DEFAULTS},
+                                      "train": train_settings, "settings": CNN_DEFAULTS},
                                      sort_keys=True).encode()).hexdigest()
 
 
