@@ -32,10 +32,11 @@ CNN_TRAIN_DEFAULTS: dict[str, float] = {
     "weight_decay": 1e-4,
     "boundary_weight": 0.0,
     "boundary_sigma_um": 3.0,
+    "touching_gap": 0.0,
 }
 
 #: Training settings that may be 0 (switched off) and their value that means "off".
-TRAIN_OFF = {"boundary_weight": 0.0}
+TRAIN_OFF = {"boundary_weight": 0.0, "touching_gap": 0.0}
 
 
 class TorchMissingError(ImportError):
@@ -51,6 +52,24 @@ def import_torch():
                                 "(CPU wheels: --extra-index-url https://download.pytorch.org/whl/cpu), or "
                                 "train a pixel classifier with --kind forest") from None
     return torch
+
+
+def touching_outline(labels: np.ndarray) -> np.ndarray:
+    """Cell pixels with a 4-neighbour in another cell: the line where two touching cells meet (both sides).
+
+    Examples
+    --------
+    >>> labels = np.zeros((3, 6), int); labels[:, :3] = 1; labels[:, 3:5] = 2
+    >>> touching_outline(labels)[1].astype(int).tolist()
+    [0, 0, 1, 1, 0, 0]
+    """
+    labels = np.asarray(labels)
+    padded = np.pad(labels, 1, mode="constant")
+    centre = padded[1:-1, 1:-1]
+    out = np.zeros(labels.shape, bool)
+    for neighbour in (padded[:-2, 1:-1], padded[2:, 1:-1], padded[1:-1, :-2], padded[1:-1, 2:]):
+        out |= (neighbour != centre) & (neighbour > 0)
+    return out & (centre > 0)
 
 
 def touching_weight(labels: np.ndarray, *, sigma_px: float) -> np.ndarray:
@@ -250,6 +269,8 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
     optimiser = torch.optim.AdamW(net.parameters(), lr=t["learning_rate"], weight_decay=t["weight_decay"])
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=t["learning_rate"], total_steps=steps,
                                                    pct_start=0.1)
+    if float(t["touching_gap"]) > 0:   # touching cells' shared outline is background in the foreground target
+        pairs = [(p[0], np.concatenate([p[1][:1] * ~touching_outline(p[2]), p[1][1:]]), p[2]) for p in pairs]
     boundary_weight = float(t["boundary_weight"])
     if boundary_weight > 0:   # the weight plane rides with the target through the crops and flips
         sigma_px = float(t["boundary_sigma_um"]) / s["working_pixel_um"]

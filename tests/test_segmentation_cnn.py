@@ -73,6 +73,17 @@ def test_touching_weight_is_nonzero_exactly_between_touching_cells():
     assert (touching_weight(labels, sigma_px=3.0) > 0).sum() > (weight > 0).sum()
 
 
+def test_touching_outline_is_the_shared_outline_only():
+    from cellmap.training_cnn import touching_outline
+
+    labels = _thin_touching_cells()
+    line = touching_outline(labels)
+    # rows 13/14 (cells 1/2) and 17/18 (cells 2/3) along the whole length, both sides of each meeting line
+    expected = np.zeros_like(line)
+    expected[[13, 14, 17, 18], 10:100] = True
+    np.testing.assert_array_equal(line, expected)   # not the outer edges, not the isolated round cell
+
+
 def test_shipped_model_is_a_small_versioned_onnx_network_with_a_sidecar():
     meta = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
     assert DEFAULT_MODEL_PATH.suffix == ".onnx" and DEFAULT_MODEL_PATH.stat().st_size <= 20e6
@@ -177,6 +188,23 @@ def test_same_seed_gives_the_same_network(torch, scenes):
     assert not np.allclose(run_network(first, x), run_network(other, x))
     # export_onnx checked that OpenCV computes what torch computes; the record says by how much
     assert first.metadata["onnx_max_abs_difference"] < 1e-4
+
+
+def test_touching_weight_and_gap_change_the_training_and_are_recorded(torch, scenes):
+    from cellmap.training_cnn import resolve_train_settings, touching_outline, touching_weight, train_network
+
+    images, labels = [s.image for s in scenes[:2]], [s.labels for s in scenes[:2]]
+    # the scenes do hold touching cells, so the weight and the gap have something to act on
+    assert all(touching_outline(lab).any() and touching_weight(lab, sigma_px=2.0).any() for lab in labels)
+    plain = train_network(images, labels, pixel_size_um=PX, seed=0, train_settings=TINY, threads=1)
+    weighted = train_network(images, labels, pixel_size_um=PX, seed=0, threads=1,
+                             train_settings={**TINY, "boundary_weight": 10, "touching_gap": 1})
+    x = np.random.default_rng(1).normal(size=(64, 72)).astype(np.float32)
+    assert not np.allclose(run_network(plain, x), run_network(weighted, x))
+    assert weighted.metadata["train_settings"]["boundary_weight"] == 10
+    assert weighted.metadata["train_settings"]["touching_gap"] == 1
+    with pytest.raises(ModelError, match="boundary_weight must be > 0"):
+        resolve_train_settings({"boundary_weight": -1})
 
 
 def test_train_command_makes_a_network_that_segment_uses(torch, tmp_path, scenes, capsys):

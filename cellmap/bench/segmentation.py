@@ -341,8 +341,9 @@ def _fit_key(train: list[int], items: list[dict], *, seed: int) -> str:
     from cellmap.training_cnn import CNN_TRAIN_DEFAULTS, TRAIN_OFF
 
     # settings switched off are left out, so fits kept before they existed still match
-    train_settings = {k: v for k, v in CNN_TRAIN_DEFAULTS.items()
-                      if k not in TRAIN_OFF and not k.startswith("boundary_") or CNN_TRAIN_DEFAULTS.get("boundary_weight")}
+    train_settings = {k: v for k, v in CNN_TRAIN_DEFAULTS.items() if TRAIN_OFF.get(k) != v}
+    if "boundary_weight" not in train_settings:
+        train_settings.pop("boundary_sigma_um")
     return hashlib.sha256(json.dumps({"images": [items[k]["image"] for k in train], "seed": seed,
                                       "train": train_settings, "settings": CNN_DEFAULTS},
                                      sort_keys=True).encode()).hexdigest()
