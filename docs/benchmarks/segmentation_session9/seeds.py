@@ -21,7 +21,8 @@ from cellmap.training_cnn import (PROMINENCE_THRESHOLDS, SEED_AREAS_UM2, SEED_PR
                                   prepare_pair)
 
 onnx, meta, out = Path(sys.argv[1]), json.loads(Path(sys.argv[2]).read_text()), Path(sys.argv[3])
-model = CnnModel(onnx=onnx.read_bytes(), settings=resolve_cnn_settings(meta["settings"]))
+# flips as the shipped recipe infers (session 2 kept its fits with the flips off in their settings)
+model = CnnModel(onnx=onnx.read_bytes(), settings=resolve_cnn_settings({**meta["settings"], "test_time_flips": 4}))
 items = load_training_set(Path("/work/shared/data"))
 train, test = learned_fits(len(items))["fold0"]
 trials = ([(t, a, 0.0) for t in SEED_THRESHOLDS for a in SEED_AREAS_UM2]
