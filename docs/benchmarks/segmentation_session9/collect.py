@@ -8,7 +8,7 @@ from pathlib import Path
 import pandas as pd
 
 HERE = Path(__file__).resolve().parent
-FITS = Path(sys.argv[1]) if len(sys.argv) > 1 else Path("/tmp/seg9/fits")
+FITS = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "fits"   # kept copies of /tmp/seg9/fits
 SMALL_CELL_FIELDS = {13, 14, 15, 16, 19, 30, 31, 32, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 48, 49, 20, 50}
 
 
