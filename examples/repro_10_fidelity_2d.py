@@ -57,7 +57,7 @@ def parse(argv=None) -> argparse.Namespace:
     return args
 
 
-def point_rows(results: dict, loads_by_rung: dict) -> list[dict]:
+def point_rows(results: dict, loads_by_rung: dict, *, dim: int = 2) -> list[dict]:
     """One row per measured (rung, v, E): ψ_ante, ψ_post, load numbers, wall time, or the failure."""
     from cellmap.calibration import CalibrationSpec
     from cellmap.fidelity import scene_load
@@ -65,7 +65,7 @@ def point_rows(results: dict, loads_by_rung: dict) -> list[dict]:
 
     rows = []
     for (v, e, rung, _gap), point in sorted(results.items()):
-        load = scene_load(CalibrationSpec(dim=2, young_pa=e, inflow=Inflow("at-height", v, 10.0)))
+        load = scene_load(CalibrationSpec(dim=dim, young_pa=e, inflow=Inflow("at-height", v, 10.0)))
         ok = "psi_observed" in point
         rows.append({"rung": rung, "velocity_at_10um_m_s": v, "young_pa": e, "reynolds_cell": load["reynolds_cell"],
                      "strain_estimate": load["strain_estimate"],

@@ -112,6 +112,25 @@ def test_fidelity_script_measures_the_planes_and_auto_chooses_from_its_table(tmp
 
 
 @pytest.mark.slow
+def test_3d_fidelity_script_reuses_the_load_invariant_points_and_writes_its_table_rows(tmp_path):
+    from cellmap.fidelity import read_error_table
+
+    run_script("repro_13_fidelity_3d.py", tmp_path)
+    points = read_csv(tmp_path / "repro_13_fidelity_3d_points.csv")
+    stokes = [r for r in points if r["rung"] == "stokes/linear/one-way"]
+    # Stokes with a linear one-way cell is load-invariant: one solve, the same ψ at every load it is read at
+    assert len({(r["psi_ante"], r["psi_post"]) for r in stokes}) == 1 and len(stokes) >= 3
+    errors = read_csv(tmp_path / "repro_13_fidelity_3d.csv")
+    two_way = sorted((float(r["strain_estimate"]), float(r["error"])) for r in errors
+                     if r["rich"] == "navier-stokes/neo-hookean/two-way")
+    assert len(two_way) == 2 and two_way[1][1] > two_way[0][1]  # softer cells: the coupling matters more
+    table = read_error_table(tmp_path / "repro_13_fidelity_3d_fidelity_errors.csv")
+    assert {int(r["dim"]) for r in table} == {2} and len(table) == 2 * 4  # two loads, four rungs (quick: 2D)
+    assert all(r["psi_mis_error_max"] == 0.0 for r in table if r["rung"] == "navier-stokes/neo-hookean/two-way")
+    assert_figure(tmp_path, "repro_13_fidelity_3d")
+
+
+@pytest.mark.slow
 def test_limits_script_finds_the_gap_guard_and_the_two_way_limits(tmp_path):
     run_script("repro_11_solver_limits.py", tmp_path)
     rows = read_csv(tmp_path / "repro_11_solver_limits.csv")

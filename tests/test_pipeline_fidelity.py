@@ -38,6 +38,25 @@ def test_the_lowest_rung_within_the_tolerance_answers():
     assert beyond["rung"] == TOP_RUNG and "no lower rung" in beyond["why"]
 
 
+def test_a_3d_scene_reads_the_3d_rows_where_they_cover_it_and_the_2d_rows_beyond():
+    def row(dim, rung, re, strain, error):
+        return {"rung": rung, "dim": dim, "shape": "hemisphere", "mesh": "coarse", "velocity_at_10um_m_s": 0.0,
+                "young_pa": 0.0, "reynolds_cell": re, "strain_estimate": strain, "psi_mis_error_max": error,
+                "psi_mis_top_min": 0.8, "wall_time_s_per_point": 1.0}
+
+    stokes, linear = "stokes/linear/one-way", "navier-stokes/linear/one-way"
+    table = [row(3, stokes, 3.0, 0.01, 0.004), row(3, linear, 3.0, 0.01, 0.0),
+             row(2, stokes, 3.0, 0.01, 0.03), row(2, stokes, 10.0, 0.01, 0.2), row(2, linear, 10.0, 0.01, 0.009)]
+    load = _spec(0.2, 10e3, dim=3)  # Re 2.87, strain 1.4e-4: inside the 3D rows
+    inside = choose_rung(load, tolerance=0.01, table=table)
+    assert inside["rung"] == stokes and inside["estimated_error"] == 0.004 and "3D rows" in inside["why"]
+    # the 2D rows alone would not let Stokes answer at this load
+    assert choose_rung(_spec(0.2, 10e3, dim=2), tolerance=0.01, table=table)["rung"] == linear
+    beyond = choose_rung(_spec(0.4, 10e3, dim=3), tolerance=0.01, table=table)  # Re 5.7: no 3D row covers it
+    assert beyond["rung"] == linear and beyond["estimated_error"] == 0.009
+    assert "2D rows, no 3D row covers this load" in beyond["why"]
+
+
 def test_an_asked_for_rung_is_used_and_recorded():
     choice = choose_rung(_spec(0.2, 10e3), requested="stokes/linear/one-way")
     assert choice["rung"] == "stokes/linear/one-way" and "asked for" in choice["why"]
