@@ -89,21 +89,19 @@ def choose_rung(spec: CalibrationSpec, *, tolerance: float = 0.01, requested: st
         return {"rung": rung, "why": f"asked for as fidelity {requested}", "estimated_error": None,
                 "load": load, "table": None}
     rows = table if table is not None else read_error_table()
-    # the scene's own dimension first; loads its rows do not cover are read from the other dimension's rows
-    # (the 2D errors bound the 3D ones wherever both were measured: examples/repro_13_fidelity_3d.py)
-    by_dim = sorted({int(r["dim"]) for r in rows}, key=lambda d: (d != spec.dim, d))
     for rung in RUNG_ORDER[:-1]:
-        bound = None
-        for dim in by_dim:
-            covering = [r for r in rows if r["rung"] == rung and int(r["dim"]) == dim
-                        and r["reynolds_cell"] >= load["reynolds_cell"] * (1 - 1e-9)
-                        and r["strain_estimate"] >= load["strain_estimate"] * (1 - 1e-9)]
-            if covering:  # the least severe measured load that still bounds the scene's
-                bound = min(covering, key=lambda r: (r["reynolds_cell"], r["strain_estimate"]))
-                break
-        if bound is not None and bound["psi_mis_error_max"] <= tolerance:
+        covering = [r for r in rows if r["rung"] == rung
+                    and r["reynolds_cell"] >= load["reynolds_cell"] * (1 - 1e-9)
+                    and r["strain_estimate"] >= load["strain_estimate"] * (1 - 1e-9)]
+        if not covering:
+            continue
+        # the least severe measured load that still bounds the scene's, from the rows of either dimension (the 2D
+        # errors bound the 3D ones wherever both were measured: examples/repro_13_fidelity_3d.py); at one load
+        # the scene's own dimension
+        bound = min(covering, key=lambda r: (r["reynolds_cell"], r["strain_estimate"], int(r["dim"]) != spec.dim))
+        if bound["psi_mis_error_max"] <= tolerance:
             source = f"{int(bound['dim'])}D rows" + ("" if int(bound["dim"]) == spec.dim else
-                                                     f", no {spec.dim}D row covers this load")
+                                                     f", which bound the {spec.dim}D errors")
             return {"rung": rung, "estimated_error": bound["psi_mis_error_max"], "load": load,
                     "table": str(ERROR_TABLE.name),
                     "why": (f"lowest rung within tolerance {tolerance:g}: measured |psi_mis - top| <= "

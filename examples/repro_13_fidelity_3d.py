@@ -6,9 +6,9 @@ aligned 10 µm hemisphere pair at d = 25 µm, α = 0, on the coarse 3D mesh (2 �
 
 * one-way against two-way coupling and linear against Neo-Hookean over E (625-40 000 Pa) at the source's flow,
   0.2 m/s at 10 µm (cell Re 2.87): the two-way and Neo-Hookean one-way points of ``repro_04_young.py``;
-* Stokes against Navier–Stokes over the cell Reynolds number: the linear one-way rung at 0.02, 0.065, 0.2 and
-  0.45 m/s against one Stokes point (Stokes with a linear one-way cell is load-invariant: one solve serves every
-  v and E, and the cache key says so).
+* Stokes against Navier–Stokes over the cell Reynolds number: the linear one-way rung at 0.005, 0.02, 0.065,
+  0.2 and 0.45 m/s against one Stokes point (Stokes with a linear one-way cell is load-invariant: one solve
+  serves every v and E, and the cache key says so).
 
 The same points give the 3D rows of ``cellmap/data/fidelity_errors.csv`` (``--write-table``), from which
 ``--fidelity auto`` chooses for a 3D scene; loads they do not cover fall back on the 2D rows, whose errors
@@ -34,7 +34,7 @@ STEM = "repro_13_fidelity_3d"
 GAP_UM = 5.0  # d = 25 µm for the 10 µm hemisphere
 VELOCITY_M_S = 0.2
 YOUNGS_PA = (625.0, 1250.0, 2500.0, 5000.0, 10000.0, 20000.0, 40000.0)
-REYNOLDS_EXTRA_V = (0.02, 0.065, 0.45)
+REYNOLDS_EXTRA_V = (0.005, 0.02, 0.065, 0.45)
 QUICK_YOUNGS_PA, QUICK_EXTRA_V = (2500.0, 10000.0), (0.065,)
 
 

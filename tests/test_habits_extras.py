@@ -55,7 +55,7 @@ def test_image_commands_run_and_import_nothing_of_the_solver(example):
     (["calibrate", "--dim", "2", "-o", "{tmp}/m.csv"], "cellmap calibrate"),
     (["simulate", "--cells", "0,0"], "cellmap simulate"),
     (["validate", "dfg-2d1"], "cellmap validate"),
-    (["analyze", "{ex}", "--shape", "flat-ellipsoid", "--cache-dir", "{tmp}/cache", "-o", "{tmp}/o"],
+    (["analyze", "{ex}", "--shape", "flat-ellipsoid", "--wall-shear-stress-pa", "60", "--cache-dir", "{tmp}/cache", "-o", "{tmp}/o"],
      "calibrating pair data for this scene"),
 ])
 def test_commands_that_need_the_solver_say_so_in_one_line(example, tmp_path, argv, what):

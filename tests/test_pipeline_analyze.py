@@ -280,13 +280,25 @@ def test_the_effective_stress_follows_the_flow_and_the_measurand(example_image, 
     assert "effective_mises_stress_pa" not in ap.columns
 
 
-def test_a_measurand_no_embedded_map_holds_is_refused_without_the_solver(example_image, tmp_path):
-    out = tmp_path / "o"
+def test_a_measurand_the_scenes_map_lacks_is_read_from_another_shape_only_with_the_mismatch_said(example_image,
+                                                                                                  tmp_path):
+    out = tmp_path / "o"  # the hemisphere map holds no psi_wall_shear_stress; the ellipsoids' maps do
     done = _run(["analyze", str(example_image), "--no-simulate", "--measurand", "psi_wall_shear_stress",
-                 "-o", str(out)])
-    assert done.returncode != 0 and not out.exists()
-    assert "psi_wall_shear_stress" in done.stderr and "--no-simulate" in done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1
+                 "-o", str(out)], check=True)
+    assert "pair data not made for this scene (map" in done.stderr and "vs scene hemisphere" in done.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert "ellipsoid" in run["pair_data"]["mismatch"]["shape"]
+
+
+def test_a_measurand_no_embedded_map_holds_is_refused_without_the_solver(monkeypatch):
+    from cellmap import pipeline
+    from cellmap.pipeline import AnalysisSettings, AnalyzeError, find_pair_data, pair_data_request
+
+    hemisphere_only = [p for p in embedded_maps() if "hemisphere" in p.name]
+    monkeypatch.setattr(pipeline, "embedded_maps", lambda: hemisphere_only)
+    settings = AnalysisSettings(no_simulate=True, measurand="psi_wall_shear_stress")
+    with pytest.raises(AnalyzeError, match="psi_wall_shear_stress to fall back on with no_simulate"):
+        find_pair_data(pair_data_request(settings), settings, say=lambda line: None)
 
 
 def _embedded_family_present() -> bool:

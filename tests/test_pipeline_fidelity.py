@@ -12,7 +12,7 @@ def _spec(v, e, dim=2):
 
 
 def test_the_measured_table_shows_the_physics_of_the_ladder():
-    rows = read_error_table()
+    rows = [r for r in read_error_table() if r["dim"] == 2]
     assert {r["rung"] for r in rows} >= {TOP_RUNG, "stokes/linear/one-way"}
     assert all(r["psi_mis_error_max"] == 0.0 for r in rows if r["rung"] == TOP_RUNG)
     stokes = sorted((r["reynolds_cell"], r["psi_mis_error_max"]) for r in rows
@@ -22,6 +22,23 @@ def test_the_measured_table_shows_the_physics_of_the_ladder():
     ns = {r["young_pa"]: r["psi_mis_error_max"] for r in rows
           if r["rung"] == "navier-stokes/linear/one-way" and r["velocity_at_10um_m_s"] == 0.2}
     assert ns[625.0] > 5 * ns[10e3]  # soft cells at high load need the deformation
+
+
+def test_the_3d_rows_grow_with_softness_and_stay_within_the_2d_rows_at_the_same_load():
+    rows = read_error_table()
+    three = [r for r in rows if r["dim"] == 3]
+    assert {r["rung"] for r in three} == {TOP_RUNG, "stokes/linear/one-way", "navier-stokes/linear/one-way",
+                                          "navier-stokes/neo-hookean/one-way"}
+    for rung in ("navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way"):
+        by_e = sorted((r["young_pa"], r["psi_mis_error_max"]) for r in three if r["rung"] == rung)
+        errors = [e for _, e in by_e]
+        assert errors == sorted(errors, reverse=True) and errors[0] > 10 * errors[-1]  # softer: further off
+    two = {(r["rung"], r["velocity_at_10um_m_s"], r["young_pa"]): r["psi_mis_error_max"] for r in rows
+           if r["dim"] == 2}
+    shared = [(r, two[(r["rung"], r["velocity_at_10um_m_s"], r["young_pa"])]) for r in three
+              if (r["rung"], r["velocity_at_10um_m_s"], r["young_pa"]) in two]
+    assert len(shared) >= 8  # the loads both dimensions measured: the 2D error bounds the 3D one
+    assert all(r["psi_mis_error_max"] <= bound for r, bound in shared)
 
 
 def test_the_lowest_rung_within_the_tolerance_answers():
@@ -38,7 +55,7 @@ def test_the_lowest_rung_within_the_tolerance_answers():
     assert beyond["rung"] == TOP_RUNG and "no lower rung" in beyond["why"]
 
 
-def test_a_3d_scene_reads_the_3d_rows_where_they_cover_it_and_the_2d_rows_beyond():
+def test_a_3d_scene_reads_the_least_severe_covering_row_its_own_dimension_first_at_one_load():
     def row(dim, rung, re, strain, error):
         return {"rung": rung, "dim": dim, "shape": "hemisphere", "mesh": "coarse", "velocity_at_10um_m_s": 0.0,
                 "young_pa": 0.0, "reynolds_cell": re, "strain_estimate": strain, "psi_mis_error_max": error,
@@ -54,7 +71,11 @@ def test_a_3d_scene_reads_the_3d_rows_where_they_cover_it_and_the_2d_rows_beyond
     assert choose_rung(_spec(0.2, 10e3, dim=2), tolerance=0.01, table=table)["rung"] == linear
     beyond = choose_rung(_spec(0.4, 10e3, dim=3), tolerance=0.01, table=table)  # Re 5.7: no 3D row covers it
     assert beyond["rung"] == linear and beyond["estimated_error"] == 0.009
-    assert "2D rows, no 3D row covers this load" in beyond["why"]
+    assert "2D rows, which bound the 3D errors" in beyond["why"]
+    # a 2D row at a less severe load than every 3D row bounds a gentle 3D scene more tightly
+    gentle = [*table, row(2, stokes, 0.5, 0.001, 0.002)]
+    low = choose_rung(_spec(0.02, 10e3, dim=3), tolerance=0.01, table=gentle)  # Re 0.29
+    assert low["rung"] == stokes and low["estimated_error"] == 0.002 and "2D rows" in low["why"]
 
 
 def test_an_asked_for_rung_is_used_and_recorded():
