@@ -308,12 +308,14 @@ def _embedded_family_present() -> bool:
 
 
 @pytest.mark.skipif(not _embedded_family_present(), reason="no embedded pair-map family in this checkout")
-def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds_number(example_image, tmp_path):
+@pytest.mark.parametrize("shape", ["hemisphere", "high-ellipsoid"])
+def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds_number(example_image, tmp_path,
+                                                                                      shape):
     """At 1 Pa no embedded map was made for the flow, yet the family answers every cell at its own Re (no
     calibration, no warning about Re), and the isolated stress is the family's σ/τ at that Re times 1 Pa."""
     out = tmp_path / "o"
-    done = _run(["analyze", str(example_image), "--no-simulate", "--wall-shear-stress-pa", "1", "-o", str(out)],
-                check=True)
+    done = _run(["analyze", str(example_image), "--no-simulate", "--wall-shear-stress-pa", "1", "--shape", shape,
+                 "-o", str(out)], check=True)
     cells = pd.read_csv(out / "cells.csv")
     run = json.loads((out / "run.json").read_text())
     family = run["pair_data"]["family"]
@@ -322,11 +324,13 @@ def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds
     ok = cells["psi"].notna()
     assert ok.all()
     np.testing.assert_allclose(cells.loc[ok, "reynolds_pair_data"], cells.loc[ok, "reynolds_cell"], rtol=1e-6)
-    assert cells["reynolds_cell"].max() < 0.25  # 1 Pa on 10 µm cells: Re ≈ 0.2
     # the isolated cell's σ/τ, linear in Re between the members' records, times the scene's 1 Pa
     from cellmap.pipeline import FAMILY_DIR
 
     index = json.loads((FAMILY_DIR / family["index"]).read_text())
+    assert index["shape"] == shape.replace("-", " ")
+    # 1 Pa: Re ≈ 0.21 on 10 µm footprints, ∝ r² (the high ellipsoid's 14.1 µm: 0.42)
+    assert cells["reynolds_cell"].max() < 0.25 * (index["footprint_radius_um"] / 10.0) ** 2
     per_tau = []
     for m in sorted(index["members"], key=lambda m: m["reynolds"]):
         record = load_calibrated_map(FAMILY_DIR / m["map"])[1]

@@ -1,5 +1,8 @@
 """Make the embedded 3D pair-map family of a shape: the default-mesh map at its Re plus corrected members.
 
+A shape without a default-mesh map passes its coarse map as both ``--fine`` and ``--coarse-anchor``: the members are
+then the coarse maps as they are (no correction).
+
 A member at another Re is the coarse-mesh map there, corrected by the default-mesh map at the anchor's Re
 (:func:`cellmap.models.family.corrected_member`: ψ_fine(Re) ≈ ψ_fine(Re₀) + ψ_coarse(Re) − ψ_coarse(Re₀)). Its
 isolated cell's stresses are corrected alike, as ratios:
@@ -68,8 +71,12 @@ def main(argv=None) -> None:
         raise SystemExit("the coarse anchor must be at the fine map's Re")
     tau0, tau0_c = fine_rec["flow"]["wall_shear_stress_pa"], anchor_rec["flow"]["wall_shear_stress_pa"]
     args.out_dir.mkdir(parents=True, exist_ok=True)
+    # a shape with no default-mesh map: its coarse map is the anchor itself, and the members go uncorrected
+    uncorrected = args.fine.resolve() == args.coarse_anchor.resolve()
     members = [{"map": str(Path("..") / args.fine.name) if args.fine.parent.resolve() == args.out_dir.parent.resolve()
-                else str(args.fine), "reynolds": re0, "made": "calibrated on the default mesh (the anchor)"}]
+                else str(args.fine), "reynolds": re0,
+                "made": f"calibrated on the {fine_rec['spec']['mesh']} mesh (the anchor)"}]
+    stem = fine.shape.replace(" ", "-")
     inputs = {str(p): _sha256(p) for p in (args.fine, args.coarse_anchor, *args.coarse)}
     for coarse_path in args.coarse:
         coarse, coarse_rec = PairMap.load(coarse_path), _record(coarse_path)
@@ -77,15 +84,18 @@ def main(argv=None) -> None:
         how = (f"multi-fidelity: the {coarse_rec['spec']['mesh']}-mesh map at Re {re:.4g} "
                f"({coarse_rec['spec']['fidelity']}) + the {fine_rec['spec']['mesh']}-mesh map at Re {re0:.4g} - the "
                f"{anchor_rec['spec']['mesh']}-mesh map at Re {re0:.4g} (docs/benchmarks/family.md)")
-        member = corrected_member(coarse, anchor, fine, produced_by=how)
+        if uncorrected:
+            how = (f"the {coarse_rec['spec']['mesh']}-mesh map at Re {re:.4g} ({coarse_rec['spec']['fidelity']}), "
+                   "uncorrected (no finer map of this shape)")
+        member = coarse if uncorrected else corrected_member(coarse, anchor, fine, produced_by=how)
         tau = coarse_rec["flow"]["wall_shear_stress_pa"]
         isolated = {k: fine_rec["isolated"][k] / tau0 * (coarse_rec["isolated"][k] / tau)
                     / (anchor_rec["isolated"][k] / tau0_c) * tau for k in STRESS_KEYS}
         isolated["wetted_measure_um2"] = fine_rec["isolated"]["wetted_measure_um2"]
-        name = f"pair_map_3d_{fine.shape}_re{re:.4g}.csv"
+        name = f"pair_map_3d_{stem}_re{re:.4g}.csv"
         csv_text, json_text = member.file_texts()
         record = {"command": "docs/benchmarks/family_embed.py " + " ".join(argv or sys.argv[1:]),
-                  "spec": coarse_rec["spec"] | {"mesh": f"{fine_rec['spec']['mesh']} (corrected)"},
+                  "spec": coarse_rec["spec"] | ({} if uncorrected else {"mesh": f"{fine_rec['spec']['mesh']} (corrected)"}),
                   "flow": coarse_rec["flow"], "isolated": isolated, "load_invariance": coarse_rec.get("load_invariance"),
                   "physics_schema_version": coarse_rec.get("physics_schema_version"), "made": how,
                   "inputs_sha256": inputs, "point_keys": {"coarse": coarse_rec.get("point_keys"),
@@ -101,7 +111,7 @@ def main(argv=None) -> None:
                                                      for m in members))),
              "interpolation": "log1p_re",  # ψ linear in ln(1 + Re) between members: docs/benchmarks/family.md
              "command": "docs/benchmarks/family_embed.py " + " ".join(argv or sys.argv[1:]), "inputs_sha256": inputs}
-    out = args.out_dir / f"family_3d_{fine.shape}.json"
+    out = args.out_dir / f"family_3d_{stem}.json"
     write_text_atomic(out, json.dumps(index, indent=1) + "\n")
     print(f"wrote {out}")
 
