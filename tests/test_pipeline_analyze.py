@@ -280,13 +280,25 @@ def test_the_effective_stress_follows_the_flow_and_the_measurand(example_image, 
     assert "effective_mises_stress_pa" not in ap.columns
 
 
-def test_a_measurand_no_embedded_map_holds_is_refused_without_the_solver(example_image, tmp_path):
-    out = tmp_path / "o"
+def test_a_measurand_the_scenes_map_lacks_is_read_from_another_shape_only_with_the_mismatch_said(example_image,
+                                                                                                  tmp_path):
+    out = tmp_path / "o"  # the hemisphere map holds no psi_wall_shear_stress; the ellipsoids' maps do
     done = _run(["analyze", str(example_image), "--no-simulate", "--measurand", "psi_wall_shear_stress",
-                 "-o", str(out)])
-    assert done.returncode != 0 and not out.exists()
-    assert "psi_wall_shear_stress" in done.stderr and "--no-simulate" in done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1
+                 "-o", str(out)], check=True)
+    assert "pair data not made for this scene (map" in done.stderr and "vs scene hemisphere" in done.stderr
+    run = json.loads((out / "run.json").read_text())
+    assert "ellipsoid" in run["pair_data"]["mismatch"]["shape"]
+
+
+def test_a_measurand_no_embedded_map_holds_is_refused_without_the_solver(monkeypatch):
+    from cellmap import pipeline
+    from cellmap.pipeline import AnalysisSettings, AnalyzeError, find_pair_data, pair_data_request
+
+    hemisphere_only = [p for p in embedded_maps() if "hemisphere" in p.name]
+    monkeypatch.setattr(pipeline, "embedded_maps", lambda: hemisphere_only)
+    settings = AnalysisSettings(no_simulate=True, measurand="psi_wall_shear_stress")
+    with pytest.raises(AnalyzeError, match="psi_wall_shear_stress to fall back on with no_simulate"):
+        find_pair_data(pair_data_request(settings), settings, say=lambda line: None)
 
 
 def _embedded_family_present() -> bool:
@@ -296,12 +308,14 @@ def _embedded_family_present() -> bool:
 
 
 @pytest.mark.skipif(not _embedded_family_present(), reason="no embedded pair-map family in this checkout")
-def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds_number(example_image, tmp_path):
+@pytest.mark.parametrize("shape", ["hemisphere", "high-ellipsoid"])
+def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds_number(example_image, tmp_path,
+                                                                                      shape):
     """At 1 Pa no embedded map was made for the flow, yet the family answers every cell at its own Re (no
     calibration, no warning about Re), and the isolated stress is the family's σ/τ at that Re times 1 Pa."""
     out = tmp_path / "o"
-    done = _run(["analyze", str(example_image), "--no-simulate", "--wall-shear-stress-pa", "1", "-o", str(out)],
-                check=True)
+    done = _run(["analyze", str(example_image), "--no-simulate", "--wall-shear-stress-pa", "1", "--shape", shape,
+                 "-o", str(out)], check=True)
     cells = pd.read_csv(out / "cells.csv")
     run = json.loads((out / "run.json").read_text())
     family = run["pair_data"]["family"]
@@ -310,11 +324,13 @@ def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds
     ok = cells["psi"].notna()
     assert ok.all()
     np.testing.assert_allclose(cells.loc[ok, "reynolds_pair_data"], cells.loc[ok, "reynolds_cell"], rtol=1e-6)
-    assert cells["reynolds_cell"].max() < 0.25  # 1 Pa on 10 µm cells: Re ≈ 0.2
     # the isolated cell's σ/τ, linear in Re between the members' records, times the scene's 1 Pa
     from cellmap.pipeline import FAMILY_DIR
 
     index = json.loads((FAMILY_DIR / family["index"]).read_text())
+    assert index["shape"] == shape.replace("-", " ")
+    # 1 Pa: Re ≈ 0.21 on 10 µm footprints, ∝ r² (the high ellipsoid's 14.1 µm: 0.42)
+    assert cells["reynolds_cell"].max() < 0.25 * (index["footprint_radius_um"] / 10.0) ** 2
     per_tau = []
     for m in sorted(index["members"], key=lambda m: m["reynolds"]):
         record = load_calibrated_map(FAMILY_DIR / m["map"])[1]
