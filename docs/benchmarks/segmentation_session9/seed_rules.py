@@ -25,7 +25,7 @@ spread = [images[k] for k in np.unique(np.linspace(0, len(images) - 1, min(16, l
 def best(rows: pd.DataFrame, weight=None) -> tuple:
     rows = rows.assign(w=1.0 if weight is None else rows[weight])
     mean = rows.groupby(keys).apply(lambda g: np.average(g.score, weights=g.w), include_groups=False)
-    return mean.idxmax()
+    return tuple(float(v) for v in mean.idxmax())
 
 
 def scored(choice_of_kind) -> dict:
