@@ -190,11 +190,12 @@ def test_same_seed_gives_the_same_network(torch, scenes):
     assert first.metadata["onnx_max_abs_difference"] < 1e-4
 
 
-def test_touching_weight_and_gap_change_the_training_and_are_recorded(torch, scenes):
+def test_touching_weight_and_gap_change_the_training_and_are_recorded(torch):
     from cellmap.training_cnn import resolve_train_settings, touching_outline, touching_weight, train_network
 
-    images, labels = [s.image for s in scenes[:2]], [s.labels for s in scenes[:2]]
-    # the scenes do hold touching cells, so the weight and the gap have something to act on
+    crowded = [phase_scene(shape=(200, 200), pixel_size_um=PX, n_cells=20, seed=k) for k in (1, 2)]
+    images, labels = [s.image for s in crowded], [s.labels for s in crowded]
+    # crowded scenes hold touching cells, so the weight and the gap have something to act on
     assert all(touching_outline(lab).any() and touching_weight(lab, sigma_px=2.0).any() for lab in labels)
     plain = train_network(images, labels, pixel_size_um=PX, seed=0, train_settings=TINY, threads=1)
     weighted = train_network(images, labels, pixel_size_um=PX, seed=0, threads=1,
