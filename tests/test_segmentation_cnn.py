@@ -49,6 +49,41 @@ def test_instances_from_perfect_maps_recover_thin_touching_cells():
     assert score["centroid_f1"] == 1.0 and score["ap50"] == 1.0
 
 
+def test_touching_weight_is_nonzero_exactly_between_touching_cells():
+    from cellmap.training_cnn import touching_weight
+
+    labels = _thin_touching_cells()
+    labels[60:70, 100:110] = 5        # a square far from every other cell
+    weight = touching_weight(labels, sigma_px=1.0)
+    assert weight.min() == 0 and weight.max() <= 1
+    # the shared outlines of the three touching thin cells (rows 13/14 and 17/18) carry the weight ...
+    for row in (13, 14, 17, 18):
+        assert (weight[row, 12:98] > 0.5).all()
+    # ... and nothing else does: the isolated round cell and square, their background, the outer edges of
+    # the thin stack and the background far from two cells are all 0
+    assert (weight[labels == 4] == 0).all() and (weight[labels == 5] == 0).all()
+    assert (weight[:8] == 0).all() and (weight[25:] == 0).all()
+    assert (weight[10, 12:98] == 0).all() and (weight[21, 12:98] == 0).all()
+    # a narrow gap between two cells is weighted too (the network must learn it as background)
+    gap = np.zeros((20, 30), np.int32)
+    gap[5:15, 2:13], gap[5:15, 14:28] = 1, 2
+    w = touching_weight(gap, sigma_px=1.0)
+    assert w[10, 13] > 0.1 and (w[10, 3:10] == 0).all() and (w[10, 17:26] == 0).all()
+    # a wider band reaches farther into each cell
+    assert (touching_weight(labels, sigma_px=3.0) > 0).sum() > (weight > 0).sum()
+
+
+def test_touching_outline_is_the_shared_outline_only():
+    from cellmap.training_cnn import touching_outline
+
+    labels = _thin_touching_cells()
+    line = touching_outline(labels)
+    # rows 13/14 (cells 1/2) and 17/18 (cells 2/3) along the whole length, both sides of each meeting line
+    expected = np.zeros_like(line)
+    expected[[13, 14, 17, 18], 10:100] = True
+    np.testing.assert_array_equal(line, expected)   # not the outer edges, not the isolated round cell
+
+
 def test_shipped_model_is_a_small_versioned_onnx_network_with_a_sidecar():
     meta = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
     assert DEFAULT_MODEL_PATH.suffix == ".onnx" and DEFAULT_MODEL_PATH.stat().st_size <= 20e6
@@ -153,6 +188,24 @@ def test_same_seed_gives_the_same_network(torch, scenes):
     assert not np.allclose(run_network(first, x), run_network(other, x))
     # export_onnx checked that OpenCV computes what torch computes; the record says by how much
     assert first.metadata["onnx_max_abs_difference"] < 1e-4
+
+
+def test_touching_weight_and_gap_change_the_training_and_are_recorded(torch):
+    from cellmap.training_cnn import resolve_train_settings, touching_outline, touching_weight, train_network
+
+    crowded = [phase_scene(shape=(200, 200), pixel_size_um=PX, n_cells=20, seed=k) for k in (1, 2)]
+    images, labels = [s.image for s in crowded], [s.labels for s in crowded]
+    # crowded scenes hold touching cells, so the weight and the gap have something to act on
+    assert all(touching_outline(lab).any() and touching_weight(lab, sigma_px=2.0).any() for lab in labels)
+    plain = train_network(images, labels, pixel_size_um=PX, seed=0, train_settings=TINY, threads=1)
+    weighted = train_network(images, labels, pixel_size_um=PX, seed=0, threads=1,
+                             train_settings={**TINY, "boundary_weight": 10, "touching_gap": 1})
+    x = np.random.default_rng(1).normal(size=(64, 72)).astype(np.float32)
+    assert not np.allclose(run_network(plain, x), run_network(weighted, x))
+    assert weighted.metadata["train_settings"]["boundary_weight"] == 10
+    assert weighted.metadata["train_settings"]["touching_gap"] == 1
+    with pytest.raises(ModelError, match="boundary_weight must be > 0"):
+        resolve_train_settings({"boundary_weight": -1})
 
 
 def test_train_command_makes_a_network_that_segment_uses(torch, tmp_path, scenes, capsys):
