@@ -81,12 +81,12 @@ def main(argv=None) -> None:
     for coarse_path in args.coarse:
         coarse, coarse_rec = PairMap.load(coarse_path), _record(coarse_path)
         re = member_reynolds(coarse_rec, r_um)
-        how = (f"multi-fidelity: the {coarse_rec['spec']['mesh']}-mesh map at Re {re:.4g} "
-               f"({coarse_rec['spec']['fidelity']}) + the {fine_rec['spec']['mesh']}-mesh map at Re {re0:.4g} - the "
-               f"{anchor_rec['spec']['mesh']}-mesh map at Re {re0:.4g} (docs/benchmarks/family.md)")
+        this = f"the {coarse_rec['spec']['mesh']}-mesh map at Re {re:.4g} ({coarse_rec['spec']['fidelity']})"
         if uncorrected:
-            how = (f"the {coarse_rec['spec']['mesh']}-mesh map at Re {re:.4g} ({coarse_rec['spec']['fidelity']}), "
-                   "uncorrected (no finer map of this shape)")
+            how = f"{this}, uncorrected (no finer map of this shape)"
+        else:
+            how = (f"multi-fidelity: {this} + the {fine_rec['spec']['mesh']}-mesh map at Re {re0:.4g} - the "
+                   f"{anchor_rec['spec']['mesh']}-mesh map at Re {re0:.4g} (docs/benchmarks/family.md)")
         member = coarse if uncorrected else corrected_member(coarse, anchor, fine, produced_by=how)
         tau = coarse_rec["flow"]["wall_shear_stress_pa"]
         isolated = {k: fine_rec["isolated"][k] / tau0 * (coarse_rec["isolated"][k] / tau)
@@ -95,7 +95,8 @@ def main(argv=None) -> None:
         name = f"pair_map_3d_{stem}_re{re:.4g}.csv"
         csv_text, json_text = member.file_texts()
         record = {"command": "docs/benchmarks/family_embed.py " + " ".join(argv or sys.argv[1:]),
-                  "spec": coarse_rec["spec"] | ({} if uncorrected else {"mesh": f"{fine_rec['spec']['mesh']} (corrected)"}),
+                  "spec": coarse_rec["spec"] | ({} if uncorrected else
+                                               {"mesh": f"{fine_rec['spec']['mesh']} (corrected)"}),
                   "flow": coarse_rec["flow"], "isolated": isolated, "load_invariance": coarse_rec.get("load_invariance"),
                   "physics_schema_version": coarse_rec.get("physics_schema_version"), "made": how,
                   "inputs_sha256": inputs, "point_keys": {"coarse": coarse_rec.get("point_keys"),
