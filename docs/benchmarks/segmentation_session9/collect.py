@@ -9,6 +9,7 @@ import pandas as pd
 
 HERE = Path(__file__).resolve().parent
 FITS = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE / "fits"   # kept copies of /tmp/seg9/fits
+OUT = Path(sys.argv[2]) if len(sys.argv) > 2 else HERE.parent / "segmentation_session9.csv"   # session 10: its own
 SMALL_CELL_FIELDS = {13, 14, 15, 16, 19, 30, 31, 32, 34, 35, 36, 37, 38, 39, 40, 41, 42, 43, 44, 45, 46, 48, 49, 20, 50}
 
 
@@ -37,5 +38,5 @@ for meta_path in sorted(FITS.glob("*.json")):
                      load_median=round(meta["load_median"], 1), seed_threshold=s["seed_threshold"],
                      min_seed_area_um2=s["min_seed_area_um2"], seed_prominence=s["seed_prominence"]))
 table = pd.DataFrame(rows)
-table.to_csv(HERE.parent / "segmentation_session9.csv", index=False)
+table.to_csv(OUT, index=False)
 print(table.to_string(index=False))
