@@ -14,6 +14,7 @@ import pandas as pd
 
 HERE = Path(__file__).resolve().parent
 table = pd.read_csv(sys.argv[1])
+OUT = Path(sys.argv[2]) if len(sys.argv) > 2 else HERE.parent / "segmentation_session9_seeds.csv"   # session 10: its own
 keys = ["seed_threshold", "min_seed_area_um2", "seed_prominence"]
 table["small"] = table.median_area_um2 < 1600
 table["score"] = table.centroid_f1 + table.ap50
@@ -47,5 +48,5 @@ per_kind = {False: best(train[~train.small]), True: best(train[train.small])}
 rows.append(dict(rule="per kind of field (kind known)", setting=f"large {per_kind[False]}, small {per_kind[True]}",
                  **scored(lambda small: per_kind[small])))
 out = pd.DataFrame(rows)
-out.to_csv(HERE.parent / "segmentation_session9_seeds.csv", index=False)
+out.to_csv(OUT, index=False)
 print(out.to_string(index=False))
