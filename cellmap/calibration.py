@@ -1055,7 +1055,9 @@ def calibrate(spec: CalibrationSpec, *, distances_um: Sequence[float] | None = N
         alpha_coverage="nodes" if spec.dim == 2 else "interval",
         produced_by=f"cellmap calibrate ({spec.dim}D, {spec.fidelity}, mesh {spec.mesh}, physics {schema})",
         shape=spec.shape, flow={k: v for k, v in flow.items() if v is not None}, stiffness_pa=spec.young_pa,
-        footprint_radius_um=shape.footprint_radius_um,
+        # the size the image sees (the outline), the one cells are sized by: for the sphere its radius, not its
+        # bonded contact disc
+        footprint_radius_um=shape.max_radius_um,
         notes=_map_notes(spec, grids, num_distances=len(used), loo=loo, alpha_err=alpha_err, tolerance=tolerance,
                          failed=stats["failed_points"]))
     record = {

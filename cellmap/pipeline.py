@@ -332,6 +332,14 @@ def mismatch(record: Mapping[str, Any], wanted) -> dict[str, str]:
     return out
 
 
+def _mesh_size_um(record: Mapping[str, Any]) -> float:
+    """The element size at the cells of the mesh a calibration record's map was made on (µm)."""
+    from cellmap.core.scene import MESH_LEVELS
+
+    spec = record["spec"]
+    return MESH_LEVELS.get(spec.get("dim"), {}).get(spec.get("mesh"), (math.inf,))[0]
+
+
 def _distance(record, wanted) -> float:
     """Order maps by closeness to the scene: shape first, then log load and log stiffness."""
     spec, flow = record["spec"], record["flow"]
@@ -354,6 +362,7 @@ def find_pair_data(wanted, settings: AnalysisSettings, *, say: Callable[[str], N
         pmap, record = load_calibrated_map(path)
         if pmap.covers_full_circle and measurand in pmap.psi:  # an image layout has pairs at every angle
             candidates.append((path, pmap, record))
+    candidates.sort(key=lambda c: _mesh_size_um(c[2]))  # of two maps of one scene, the finer mesh answers
     scene_tau = wanted.flow_record()["wall_shear_stress_pa"]
     for path, pmap, record in candidates:  # a family of the map that covers the scene's Re answers its flow
         family = embedded_family(path, measurand)

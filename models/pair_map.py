@@ -113,8 +113,10 @@ class PairMap:
         ``"interval"``: every angle whose folded value lies within [alpha_deg[0], alpha_deg[-1]] (the full
         circle when the nodes include 0 and 180). ``"nodes"``: the angle nodes only (2D simulations).
     shape, flow, stiffness_pa, footprint_radius_um, notes
-        Descriptive metadata stored in the JSON sidecar (``flow`` is a mapping such as
-        ``{"velocity_mean_m_s": 0.2}``).
+        Metadata stored in the JSON sidecar (``flow`` is a mapping such as ``{"velocity_mean_m_s": 0.2}``).
+        ``footprint_radius_um`` is the cell's radius as an image outlines it, its largest horizontal radius
+        (for a cap the bonded footprint, for the truncated sphere the sphere's radius, not its contact disc):
+        the length the map's distances are read in units of, and the one layers size their cells by.
 
     Examples
     --------

@@ -286,3 +286,15 @@ def test_a_solver_failure_under_mpiexec_is_a_failed_point_not_a_crash(tmp_path):
     assert set(answer) == {"failed"} and "mpiexec -n 2" in answer["failed"]
     assert "SolverDivergedError" in answer["failed"] or "InvertedElementError" in answer["failed"]
     assert not list(ResultCache(tmp_path).entries())  # nothing cached: a later run tries it again
+
+
+def test_a_map_records_the_radius_the_image_sees_the_sphere_its_own_not_its_contact_disc(tmp_path):
+    from cellmap.core.scene import shape_preset
+
+    sphere = shape_preset("sphere")
+    result = calibrate(_spec(shape="sphere"), distances_um=[17.0, 30.0], workers=1, cache=ResultCache(tmp_path),
+                       progress=False)
+    # layers size their cells by the outline (7.95 µm); the bonded disc (3 µm) would read every pair 2.6x too far
+    assert result.pair_map.footprint_radius_um == pytest.approx(sphere.max_radius_um) != sphere.footprint_radius_um
+    hemisphere = calibrate(_spec(), distances_um=[21.0, 30.0], workers=1, cache=ResultCache(tmp_path), progress=False)
+    assert hemisphere.pair_map.footprint_radius_um == shape_preset("hemisphere").footprint_radius_um == 10.0
