@@ -46,6 +46,9 @@ class Layout:
     spacing_um: float
     centres_um: tuple[tuple[float, float], ...]
     description: str
+    #: the single-cell references' mesh: the scene's (its scatter cancels in ψ) or, where nine more solves of
+    #: the whole scene do not fit the session, each lone cell's own (±0.2-0.4 % scatter, docs/benchmarks/fsi.md)
+    reference_mesh: str = "shared"
 
     def footprints_um(self) -> np.ndarray:
         """The crowded model's footprint radius of each cell (µm), as ``analyze`` gives them."""
@@ -63,7 +66,7 @@ def _row(spacing_um: float) -> Layout:
 def _grid(spacing_um: float) -> Layout:
     return Layout(f"grid3_s{spacing_um:g}", "grid", spacing_um,
                   tuple((i * spacing_um, j * spacing_um) for j in range(3) for i in range(3)),
-                  f"3 x 3 square patch, {spacing_um:g} µm apart, flow along a side")
+                  f"3 x 3 square patch, {spacing_um:g} µm apart, flow along a side", reference_mesh="own")
 
 
 def _cluster() -> Layout:
@@ -107,7 +110,8 @@ def simulate_layouts(folder: Path, names: Sequence[str] | None = None, *, mesh: 
                       for (x, y), r in zip(layout.centres_um, radii))
         say(f"simulating {name}: {layout.description}, footprints {radii.min():.2f}-{radii.max():.2f} µm")
         with (progress_bar(name) if progress_bar else contextlib.nullcontext()) as progress:
-            result = simulate(Scene(cells=cells, dim=3, mesh=MeshLevel.named(mesh, 3)), progress=progress)
+            result = simulate(Scene(cells=cells, dim=3, mesh=MeshLevel.named(mesh, 3),
+                                    reference_mesh=layout.reference_mesh), progress=progress)
         result.pop("_solution", None)
         write_text_atomic(path, json.dumps(result, indent=2) + "\n")
         written.append(path)
