@@ -308,7 +308,7 @@ def _embedded_family_present() -> bool:
 
 
 @pytest.mark.skipif(not _embedded_family_present(), reason="no embedded pair-map family in this checkout")
-@pytest.mark.parametrize("shape", ["hemisphere", "high-ellipsoid", "flat-ellipsoid"])
+@pytest.mark.parametrize("shape", ["hemisphere", "sphere", "high-ellipsoid", "flat-ellipsoid"])
 def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds_number(example_image, tmp_path,
                                                                                       shape):
     """At 1 Pa no embedded map was made for the flow, yet the family answers every cell at its own Re (no
@@ -329,7 +329,8 @@ def test_a_physiological_flow_is_read_from_the_family_at_each_cells_own_reynolds
 
     index = json.loads((FAMILY_DIR / family["index"]).read_text())
     assert index["shape"] == shape.replace("-", " ")
-    # 1 Pa: Re ≈ 0.21 on 10 µm footprints, ∝ r² (the high ellipsoid's 14.1 µm: 0.42; the flat one's 20 µm: 0.83)
+    # 1 Pa: Re ≈ 0.21 on 10 µm footprints, ∝ r² (the sphere's 7.95 µm: 0.13; the high ellipsoid's 14.1 µm: 0.42;
+    # the flat one's 20 µm: 0.83)
     assert cells["reynolds_cell"].max() < 0.25 * (index["footprint_radius_um"] / 10.0) ** 2
     per_tau = []
     for m in sorted(index["members"], key=lambda m: m["reynolds"]):
