@@ -40,6 +40,11 @@ def test_compare_with_the_committed_simulations(tmp_path):
     assert max(abs(r["error_critical"]) for r in s15) < 0.05
     # a row of four in an empty field has a sparse layer's density: the density model answers 1, and is wrong
     assert all(r["psi_density"] == pytest.approx(1.0) for r in s15)
+    patch = [r for r in rows if r["layout"] == "grid3_s15"]
+    if patch:  # the 3 x 3 patch, flow along +x: mirror-symmetric about its middle row, its centre the most shielded
+        psi = np.array([r["psi_direct"] for r in patch]).reshape(3, 3)  # [row y][column x]
+        assert np.allclose(psi[0], psi[2], atol=0.005)
+        assert psi[1, 1] == psi.min() and (psi[:, 1] < psi[:, 0]).all() and (psi[:, 1] < psi[:, 2]).all()
     assert cli.main(["bench", "dense", "--results", str(RESULTS), "--out-dir", str(tmp_path)]) == 0
     assert {p.name for p in tmp_path.iterdir()} == {"dense_bench.csv", "dense_bench.json", "dense_bench.png"}
 

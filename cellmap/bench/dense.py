@@ -79,7 +79,8 @@ def _cluster() -> Layout:
 
 #: Every layout of the benchmark, by name.
 LAYOUTS: dict[str, Layout] = {layout.name: layout for layout in
-                              (*(_row(s) for s in (15.0, 21.0, 30.0, 60.0)), _grid(15.0), _cluster())}
+                              (*(_row(s) for s in (15.0, 21.0, 30.0, 45.0, 60.0)),
+                               *(_grid(s) for s in (15.0, 21.0, 30.0, 45.0)), _cluster())}
 
 
 def simulate_layouts(folder: Path, names: Sequence[str] | None = None, *, mesh: str = "coarse",
@@ -178,13 +179,14 @@ def boundaries(rows: Sequence[dict]) -> list[dict]:
 
 
 def plot_errors(rows: Sequence[dict]):
-    """The largest relative error of each rule against spacing (rows as lines, the patch and cluster as points)."""
+    """The largest relative error of each rule against spacing (rows as solid lines, the patches as dashed ones,
+    the cluster as points)."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(7.0, 4.4), layout="constrained")
     ax = fig.subplots()
     for k, rule in enumerate(COMPARED_RULES):
-        for kind, style in (("row", dict(marker="o", ls="-")), ("grid", dict(marker="s", ls="none", ms=8)),
+        for kind, style in (("row", dict(marker="o", ls="-")), ("grid", dict(marker="s", ls="--", ms=6)),
                             ("cluster", dict(marker="*", ls="none", ms=12))):
             picked = [r for r in rows if r["kind"] == kind]
             spacings = sorted({r["spacing_um"] for r in picked})

@@ -61,6 +61,8 @@ def main(argv=None) -> None:
     parser.add_argument("--coarse-anchor", type=Path, required=True, help="the coarse map at the fine map's Re")
     parser.add_argument("--coarse", type=Path, nargs="+", required=True, help="coarse maps at other Re")
     parser.add_argument("--out-dir", type=Path, required=True)
+    parser.add_argument("--stem", help="name of the family and its members (default: the shape's name); a second "
+                        "family of one shape needs its own, e.g. hemisphere-coarse")
     args = parser.parse_args(argv)
 
     fine, fine_rec = PairMap.load(args.fine), _record(args.fine)
@@ -76,7 +78,7 @@ def main(argv=None) -> None:
     members = [{"map": str(Path("..") / args.fine.name) if args.fine.parent.resolve() == args.out_dir.parent.resolve()
                 else str(args.fine), "reynolds": re0,
                 "made": f"calibrated on the {fine_rec['spec']['mesh']} mesh (the anchor)"}]
-    stem = fine.shape.replace(" ", "-")
+    stem = args.stem or fine.shape.replace(" ", "-")
     inputs = {str(p): _sha256(p) for p in (args.fine, args.coarse_anchor, *args.coarse)}
     for coarse_path in args.coarse:
         coarse, coarse_rec = PairMap.load(coarse_path), _record(coarse_path)
