@@ -280,22 +280,46 @@ def test_the_effective_stress_follows_the_flow_and_the_measurand(example_image, 
     assert "effective_mises_stress_pa" not in ap.columns
 
 
-def test_a_measurand_the_scenes_map_lacks_is_read_from_another_shape_only_with_the_mismatch_said(example_image,
-                                                                                                  tmp_path):
-    out = tmp_path / "o"  # the hemisphere map holds no psi_wall_shear_stress; the ellipsoids' maps do
+def test_the_wall_shear_stress_of_a_hemisphere_is_read_from_the_hemispheres_own_coarse_family(example_image,
+                                                                                               tmp_path):
+    out = tmp_path / "o"  # the default-mesh map holds no psi_wall_shear_stress; the coarse hemisphere family does
     done = _run(["analyze", str(example_image), "--no-simulate", "--measurand", "psi_wall_shear_stress",
                  "-o", str(out)], check=True)
-    assert "pair data not made for this scene (map" in done.stderr and "vs scene hemisphere" in done.stderr
+    assert "not made for this scene" not in done.stderr
     run = json.loads((out / "run.json").read_text())
-    assert "ellipsoid" in run["pair_data"]["mismatch"]["shape"]
+    assert not run["pair_data"]["mismatch"]
+    assert run["pair_data"]["family"]["index"] == "family_3d_hemisphere-coarse.json"
+    assert run["pair_data"]["source"] == "embedded: pair_map_3d_hemisphere_coarse.csv"
+    assert run["summary"]["stress"]["kind"] == "wall_shear_stress"
+    cells = pd.read_csv(out / "cells.csv")
+    assert cells["psi"].notna().all()
+
+
+def test_of_two_embedded_maps_of_one_scene_the_finer_mesh_answers():
+    from cellmap.pipeline import AnalysisSettings, find_pair_data, pair_data_request
+
+    settings = AnalysisSettings(no_simulate=True)  # hemisphere at the source's flow: a default and a coarse family
+    found = find_pair_data(pair_data_request(settings), settings, say=lambda line: None)
+    assert Path(found.source.path).name == "pair_map_3d_hemisphere_default.csv" and not found.mismatch
+
+
+def test_a_measurand_the_scenes_maps_lack_is_read_from_another_shape_only_with_the_mismatch_said(monkeypatch):
+    from cellmap import pipeline
+    from cellmap.pipeline import AnalysisSettings, find_pair_data, pair_data_request
+
+    without_own = [p for p in embedded_maps() if "hemisphere_coarse" not in p.name]
+    monkeypatch.setattr(pipeline, "embedded_maps", lambda: without_own)
+    settings = AnalysisSettings(no_simulate=True, measurand="psi_wall_shear_stress")
+    found = find_pair_data(pair_data_request(settings), settings, say=lambda line: None)
+    assert found.source.kind == "embedded-nearest" and "vs scene hemisphere" in found.mismatch["shape"]
 
 
 def test_a_measurand_no_embedded_map_holds_is_refused_without_the_solver(monkeypatch):
     from cellmap import pipeline
     from cellmap.pipeline import AnalysisSettings, AnalyzeError, find_pair_data, pair_data_request
 
-    hemisphere_only = [p for p in embedded_maps() if "hemisphere" in p.name]
-    monkeypatch.setattr(pipeline, "embedded_maps", lambda: hemisphere_only)
+    without_it = [p for p in embedded_maps() if "psi_wall_shear_stress" not in p.read_text().splitlines()[0]]
+    monkeypatch.setattr(pipeline, "embedded_maps", lambda: without_it)
     settings = AnalysisSettings(no_simulate=True, measurand="psi_wall_shear_stress")
     with pytest.raises(AnalyzeError, match="psi_wall_shear_stress to fall back on with no_simulate"):
         find_pair_data(pair_data_request(settings), settings, say=lambda line: None)

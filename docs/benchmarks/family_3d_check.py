@@ -3,7 +3,8 @@
 Leave-one-out on the coarse-mesh 3D maps (``family_3d_hemisphere_coarse/``: Stokes, Re 1.00, Re 3.08, same
 nodes, same mesh): the family of Stokes and Re 3.08 read at Re 1.00 against the map calibrated at Re 1.00,
 interpolated linearly in Re and in ln(1 + Re); likewise Re 3.08 read between Re 1.00 and Re 6.9 (the member
-above the source's flow, ``hemi_coarse_v0.45.csv``). Also the embedded (corrected) members: the two-member
+above the source's flow, ``hemi_coarse_v0.45.csv``); ψ of the wall shear stress the same two ways, with the Stokes
+and Re 3.08 maps recomputed to hold it (``*_wss.csv``). Also the embedded (corrected) members: the two-member
 family the session before embedded, read at Re 1.00, against the corrected Re 1.00 member now embedded.
 Writes ``family_3d_check.csv``; run from the project root: ``.venv/bin/python docs/benchmarks/family_3d_check.py``
 """
@@ -37,12 +38,12 @@ def _reynolds(csv: Path, family_json: Path | None = None) -> float:
 
 
 def compare(low: PairMap, high: PairMap, re_low: float, re_high: float, middle: PairMap, re_middle: float,
-            case: str) -> list[dict]:
+            case: str, measurands=MEASURANDS) -> list[dict]:
     rows = []
     for interpolation in ("re", "log1p_re"):
         family = PairMapFamily(members=(low, high), reynolds=(re_low, re_high), interpolation=interpolation)
         read = family.at(re_middle)
-        for measurand in MEASURANDS:
+        for measurand in measurands:
             error = np.abs(read.psi[measurand] - middle.psi[measurand])
             rows.append({"case": case, "interpolation": interpolation, "measurand": measurand,
                          "reynolds": round(re_middle, 4), "max_abs_error": float(error.max()),
@@ -62,6 +63,13 @@ def main() -> None:
     if high.exists():  # the member above the source's flow: read Re 3.08 between Re 1.00 and 6.9
         rows += compare(PairMap.load(mid), PairMap.load(high), re_mid, _reynolds(high), PairMap.load(top), re_top,
                         "coarse maps, leave Re 3.08 out")
+    stokes_wss, top_wss = COARSE / "hemi_coarse_stokes_wss.csv", COARSE / "hemi_coarse_v0.2_wss.csv"
+    if stokes_wss.exists() and top_wss.exists():  # ψ of the wall shear stress (session 10: recomputed with it)
+        wss = ("psi_wall_shear_stress",)
+        rows += compare(PairMap.load(stokes_wss), PairMap.load(top_wss), 0.0, re_top, PairMap.load(mid), re_mid,
+                        "coarse maps, leave Re 1 out", wss)
+        rows += compare(PairMap.load(mid), PairMap.load(high), re_mid, _reynolds(high), PairMap.load(top_wss), re_top,
+                        "coarse maps, leave Re 3.08 out", wss)
     embedded_mid = sorted(EMBEDDED.glob("pair_map_3d_hemisphere_re1.*.csv"))[0]
     rows += compare(PairMap.load(EMBEDDED / "pair_map_3d_hemisphere_re0.csv"),
                     PairMap.load(ROOT / "cellmap" / "data" / "pair_map_3d_hemisphere_default.csv"), 0.0, re_top,
