@@ -85,7 +85,7 @@ def main(argv=None) -> None:
         re = member_reynolds(coarse_rec, r_um)
         this = f"the {coarse_rec['spec']['mesh']}-mesh map at Re {re:.4g} ({coarse_rec['spec']['fidelity']})"
         if uncorrected:
-            how = f"{this}, uncorrected (no finer map of this shape)"
+            how = f"{this}, uncorrected (no finer map of this shape holds all its measurands)"
         else:
             how = (f"multi-fidelity: {this} + the {fine_rec['spec']['mesh']}-mesh map at Re {re0:.4g} - the "
                    f"{anchor_rec['spec']['mesh']}-mesh map at Re {re0:.4g} (docs/benchmarks/family.md)")
