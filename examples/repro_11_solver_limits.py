@@ -12,9 +12,10 @@ Three sweeps on the aligned 2D hemisphere pair (default mesh), each from a safe 
 Each point solves the pair scene once (:func:`cellmap.fsi.scene.solve_scene`) and records whether it converged, the
 coupling iterations, the largest displacement, the wall time, or the first line of the error. A sweep stops
 after its first two failures. ``--quick``: the coarse mesh and three points per sweep. ``--check-3d`` adds a
-3D coarse pair at the guard's 0.5 µm gap and at 0.25 µm (guard lowered): rows ``gap-3d`` of the CSV, not drawn.
+3D coarse pair at the guard's 0.5 µm gap and at 0.25 µm (guard lowered): rows ``gap-3d`` of the CSV, not drawn;
+``--only-3d`` runs those alone into ``repro_11_solver_limits_3d.csv``.
 
-Run: ``python examples/repro_11_solver_limits.py [--quick] [--out DIR]``
+Run: ``python examples/repro_11_solver_limits.py [--quick] [--check-3d | --only-3d] [--out DIR]``
 """
 
 from __future__ import annotations
@@ -183,8 +184,13 @@ def limits_figure(rows: list[dict], note: str):
     return fig
 
 
+#: The columns of the CSV, one row per solve.
+COLUMNS = ("sweep", "gap_um", "velocity_at_10um_m_s", "young_pa", "guard", "converged", "coupling_iterations",
+           "displacement_max_um", "mises_surface_integral_pa_m_cell1", "wall_time_s", "error", "refused_with_guard")
+
+
 def main(argv=None) -> int:
-    args = parse_args(__doc__.splitlines()[0], argv, replot=True, check_3d=True)
+    args = parse_args(__doc__.splitlines()[0], argv, replot=True, check_3d=True, only_3d=True)
     figure_style()
     mesh = "coarse" if args.quick else "default"
     note = resolution_label(args.quick, f"2D {mesh} mesh, aligned hemisphere pair (d = 25 µm unless swept)")
@@ -193,16 +199,17 @@ def main(argv=None) -> int:
         return 0
     import cellmap.fsi.jit  # noqa: F401  (dolfinx_solver before dolfinx)
 
+    if args.only_3d:  # the 3D gap rows alone, beside the 2D run's outputs
+        rows = gap_sweep(GAPS_3D_UM, "coarse", dim=3)
+        save_rows([{c: r.get(c, "") for c in COLUMNS} for r in rows], args.out, STEM + "_3d")
+        return 0
     grid = QUICK if args.quick else {"gap": GAPS_UM, "velocity": VELOCITIES_M_S, "young": YOUNGS_PA}
     rows = gap_sweep(grid["gap"], mesh)
     rows += coupling_sweep("velocity", grid["velocity"], mesh)
     rows += coupling_sweep("young", grid["young"], mesh)
     if args.check_3d:  # one 3D coarse look at the gap guard: at it, and below it with the guard lowered
         rows += gap_sweep(GAPS_3D_UM, "coarse", dim=3)
-    columns = ("sweep", "gap_um", "velocity_at_10um_m_s", "young_pa", "guard", "converged", "coupling_iterations",
-               "displacement_max_um", "mises_surface_integral_pa_m_cell1", "wall_time_s", "error",
-               "refused_with_guard")
-    table = [{c: r.get(c, "") for c in columns} for r in rows]
+    table = [{c: r.get(c, "") for c in COLUMNS} for r in rows]
     found = limits(rows)
     save_rows(table, args.out, STEM)
     save_figure(limits_figure(rows, note), args.out, STEM)
