@@ -197,7 +197,7 @@ def plot_errors(rows: Sequence[dict]):
             ax.plot(spacings, worst, color=f"C{k}", label=f"{rule}, {kind}", **style)
     for level, ls in zip(ERROR_LEVELS, ("-.", ":")):
         ax.axhline(100 * level, color="grey", ls=ls, lw=1)
-        ax.text(0.99, 100 * level, f"{100 * level:g} %", va="bottom", ha="right", color="grey", fontsize=8,
+        ax.text(0.01, 100 * level, f"{100 * level:g} %", va="bottom", ha="left", color="grey", fontsize=8,
                 transform=ax.get_yaxis_transform())
     from matplotlib.ticker import NullFormatter, ScalarFormatter
 
