@@ -8,7 +8,8 @@ aligned 10 µm hemisphere pair at d = 25 µm, α = 0, on the coarse 3D mesh (2 �
   0.2 m/s at 10 µm (cell Re 2.87): the two-way and Neo-Hookean one-way points of ``repro_04_young.py``;
 * Stokes against Navier–Stokes over the cell Reynolds number: the linear one-way rung at 0.005, 0.02, 0.065,
   0.2 and 0.45 m/s against one Stokes point (Stokes with a linear one-way cell is load-invariant: one solve
-  serves every v and E, and the cache key says so).
+  serves every v and E, and the cache key says so);
+* every rung also at 0.05 m/s for E = 625 and 10 000 Pa (:data:`LOW_VELOCITY_LOADS`), below the source's flow.
 
 The same points give the 3D rows of ``cellmap/data/fidelity_errors.csv`` (``--write-table``), from which
 ``--fidelity auto`` chooses for a 3D scene; loads they do not cover fall back on the 2D rows, whose errors
@@ -35,6 +36,8 @@ GAP_UM = 5.0  # d = 25 µm for the 10 µm hemisphere
 VELOCITY_M_S = 0.2
 YOUNGS_PA = (625.0, 1250.0, 2500.0, 5000.0, 10000.0, 20000.0, 40000.0)
 REYNOLDS_EXTRA_V = (0.005, 0.02, 0.065, 0.45)
+#: Loads below the source's flow with every rung (session 10): 3D table rows where the 2D rows answered before.
+LOW_VELOCITY_LOADS = ((0.05, 625.0), (0.05, 10000.0))
 QUICK_YOUNGS_PA, QUICK_EXTRA_V = (2500.0, 10000.0), (0.065,)
 
 
@@ -83,7 +86,7 @@ def main(argv=None) -> int:
     def progress(done, total, what):
         say(f"{done}/{total} {what}s")
 
-    loads = [(VELOCITY_M_S, e) for e in youngs]
+    loads = [(VELOCITY_M_S, e) for e in youngs] + ([] if args.quick else list(LOW_VELOCITY_LOADS))
     say(f"ladder: {len(loads)} loads x {len(RUNG_ORDER)} rungs ({dim}D {mesh} mesh; cached points are read)")
     results = measure_points(loads, gaps_um=(GAP_UM,), dim=dim, mesh=mesh, cache=cache, progress=progress)
     extra = [(v, youngs[-1]) for v in extra_v]

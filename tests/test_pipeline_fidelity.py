@@ -29,10 +29,14 @@ def test_the_3d_rows_grow_with_softness_and_stay_within_the_2d_rows_at_the_same_
     three = [r for r in rows if r["dim"] == 3]
     assert {r["rung"] for r in three} == {TOP_RUNG, "stokes/linear/one-way", "navier-stokes/linear/one-way",
                                           "navier-stokes/neo-hookean/one-way"}
+    velocities = {r["velocity_at_10um_m_s"] for r in three}
+    assert {0.2, 0.05} <= velocities  # the source's flow and one below it
     for rung in ("navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way"):
-        by_e = sorted((r["young_pa"], r["psi_mis_error_max"]) for r in three if r["rung"] == rung)
-        errors = [e for _, e in by_e]
-        assert errors == sorted(errors, reverse=True) and errors[0] > 10 * errors[-1]  # softer: further off
+        for v in velocities:  # at one flow, softer cells: further off
+            by_e = sorted((r["young_pa"], r["psi_mis_error_max"]) for r in three
+                          if r["rung"] == rung and r["velocity_at_10um_m_s"] == v)
+            errors = [e for _, e in by_e]
+            assert errors == sorted(errors, reverse=True) and errors[0] > 10 * errors[-1]
     two = {(r["rung"], r["velocity_at_10um_m_s"], r["young_pa"]): r["psi_mis_error_max"] for r in rows
            if r["dim"] == 2}
     shared = [(r, two[(r["rung"], r["velocity_at_10um_m_s"], r["young_pa"])]) for r in three
