@@ -22,11 +22,12 @@ def parse_args(description: str, argv: Sequence[str] | None = None, *, replot: b
                check_3d: bool = False, only_3d: bool = False) -> argparse.Namespace:
     """``--quick`` and ``--out DIR``: the arguments every reproduction script takes (and the options asked for)."""
     parser = argparse.ArgumentParser(description=description)
+    three_d = parser.add_mutually_exclusive_group()
     if check_3d:
-        parser.add_argument("--check-3d", action="store_true", help="add the 3D coarse checks (slow, ~2 GB)")
+        three_d.add_argument("--check-3d", action="store_true", help="add the 3D coarse checks (slow, up to ~7.5 GB)")
     if only_3d:
-        parser.add_argument("--only-3d", action="store_true",
-                            help="only the 3D coarse checks, into their own CSV (slow, up to ~6 GB)")
+        three_d.add_argument("--only-3d", action="store_true",
+                             help="only the 3D coarse checks, into their own CSV (slow, up to ~7.5 GB)")
     if replot:
         parser.add_argument("--replot", action="store_true",
                             help="redraw the figure from the CSV already in --out (no solving)")
