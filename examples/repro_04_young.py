@@ -16,7 +16,12 @@ Full run: 3D on the *coarse* mesh (2 µm at the cells; the source's dimension, t
 shared 2-core machine) at the E values of ``--youngs-3d-pa`` (default all seven), and the 2D default mesh at
 all seven as a cheap companion curve. ``--quick``: 2D coarse mesh only, three E values (for the slow tests).
 
-Run: ``python examples/repro_04_young.py [--quick] [--out DIR] [--cache-dir DIR] [--youngs-3d-pa 625,2500,...]``
+``--mesh-check-pa E``: instead, the two-way point at E on the 3D *default* mesh (1.4 µm at the cells) beside the
+coarse one, into ``repro_04_young_mesh_check.csv``/``.json`` (the sweep's outputs are left alone): is the coarse
+mesh enough where the cell deforms most? With ``--quick`` the same in 2D (coarse against default mesh).
+
+Run: ``python examples/repro_04_young.py [--quick] [--out DIR] [--cache-dir DIR] [--youngs-3d-pa 625,2500,...]
+[--mesh-check-pa 625]``
 """
 
 from __future__ import annotations
@@ -54,7 +59,12 @@ def parse(argv=None) -> argparse.Namespace:
     parser.add_argument("--youngs-3d-pa", default=",".join(f"{e:g}" for e in YOUNGS_PA),
                         help="E values (Pa) of the 3D coarse sweep, comma-separated (default all seven; "
                              "'none' for the 2D companion only)")
+    parser.add_argument("--mesh-check-pa", type=float, metavar="E",
+                        help="only the two-way point at E (Pa) on the 3D default mesh beside the coarse one, into "
+                             f"{STEM}_mesh_check.csv/.json (3D default: about an hour and a few GB; with --quick 2D)")
     args = parser.parse_args(argv)
+    if args.mesh_check_pa is not None and not (math.isfinite(args.mesh_check_pa) and args.mesh_check_pa > 0):
+        parser.error(f"--mesh-check-pa must be a positive Young's modulus in Pa, got {args.mesh_check_pa:g}")
     if args.youngs_3d_pa.strip().lower() == "none":
         args.youngs_3d = ()
     else:
@@ -68,7 +78,7 @@ def parse(argv=None) -> argparse.Namespace:
     return args
 
 
-def sweep(dim: int, mesh: str, youngs_pa, cache) -> list[dict]:
+def sweep(dim: int, mesh: str, youngs_pa, cache, rungs=RUNGS) -> list[dict]:
     """Solve every (E, rung) of one dimension and mesh; one row per (E, rung, cell), failures as rows too."""
     from cellmap.calibration import CalibrationSpec
     from cellmap.fidelity import measure_points, scene_load
@@ -76,7 +86,7 @@ def sweep(dim: int, mesh: str, youngs_pa, cache) -> list[dict]:
 
     rows = []
     for e in youngs_pa:  # E by E, so that a run stopped early keeps whole loads in the cache
-        for rung in RUNGS:
+        for rung in rungs:
             started = time.perf_counter()  # the E-invariant linear rung is one cached point for every E
             point = measure_points([(VELOCITY_AT_10UM_M_S, e)], gaps_um=(GAP_UM,), rungs=(rung,), dim=dim,
                                    mesh=mesh, cache=cache)[(VELOCITY_AT_10UM_M_S, e, rung, GAP_UM)]
@@ -185,6 +195,40 @@ def plot(rows: list[dict], notes: dict[int, str]):
     return fig
 
 
+def mesh_check(args, cache) -> int:
+    """The two-way point at one E on the coarse and the default mesh: ψ of both cells on each, the change, and
+    the solver's time and this process's peak memory (the default mesh is solved last, so the peak is its)."""
+    import resource
+
+    dim, e = (2 if args.quick else 3), args.mesh_check_pa
+    rows = []
+    for mesh in ("coarse", "default"):
+        say(f"mesh check: {dim}D {mesh} mesh, E = {e:g} Pa, {TWO_WAY}")
+        rows += sweep(dim, mesh, (e,), cache, rungs=(TWO_WAY,))
+    by = {(r["mesh"], r["cell"]): r for r in rows}
+    changes = {cell: {m: by[("default", cell)][m] - by[("coarse", cell)][m] for m in MEASURANDS} for cell in CELLS}
+    for row in rows:
+        row.update({f"default_minus_coarse_{m}": changes[row["cell"]][m] for m in MEASURANDS})
+    stem = f"{STEM}_mesh_check"
+    save_rows(rows, args.out, stem)
+    save_record({"item": 4, "check": "mesh", "quick": args.quick, "dim": dim, "young_pa": e, "rung": TWO_WAY,
+                 "d_um": D_UM, "velocity_at_10um_m_s": VELOCITY_AT_10UM_M_S,
+                 "psi": {f"{r['mesh']} {r['cell']}": {m: r[m] for m in MEASURANDS} for r in rows},
+                 "default_minus_coarse": changes,
+                 "wall_time_s": {r["mesh"]: r["wall_time_s"] for r in rows},
+                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                 "command": f"python examples/repro_04_young.py --mesh-check-pa {e:g}" + (" --quick" if args.quick else "")},
+                args.out, stem)
+    for cell in CELLS:
+        say(f"{cell}: " + ", ".join(f"{m} {by[('coarse', cell)][m]:.4f} -> {by[('default', cell)][m]:.4f} "
+                                    f"({changes[cell][m]:+.4f})" for m in MEASURANDS))
+    for r in rows:
+        if r["failed"] and r["cell"] == "upstream":
+            say(f"{r['mesh']} mesh failed: {r['failed']}")
+    say(f"wrote {args.out / stem}.csv/.json")
+    return 0
+
+
 def main(argv=None) -> int:
     args = parse(argv)
     figure_style()
@@ -192,6 +236,8 @@ def main(argv=None) -> int:
     from cellmap.cache import ResultCache
 
     cache = ResultCache(args.cache_dir)
+    if args.mesh_check_pa is not None:
+        return mesh_check(args, cache)
     plan = [(2, "coarse", QUICK_YOUNGS_PA)] if args.quick else (
         [(2, "default", YOUNGS_PA)] + ([(3, "coarse", args.youngs_3d)] if args.youngs_3d else []))
     rows = []

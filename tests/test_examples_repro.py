@@ -245,6 +245,32 @@ def test_young_script_two_way_moves_psi_only_for_soft_cells(tmp_path):
 
 
 @pytest.mark.slow
+def test_young_script_mesh_check_solves_one_two_way_point_on_both_meshes_beside_the_sweep(tmp_path):
+    run_script("repro_04_young.py", tmp_path, "--mesh-check-pa", "625")  # --quick: 2D coarse against default
+    rows = read_csv(tmp_path / "repro_04_young_mesh_check.csv")
+    assert not (tmp_path / "repro_04_young.csv").exists()  # the sweep's outputs are left alone
+    by = {(r["mesh"], r["cell"]): r for r in rows}
+    assert set(by) == {(m, c) for m in ("coarse", "default") for c in ("upstream", "downstream")}
+    assert all(r["failed"] == "" and r["rung"] == "navier-stokes/neo-hookean/two-way" and float(r["young_pa"]) == 625
+               for r in rows)
+    for cell in ("upstream", "downstream"):
+        for m in ("psi_mis", "psi_sz_ap", "psi_sz_bp"):
+            change = float(by[("default", cell)][m]) - float(by[("coarse", cell)][m])
+            assert float(by[("default", cell)][f"default_minus_coarse_{m}"]) == pytest.approx(change, abs=1e-12)
+        # the integral measurand is the mesh-robust one: the two meshes agree on it to well under 0.02
+        assert abs(float(by[("default", cell)]["default_minus_coarse_psi_mis"])) < 0.02
+    record = json.loads((tmp_path / "repro_04_young_mesh_check.json").read_text())
+    assert record["dim"] == 2 and record["peak_rss_mb"] > 0 and set(record["wall_time_s"]) == {"coarse", "default"}
+
+
+def test_young_script_rejects_a_bad_mesh_check_modulus(tmp_path):
+    done = subprocess.run([sys.executable, str(EXAMPLES / "repro_04_young.py"), "--mesh-check-pa", "-5",
+                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "--mesh-check-pa must be a positive" in done.stderr
+    assert not list(tmp_path.glob("repro_04_young*"))
+
+
+@pytest.mark.slow
 def test_2d_against_3d_script_finds_2d_far_off_behind_the_neighbour(tmp_path):
     run_script("repro_12_fidelity_2d_3d.py", tmp_path)
     rows = read_csv(tmp_path / "repro_12_fidelity_2d_3d.csv")
