@@ -9,7 +9,8 @@ aligned 10 µm hemisphere pair at d = 25 µm, α = 0, on the coarse 3D mesh (2 �
 * Stokes against Navier–Stokes over the cell Reynolds number: the linear one-way rung at 0.005, 0.02, 0.065,
   0.2 and 0.45 m/s against one Stokes point (Stokes with a linear one-way cell is load-invariant: one solve
   serves every v and E, and the cache key says so);
-* every rung also at 0.05 m/s for E = 625 and 10 000 Pa (:data:`LOW_VELOCITY_LOADS`), below the source's flow.
+* every rung also at 0.05 and 0.02 m/s for E = 625 and 10 000 Pa (:data:`LOW_VELOCITY_LOADS`), below the
+  source's flow (cell Re 0.72 and 0.29).
 
 The same points give the 3D rows of ``cellmap/data/fidelity_errors.csv`` (``--write-table``), from which
 ``--fidelity auto`` chooses for a 3D scene; loads they do not cover fall back on the 2D rows, whose errors
@@ -28,7 +29,8 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from repro_10_fidelity_2d import NS_LINEAR, STOKES, boundaries, fidelity_figure, plane_errors, point_rows, PLANES  # noqa: E402
+from repro_10_fidelity_2d import (LEVELS, NS_LINEAR, PLANES, STOKES, boundaries, crossing, fidelity_figure,  # noqa: E402
+                                  plane_errors, point_rows)
 from repro_common import DEFAULT_OUT, figure_style, resolution_label, save_figure, save_record, save_rows, say  # noqa: E402
 
 STEM = "repro_13_fidelity_3d"
@@ -36,8 +38,9 @@ GAP_UM = 5.0  # d = 25 µm for the 10 µm hemisphere
 VELOCITY_M_S = 0.2
 YOUNGS_PA = (625.0, 1250.0, 2500.0, 5000.0, 10000.0, 20000.0, 40000.0)
 REYNOLDS_EXTRA_V = (0.005, 0.02, 0.065, 0.45)
-#: Loads below the source's flow with every rung (session 10): 3D table rows where the 2D rows answered before.
-LOW_VELOCITY_LOADS = ((0.05, 625.0), (0.05, 10000.0))
+#: Loads below the source's flow with every rung (0.05 m/s: session 10; 0.02 m/s: session 11): 3D table rows
+#: where the 2D rows answered before.
+LOW_VELOCITY_LOADS = ((0.05, 625.0), (0.05, 10000.0), (0.02, 625.0), (0.02, 10000.0))
 QUICK_YOUNGS_PA, QUICK_EXTRA_V = (2500.0, 10000.0), (0.065,)
 
 
@@ -72,6 +75,23 @@ def bound_by_2d(table_rows: list[dict], rows_2d: list[dict]) -> list[dict]:
     return out
 
 
+def stokes_against_top(table_rows: list[dict]) -> list[dict]:
+    """Where Stokes leaves 1 % and 5 % against the top rung (not only against Navier–Stokes / linear), along Re
+    per E, from the loads with every rung: the whole ladder's error, deformation and coupling included.
+    NaN where the least Re measured is already above the level (the crossing lies below it) or none reaches it."""
+    out = []
+    for e in sorted({r["young_pa"] for r in table_rows}):
+        mine = sorted((r for r in table_rows if r["rung"] == STOKES and r["young_pa"] == e),
+                      key=lambda r: r["reynolds_cell"])
+        if len(mine) < 2:
+            continue
+        x, y = [r["reynolds_cell"] for r in mine], [r["psi_mis_error_max"] for r in mine]
+        for level in LEVELS:
+            out.append({"young_pa": e, "level": level, "reynolds_boundary": crossing(x, y, level),
+                        "least_reynolds": x[0], "error_at_least_reynolds": y[0], "n_loads": len(mine)})
+    return out
+
+
 def main(argv=None) -> int:
     args = parse(argv)
     figure_style()
@@ -99,6 +119,7 @@ def main(argv=None) -> int:
     failures = [r for r in rows if r["failed"]]
     table_rows = error_rows({k: v for k, v in results.items() if (k[0], k[1]) in set(loads)}, dim=dim, mesh=mesh)
     checks = bound_by_2d(table_rows, [r for r in read_error_table() if int(r["dim"]) == 2]) if dim == 3 else []
+    stokes_top = stokes_against_top(table_rows)
     note = resolution_label(args.quick, f"{dim}D {mesh} mesh, aligned hemisphere pair at d = 25 µm; "
                             f"v = {', '.join(f'{v:g}' for v in sorted({k[0] for k in results}))} m/s at 10 µm; "
                             f"E = {', '.join(f'{e:g}' for e in youngs)} Pa")
@@ -108,13 +129,18 @@ def main(argv=None) -> int:
     write_error_table(table_rows, args.out / f"{STEM}_fidelity_errors.csv", keep_other_dims=False)
     save_figure(fidelity_figure(errors_by_plane, bounds, failures, note), args.out, STEM)
     save_record({"item": "fidelity-3d", "dim": dim, "mesh": mesh, "quick": args.quick, "gap_um": GAP_UM,
-                 "failures": failures, "boundaries": bounds, "bounded_by_2d_table": checks}, args.out, STEM)
+                 "failures": failures, "boundaries": bounds, "bounded_by_2d_table": checks,
+                 "stokes_against_top_rung": stokes_top}, args.out, STEM)
     if args.write_table:
         write_error_table(table_rows, ERROR_TABLE)
         say(f"rewrote the 3D rows of {ERROR_TABLE}")
     for b in bounds:
         say(f"{b['plane']} [{b['group']}]: {100 * b['level']:g} % at {b['axis']} {b['boundary']:.3g} "
             f"(max error {b['max_error']:.3g} at {b['at_max_load']:.3g})")
+    for b in stokes_top:
+        say(f"Stokes vs top rung [E = {b['young_pa']:g} Pa, {b['n_loads']} loads]: {100 * b['level']:g} % at Re "
+            f"{b['reynolds_boundary']:.3g} (error {b['error_at_least_reynolds']:.3g} at the least Re, "
+            f"{b['least_reynolds']:.3g})")
     if checks:
         say(f"3D errors within the 2D table's bound: {sum(c['bounded'] for c in checks)} of {len(checks)} rows")
     return 0
