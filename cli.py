@@ -8,8 +8,12 @@ Errors are one line on stderr and a non-zero exit; ``--debug`` shows the traceba
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
+import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 
 EXIT_ERROR = 1
@@ -1428,5 +1432,27 @@ def _quiet_after_interrupt(unraisable) -> None:
     sys.__unraisablehook__(unraisable)
 
 
+def run() -> None:
+    """The ``cellmap`` command: :func:`main`, then leave without tearing the interpreter down.
+
+    The teardown frees every object of numpy, pandas, numba, pyarrow ... one by one: 0.3 s after ``analyze``,
+    0.7 s after ``psi`` of a million cells. The operating system takes the memory back at once. Streams are
+    flushed and the atexit handlers run as in a normal exit; with other threads still alive, the normal exit
+    (which waits for them).
+    """
+    code = main()
+    if threading.active_count() > 1:
+        sys.exit(code)
+    for name in ("SIGINT", "SIGTERM"):  # the command is over, its outputs written: a late signal changes nothing
+        signal.signal(getattr(signal, name), signal.SIG_IGN)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can reach it
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

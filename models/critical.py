@@ -53,7 +53,8 @@ def critical_distance_um(pair_map: PairMap, alpha_deg, *, threshold: float = DEF
     sub = np.linspace(0.0, 1.0, _SAMPLES_PER_INTERVAL, endpoint=False)
     samples = np.append((d_nodes[:-1, None] + np.diff(d_nodes)[:, None] * sub[None, :]).ravel(), d_nodes[-1])
     n_s = samples.size
-    values = pair_map.evaluate_folded(np.tile(samples, a.size), np.repeat(a, n_s), measurand).reshape(a.size, n_s)
+    at_angles = pair_map.along_distance(a, measurand)  # each angle's part of the patches once, not per sample
+    values = at_angles(samples[None, :], np.arange(a.size)[:, None])  # (angle, sample)
     below = values < threshold
     any_below = below.any(axis=1)
     last = np.where(any_below, n_s - 1 - np.argmax(below[:, ::-1], axis=1), 0)
@@ -72,10 +73,10 @@ def critical_distance_um(pair_map: PairMap, alpha_deg, *, threshold: float = DEF
     if np.any(inner):
         lo = samples[last[inner]]
         hi = samples[last[inner] + 1]
-        ai = a[inner]
+        k_inner = np.flatnonzero(inner)
         for _ in range(_BISECTIONS):  # psi(lo) < threshold <= psi(hi)
             mid = 0.5 * (lo + hi)
-            is_below = pair_map.evaluate_folded(mid, ai, measurand) < threshold
+            is_below = at_angles(mid, k_inner) < threshold
             lo = np.where(is_below, mid, lo)
             hi = np.where(is_below, hi, mid)
         d_crit[inner] = hi

@@ -316,6 +316,41 @@ class PairMap:
             value[np.flatnonzero(beyond_mask)[reached]] = 1.0
         return value
 
+    def along_distance(self, alpha_folded_deg: np.ndarray, measurand: str = "psi_mis"):
+        """psi at fixed angles as a function of distance: ``values(d_um, k)`` is ``evaluate_folded(d_um,
+        alpha_folded_deg[k])``, bit for bit, for distances within the calibrated range (``d_um`` and ``k``
+        broadcast together).
+
+        The angle part of every patch is evaluated once per angle, so a sweep over many distances at the same
+        angles (critical distances) costs one cubic per point.
+        """
+        if measurand not in self.psi:
+            raise ModelError(f"this pair map has no {measurand!r}; it holds {', '.join(self.measurands)}")
+        a = np.asarray(alpha_folded_deg, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise ModelError("distances and angles must be finite")
+        j, u = self._alpha_index(a)
+        coef = self._coefficients(measurand)
+        patch = np.arange(self.d_um.size)[:, None] * self.alpha_deg.size + j[None, :]  # (distance interval, angle)
+        if self.alpha_coverage == "nodes":
+            rows = np.stack([coef[r, 0][patch] for r in range(4)])
+        else:  # the same operations as _patch_values, so the same floats
+            rows = np.stack([((coef[r][3][patch] * u + coef[r][2][patch]) * u + coef[r][1][patch]) * u + coef[r][0][patch]
+                             for r in range(4)])
+        d_locator = self._cached("d_locator", lambda: _IntervalLocator(self.d_um))
+        lo, hi = self.d_um[0], self.d_um[-1]
+
+        def values(d_um: np.ndarray, k: np.ndarray) -> np.ndarray:
+            d = np.asarray(d_um, dtype=float)
+            if d.size and (d.min() < lo * (1 - _DISTANCE_RTOL) or d.max() > hi * (1 + _DISTANCE_RTOL)):
+                raise CoverageError(f"distances {d.min():.6g}-{d.max():.6g} µm leave the pair map's calibrated range "
+                                    f"{lo:g}-{hi:g} µm")
+            i, t = d_locator(np.minimum(np.maximum(d, lo), hi))
+            r0, r1, r2, r3 = rows[:, i, k]
+            return ((r3 * t + r2) * t + r1) * t + r0
+
+        return values
+
     def evaluate_both_directions(self, d_um: np.ndarray, alpha_folded_deg: np.ndarray, measurand: str = "psi_mis",
                                  *, beyond: Literal["raise", "nan"] = "raise") -> tuple[np.ndarray, np.ndarray]:
         """psi at (d, alpha) and at (d, 180° - alpha): both cells of a pair, sharing the distance lookup.

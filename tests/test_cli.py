@@ -74,3 +74,37 @@ def test_a_parameter_name_inside_a_path_is_left_alone():
     exc = CacheError("the cache folder /root/cache/root.d is a file; expected a folder as root", parameters=("root",))
     assert cli._in_flag_terms(str(exc), exc, _command_parser("calibrate")) == (
         "the cache folder /root/cache/root.d is a file; expected a folder as --cache-dir")
+
+
+def _run_command(code: str, tmp_path):
+    return subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+
+
+def test_the_command_leaves_with_main_s_code_after_the_atexit_handlers_and_the_flushed_output(tmp_path):
+    marker = tmp_path / "atexit-ran"
+    done = _run_command(
+        "import atexit, sys\n"
+        f"atexit.register(lambda: open({str(marker)!r}, 'w').write('yes'))\n"
+        "from cellmap import cli\n"
+        "print('printed before the end', end='')\n"  # buffered: lost unless flushed before leaving
+        "sys.argv = ['cellmap', 'density', '--densities-per-mm2', '1024', '--json']\n"
+        "cli.run()\n", tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("printed before the end") and '"n_per_mm2": 1024' in done.stdout
+    assert marker.read_text() == "yes"
+    refused = _run_command("import sys\nfrom cellmap import cli\n"
+                           "sys.argv = ['cellmap', 'density', '--densities-per-mm2', '1024', '--threshold', '2']\n"
+                           "cli.run()\n", tmp_path)
+    assert refused.returncode == cli.EXIT_ERROR and "threshold" in refused.stderr
+
+
+def test_the_command_waits_for_a_thread_still_running(tmp_path):
+    marker = tmp_path / "thread-done"
+    done = _run_command(
+        "import sys, threading, time\n"
+        "from cellmap import cli\n"
+        f"threading.Thread(target=lambda: (time.sleep(1.0), open({str(marker)!r}, 'w').write('yes'))).start()\n"
+        "sys.argv = ['cellmap', 'density', '--densities-per-mm2', '1024', '--json']\n"
+        "cli.run()\n", tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert marker.read_text() == "yes"

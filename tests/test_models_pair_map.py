@@ -242,3 +242,23 @@ def test_the_pchip_slopes_are_scipys():
         expected = PchipInterpolator(x, y, axis=0).derivative()(x)
         np.testing.assert_allclose(pchip_slopes(x, y, axis=0), expected, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(pchip_slopes(x, y.T, axis=1), expected.T, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("make", [full_map, ante_post_map], ids=["angles-interval", "angles-nodes"])
+def test_along_distance_gives_the_evaluated_values_bit_for_bit(make):
+    m = make()
+    rng = np.random.default_rng(11)
+    alpha = np.unique(np.concatenate([m.alpha_deg, rng.uniform(0, 180, 40)])) if m.alpha_coverage == "interval" \
+        else m.alpha_deg
+    d = np.concatenate([m.d_um, rng.uniform(m.d_um[0], m.d_um[-1], 300)])
+    for measurand in m.measurands:
+        at_angles = m.along_distance(alpha, measurand)
+        k = rng.integers(0, alpha.size, d.size)
+        assert np.array_equal(at_angles(d, k), m.evaluate_folded(d, alpha[k], measurand))
+        grid = at_angles(d[None, :], np.arange(alpha.size)[:, None])  # broadcast: (angle, distance)
+        assert grid.shape == (alpha.size, d.size)
+        assert np.array_equal(grid[-1], m.evaluate_folded(d, np.full(d.size, alpha[-1]), measurand))
+    with pytest.raises(CoverageError, match="calibrated range"):
+        at_angles(np.array([m.d_um[-1] * 1.5]), np.array([0]))
+    with pytest.raises(ModelError, match="no 'psi_unknown'"):
+        m.along_distance(alpha, "psi_unknown")
