@@ -16,9 +16,10 @@ Full run: 3D on the *coarse* mesh (2 µm at the cells; the source's dimension, t
 shared 2-core machine) at the E values of ``--youngs-3d-pa`` (default all seven), and the 2D default mesh at
 all seven as a cheap companion curve. ``--quick``: 2D coarse mesh only, three E values (for the slow tests).
 
-``--mesh-check-pa E``: instead, the two-way point at E on the 3D *default* mesh (1.4 µm at the cells) beside the
-coarse one, into ``repro_04_young_mesh_check.csv``/``.json`` (the sweep's outputs are left alone): is the coarse
-mesh enough where the cell deforms most? With ``--quick`` the same in 2D (coarse against default mesh).
+``--mesh-check-pa E``: instead, the two-way point at E and the linear one-way point (E's stiff limit) on the 3D
+*default* mesh (1.4 µm at the cells) beside the coarse ones, into ``repro_04_young_mesh_check.csv``/``.json``
+(the sweep's outputs are left alone): is the coarse mesh enough where the cell deforms most? With ``--quick``
+the same in 2D (coarse against default mesh).
 
 Run: ``python examples/repro_04_young.py [--quick] [--out DIR] [--cache-dir DIR] [--youngs-3d-pa 625,2500,...]
 [--mesh-check-pa 625]``
@@ -60,8 +61,10 @@ def parse(argv=None) -> argparse.Namespace:
                         help="E values (Pa) of the 3D coarse sweep, comma-separated (default all seven; "
                              "'none' for the 2D companion only)")
     parser.add_argument("--mesh-check-pa", type=float, metavar="E",
-                        help="only the two-way point at E (Pa) on the 3D default mesh beside the coarse one, into "
-                             f"{STEM}_mesh_check.csv/.json (3D default: about an hour and a few GB; with --quick 2D)")
+                        help="only the two-way point at E (Pa) and the linear one-way point on the 3D default mesh "
+                             "beside the coarse ones, into "
+                             f"{STEM}_mesh_check.csv/.json (3D default at 625 Pa: two-way 27 min, 3.2 GB at nice 19; "
+                             "with --quick 2D)")
     args = parser.parse_args(argv)
     if args.mesh_check_pa is not None and not (math.isfinite(args.mesh_check_pa) and args.mesh_check_pa > 0):
         parser.error(f"--mesh-check-pa must be a positive Young's modulus in Pa, got {args.mesh_check_pa:g}")
@@ -196,35 +199,46 @@ def plot(rows: list[dict], notes: dict[int, str]):
 
 
 def mesh_check(args, cache) -> int:
-    """The two-way point at one E on the coarse and the default mesh: ψ of both cells on each, the change, and
-    the solver's time and this process's peak memory (the default mesh is solved last, so the peak is its)."""
+    """The two-way point at one E on the coarse and the default mesh, beside the E-independent linear one-way
+    point (the stiff limit: two-way at 40 kPa is within 0.0002 of it) on both: ψ of both cells, the change with
+    the mesh, and E's effect (two-way minus linear one-way) on each mesh; the solver's time of each point and
+    this run's peak memory (points read from the cache cost nothing here)."""
     import resource
 
     dim, e = (2 if args.quick else 3), args.mesh_check_pa
     rows = []
-    for mesh in ("coarse", "default"):
-        say(f"mesh check: {dim}D {mesh} mesh, E = {e:g} Pa, {TWO_WAY}")
-        rows += sweep(dim, mesh, (e,), cache, rungs=(TWO_WAY,))
-    by = {(r["mesh"], r["cell"]): r for r in rows}
-    changes = {cell: {m: by[("default", cell)][m] - by[("coarse", cell)][m] for m in MEASURANDS} for cell in CELLS}
+    for rung in (TWO_WAY, LINEAR_ONE_WAY):
+        for mesh in ("coarse", "default"):
+            say(f"mesh check: {dim}D {mesh} mesh, E = {e:g} Pa, {rung}")
+            rows += sweep(dim, mesh, (e,), cache, rungs=(rung,))
+    by = {(r["mesh"], r["rung"], r["cell"]): r for r in rows}
     for row in rows:
-        row.update({f"default_minus_coarse_{m}": changes[row["cell"]][m] for m in MEASURANDS})
+        other = by[("default" if row["mesh"] == "coarse" else "coarse", row["rung"], row["cell"])]
+        sign = 1.0 if row["mesh"] == "default" else -1.0
+        row.update({f"default_minus_coarse_{m}": sign * (row[m] - other[m]) for m in MEASURANDS})
+    change = {f"{rung} {cell}": {m: by[("default", rung, cell)][m] - by[("coarse", rung, cell)][m]
+                                 for m in MEASURANDS} for rung in (TWO_WAY, LINEAR_ONE_WAY) for cell in CELLS}
+    e_effect = {f"{mesh} {cell}": {m: by[(mesh, TWO_WAY, cell)][m] - by[(mesh, LINEAR_ONE_WAY, cell)][m]
+                                   for m in MEASURANDS} for mesh in ("coarse", "default") for cell in CELLS}
     stem = f"{STEM}_mesh_check"
     save_rows(rows, args.out, stem)
-    save_record({"item": 4, "check": "mesh", "quick": args.quick, "dim": dim, "young_pa": e, "rung": TWO_WAY,
-                 "d_um": D_UM, "velocity_at_10um_m_s": VELOCITY_AT_10UM_M_S,
-                 "psi": {f"{r['mesh']} {r['cell']}": {m: r[m] for m in MEASURANDS} for r in rows},
-                 "default_minus_coarse": changes,
-                 "wall_time_s": {r["mesh"]: r["wall_time_s"] for r in rows},
-                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    save_record({"item": 4, "check": "mesh", "quick": args.quick, "dim": dim, "young_pa": e,
+                 "rungs": [TWO_WAY, LINEAR_ONE_WAY], "d_um": D_UM, "velocity_at_10um_m_s": VELOCITY_AT_10UM_M_S,
+                 "psi": {f"{r['mesh']} {r['rung']} {r['cell']}": {m: r[m] for m in MEASURANDS} for r in rows},
+                 "default_minus_coarse": change, "two_way_minus_linear_one_way": e_effect,
+                 "wall_time_s": {f"{r['mesh']} {r['rung']}": r["wall_time_s"] for r in rows},
+                 "peak_rss_mb_this_run": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                  "command": f"python examples/repro_04_young.py --mesh-check-pa {e:g}" + (" --quick" if args.quick else "")},
                 args.out, stem)
-    for cell in CELLS:
-        say(f"{cell}: " + ", ".join(f"{m} {by[('coarse', cell)][m]:.4f} -> {by[('default', cell)][m]:.4f} "
-                                    f"({changes[cell][m]:+.4f})" for m in MEASURANDS))
+    for key, ch in change.items():
+        rung, cell = key.rsplit(" ", 1)
+        say(f"{rung} {cell}: " + ", ".join(f"{m} {by[('coarse', rung, cell)][m]:.4f} -> "
+                                           f"{by[('default', rung, cell)][m]:.4f} ({ch[m]:+.4f})" for m in MEASURANDS))
+    for key, eff in e_effect.items():
+        say(f"two-way at {e:g} Pa minus linear one-way, {key}: " + ", ".join(f"{m} {eff[m]:+.4f}" for m in MEASURANDS))
     for r in rows:
         if r["failed"] and r["cell"] == "upstream":
-            say(f"{r['mesh']} mesh failed: {r['failed']}")
+            say(f"{r['mesh']} mesh {r['rung']} failed: {r['failed']}")
     say(f"wrote {args.out / stem}.csv/.json")
     return 0
 

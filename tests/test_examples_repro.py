@@ -249,18 +249,21 @@ def test_young_script_mesh_check_solves_one_two_way_point_on_both_meshes_beside_
     run_script("repro_04_young.py", tmp_path, "--mesh-check-pa", "625")  # --quick: 2D coarse against default
     rows = read_csv(tmp_path / "repro_04_young_mesh_check.csv")
     assert not (tmp_path / "repro_04_young.csv").exists()  # the sweep's outputs are left alone
-    by = {(r["mesh"], r["cell"]): r for r in rows}
-    assert set(by) == {(m, c) for m in ("coarse", "default") for c in ("upstream", "downstream")}
-    assert all(r["failed"] == "" and r["rung"] == "navier-stokes/neo-hookean/two-way" and float(r["young_pa"]) == 625
-               for r in rows)
-    for cell in ("upstream", "downstream"):
+    two_way, linear = "navier-stokes/neo-hookean/two-way", "navier-stokes/linear/one-way"
+    by = {(r["mesh"], r["rung"], r["cell"]): r for r in rows}
+    assert len(rows) == 8 and set(by) == {(m, rung, c) for m in ("coarse", "default") for rung in (two_way, linear)
+                                          for c in ("upstream", "downstream")}
+    assert all(r["failed"] == "" and float(r["young_pa"]) == 625 for r in rows)
+    for (mesh, rung, cell), row in by.items():
         for m in ("psi_mis", "psi_sz_ap", "psi_sz_bp"):
-            change = float(by[("default", cell)][m]) - float(by[("coarse", cell)][m])
-            assert float(by[("default", cell)][f"default_minus_coarse_{m}"]) == pytest.approx(change, abs=1e-12)
+            change = float(by[("default", rung, cell)][m]) - float(by[("coarse", rung, cell)][m])
+            assert float(row[f"default_minus_coarse_{m}"]) == pytest.approx(change, abs=1e-12)
         # the integral measurand is the mesh-robust one: the two meshes agree on it to well under 0.02
-        assert abs(float(by[("default", cell)]["default_minus_coarse_psi_mis"])) < 0.02
+        assert abs(float(row["default_minus_coarse_psi_mis"])) < 0.02
     record = json.loads((tmp_path / "repro_04_young_mesh_check.json").read_text())
-    assert record["dim"] == 2 and record["peak_rss_mb"] > 0 and set(record["wall_time_s"]) == {"coarse", "default"}
+    assert record["dim"] == 2 and record["peak_rss_mb_this_run"] > 0 and len(record["wall_time_s"]) == 4
+    for mesh in ("coarse", "default"):  # on both meshes the soft cell in the lee is shielded more than a stiff one
+        assert record["two_way_minus_linear_one_way"][f"{mesh} downstream"]["psi_mis"] < 0
 
 
 def test_young_script_rejects_a_bad_mesh_check_modulus(tmp_path):
