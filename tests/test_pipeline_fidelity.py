@@ -30,10 +30,10 @@ def test_the_3d_rows_grow_with_softness_and_stay_within_the_2d_rows_at_the_same_
     assert {r["rung"] for r in three} == {TOP_RUNG, "stokes/linear/one-way", "navier-stokes/linear/one-way",
                                           "navier-stokes/neo-hookean/one-way"}
     velocities = {r["velocity_at_10um_m_s"] for r in three}
-    assert {0.2, 0.05, 0.02} <= velocities  # the source's flow and two below it
+    assert {0.2, 0.05, 0.02, 0.005} <= velocities  # the source's flow and three below it
     stokes = {r["velocity_at_10um_m_s"]: r["psi_mis_error_max"] for r in three
               if r["rung"] == "stokes/linear/one-way" and r["young_pa"] == 10e3}
-    assert stokes[0.02] < stokes[0.05] < stokes[0.2]  # in 3D too, inertia matters more at higher Re
+    assert stokes[0.005] < stokes[0.02] < stokes[0.05] < stokes[0.2]  # in 3D too, inertia matters more at higher Re
     for rung in ("navier-stokes/linear/one-way", "navier-stokes/neo-hookean/one-way"):
         soft_over_stiff = {}
         for v in velocities:  # at one flow, softer cells: further off
@@ -42,8 +42,8 @@ def test_the_3d_rows_grow_with_softness_and_stay_within_the_2d_rows_at_the_same_
             errors = [e for _, e in by_e]
             assert errors == sorted(errors, reverse=True)
             soft_over_stiff[v] = dict(by_e)[625.0] / dict(by_e)[10e3]  # the two E measured at every flow
-        # the softest cell's lead grows with the load (the deformation): 7-29x for linear one-way, 16-25x for
-        # Neo-Hookean one-way from 0.02 to 0.2 m/s (at low flow a small E-independent part is left)
+        # the softest cell's lead grows with the load (the deformation): 2.5-29x for linear one-way, 16-25x for
+        # Neo-Hookean one-way from 0.005 to 0.2 m/s (at low flow a small E-independent part is left)
         ratios = [soft_over_stiff[v] for v in sorted(soft_over_stiff)]
         assert ratios == sorted(ratios) and soft_over_stiff[0.2] > 10
     two = {(r["rung"], r["velocity_at_10um_m_s"], r["young_pa"]): r["psi_mis_error_max"] for r in rows
@@ -122,7 +122,7 @@ def test_auto_chooses_the_cheapest_rung_measured_within_tolerance_at_every_measu
 @pytest.mark.parametrize("tolerance", [0.01, 0.05])
 def test_a_3d_scene_at_a_load_with_every_rung_in_3d_reads_its_rung_from_the_3d_rows(tolerance):
     """At each load where the 3D table has every rung (examples/repro_13_fidelity_3d.py: 0.2 m/s at seven E,
-    0.05 and 0.02 m/s at 625 Pa and 10 kPa), auto for a 3D scene takes the cheapest rung whose measured 3D error
+    0.05, 0.02 and 0.005 m/s at 625 Pa and 10 kPa), auto for a 3D scene takes the cheapest rung whose measured 3D error
     there is within the tolerance, and says it read the 3D rows."""
     from cellmap.calibration import RUNG_ORDER
 
@@ -131,7 +131,7 @@ def test_a_3d_scene_at_a_load_with_every_rung_in_3d_reads_its_rung_from_the_3d_r
     for r in three:
         errors.setdefault((r["velocity_at_10um_m_s"], r["young_pa"]), {})[r["rung"]] = r["psi_mis_error_max"]
     complete = sorted(load for load, by_rung in errors.items() if set(by_rung) == set(RUNG_ORDER))
-    assert {(0.02, 625.0), (0.02, 10e3), (0.05, 625.0), (0.05, 10e3)} <= set(complete) and len(complete) >= 11
+    assert {(v, e) for v in (0.005, 0.02, 0.05) for e in (625.0, 10e3)} <= set(complete) and len(complete) >= 13
     for v, e in complete:
         choice = choose_rung(_spec(v, e, dim=3), tolerance=tolerance)
         position = RUNG_ORDER.index(choice["rung"])
@@ -143,3 +143,7 @@ def test_a_3d_scene_at_a_load_with_every_rung_in_3d_reads_its_rung_from_the_3d_r
     low = choose_rung(_spec(0.015, 10e3, dim=3), tolerance=tolerance)
     assert "3D rows" in low["why"] and "Re 0.287" in low["why"]
     assert low["rung"] == ("navier-stokes/linear/one-way" if tolerance == 0.01 else "stokes/linear/one-way")
+    # at 0.005 m/s (Re 0.072) Stokes is 0.004 off in 3D: a 3D scene there takes it at 1 % from the 3D rows,
+    # where the 2D rows (Stokes 0.032 at 0.01 m/s) had ruled it out
+    slow = choose_rung(_spec(0.004, 625.0, dim=3), tolerance=0.01)
+    assert slow["rung"] == "stokes/linear/one-way" and "3D rows" in slow["why"] and "Re 0.0718" in slow["why"]
