@@ -9,8 +9,8 @@ aligned 10 µm hemisphere pair at d = 25 µm, α = 0, on the coarse 3D mesh (2 �
 * Stokes against Navier–Stokes over the cell Reynolds number: the linear one-way rung at 0.005, 0.02, 0.065,
   0.2 and 0.45 m/s against one Stokes point (Stokes with a linear one-way cell is load-invariant: one solve
   serves every v and E, and the cache key says so);
-* every rung also at 0.05, 0.02 and 0.005 m/s for E = 625 and 10 000 Pa (:data:`LOW_VELOCITY_LOADS`), below
-  the source's flow (cell Re 0.72, 0.29 and 0.072).
+* every rung also at 0.05, 0.02, 0.01 and 0.005 m/s for E = 625 and 10 000 Pa (:data:`LOW_VELOCITY_LOADS`),
+  below the source's flow (cell Re 0.72, 0.29, 0.14 and 0.072).
 
 The same points give the 3D rows of ``cellmap/data/fidelity_errors.csv`` (``--write-table``), from which
 ``--fidelity auto`` chooses for a 3D scene; loads they do not cover fall back on the 2D rows, whose errors
@@ -38,9 +38,9 @@ GAP_UM = 5.0  # d = 25 µm for the 10 µm hemisphere
 VELOCITY_M_S = 0.2
 YOUNGS_PA = (625.0, 1250.0, 2500.0, 5000.0, 10000.0, 20000.0, 40000.0)
 REYNOLDS_EXTRA_V = (0.005, 0.02, 0.065, 0.45)
-#: Loads below the source's flow with every rung (0.05 m/s: session 10; 0.02 and 0.005 m/s: session 11): 3D
+#: Loads below the source's flow with every rung (0.05 m/s: session 10; 0.02-0.005 m/s: session 11): 3D
 #: table rows where the 2D rows answered before.
-LOW_VELOCITY_LOADS = tuple((v, e) for v in (0.05, 0.02, 0.005) for e in (625.0, 10000.0))
+LOW_VELOCITY_LOADS = tuple((v, e) for v in (0.05, 0.02, 0.01, 0.005) for e in (625.0, 10000.0))
 QUICK_YOUNGS_PA, QUICK_EXTRA_V = (2500.0, 10000.0), (0.065,)
 
 

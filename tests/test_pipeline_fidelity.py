@@ -122,8 +122,8 @@ def test_auto_chooses_the_cheapest_rung_measured_within_tolerance_at_every_measu
 @pytest.mark.parametrize("tolerance", [0.01, 0.05])
 def test_a_3d_scene_at_a_load_with_every_rung_in_3d_reads_its_rung_from_the_3d_rows(tolerance):
     """At each load where the 3D table has every rung (examples/repro_13_fidelity_3d.py: 0.2 m/s at seven E,
-    0.05, 0.02 and 0.005 m/s at 625 Pa and 10 kPa), auto for a 3D scene takes the cheapest rung whose measured 3D error
-    there is within the tolerance, and says it read the 3D rows."""
+    0.05, 0.02, 0.01 and 0.005 m/s at 625 Pa and 10 kPa), auto for a 3D scene takes the cheapest rung whose
+    measured 3D error there is within the tolerance, and says it read the 3D rows."""
     from cellmap.calibration import RUNG_ORDER
 
     three = [r for r in read_error_table() if int(r["dim"]) == 3]
@@ -131,7 +131,7 @@ def test_a_3d_scene_at_a_load_with_every_rung_in_3d_reads_its_rung_from_the_3d_r
     for r in three:
         errors.setdefault((r["velocity_at_10um_m_s"], r["young_pa"]), {})[r["rung"]] = r["psi_mis_error_max"]
     complete = sorted(load for load, by_rung in errors.items() if set(by_rung) == set(RUNG_ORDER))
-    assert {(v, e) for v in (0.005, 0.02, 0.05) for e in (625.0, 10e3)} <= set(complete) and len(complete) >= 13
+    assert {(v, e) for v in (0.005, 0.01, 0.02, 0.05) for e in (625.0, 10e3)} <= set(complete) and len(complete) >= 15
     for v, e in complete:
         choice = choose_rung(_spec(v, e, dim=3), tolerance=tolerance)
         position = RUNG_ORDER.index(choice["rung"])
@@ -144,6 +144,6 @@ def test_a_3d_scene_at_a_load_with_every_rung_in_3d_reads_its_rung_from_the_3d_r
     assert "3D rows" in low["why"] and "Re 0.287" in low["why"]
     assert low["rung"] == ("navier-stokes/linear/one-way" if tolerance == 0.01 else "stokes/linear/one-way")
     # at 0.005 m/s (Re 0.072) Stokes is 0.004 off in 3D: a 3D scene there takes it at 1 % from the 3D rows,
-    # where the 2D rows (Stokes 0.032 at 0.01 m/s) had ruled it out
+    # where the 2D rows (Stokes 0.032 at 0.01 m/s) had ruled it out; likewise at 0.01 m/s (0.0077)
     slow = choose_rung(_spec(0.004, 625.0, dim=3), tolerance=0.01)
     assert slow["rung"] == "stokes/linear/one-way" and "3D rows" in slow["why"] and "Re 0.0718" in slow["why"]
