@@ -49,6 +49,8 @@ CNN_DEFAULTS: dict[str, float] = {
     "input_percentile": 0.5,
     "test_time_flips": 4.0,
     "seed_prominence": 0.0,
+    "small_cell_area_um2": 0.0,
+    "small_cell_pixel_um": 0.0,
 }
 
 #: The settings fixed by training (the network saw its inputs so); the others may be changed per run.
@@ -59,7 +61,8 @@ CNN_FIXED = ("working_pixel_um", "flatten_um", "input_percentile")
 CNN_V1_SETTINGS: dict[str, float] = {"input_percentile": 0.0, "test_time_flips": 0.0, "seed_prominence": 0.0}
 
 #: Settings that may be 0 (an option switched off), with their upper bounds (exclusive).
-_ZERO_ALLOWED = {"input_percentile": 50.0, "test_time_flips": 8.0 + 1e-9, "seed_prominence": 1.0}
+_ZERO_ALLOWED = {"input_percentile": 50.0, "test_time_flips": 8.0 + 1e-9, "seed_prominence": 1.0,
+                 "small_cell_area_um2": 1e6, "small_cell_pixel_um": 10.0}
 
 #: The network's input size must be a multiple of this (its depth: three 2x poolings).
 SIZE_MULTIPLE = 8
@@ -68,8 +71,9 @@ SIZE_MULTIPLE = 8
 def resolve_cnn_settings(overrides: dict) -> dict:
     """:data:`CNN_DEFAULTS` with ``overrides``; unknown keys and non-positive values are errors.
 
-    ``input_percentile`` (0 or in (0, 50)), ``test_time_flips`` (0, 2, 4 or 8) and ``seed_prominence``
-    ([0, 1)) may be 0: switched off.
+    ``input_percentile`` (0 or in (0, 50)), ``test_time_flips`` (0, 2, 4 or 8), ``seed_prominence``
+    ([0, 1)) and the small-cell rule (``small_cell_area_um2`` and ``small_cell_pixel_um``, both 0 or both
+    > 0) may be 0: switched off.
     """
     optional = {}
     for key, upper in _ZERO_ALLOWED.items():
@@ -83,7 +87,12 @@ def resolve_cnn_settings(overrides: dict) -> dict:
     if optional.get("test_time_flips", 0) not in (0, 1, 2, 4, 8):
         raise SegmentationError(f"test_time_flips must be 0, 1, 2, 4 or 8, got {optional['test_time_flips']:g}")
     rest = {k: v for k, v in overrides.items() if k not in _ZERO_ALLOWED}
-    return {**resolve_model_settings(CNN_DEFAULTS, rest, "network-model"), **optional}
+    s = {**resolve_model_settings(CNN_DEFAULTS, rest, "network-model"), **optional}
+    if (s["small_cell_area_um2"] > 0) != (s["small_cell_pixel_um"] > 0):
+        raise SegmentationError("small_cell_area_um2 and small_cell_pixel_um go together: set both > 0 (the "
+                                f"small-cell rule) or both 0, got {s['small_cell_area_um2']:g} and "
+                                f"{s['small_cell_pixel_um']:g}")
+    return s
 
 
 def resolve_model_settings(defaults: dict, overrides: dict, what: str) -> dict:
@@ -229,12 +238,16 @@ def normalised_distance(labels: np.ndarray) -> np.ndarray:
 
 
 def predict_maps(image: np.ndarray, *, pixel_size_um: float, model: CnnModel,
-                 test_time_flips: int | None = None) -> np.ndarray:
+                 test_time_flips: int | None = None, working_pixel_um: float | None = None) -> np.ndarray:
     """Foreground probability and normalised distance on the working grid, shape (2, P, Q) float32.
 
-    ``test_time_flips``: see :func:`flipped_maps` (default: the model's setting).
+    ``test_time_flips``: see :func:`flipped_maps` (default: the model's setting). ``working_pixel_um``:
+    the grid the image is resampled to (default: the model's, the one it was trained on; a finer grid
+    shows the network the cells larger, see :func:`inference_grid_um`).
     """
-    x = network_input(image, pixel_size_um=pixel_size_um, settings=model.settings)
+    settings = model.settings if working_pixel_um is None else {**model.settings,
+                                                                "working_pixel_um": float(working_pixel_um)}
+    x = network_input(image, pixel_size_um=pixel_size_um, settings=settings)
     flips = model.settings.get("test_time_flips", 0) if test_time_flips is None else test_time_flips
     return flipped_maps(model, x, int(flips))
 
@@ -278,6 +291,38 @@ def run_network(model: CnnModel, x: np.ndarray) -> np.ndarray:
     net.setInput(np.ascontiguousarray(padded[None, None], dtype=np.float32))
     logits = np.asarray(net.forward(), np.float32)[0, :, :rows, :cols]
     return 1.0 / (1.0 + np.exp(-logits))
+
+
+def median_object_area_um2(labels: np.ndarray, working_pixel_um: float) -> float:
+    """Median area of the objects of a labels image in µm² (0 if there are none).
+
+    Examples
+    --------
+    >>> labels = np.zeros((4, 10), int); labels[:2, :2] = 1; labels[:, 4:7] = 2; labels[:1, 8:] = 3
+    >>> median_object_area_um2(labels, 0.5)
+    1.0
+    """
+    areas = np.bincount(np.asarray(labels).ravel())[1:]
+    areas = areas[areas > 0]
+    return float(np.median(areas)) * float(working_pixel_um) ** 2 if len(areas) else 0.0
+
+
+def inference_grid_um(image: np.ndarray, *, pixel_size_um: float, model: CnnModel, settings: dict) -> float:
+    """The working pixel size to segment ``image`` on: the model's, or with the small-cell rule switched on
+    (``small_cell_area_um2`` > 0) ``small_cell_pixel_um`` for a field of small cells.
+
+    A field is of small cells when the median object of a quick pass (the model's grid, no test-time flips)
+    is smaller than ``small_cell_area_um2``: touching thin cells are then merged most often (their distance
+    ridges join), and a finer grid shows them to the network at the size of the cells it separates well.
+    The rule reads only the image; its two settings are chosen on training images (``cellmap train``).
+    """
+    s = resolve_cnn_settings(settings)
+    if not s["small_cell_area_um2"] > 0:
+        return s["working_pixel_um"]
+    quick = labels_from_maps(predict_maps(image, pixel_size_um=pixel_size_um, model=model, test_time_flips=0),
+                             settings=s)
+    small = 0 < median_object_area_um2(quick, s["working_pixel_um"]) < s["small_cell_area_um2"]
+    return s["small_cell_pixel_um"] if small else s["working_pixel_um"]
 
 
 def labels_from_maps(maps: np.ndarray, *, settings: dict | None = None) -> np.ndarray:
@@ -360,6 +405,7 @@ def cnn_model_from_file(path: str, payload: bytes, meta: dict) -> CnnModel:
     return model
 
 
-__all__ = ["CNN_DEFAULTS", "CNN_FIXED", "CNN_V1_SETTINGS", "CNN_KIND", "CnnModel", "flipped_maps", "labels_from_maps", "network_input",
+__all__ = ["CNN_DEFAULTS", "CNN_FIXED", "CNN_V1_SETTINGS", "CNN_KIND", "CnnModel", "flipped_maps", "inference_grid_um", "labels_from_maps",
+           "median_object_area_um2", "network_input",
            "normalised_distance", "predict_maps", "resolve_cnn_settings", "run_network", "save_cnn_model",
            "working_shape"]

@@ -39,8 +39,8 @@ import numpy as np
 
 from cellmap.segmentation import (DEFAULT_TILE_PX, SegmentationError, _blur, _check_image, _check_pixel_size,
                                   segment_tiled)
-from cellmap.segmentation_cnn import CNN_FIXED, CNN_KIND, CnnModel, labels_from_maps, predict_maps, \
-    resolve_cnn_settings, resolve_model_settings
+from cellmap.segmentation_cnn import (CNN_FIXED, CNN_KIND, CnnModel, inference_grid_um, labels_from_maps,
+                                      predict_maps, resolve_cnn_settings, resolve_model_settings)
 
 MODEL_FORMAT = "cellmap-phase-model"
 #: Version of the pixel classifier's file layout and feature definition: bump when either changes.
@@ -493,10 +493,13 @@ def _segment_cnn(image: np.ndarray, px: float, model: CnnModel, *, tile_px: int 
         threads = cv2.getNumThreads()
         cv2.setNumThreads(int(n_jobs))
         try:
-            maps = predict_maps(tile, pixel_size_um=px, model=model, test_time_flips=int(s["test_time_flips"]))
+            grid_um = inference_grid_um(tile, pixel_size_um=px, model=model, settings=s)
+            maps = predict_maps(tile, pixel_size_um=px, model=model, test_time_flips=int(s["test_time_flips"]),
+                                working_pixel_um=grid_um)
         finally:
             cv2.setNumThreads(threads)
-        return resample_labels(labels_from_maps(maps, settings=s), tile.shape).astype(np.int32)
+        labels = labels_from_maps(maps, settings={**s, "working_pixel_um": grid_um})
+        return resample_labels(labels, tile.shape).astype(np.int32)
 
     tile_px = DEFAULT_TILE_PX if tile_px is None else int(tile_px)
     if image.shape[0] <= tile_px and image.shape[1] <= tile_px:

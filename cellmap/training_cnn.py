@@ -210,6 +210,69 @@ def tune_post_processing(model: CnnModel, pairs) -> tuple[dict, list[dict]]:
             "min_seed_area_um2": best["min_seed_area_um2"], "seed_prominence": best["seed_prominence"]}, table
 
 
+#: Grids (µm per pixel) and median-object areas (µm²) tried by :func:`tune_small_cell_rule`; area 0 is the
+#: rule switched off.
+SMALL_CELL_GRIDS_UM = (1.2,)
+SMALL_CELL_AREAS_UM2 = (0.0, 1000.0, 1300.0, 1600.0, 2000.0)
+
+
+def small_cell_rows(model: CnnModel, images, labels, pixel_sizes, *, grids_um=SMALL_CELL_GRIDS_UM) -> list[dict]:
+    """Per image: the median object area of the quick pass that the small-cell rule reads, and the scores
+    (centroid F1, AP@0.5) of the model's own grid and of each of ``grids_um`` (test-time flips as the model's).
+    """
+    from cellmap.metrics import evaluate
+    from cellmap.segmentation_cnn import labels_from_maps, median_object_area_um2, predict_maps
+    from cellmap.segmentation_learned import resample_labels
+
+    s = {**model.settings, "small_cell_area_um2": 0.0, "small_cell_pixel_um": 0.0}
+    flips = int(s["test_time_flips"])
+    rows = []
+    for image, truth, px in zip(images, labels, pixel_sizes):
+        quick = labels_from_maps(predict_maps(image, pixel_size_um=px, model=model, test_time_flips=0), settings=s)
+        row = {"estimated_median_cell_um2": round(median_object_area_um2(quick, s["working_pixel_um"]), 1)}
+        for grid in (s["working_pixel_um"], *grids_um):
+            maps = predict_maps(image, pixel_size_um=px, model=model, test_time_flips=flips, working_pixel_um=grid)
+            found = resample_labels(labels_from_maps(maps, settings={**s, "working_pixel_um": grid}), truth.shape)
+            score = evaluate(found, truth)
+            row[f"f1@{grid:g}"], row[f"ap50@{grid:g}"] = score["centroid_f1"], score["ap50"]
+        rows.append(row)
+    return rows
+
+
+def choose_small_cell_rule(rows: list[dict], *, base_grid_um: float, grids_um=SMALL_CELL_GRIDS_UM,
+                           areas_um2=SMALL_CELL_AREAS_UM2) -> tuple[dict, list[dict]]:
+    """The small-cell rule (``small_cell_area_um2``, ``small_cell_pixel_um``) that scores best (mean of centroid
+    F1 and AP@0.5) on the rows of :func:`small_cell_rows`; ties go to the rule switched off or the lower area.
+
+    Examples
+    --------
+    >>> rows = [{"estimated_median_cell_um2": 900, "f1@1.5": 0.6, "ap50@1.5": 0.5, "f1@1.2": 0.7, "ap50@1.2": 0.6},
+    ...         {"estimated_median_cell_um2": 2500, "f1@1.5": 0.9, "ap50@1.5": 0.8, "f1@1.2": 0.8, "ap50@1.2": 0.7}]
+    >>> choose_small_cell_rule(rows, base_grid_um=1.5, areas_um2=(0.0, 1000.0, 3000.0))[0]
+    {'small_cell_area_um2': 1000.0, 'small_cell_pixel_um': 1.2}
+    """
+    table = []
+    for area in areas_um2:
+        for grid in (grids_um if area > 0 else (base_grid_um,)):
+            used = [grid if 0 < row["estimated_median_cell_um2"] < area else base_grid_um for row in rows]
+            f1 = float(np.mean([row[f"f1@{g:g}"] for row, g in zip(rows, used)]))
+            ap50 = float(np.mean([row[f"ap50@{g:g}"] for row, g in zip(rows, used)]))
+            table.append({"small_cell_area_um2": float(area), "small_cell_pixel_um": float(grid) if area > 0 else 0.0,
+                          "centroid_f1": round(f1, 4), "ap50": round(ap50, 4)})
+    best = max(table, key=lambda row: round(row["centroid_f1"] + row["ap50"], 10))   # first of equals: simplest
+    return {"small_cell_area_um2": best["small_cell_area_um2"], "small_cell_pixel_um": best["small_cell_pixel_um"]}, table
+
+
+def tune_small_cell_rule(model: CnnModel, images, labels, pixel_sizes) -> tuple[dict, list[dict]]:
+    """The small-cell rule chosen on (at most :data:`TUNING_IMAGES`, evenly spread) training images; returns
+    ``(model settings with the rule, table of every rule tried)``."""
+    chosen = np.unique(np.linspace(0, len(images) - 1, min(TUNING_IMAGES, len(images))).round().astype(int))
+    rows = small_cell_rows(model, [images[k] for k in chosen], [np.asarray(labels[k]) for k in chosen],
+                           [pixel_sizes[k] for k in chosen])
+    rule, table = choose_small_cell_rule(rows, base_grid_um=model.settings["working_pixel_um"])
+    return {**model.settings, **rule}, table
+
+
 def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):
     """One random crop with flips, a 90° rotation, gain/offset, noise and blur (input only)."""
     import cv2
@@ -354,8 +417,13 @@ def export_onnx(torch, net) -> tuple[bytes, float]:
 
 
 def train_network(images, labels, *, pixel_size_um, seed: int = 0, settings: dict | None = None,
-                  train_settings: dict | None = None, threads: int = 2, progress=None) -> CnnModel:
+                  train_settings: dict | None = None, threads: int = 2, progress=None,
+                  small_cell_rule: bool = False) -> CnnModel:
     """Train the network from images and instance masks (checked like :func:`~cellmap.segmentation_learned.train_model`).
+
+    After training, the seeds are chosen on the training images (:func:`tune_post_processing`), then, with
+    ``small_cell_rule``, whether fields of small cells are segmented on a finer grid
+    (:func:`tune_small_cell_rule`; switched off if it does not score better on the training images).
 
     Examples
     --------
@@ -388,10 +456,14 @@ def train_network(images, labels, *, pixel_size_um, seed: int = 0, settings: dic
     start = time.perf_counter()
     model = fit_network(pairs, settings=s, seed=seed, train_settings=train_settings, threads=threads,
                         progress=progress)
+    if small_cell_rule:
+        settings_with_rule, table = tune_small_cell_rule(model, images, labels, sizes)
+        model.metadata["small_cell_rule_tuning"] = {"on": "the training images (full size)", "table": table}
+        model = CnnModel(onnx=model.onnx, settings=settings_with_rule, metadata=model.metadata)
     model.metadata["fit_seconds"] = round(time.perf_counter() - start, 2)
     model.metadata["n_cells"] = int(sum(len(np.unique(np.asarray(m))) - 1 for m in labels))
     return model
 
 
 __all__ = ["CNN_DEFAULTS", "CNN_TRAIN_DEFAULTS", "TorchMissingError", "fit_network", "import_torch",
-           "prepare_pair", "resolve_train_settings", "train_network", "working_shape"]
+           "prepare_pair", "resolve_train_settings", "train_network", "tune_small_cell_rule", "working_shape"]

@@ -335,3 +335,41 @@ def test_seed_prominence_splits_two_cells_whose_ridges_meet_above_the_threshold(
     base = {"seed_threshold": 0.5, "min_seed_area_um2": 1, "min_area_um2": 1, "working_pixel_um": 1}
     counts = [labels_from_maps(maps, settings={**base, "seed_prominence": h}).max() for h in (0, 0.1, 0.3)]
     assert counts == [1, 2, 1]
+
+
+def test_small_cell_rule_segments_fields_of_small_cells_on_the_finer_grid():
+    from cellmap.segmentation_cnn import inference_grid_um, predict_maps
+    from cellmap.segmentation_learned import resample_labels
+
+    model = load_model()
+    scene = phase_scene(shape=(240, 240), pixel_size_um=PX, n_cells=6, seed=3)
+    base = model.settings["working_pixel_um"]
+    every_field_small = {**model.settings, "small_cell_area_um2": 1e5, "small_cell_pixel_um": 1.2}
+    no_field_small = {**every_field_small, "small_cell_area_um2": 1.0}
+    assert inference_grid_um(scene.image, pixel_size_um=PX, model=model, settings=every_field_small) == 1.2
+    assert inference_grid_um(scene.image, pixel_size_um=PX, model=model, settings=no_field_small) == base
+    # the rule's fine pass is the network on the finer grid, its objects measured on that grid
+    fine = segment_learned(scene.image, pixel_size_um=PX, model=model, n_jobs=1, small_cell_area_um2=1e5,
+                           small_cell_pixel_um=1.2)
+    maps = predict_maps(scene.image, pixel_size_um=PX, model=model, working_pixel_um=1.2)
+    expected = resample_labels(labels_from_maps(maps, settings={**every_field_small, "working_pixel_um": 1.2}),
+                               scene.image.shape)
+    np.testing.assert_array_equal(fine, expected)
+    assert maps.shape[1] > predict_maps(scene.image, pixel_size_um=PX, model=model).shape[1]
+    # a field the rule does not call small is segmented exactly as without the rule
+    np.testing.assert_array_equal(
+        segment_learned(scene.image, pixel_size_um=PX, model=model, n_jobs=1, small_cell_area_um2=1.0,
+                        small_cell_pixel_um=1.2),
+        segment_learned(scene.image, pixel_size_um=PX, model=model, n_jobs=1))
+
+
+def test_small_cell_rule_is_switched_off_unless_it_scores_better_and_needs_both_settings():
+    from cellmap.segmentation_cnn import resolve_cnn_settings
+    from cellmap.training_cnn import choose_small_cell_rule
+
+    rows = [{"estimated_median_cell_um2": 900, "f1@1.5": 0.7, "ap50@1.5": 0.6, "f1@1.2": 0.7, "ap50@1.2": 0.6},
+            {"estimated_median_cell_um2": 2500, "f1@1.5": 0.9, "ap50@1.5": 0.8, "f1@1.2": 0.8, "ap50@1.2": 0.7}]
+    rule, table = choose_small_cell_rule(rows, base_grid_um=1.5, areas_um2=(0.0, 1000.0, 3000.0))
+    assert rule == {"small_cell_area_um2": 0.0, "small_cell_pixel_um": 0.0} and len(table) == 3
+    with pytest.raises(ValueError, match="go together"):
+        resolve_cnn_settings({"small_cell_area_um2": 1500})

@@ -344,8 +344,9 @@ def _fit_key(train: list[int], items: list[dict], *, seed: int) -> str:
     train_settings = {k: v for k, v in CNN_TRAIN_DEFAULTS.items() if TRAIN_OFF.get(k) != v}
     if "boundary_weight" not in train_settings:
         train_settings.pop("boundary_sigma_um")
+    settings = {k: v for k, v in CNN_DEFAULTS.items() if not (k.startswith("small_cell_") and v == 0)}
     return hashlib.sha256(json.dumps({"images": [items[k]["image"] for k in train], "seed": seed,
-                                      "train": train_settings, "settings": CNN_DEFAULTS},
+                                      "train": train_settings, "settings": settings},
                                      sort_keys=True).encode()).hexdigest()
 
 
