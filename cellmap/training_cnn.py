@@ -300,7 +300,7 @@ def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):
 
 def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dict | None = None, seed: int = 0,
                 train_settings: dict | None = None, threads: int = 2,
-                progress=None) -> CnnModel:
+                progress=None, draw_weights: Sequence[float] | None = None) -> CnnModel:
     """Train the U-Net on prepared ``(input, target)`` pairs (:func:`prepare_pair`); return it as ONNX.
 
     Parameters
@@ -318,6 +318,9 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
         CPU threads for torch.
     progress : cellmap.core.progress.Progress, optional
         Told ``(step, steps, "loss L")`` every 50 steps.
+    draw_weights : sequence of float, optional
+        How often each pair's crops are drawn, relative to the others (default: its number of pixels, so
+        each pixel is seen about equally often).
     """
     torch = import_torch()
     s = resolve_cnn_settings(settings or {})
@@ -344,7 +347,7 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
         return torch.nn.functional.binary_cross_entropy_with_logits(logits, target, weight=weight)
 
     # Images are drawn in proportion to their area, so each pixel is seen about equally often.
-    weights = np.array([p[0].size for p in pairs], float)
+    weights = np.array([p[0].size for p in pairs] if draw_weights is None else draw_weights, float)
     weights /= weights.sum()
     net.train()
     running = math.nan
