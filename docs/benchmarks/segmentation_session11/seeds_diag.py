@@ -1,3 +1,8 @@
+"""Session 11 diagnosis: per test image of a kept fit, how many true cells have a seed of their own, share one
+with a touching neighbour, have only a seed below the smallest seed area, or none (working grid).
+
+    .venv/bin/python docs/benchmarks/segmentation_session11/seeds_diag.py FIT_DIR NAME
+"""
 import json, sys
 from pathlib import Path
 import numpy as np, cv2
