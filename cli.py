@@ -1438,10 +1438,10 @@ def run() -> None:
     The teardown frees every object of numpy, pandas, numba, pyarrow ... one by one: 0.3 s after ``analyze``,
     0.7 s after ``psi`` of a million cells. The operating system takes the memory back at once. Streams are
     flushed and the atexit handlers run as in a normal exit; with other threads still alive, the normal exit
-    (which waits for them).
+    (which waits for them), and after the solver (MPI is finalized in the interpreter's own teardown).
     """
     code = main()
-    if threading.active_count() > 1:
+    if threading.active_count() > 1 or "mpi4py.MPI" in sys.modules:
         sys.exit(code)
     for name in ("SIGINT", "SIGTERM"):  # the command is over, its outputs written: a late signal changes nothing
         signal.signal(getattr(signal, name), signal.SIG_IGN)
