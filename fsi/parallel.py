@@ -9,6 +9,7 @@ serial and there is nothing to end.
 from __future__ import annotations
 
 import sys
+import time
 
 
 def find_mpiexec() -> str | None:
@@ -38,4 +39,7 @@ def abort_all_ranks(exit_code: int) -> None:
     if world_size() > 1:
         sys.stdout.flush()
         sys.stderr.flush()
+        # mpiexec forwards each rank's output asynchronously, and the abort ends its forwarders: give them a
+        # moment to pass on the error line just written (once in a while it was lost, and the user with it)
+        time.sleep(0.3)
         sys.modules["mpi4py.MPI"].COMM_WORLD.Abort(exit_code)
