@@ -332,11 +332,7 @@ class PairMap:
         j, u = self._alpha_index(a)
         coef = self._coefficients(measurand)
         patch = np.arange(self.d_um.size)[:, None] * self.alpha_deg.size + j[None, :]  # (distance interval, angle)
-        if self.alpha_coverage == "nodes":
-            rows = np.stack([coef[r, 0][patch] for r in range(4)])
-        else:  # the same operations as _patch_values, so the same floats
-            rows = np.stack([((coef[r][3][patch] * u + coef[r][2][patch]) * u + coef[r][1][patch]) * u + coef[r][0][patch]
-                             for r in range(4)])
+        rows = np.stack(self._angle_parts(coef, patch, u))  # as _patch_values makes them: the same floats
         d_locator = self._cached("d_locator", lambda: _IntervalLocator(self.d_um))
         lo, hi = self.d_um[0], self.d_um[-1]
 
@@ -387,15 +383,16 @@ class PairMap:
 
     def _patch_values(self, coef: np.ndarray, i: np.ndarray, t: np.ndarray, a: np.ndarray) -> np.ndarray:
         j, u = self._alpha_index(a)
-        patch = i * self.alpha_deg.size + j
-        if self.alpha_coverage == "nodes":
-            c = [coef[r, 0][patch] for r in range(4)]
-            return ((c[3] * t + c[2]) * t + c[1]) * t + c[0]
-        rows = []
-        for r in range(4):
-            c = coef[r]
-            rows.append(((c[3][patch] * u + c[2][patch]) * u + c[1][patch]) * u + c[0][patch])
+        rows = self._angle_parts(coef, i * self.alpha_deg.size + j, u)
         return ((rows[3] * t + rows[2]) * t + rows[1]) * t + rows[0]
+
+    def _angle_parts(self, coef: np.ndarray, patch: np.ndarray, u: np.ndarray) -> list[np.ndarray]:
+        """The four coefficients in t of each query's patch at its local angle u (a map at angle nodes: the
+        node's own)."""
+        if self.alpha_coverage == "nodes":
+            return [coef[r, 0][patch] for r in range(4)]
+        return [((coef[r][3][patch] * u + coef[r][2][patch]) * u + coef[r][1][patch]) * u + coef[r][0][patch]
+                for r in range(4)]
 
     def _evaluate_chunk(self, d: np.ndarray, a: np.ndarray, measurand: str):
         d_locator = self._cached("d_locator", lambda: _IntervalLocator(self.d_um))
