@@ -8,8 +8,49 @@ two give the same floats.
 
 from __future__ import annotations
 
+import sys
+import threading
+
 import numpy as np
 from numba import njit
+
+
+class _HideScipyLinalg:
+    """An import finder that makes ``scipy.linalg`` unimportable for one thread, while it is on ``sys.meta_path``."""
+
+    def __init__(self) -> None:
+        self.thread = threading.get_ident()
+
+    def find_spec(self, name, path=None, target=None):
+        if threading.get_ident() == self.thread and (name == "scipy.linalg" or name.startswith("scipy.linalg.")):
+            raise ImportError(f"{name} is hidden while numba's CPU target loads (cellmap.models._grid_numba)")
+        return None
+
+
+def _load_cpu_target_without_blas() -> None:
+    """Load numba's CPU target now, with ``scipy.linalg`` hidden.
+
+    At the first compiled call numba registers all its implementations; one of them (``numba.np.arraymath``)
+    imports the whole of scipy.linalg, about 0.6 s of a million-cell ``cellmap psi``, only to learn whether
+    ``np.dot`` and the like can be compiled. The kernels here use no BLAS or LAPACK. Where scipy.linalg is
+    already imported, or numba's internals differ, nothing is hidden; scipy.linalg imports as usual afterwards
+    (a kernel calling ``np.dot`` would fail to compile, loudly).
+    """
+    try:
+        from numba.core.registry import cpu_target
+    except ImportError:
+        return
+    if "scipy.linalg" in sys.modules:
+        return
+    finder = _HideScipyLinalg()
+    sys.meta_path.insert(0, finder)
+    try:
+        cpu_target.target_context.refresh()
+    finally:
+        sys.meta_path.remove(finder)
+
+
+_load_cpu_target_without_blas()
 
 
 @njit(inline="always")

@@ -161,3 +161,44 @@ def test_compiled_patch_values_are_the_numpy_values_bit_for_bit(monkeypatch, mea
     off = PAIR_MAP.evaluate_both_directions(d, a, measurand)
     np.testing.assert_array_equal(on[0], off[0])
     np.testing.assert_array_equal(on[1], off[1])
+
+
+def test_the_kernels_load_without_scipy_linalg_which_imports_as_usual_afterwards():
+    # a fresh interpreter, as a `cellmap psi` run starts: numba's CPU target loaded with scipy.linalg hidden
+    import subprocess
+    import sys
+
+    code = """
+import sys
+import numpy as np
+from cellmap.models import _grid_numba
+import numba.np.arraymath
+assert "scipy.linalg" not in sys.modules, "scipy.linalg was imported with the kernels"
+assert numba.np.arraymath._HAVE_BLAS is False
+from scipy.spatial import cKDTree
+from cellmap.models import grid_search
+pts = np.random.default_rng(3).uniform(0, 2000, (grid_search.GRID_FROM_CELLS, 2))
+assert np.array_equal(grid_search.nearest_distances(pts, 2), cKDTree(pts).query(pts, k=3)[0][:, 1:])
+import scipy.linalg
+assert np.allclose(scipy.linalg.solve(2 * np.eye(3), np.ones(3)), 0.5)
+print("ok")
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "ok"
+
+
+def test_scipy_linalg_is_hidden_from_the_loading_thread_only():
+    import threading
+
+    from cellmap.models._grid_numba import _HideScipyLinalg
+
+    finder = _HideScipyLinalg()
+    with pytest.raises(ImportError, match="hidden while numba"):
+        finder.find_spec("scipy.linalg.cython_blas")
+    assert finder.find_spec("scipy.spatial") is None
+    seen = []
+    other = threading.Thread(target=lambda: seen.append(finder.find_spec("scipy.linalg")))
+    other.start()
+    other.join()
+    assert seen == [None]
