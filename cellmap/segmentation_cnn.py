@@ -7,12 +7,16 @@ optional ``cellmap[train]`` extra with torch) predicts two maps on a grid of ``w
 * the **normalised distance**: inside each cell, the distance to the cell's own outline divided by the
   largest such distance of that cell. Every cell, however thin and long, has a ridge of value 1 along its
   spine, and touching cells are separated by a valley of 0 at their shared outline. This is what gives the
-  thin elongated cells of phase contrast a seed each (a pixel classifier's "interior" class misses them).
+  thin elongated cells of phase contrast a seed each (a pixel classifier's "interior" class misses them);
+* optionally (format version 3) the **contact** probability: the shared outline of two touching cells.
 
 Instances: seeds are the connected regions where the normalised distance exceeds ``seed_threshold``
 (within the foreground; with ``seed_prominence`` > 0 only the caps of its peaks that rise that much above
 the saddle to a higher peak), grown by a watershed on the negative distance over the foreground
-(``p_foreground > foreground_threshold``); objects smaller than ``min_area_um2`` are dropped.
+(``p_foreground > foreground_threshold``); objects smaller than ``min_area_um2`` are dropped. With a contact
+map and ``contact_threshold`` > 0, the seeds are cut along the contacts (pixels whose contact probability
+reaches the threshold are no seed), so that touching cells whose distance ridges join above the seed
+threshold still get a seed each.
 
 The network file is ONNX (``MODEL.onnx``), read by ``cv2.dnn`` (opencv-python-headless is a dependency
 already), so inference needs no extra package. Its sidecar ``MODEL.onnx.json`` holds the format and version,
@@ -51,6 +55,7 @@ CNN_DEFAULTS: dict[str, float] = {
     "seed_prominence": 0.0,
     "small_cell_area_um2": 0.0,
     "small_cell_pixel_um": 0.0,
+    "contact_threshold": 0.0,
 }
 
 #: The settings fixed by training (the network saw its inputs so); the others may be changed per run.
@@ -62,7 +67,7 @@ CNN_V1_SETTINGS: dict[str, float] = {"input_percentile": 0.0, "test_time_flips":
 
 #: Settings that may be 0 (an option switched off), with their upper bounds (exclusive).
 _ZERO_ALLOWED = {"input_percentile": 50.0, "test_time_flips": 8.0 + 1e-9, "seed_prominence": 1.0,
-                 "small_cell_area_um2": 1e6, "small_cell_pixel_um": 10.0}
+                 "small_cell_area_um2": 1e6, "small_cell_pixel_um": 10.0, "contact_threshold": 1.0}
 
 #: The network's input size must be a multiple of this (its depth: three 2x poolings).
 SIZE_MULTIPLE = 8
@@ -72,8 +77,8 @@ def resolve_cnn_settings(overrides: dict) -> dict:
     """:data:`CNN_DEFAULTS` with ``overrides``; unknown keys and non-positive values are errors.
 
     ``input_percentile`` (0 or in (0, 50)), ``test_time_flips`` (0, 2, 4 or 8), ``seed_prominence``
-    ([0, 1)) and the small-cell rule (``small_cell_area_um2`` and ``small_cell_pixel_um``, both 0 or both
-    > 0) may be 0: switched off.
+    ([0, 1)), the small-cell rule (``small_cell_area_um2`` and ``small_cell_pixel_um``, both 0 or both
+    > 0) and ``contact_threshold`` ([0, 1), a network with a contact map only) may be 0: switched off.
     """
     optional = {}
     for key, upper in _ZERO_ALLOWED.items():
@@ -124,7 +129,8 @@ class CnnModel:
     ----------
     onnx : bytes
         The network, input ``(1, 1, H, W)`` float32 (H, W multiples of :data:`SIZE_MULTIPLE`), output
-        ``(1, 2, H, W)``: foreground logit and normalised-distance logit.
+        ``(1, 2, H, W)``: foreground logit and normalised-distance logit, or ``(1, 3, H, W)`` with the
+        contact logit third.
     settings : dict
         :data:`CNN_DEFAULTS` as resolved at training time.
     metadata : dict
@@ -239,7 +245,8 @@ def normalised_distance(labels: np.ndarray) -> np.ndarray:
 
 def predict_maps(image: np.ndarray, *, pixel_size_um: float, model: CnnModel,
                  test_time_flips: int | None = None, working_pixel_um: float | None = None) -> np.ndarray:
-    """Foreground probability and normalised distance on the working grid, shape (2, P, Q) float32.
+    """Foreground probability and normalised distance (and the contact probability, for a network with a
+    contact map) on the working grid, shape (2, P, Q) or (3, P, Q) float32.
 
     ``test_time_flips``: see :func:`flipped_maps` (default: the model's setting). ``working_pixel_um``:
     the grid the image is resampled to (default: the model's, the one it was trained on; a finer grid
@@ -266,12 +273,13 @@ def flipped_maps(model: CnnModel, x: np.ndarray, flips: int) -> np.ndarray:
     """
     if flips <= 1:
         return run_network(model, x)
-    total = np.zeros((2, *x.shape), np.float32)
+    total = None
     for k in range(flips):
         rotations, mirror = _orientation(k, flips)
         view = np.ascontiguousarray(np.rot90(x[:, ::-1] if mirror else x, rotations))
         maps = np.rot90(run_network(model, view), -rotations, axes=(1, 2))
-        total += maps[:, :, ::-1] if mirror else maps
+        maps = maps[:, :, ::-1] if mirror else maps
+        total = maps.copy() if total is None else total + maps
     return total / flips
 
 
@@ -283,7 +291,7 @@ def _orientation(k: int, flips: int) -> tuple[int, bool]:
 
 
 def run_network(model: CnnModel, x: np.ndarray) -> np.ndarray:
-    """The network's two maps (after the sigmoid) for a working-grid input ``x`` (P, Q)."""
+    """The network's maps (after the sigmoid; 2, or 3 with a contact map) for a working-grid input ``x`` (P, Q)."""
     rows, cols = x.shape
     pad_r, pad_c = (-rows) % SIZE_MULTIPLE, (-cols) % SIZE_MULTIPLE
     padded = np.pad(x, ((0, pad_r), (0, pad_c)), mode="reflect") if (pad_r or pad_c) else x
@@ -326,12 +334,14 @@ def inference_grid_um(image: np.ndarray, *, pixel_size_um: float, model: CnnMode
 
 
 def labels_from_maps(maps: np.ndarray, *, settings: dict | None = None) -> np.ndarray:
-    """Instances from the two maps (working grid): seeds on the distance ridge, watershed over the foreground.
+    """Instances from the maps (working grid): seeds on the distance ridge (cut along the contacts when
+    ``contact_threshold`` > 0), watershed over the foreground.
 
     Parameters
     ----------
-    maps : (2, P, Q) float array
-        Foreground probability, normalised distance.
+    maps : (2, P, Q) or (3, P, Q) float array
+        Foreground probability, normalised distance and, third, the contact probability (only read when
+        ``contact_threshold`` > 0).
     settings : dict, optional
         Overrides of :data:`CNN_DEFAULTS` (thresholds and areas).
 
@@ -346,6 +356,11 @@ def labels_from_maps(maps: np.ndarray, *, settings: dict | None = None) -> np.nd
     p_foreground, distance = maps[0], maps[1]
     foreground = p_foreground > s["foreground_threshold"]
     seeds = (distance > s["seed_threshold"]) & foreground
+    if s["contact_threshold"] > 0:
+        if maps.shape[0] < 3:
+            raise SegmentationError("contact_threshold needs a network with a contact map (format version 3); "
+                                    "this network has 2 maps: set contact_threshold 0")
+        seeds &= maps[2] < s["contact_threshold"]
     if s["seed_prominence"] > 0:
         # two touching cells whose ridges meet above the threshold get a seed each when the valley between
         # their peaks is at least seed_prominence deep

@@ -47,8 +47,10 @@ MODEL_FORMAT = "cellmap-phase-model"
 MODEL_VERSION = 1
 #: Version of the network's file layout, input scaling and output maps (:mod:`cellmap.segmentation_cnn`).
 CNN_MODEL_VERSION = 2
-#: Older network versions this cellmap still reads (version 1: inputs scaled by the median absolute deviation).
-CNN_MODEL_VERSIONS_READ = (1, 2)
+#: Version of a network with a third output map, the contact of touching cells (same input and files).
+CNN_CONTACT_MODEL_VERSION = 3
+#: Network versions this cellmap reads (version 1: inputs scaled by the median absolute deviation).
+CNN_MODEL_VERSIONS_READ = (1, 2, 3)
 
 #: The model shipped with cellmap (trained on usiigaci-train by ``cellmap train``; command in its sidecar).
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "phase_usiigaci.onnx"
@@ -621,7 +623,7 @@ def _load_model_cached(path: str, model_stat: tuple, sidecar_stat: tuple | None)
     readable = CNN_MODEL_VERSIONS_READ if meta.get("kind") == CNN_KIND else (MODEL_VERSION,)
     if meta.get("version") not in readable:
         raise ModelError(f"model {name} has version {meta.get('version')}, this cellmap reads version "
-                         f"{CNN_MODEL_VERSION if meta.get('kind') == CNN_KIND else MODEL_VERSION}: train it again "
+                         f"{', '.join(map(str, readable))}: train it again "
                          f"with the command in {side.name}")
     payload = Path(path).read_bytes()
     if meta.get("kind") == CNN_KIND:
@@ -653,7 +655,7 @@ def _load_model_cached(path: str, model_stat: tuple, sidecar_stat: tuple | None)
 
 
 __all__ = [
-    "CNN_MODEL_VERSION", "DEFAULT_MODEL_PATH", "FOREST_MODEL_PATH", "LEARNED_DEFAULTS", "MODEL_FORMAT", "MODEL_VERSION", "ModelError", "PhaseModel",
+    "CNN_CONTACT_MODEL_VERSION", "CNN_MODEL_VERSION", "DEFAULT_MODEL_PATH", "FOREST_MODEL_PATH", "LEARNED_DEFAULTS", "MODEL_FORMAT", "MODEL_VERSION", "ModelError", "PhaseModel",
     "TRAIN_DEFAULTS", "labels_from_probabilities", "load_model", "phase_features", "pixel_classes",
     "predict_probabilities", "resample_labels", "resolve_settings", "save_model", "segment_learned",
     "train_model",

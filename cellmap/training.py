@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from cellmap.segmentation_cnn import CNN_KIND, save_cnn_model
-from cellmap.segmentation_learned import (CNN_MODEL_VERSION, MODEL_FORMAT, ModelError, _versions, file_sha256,
+from cellmap.segmentation_learned import (CNN_CONTACT_MODEL_VERSION, CNN_MODEL_VERSION, MODEL_FORMAT, ModelError, _versions, file_sha256,
                                           save_model, segment_learned, train_model)
 
 
@@ -150,7 +150,9 @@ def cnn_sidecar(model, extra: dict | None = None) -> dict:
     """The sidecar of a network model: format, kind and version, settings, training record, checksum."""
     import hashlib
 
-    return {"format": MODEL_FORMAT, "version": CNN_MODEL_VERSION, "kind": CNN_KIND,
-            "outputs": ["foreground logit", "normalised distance logit"], "settings": model.settings,
+    outputs = ["foreground logit", "normalised distance logit"]
+    contact = model.metadata.get("n_maps", 2) == 3   # a cellmap that reads 2 maps must not read 3: version 3
+    return {"format": MODEL_FORMAT, "version": CNN_CONTACT_MODEL_VERSION if contact else CNN_MODEL_VERSION,
+            "kind": CNN_KIND, "outputs": outputs + ["contact logit"] * contact, "settings": model.settings,
             **model.metadata, **(extra or {}), "versions": _versions(),
             "model_sha256": hashlib.sha256(model.onnx).hexdigest(), "model_bytes": len(model.onnx)}

@@ -3,7 +3,9 @@
 A small U-Net (three poolings, ``base_channels`` at the top, doubling per level) learns, from images and
 their hand-outlined instance masks resampled to the working pixel size, the foreground (binary
 cross-entropy) and the normalised distance to each cell's outline (binary cross-entropy against the soft
-target, every pixel). Training is on random crops with flips, 90° rotations, intensity gain and offset,
+target, every pixel) and, with ``contact_weight`` > 0, a third map: the contact, the shared outline of
+touching cells (:func:`touching_outline`; binary cross-entropy, its positive pixels weighted by
+``contact_weight``), which cuts the seeds at inference. Training is on random crops with flips, 90° rotations, intensity gain and offset,
 Gaussian noise and blur; the crops, the augmentation and the weights are drawn from one seed, and torch runs
 deterministic kernels on ``threads`` CPU threads, so the same inputs, seed and thread count give the same
 network. The network is exported to ONNX for inference without torch (``cv2.dnn``).
@@ -33,10 +35,11 @@ CNN_TRAIN_DEFAULTS: dict[str, float] = {
     "boundary_weight": 0.0,
     "boundary_sigma_um": 3.0,
     "touching_gap": 0.0,
+    "contact_weight": 0.0,
 }
 
 #: Training settings that may be 0 (switched off) and their value that means "off".
-TRAIN_OFF = {"boundary_weight": 0.0, "touching_gap": 0.0}
+TRAIN_OFF = {"boundary_weight": 0.0, "touching_gap": 0.0, "contact_weight": 0.0}
 
 
 class TorchMissingError(ImportError):
@@ -121,7 +124,7 @@ def touching_weight(labels: np.ndarray, *, sigma_px: float) -> np.ndarray:
     return np.where(total <= reach, weight, 0.0).astype(np.float32)
 
 
-def _build_unet(torch, base: int):
+def _build_unet(torch, base: int, maps: int = 2):
     nn = torch.nn
 
     def block(c_in: int, c_out: int):
@@ -130,7 +133,7 @@ def _build_unet(torch, base: int):
                              nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
 
     class UNet(nn.Module):
-        """Three levels down, three up, skip connections; 2 output maps (logits)."""
+        """Three levels down, three up, skip connections; ``maps`` output maps (logits)."""
 
         def __init__(self):
             super().__init__()
@@ -142,7 +145,7 @@ def _build_unet(torch, base: int):
             self.merge = nn.ModuleList([block(2 * widths[k], widths[k]) for k in (2, 1, 0)])
             self.pool = nn.MaxPool2d(2)
             self.upsample = nn.Upsample(scale_factor=2, mode="nearest")
-            self.head = nn.Conv2d(widths[0], 2, 1)
+            self.head = nn.Conv2d(widths[0], maps, 1)
 
         def forward(self, x):
             skips = []
@@ -176,13 +179,18 @@ SEED_AREAS_UM2 = (20.0, 50.0)
 #: Seed prominences tried (0: seeds are whole threshold regions), each with :data:`PROMINENCE_THRESHOLDS`.
 SEED_PROMINENCES = (0.05, 0.1)
 PROMINENCE_THRESHOLDS = (0.2, 0.3, 0.4)
+#: Contact thresholds tried for a network with a contact map, each with :data:`CONTACT_SEED_THRESHOLDS` and
+#: :data:`SEED_AREAS_UM2` (no prominence): the contact cut lets a lower seed threshold keep cells apart.
+CONTACT_THRESHOLDS = (0.3, 0.5, 0.7)
+CONTACT_SEED_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
 #: At most this many training images are used to choose the post-processing (evenly spread).
 TUNING_IMAGES = 16
 
 
 def tune_post_processing(model: CnnModel, pairs) -> tuple[dict, list[dict]]:
-    """The seed threshold, smallest seed area and seed prominence that score best (mean of centroid F1 and AP@0.5) on the
-    training images, on the working grid; returns ``(settings, table of every combination)``.
+    """The seed threshold, smallest seed area, seed prominence and (for a network with a contact map) contact
+    threshold that score best (mean of centroid F1 and AP@0.5) on the training images, on the working grid;
+    returns ``(settings, table of every combination)``.
 
     The network's distance ridge is lower than 1 where it is unsure (thin cells, short training), so the
     seed threshold is chosen for each network on its own training data, never on evaluation data.
@@ -193,21 +201,24 @@ def tune_post_processing(model: CnnModel, pairs) -> tuple[dict, list[dict]]:
     chosen = np.unique(np.linspace(0, len(pairs) - 1, min(TUNING_IMAGES, len(pairs))).round().astype(int))
     flips = int(model.settings.get("test_time_flips", 0))   # chosen on the maps that inference will see
     maps = [(flipped_maps(model, pairs[k][0], flips), pairs[k][2]) for k in chosen]
-    trials = ([(threshold, area, 0.0) for threshold in SEED_THRESHOLDS for area in SEED_AREAS_UM2]
-              + [(threshold, area, prominence) for prominence in SEED_PROMINENCES
+    trials = ([(threshold, area, 0.0, 0.0) for threshold in SEED_THRESHOLDS for area in SEED_AREAS_UM2]
+              + [(threshold, area, prominence, 0.0) for prominence in SEED_PROMINENCES
                  for threshold in PROMINENCE_THRESHOLDS for area in SEED_AREAS_UM2])
+    if maps and maps[0][0].shape[0] >= 3:
+        trials += [(threshold, area, 0.0, contact) for contact in CONTACT_THRESHOLDS
+                   for threshold in CONTACT_SEED_THRESHOLDS for area in SEED_AREAS_UM2]
     table = []
-    for threshold, area, prominence in trials:
+    for threshold, area, prominence, contact in trials:
         trial = {**model.settings, "seed_threshold": threshold, "min_seed_area_um2": area,
-                 "seed_prominence": prominence}
+                 "seed_prominence": prominence, "contact_threshold": contact}
         scores = [evaluate(labels_from_maps(m, settings=trial), truth) for m, truth in maps]
         f1 = float(np.mean([sc["centroid_f1"] for sc in scores]))
         ap50 = float(np.mean([sc["ap50"] for sc in scores]))
         table.append({"seed_threshold": threshold, "min_seed_area_um2": area, "seed_prominence": prominence,
-                      "centroid_f1": round(f1, 4), "ap50": round(ap50, 4)})
-    best = max(table, key=lambda row: row["centroid_f1"] + row["ap50"])
-    return {**model.settings, "seed_threshold": best["seed_threshold"],
-            "min_seed_area_um2": best["min_seed_area_um2"], "seed_prominence": best["seed_prominence"]}, table
+                      "contact_threshold": contact, "centroid_f1": round(f1, 4), "ap50": round(ap50, 4)})
+    best = max(table, key=lambda row: row["centroid_f1"] + row["ap50"])   # first of equals: no contact cut
+    return {**model.settings, **{key: best[key] for key in ("seed_threshold", "min_seed_area_um2",
+                                                             "seed_prominence", "contact_threshold")}}, table
 
 
 #: Grids (µm per pixel) and median-object areas (µm²) tried by :func:`tune_small_cell_rule`; area 0 is the
@@ -329,18 +340,23 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
     rng = np.random.default_rng([seed, 1])
+    contact_weight = float(t["contact_weight"])
+    n_maps = 3 if contact_weight > 0 else 2
     # channels-last convolutions are about 1.8x faster on CPU (measured, 2 threads)
-    net = _build_unet(torch, int(t["base_channels"])).to(memory_format=torch.channels_last)
+    net = _build_unet(torch, int(t["base_channels"]), n_maps).to(memory_format=torch.channels_last)
     steps, batch, crop = int(t["steps"]), int(t["batch_size"]), int(t["crop_px"])
     optimiser = torch.optim.AdamW(net.parameters(), lr=t["learning_rate"], weight_decay=t["weight_decay"])
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=t["learning_rate"], total_steps=steps,
                                                    pct_start=0.1)
     if float(t["touching_gap"]) > 0:   # touching cells' shared outline is background in the foreground target
         pairs = [(p[0], np.concatenate([p[1][:1] * ~touching_outline(p[2]), p[1][1:]]), p[2]) for p in pairs]
+    if n_maps == 3:   # the contact target is the third plane
+        pairs = [(p[0], np.concatenate([p[1][:2], touching_outline(p[2])[None].astype(np.float32), p[1][2:]]),
+                  p[2]) for p in pairs]
     boundary_weight = float(t["boundary_weight"])
-    if boundary_weight > 0:   # the weight plane rides with the target through the crops and flips
+    if boundary_weight > 0:   # the weight plane (last) rides with the target through the crops and flips
         sigma_px = float(t["boundary_sigma_um"]) / s["working_pixel_um"]
-        pairs = [(p[0], np.concatenate([p[1][:2], 1.0 + boundary_weight * touching_weight(p[2], sigma_px=sigma_px)[None]]),
+        pairs = [(p[0], np.concatenate([p[1][:n_maps], 1.0 + boundary_weight * touching_weight(p[2], sigma_px=sigma_px)[None]]),
                   p[2]) for p in pairs]
 
     def loss_of(logits, target, weight):
@@ -358,8 +374,11 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
         x = torch.from_numpy(np.stack(xs)[:, None]).to(memory_format=torch.channels_last)
         y = torch.from_numpy(np.stack(ys))
         logits = net(x)
-        weight = y[:, 2] if boundary_weight > 0 else None
+        weight = y[:, n_maps] if boundary_weight > 0 else None
         loss = loss_of(logits[:, 0], y[:, 0], weight) + loss_of(logits[:, 1], y[:, 1], weight)
+        if n_maps == 3:   # contact pixels are few: weighted so that the network does not learn "never"
+            loss = loss + torch.nn.functional.binary_cross_entropy_with_logits(
+                logits[:, 2], y[:, 2], pos_weight=torch.tensor(contact_weight))
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
@@ -370,6 +389,7 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
             report(progress, step + 1, steps, f"loss {running:.4f}")
     net = net.to(memory_format=torch.contiguous_format).eval()
     metadata = {"seed": int(seed), "train_settings": t, "n_images": len(pairs), "final_loss": round(running, 5),
+                "n_maps": n_maps,
                 "n_parameters": int(sum(p.numel() for p in net.parameters())),
                 "torch": torch.__version__}
     onnx, difference = export_onnx(torch, net)
@@ -400,7 +420,7 @@ def resolve_train_settings(overrides: dict) -> dict:
 
 def export_onnx(torch, net) -> tuple[bytes, float]:
     """The network as ONNX bytes (opset 17, dynamic height and width), checked by reading it back with
-    ``cv2.dnn``: returns ``(onnx, max_abs_difference)`` of the two maps' logits on a random input; an export
+    ``cv2.dnn``: returns ``(onnx, max_abs_difference)`` of the maps (after the sigmoid) on a random input; an export
     that OpenCV computes differently (more than 1e-3) is an error."""
     from cellmap.segmentation_cnn import run_network
 

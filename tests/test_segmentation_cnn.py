@@ -125,7 +125,7 @@ def test_bad_network_files_are_one_clear_error(tmp_path):
     with pytest.raises(ModelError, match="OpenCV cannot read the network"):
         load_model(path)
     side.write_text(json.dumps({**meta, "version": 99}))
-    with pytest.raises(ModelError, match="version 99"):
+    with pytest.raises(ModelError, match="version 99, this cellmap reads version 1, 2, 3"):
         load_model(path)
 
 
@@ -206,6 +206,47 @@ def test_touching_weight_and_gap_change_the_training_and_are_recorded(torch):
     assert weighted.metadata["train_settings"]["touching_gap"] == 1
     with pytest.raises(ModelError, match="boundary_weight must be > 0"):
         resolve_train_settings({"boundary_weight": -1})
+
+
+def test_contact_map_network_is_saved_as_version_3_read_back_and_its_cut_chosen_on_training_images(torch, tmp_path):
+    from cellmap.segmentation_cnn import predict_maps, save_cnn_model
+    from cellmap.training import cnn_sidecar
+    from cellmap.training_cnn import CONTACT_THRESHOLDS, train_network
+
+    crowded = [phase_scene(shape=(200, 200), pixel_size_um=PX, n_cells=20, seed=k) for k in (1, 2)]
+    images, labels = [s.image for s in crowded], [s.labels for s in crowded]
+    model = train_network(images, labels, pixel_size_um=PX, seed=0, threads=1,
+                          train_settings={**TINY, "contact_weight": 5})
+    plain = train_network(images, labels, pixel_size_um=PX, seed=0, threads=1, train_settings=TINY)
+    x = np.random.default_rng(1).normal(size=(64, 72)).astype(np.float32)
+    assert run_network(model, x).shape == (3, 64, 72) and run_network(plain, x).shape == (2, 64, 72)
+    assert model.metadata["n_maps"] == 3 and model.metadata["train_settings"]["contact_weight"] == 5
+    # the cut is one more choice on the training images: every contact threshold tried, and "off" too
+    table = model.metadata["post_processing_tuning"]["table"]
+    assert {row["contact_threshold"] for row in table} == {0.0, *CONTACT_THRESHOLDS}
+    assert {row["contact_threshold"] for row in plain.metadata["post_processing_tuning"]["table"]} == {0.0}
+    assert model.settings["contact_threshold"] in {0.0, *CONTACT_THRESHOLDS}
+    # the file says version 3 and names the third map; a 2-map network stays version 2
+    assert cnn_sidecar(plain)["version"] == 2 and len(cnn_sidecar(plain)["outputs"]) == 2
+    path = tmp_path / "contact.onnx"
+    save_cnn_model(model, path, sidecar=cnn_sidecar(model))
+    meta = json.loads(sidecar_path(path).read_text())
+    assert meta["version"] == 3 and meta["outputs"][2] == "contact logit"
+    loaded = load_model(path)
+    assert loaded.settings == model.settings
+    maps = predict_maps(images[0], pixel_size_um=PX, model=loaded)
+    assert maps.shape[0] == 3 and 0 <= maps[2].min() and maps[2].max() <= 1
+    # segmenting with the cut is the seeds cut where the contact map reaches the threshold
+    from cellmap.segmentation_learned import resample_labels
+
+    s = {**loaded.settings, "contact_threshold": 0.3}
+    np.testing.assert_array_equal(
+        segment_learned(images[0], pixel_size_um=PX, model=loaded, n_jobs=1, contact_threshold=0.3),
+        resample_labels(labels_from_maps(maps, settings=s), images[0].shape))
+    with pytest.raises(ModelError, match="contact_weight must be > 0"):
+        from cellmap.training_cnn import resolve_train_settings
+
+        resolve_train_settings({"contact_weight": -1})
 
 
 def test_train_command_makes_a_network_that_segment_uses(torch, tmp_path, scenes, capsys):
@@ -335,6 +376,47 @@ def test_seed_prominence_splits_two_cells_whose_ridges_meet_above_the_threshold(
     base = {"seed_threshold": 0.5, "min_seed_area_um2": 1, "min_area_um2": 1, "working_pixel_um": 1}
     counts = [labels_from_maps(maps, settings={**base, "seed_prominence": h}).max() for h in (0, 0.1, 0.3)]
     assert counts == [1, 2, 1]
+
+
+def test_contact_cut_gives_two_cells_whose_ridges_join_above_the_threshold_a_seed_each():
+    from cellmap.segmentation import SegmentationError
+    from cellmap.training_cnn import touching_outline
+
+    # two cells side by side, touching along a column; the distance map is a band that does not dip at the
+    # contact (the merge of session 11); the contact map marks their shared outline
+    labels = np.zeros((30, 80), np.int32)
+    labels[8:22, 5:40], labels[8:22, 40:75] = 1, 2
+    distance = np.where(labels > 0, 0.8, 0.0).astype(np.float32)
+    contact = touching_outline(labels).astype(np.float32)
+    maps = np.stack([(labels > 0).astype(np.float32), distance, contact])
+    base = {"seed_threshold": 0.5, "min_seed_area_um2": 1, "min_area_um2": 1, "working_pixel_um": 1}
+    counts = [labels_from_maps(maps, settings={**base, "contact_threshold": c}).max() for c in (0, 0.5)]
+    assert counts == [1, 2]
+    cut = labels_from_maps(maps, settings={**base, "contact_threshold": 0.5})
+    assert evaluate(cut, labels)["ap50"] == 1.0
+    # without a contact map (or with it and the cut off) the maps are read as before
+    np.testing.assert_array_equal(labels_from_maps(maps[:2], settings=base), labels_from_maps(maps, settings=base))
+    with pytest.raises(SegmentationError, match="needs a network with a contact map"):
+        labels_from_maps(maps[:2], settings={**base, "contact_threshold": 0.5})
+    with pytest.raises(ValueError, match="contact_threshold must lie in"):
+        labels_from_maps(maps, settings={**base, "contact_threshold": 1.5})
+
+
+def test_a_two_map_model_gives_the_labels_it_gave_before_the_contact_map():
+    import hashlib
+
+    # recorded with the code before the contact map existed (commit 4cb8e91): the shipped version-2 model on
+    # this synthetic scene, one thread
+    model = load_model()
+    assert json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())["version"] == 2
+    assert model.settings["contact_threshold"] == 0
+    scene = phase_scene(shape=(300, 280), pixel_size_um=PX, n_cells=14, seed=3)
+    found = segment_learned(scene.image, pixel_size_um=PX, model=model, n_jobs=1)
+    digest = hashlib.sha256(np.ascontiguousarray(found, np.int32).tobytes()).hexdigest()
+    assert found.max() == 13
+    assert digest == "a9ef8b2bc6ccdc7de66994b4bfb598b9dca9b02a3f8115545df391b62597344c"
+    with pytest.raises(ValueError, match="needs a network with a contact map"):
+        segment_learned(scene.image, pixel_size_um=PX, model=model, n_jobs=1, contact_threshold=0.5)
 
 
 def test_small_cell_rule_segments_fields_of_small_cells_on_the_finer_grid():
