@@ -4,8 +4,9 @@ A small U-Net (three poolings, ``base_channels`` at the top, doubling per level)
 their hand-outlined instance masks resampled to the working pixel size, the foreground (binary
 cross-entropy) and the normalised distance to each cell's outline (binary cross-entropy against the soft
 target, every pixel) and, with ``contact_weight`` > 0, a third map: the contact, the shared outline of
-touching cells (:func:`touching_outline`; binary cross-entropy, its positive pixels weighted by
-``contact_weight``), which cuts the seeds at inference. Training is on random crops with flips, 90° rotations, intensity gain and offset,
+touching cells (:func:`touching_outline`), or with ``contact_reach_um`` > 0 every pixel with two cells
+within that reach (:func:`contact_zone`: the shared outline and the narrow gaps between cells); binary
+cross-entropy, its positive pixels weighted by ``contact_weight``. It cuts the seeds at inference. Training is on random crops with flips, 90° rotations, intensity gain and offset,
 Gaussian noise and blur; the crops, the augmentation and the weights are drawn from one seed, and torch runs
 deterministic kernels on ``threads`` CPU threads, so the same inputs, seed and thread count give the same
 network. The network is exported to ONNX for inference without torch (``cv2.dnn``).
@@ -36,10 +37,11 @@ CNN_TRAIN_DEFAULTS: dict[str, float] = {
     "boundary_sigma_um": 3.0,
     "touching_gap": 0.0,
     "contact_weight": 0.0,
+    "contact_reach_um": 0.0,
 }
 
 #: Training settings that may be 0 (switched off) and their value that means "off".
-TRAIN_OFF = {"boundary_weight": 0.0, "touching_gap": 0.0, "contact_weight": 0.0}
+TRAIN_OFF = {"boundary_weight": 0.0, "touching_gap": 0.0, "contact_weight": 0.0, "contact_reach_um": 0.0}
 
 
 class TorchMissingError(ImportError):
@@ -73,6 +75,24 @@ def touching_outline(labels: np.ndarray) -> np.ndarray:
     for neighbour in (padded[:-2, 1:-1], padded[2:, 1:-1], padded[1:-1, :-2], padded[1:-1, 2:]):
         out |= (neighbour != centre) & (neighbour > 0)
     return out & (centre > 0)
+
+
+def contact_zone(labels: np.ndarray, *, reach_px: float) -> np.ndarray:
+    """The contact target: pixels whose nearest and second-nearest cells lie within ``reach_px`` together
+    (``d1 + d2 <= reach_px``, see :func:`touching_weight`), so the shared outline of touching cells and the
+    narrow gaps between close ones; ``reach_px`` 0: the shared outline only (:func:`touching_outline`).
+
+    Examples
+    --------
+    >>> labels = np.zeros((3, 9), int); labels[:, :4] = 1; labels[:, 5:] = 2
+    >>> contact_zone(labels, reach_px=0)[1].astype(int).tolist()
+    [0, 0, 0, 0, 0, 0, 0, 0, 0]
+    >>> contact_zone(labels, reach_px=2.0)[1].astype(int).tolist()
+    [0, 0, 0, 1, 1, 1, 0, 0, 0]
+    """
+    if not reach_px > 0:
+        return touching_outline(labels)
+    return touching_weight(labels, sigma_px=float(reach_px) / 3.0) > 0
 
 
 def touching_weight(labels: np.ndarray, *, sigma_px: float) -> np.ndarray:
@@ -351,8 +371,9 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
     if float(t["touching_gap"]) > 0:   # touching cells' shared outline is background in the foreground target
         pairs = [(p[0], np.concatenate([p[1][:1] * ~touching_outline(p[2]), p[1][1:]]), p[2]) for p in pairs]
     if n_maps == 3:   # the contact target is the third plane
-        pairs = [(p[0], np.concatenate([p[1][:2], touching_outline(p[2])[None].astype(np.float32), p[1][2:]]),
-                  p[2]) for p in pairs]
+        reach_px = float(t["contact_reach_um"]) / s["working_pixel_um"]
+        pairs = [(p[0], np.concatenate([p[1][:2], contact_zone(p[2], reach_px=reach_px)[None].astype(np.float32),
+                                        p[1][2:]]), p[2]) for p in pairs]
     boundary_weight = float(t["boundary_weight"])
     if boundary_weight > 0:   # the weight plane (last) rides with the target through the crops and flips
         sigma_px = float(t["boundary_sigma_um"]) / s["working_pixel_um"]

@@ -216,11 +216,12 @@ def test_contact_map_network_is_saved_as_version_3_read_back_and_its_cut_chosen_
     crowded = [phase_scene(shape=(200, 200), pixel_size_um=PX, n_cells=20, seed=k) for k in (1, 2)]
     images, labels = [s.image for s in crowded], [s.labels for s in crowded]
     model = train_network(images, labels, pixel_size_um=PX, seed=0, threads=1,
-                          train_settings={**TINY, "contact_weight": 5})
+                          train_settings={**TINY, "contact_weight": 5, "contact_reach_um": 3.0})
     plain = train_network(images, labels, pixel_size_um=PX, seed=0, threads=1, train_settings=TINY)
     x = np.random.default_rng(1).normal(size=(64, 72)).astype(np.float32)
     assert run_network(model, x).shape == (3, 64, 72) and run_network(plain, x).shape == (2, 64, 72)
     assert model.metadata["n_maps"] == 3 and model.metadata["train_settings"]["contact_weight"] == 5
+    assert model.metadata["train_settings"]["contact_reach_um"] == 3
     # the cut is one more choice on the training images: every contact threshold tried, and "off" too
     table = model.metadata["post_processing_tuning"]["table"]
     assert {row["contact_threshold"] for row in table} == {0.0, *CONTACT_THRESHOLDS}
@@ -243,10 +244,24 @@ def test_contact_map_network_is_saved_as_version_3_read_back_and_its_cut_chosen_
     np.testing.assert_array_equal(
         segment_learned(images[0], pixel_size_um=PX, model=loaded, n_jobs=1, contact_threshold=0.3),
         resample_labels(labels_from_maps(maps, settings=s), images[0].shape))
-    with pytest.raises(ModelError, match="contact_weight must be > 0"):
-        from cellmap.training_cnn import resolve_train_settings
+    from cellmap.training_cnn import resolve_train_settings
 
-        resolve_train_settings({"contact_weight": -1})
+    for key in ("contact_weight", "contact_reach_um"):
+        with pytest.raises(ModelError, match=f"{key} must be > 0"):
+            resolve_train_settings({key: -1})
+
+
+def test_contact_zone_is_the_shared_outline_or_the_band_where_two_cells_are_close():
+    from cellmap.training_cnn import contact_zone, touching_outline
+
+    labels = _thin_touching_cells()
+    labels[60:70, 100:110] = 5        # a square 1 px from nothing, far from every other cell
+    labels[60:70, 112:118] = 6        # and one 2 px to its right: a gap, no shared outline
+    np.testing.assert_array_equal(contact_zone(labels, reach_px=0), touching_outline(labels))
+    zone = contact_zone(labels, reach_px=3.0)
+    assert zone[:, 110:112][60:70].all() and zone[65, 109] and zone[65, 112]     # the gap and its two edges
+    assert not zone[65, 105] and not zone[55, 60] and not touching_outline(labels)[60:70, 100:118].any()
+    assert (zone & touching_outline(labels)).sum() == touching_outline(labels).sum()   # it holds the outline
 
 
 def test_train_command_makes_a_network_that_segment_uses(torch, tmp_path, scenes, capsys):

@@ -21,6 +21,8 @@ for k in test:
     truth = resample_labels(items[k]["truth"], maps.shape[1:])
     fg = maps[0] > 0.5
     seeds = (maps[1] > s["seed_threshold"]) & fg
+    if s["contact_threshold"] > 0:   # session 12: a network with a contact map cuts its seeds along it
+        seeds &= maps[2] < s["contact_threshold"]
     n, comp, stats, _ = cv2.connectedComponentsWithStats(seeds.astype(np.uint8), connectivity=8)
     keep = stats[:, cv2.CC_STAT_AREA] >= s["min_seed_area_um2"] / 1.5**2
     # per true cell: how many kept seed comps have most of their pixels in it; how many comps touch it and others

@@ -36,7 +36,8 @@ for meta_path in sorted(FITS.glob("*.json")):
                      changes=json.dumps({**meta["train_settings"], **{k: v for k, v in meta.get("model_overrides", {}).items()}}),
                      **summary(pd.read_csv(scores_path)), wall_s=round(meta["wall_s"]), cpu_s=round(meta["cpu_s"]),
                      load_median=round(meta["load_median"], 1), seed_threshold=s["seed_threshold"],
-                     min_seed_area_um2=s["min_seed_area_um2"], seed_prominence=s["seed_prominence"]))
+                     min_seed_area_um2=s["min_seed_area_um2"], seed_prominence=s["seed_prominence"],
+                     contact_threshold=s.get("contact_threshold", 0.0)))   # session 12: the contact cut
 table = pd.DataFrame(rows)
 table.to_csv(OUT, index=False)
 print(table.to_string(index=False))
