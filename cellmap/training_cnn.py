@@ -201,7 +201,7 @@ SEED_PROMINENCES = (0.05, 0.1)
 PROMINENCE_THRESHOLDS = (0.2, 0.3, 0.4)
 #: Contact thresholds tried for a network with a contact map, each with :data:`CONTACT_SEED_THRESHOLDS` and
 #: :data:`SEED_AREAS_UM2` (no prominence): the contact cut lets a lower seed threshold keep cells apart.
-CONTACT_THRESHOLDS = (0.3, 0.5, 0.7)
+CONTACT_THRESHOLDS = (0.15, 0.2, 0.3, 0.5, 0.7)
 CONTACT_SEED_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
 #: At most this many training images are used to choose the post-processing (evenly spread).
 TUNING_IMAGES = 16
