@@ -92,7 +92,13 @@ def test_kills_at_random_moments_then_a_resume_give_the_uninterrupted_map(tmp_pa
             time.sleep(0.2)
         assert _session_members(proc.pid) == [], f"processes of the killed run survive ({sig.name})"
         _assert_cache_intact(cache)
+        if finished:  # it ended before the signal
+            assert proc.returncode == 0, err
+        elif out.exists():  # the signal came after the run's last write, while it was ending: the whole map
+            _assert_same_map(out, reference.pair_map)
+            finished = True
         if finished:
+            out.unlink()  # each later run must show its own output, or none
             continue
         interrupted += 1
         assert not out.exists(), "a killed calibration writes no map"
@@ -112,11 +118,16 @@ def test_kills_at_random_moments_then_a_resume_give_the_uninterrupted_map(tmp_pa
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
     assert summary["from_cache"] == stored and summary["computed"] == 6 - stored
-    resumed = PairMap.load(out)
-    np.testing.assert_array_equal(resumed.d_um, reference.pair_map.d_um)
-    for m in reference.pair_map.psi:
-        np.testing.assert_allclose(resumed.psi[m], reference.pair_map.psi[m], rtol=1e-12, atol=0)
+    _assert_same_map(out, reference.pair_map)
     assert _assert_cache_intact(cache) == 6
+
+
+def _assert_same_map(path: Path, reference: PairMap) -> None:
+    """The map at ``path`` has every point of ``reference``, with its values."""
+    resumed = PairMap.load(path)
+    np.testing.assert_array_equal(resumed.d_um, reference.d_um)
+    for m in reference.psi:
+        np.testing.assert_allclose(resumed.psi[m], reference.psi[m], rtol=1e-12, atol=0)
 
 
 @pytest.mark.slow
