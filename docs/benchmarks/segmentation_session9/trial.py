@@ -3,7 +3,7 @@ and score its test images as the bench does (the model's own settings, 4 test-ti
 
     nice -n 19 .venv/bin/python docs/benchmarks/segmentation_session9/trial.py NAME FIT '{"boundary_weight": 10}' ['{"working_pixel_um": 1.0}']
 
-The second JSON holds training settings (``CNN_TRAIN_DEFAULTS``), the third model settings (``CNN_DEFAULTS``).
+``TRIAL_SEED=N`` sets the training seed (default 0; session 12's second seeds). The second JSON holds training settings (``CNN_TRAIN_DEFAULTS``), the third model settings (``CNN_DEFAULTS``).
 Fits and scores go to /tmp/seg9/fits (NAME.onnx, NAME.json, NAME_scores.csv); only usiigaci-train is read.
 """
 import json
@@ -35,7 +35,7 @@ def progress(done, total, msg=""):
 
 
 t0, c0 = time.perf_counter(), time.process_time()
-model = fit_network(pairs, settings=settings, seed=0, train_settings=train_settings, threads=1, progress=progress)
+model = fit_network(pairs, settings=settings, seed=int(os.environ.get("TRIAL_SEED", "0")), train_settings=train_settings, threads=1, progress=progress)
 wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 out = Path("/tmp/seg9/fits")
 out.mkdir(parents=True, exist_ok=True)
