@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from machine_probe import cpu_model, probe_s
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 IMAGES = ROOT.parent / "shared" / "data" / "bbbc039" / "images"
@@ -71,6 +73,7 @@ def warm_runs(image: Path, repeats: int, codes: dict[str, Path]) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(-1, repeats):
             for code, cwd in codes.items():
+                probe = probe_s()  # the machine's speed this minute (machine_probe.py)
                 cpu0, t0 = _cpu_of_children(), time.perf_counter()
                 subprocess.run([sys.executable, "-m", "cellmap.cli", "analyze", str(image), "--no-simulate", "-o",
                                 f"{tmp}/out-{code}"], cwd=cwd, check=True, capture_output=True, env=env)
@@ -79,7 +82,7 @@ def warm_runs(image: Path, repeats: int, codes: dict[str, Path]) -> list[dict]:
                 wall, cpu = time.perf_counter() - t0, _cpu_of_children() - cpu0
                 timings = json.loads(Path(f"{tmp}/out-{code}/run.json").read_text(encoding="utf-8"))["timings"]
                 rows.append({"case": "warm", "code": code, "image": image.name, "repeat": i, "wall_s": wall,
-                             "cpu_s": cpu, "load_1min": os.getloadavg()[0]}
+                             "cpu_s": cpu, "load_1min": os.getloadavg()[0], "probe_s": probe}
                             | {k: float(timings.get(k, float("nan"))) for k in STAGES})
     return rows
 
@@ -130,7 +133,7 @@ def main(argv=None) -> int:
         for image in images:
             rows += warm_runs(image, args.repeats, codes)
     cold = [cold_run(images[0])] if args.cold else []
-    cols = ["case", "code", "image", "repeat", "wall_s", "cpu_s", "load_1min", *STAGES]
+    cols = ["case", "code", "image", "repeat", "wall_s", "cpu_s", "load_1min", "probe_s", *STAGES]
     lines = [",".join(cols)] + [",".join(f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, ""))
                                          for c in cols) for r in rows + cold]
     write_text_atomic(HERE / "analyze_bench.csv", "\n".join(lines) + "\n")
@@ -146,8 +149,10 @@ def main(argv=None) -> int:
                     label=f"{name}: wall, median {np.median(walls):.2f} s")
             ax.plot(np.arange(len(cpus)), cpus, "s:", color=f"C{k}", alpha=0.6,
                     label=f"{name}: CPU, median {np.median(cpus):.2f} s")
+            probes = [r["probe_s"] for r in mine]
             summary.append(f"{image.name} {name}: median wall {np.median(walls):.3f} s, median CPU "
-                           f"{np.median(cpus):.3f} s over {len(walls)} runs")
+                           f"{np.median(cpus):.3f} s over {len(walls)} runs (machine probe median "
+                           f"{np.median(probes):.3f} s)")
         if len(codes) > 1:
             ratio = np.median([r["wall_s"] for r in rows if r["image"] == image.name and r["code"] == "this"]) / \
                 np.median([r["wall_s"] for r in rows if r["image"] == image.name and r["code"] == "baseline"])
@@ -164,6 +169,7 @@ def main(argv=None) -> int:
     fig.savefig(buf, format="png", dpi=150)
     write_bytes_atomic(HERE / "analyze_bench.png", buf.getvalue())
     print("\n".join(lines))
+    print(cpu_model())
     print("\n".join(summary))
     if cold:
         print(f"cold: said what it must compute after {cold[0]['wall_s']:.2f} s: {cold[0]['message']}")

@@ -35,6 +35,7 @@ ROOT = HERE.parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cellmap.core.atomicio import write_rows_csv_atomic  # noqa: E402
+from machine_probe import cpu_model, probe_s  # noqa: E402
 
 PAIR_MAP = ROOT / "cellmap" / "data" / "pair_map_3d_hemisphere_default.csv"
 
@@ -53,6 +54,7 @@ def write_layout(path: Path, n: int, density_per_mm2: float) -> None:
 
 
 def timed(command: list[str], cwd: Path) -> dict:
+    probe = probe_s()  # the machine's speed this minute (machine_probe.py)
     start = time.perf_counter()
     proc = subprocess.Popen(command, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -62,7 +64,8 @@ def timed(command: list[str], cwd: Path) -> dict:
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(command)} failed: {(err.strip().splitlines() or ['no output'])[-1]}")
     return {"wall_s": round(wall, 3), "cpu_s": round(usage.ru_utime + usage.ru_stime, 3),
-            "peak_rss_mb": round(usage.ru_maxrss / 1024, 1), "load_1min": round(os.getloadavg()[0], 2)}
+            "peak_rss_mb": round(usage.ru_maxrss / 1024, 1), "load_1min": round(os.getloadavg()[0], 2),
+            "probe_s": round(probe, 3)}
 
 
 def main() -> None:
@@ -104,6 +107,7 @@ def main() -> None:
                 print(f"{name:42s} wall {row['wall_s']:7.2f} s  cpu {row['cpu_s']:7.2f} s  peak "
                       f"{row['peak_rss_mb']:6.0f} MB  load {row['load_1min']:.1f}", file=sys.stderr)
     write_rows_csv_atomic(args.out, rows)
+    print(cpu_model())
     for name in variants:
         wall = np.median([r["wall_s"] for r in rows if r["variant"] == name])
         cpu = np.median([r["cpu_s"] for r in rows if r["variant"] == name])
@@ -112,7 +116,9 @@ def main() -> None:
         ratio = ""
         if base in variants and name != base:
             ratio = f", {wall / np.median([r['wall_s'] for r in rows if r['variant'] == base]):.2f} of the baseline"
-        print(f"{name}: median wall {wall:.2f} s, CPU {cpu:.2f} s, peak {peak:.0f} MB{ratio}")
+        probe = np.median([r["probe_s"] for r in rows if r["variant"] == name])
+        print(f"{name}: median wall {wall:.2f} s, CPU {cpu:.2f} s, peak {peak:.0f} MB{ratio} (machine probe "
+              f"median {probe:.3f} s)")
 
 
 if __name__ == "__main__":
