@@ -547,6 +547,9 @@ def _add_train_command(sub) -> None:
     tr.add_argument("--seed", type=int, default=0, help="seed of the sample, the augmentation and the weights "
                     "(default 0)")
     tr.add_argument("--steps", type=_positive_int, help="unet: training steps (default 600)")
+    tr.add_argument("--members", type=_positive_int, metavar="N",
+                    help="unet: N networks (seeds SEED, SEED+1, ...) in one model file that gives the mean of "
+                    "their maps (default 1)")
     tr.add_argument("--trees", type=_positive_int, help="forest: number of trees (default 24)")
     tr.add_argument("--samples-per-image", type=_positive_int, help="forest: training pixels per image "
                     "(default 6000)")
@@ -563,7 +566,8 @@ def _run_train(args) -> int:
     # The command as parsed (canonical flags), so that the sidecar can be replayed as is.
     argv = ["cellmap", "train", *args.images, "--labels", *args.labels, "-o", args.output, "--kind", args.kind,
             "--seed", str(args.seed), "--jobs", str(args.jobs)]
-    for flag, value in (("--pixel-size-um", args.pixel_size_um), ("--steps", args.steps), ("--trees", args.trees),
+    for flag, value in (("--pixel-size-um", args.pixel_size_um), ("--steps", args.steps), ("--members", args.members),
+                        ("--trees", args.trees),
                         ("--samples-per-image", args.samples_per_image), ("--channel", args.channel)):
         if value is not None:
             argv += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
@@ -579,7 +583,7 @@ def _run_train(args) -> int:
         summary = train_from_files(args.images, args.labels, args.output, pixel_size_um=args.pixel_size_um,
                                    seed=args.seed, kind=args.kind, trees=args.trees, steps=args.steps,
                                    samples_per_image=args.samples_per_image, jobs=args.jobs, channel=args.channel,
-                                   argv=argv, progress=progress)
+                                   argv=argv, progress=progress, members=args.members)
     if args.json:
         print(json.dumps(summary))
     else:

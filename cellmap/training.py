@@ -59,7 +59,7 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
                      pixel_size_um: float | None = None, seed: int = 0, kind: str = "unet",
                      trees: int | None = None, samples_per_image: int | None = None, steps: int | None = None,
                      jobs: int = 1, channel: int | None = None, argv: Sequence[str] | None = None,
-                     progress=None) -> dict:
+                     progress=None, members: int | None = None) -> dict:
     """Train a model on image files and write ``output`` and ``output.json``; return a summary.
 
     Parameters
@@ -79,6 +79,9 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
         Forest only: overrides of :data:`cellmap.segmentation_learned.TRAIN_DEFAULTS`.
     steps : int, optional
         Network only: training steps (default :data:`cellmap.training_cnn.CNN_TRAIN_DEFAULTS`).
+    members : int, optional
+        Network only: networks trained with seeds ``seed``, ``seed + 1``, ... and written as one ONNX graph
+        whose maps are the mean of theirs (default 1: one network).
     jobs : int
         Training threads.
     progress : cellmap.core.progress.Progress, optional
@@ -97,6 +100,12 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
         raise ModelError("trees and samples per image are settings of --kind forest, not of the network")
     if kind == "forest" and steps is not None:
         raise ModelError("steps is a setting of --kind unet, not of the forest")
+    if kind == "forest" and members is not None:
+        raise ModelError("members is a setting of --kind unet, not of the forest")
+    if kind == "unet":
+        from cellmap.training_cnn import check_members
+
+        members = check_members(1 if members is None else members)
     if kind == "unet":
         from cellmap.training_cnn import import_torch
 
@@ -110,7 +119,7 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
 
         model = train_network([p["image"] for p in pairs], [p["labels"] for p in pairs],
                               pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
-                              train_settings={"steps": steps}, threads=jobs, progress=progress)
+                              train_settings={"steps": steps}, threads=jobs, progress=progress, members=members)
     else:
         train_settings = {}
         if trees is not None:

@@ -331,7 +331,7 @@ def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):
 
 def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dict | None = None, seed: int = 0,
                 train_settings: dict | None = None, threads: int = 2,
-                progress=None, draw_weights: Sequence[float] | None = None) -> CnnModel:
+                progress=None, draw_weights: Sequence[float] | None = None, members: int = 1) -> CnnModel:
     """Train the U-Net on prepared ``(input, target)`` pairs (:func:`prepare_pair`); return it as ONNX.
 
     Parameters
@@ -342,21 +342,107 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
     settings : dict, optional
         Overrides of :data:`cellmap.segmentation_cnn.CNN_DEFAULTS` (stored in the model).
     seed : int
-        Seeds the weights, the crops and the augmentation.
+        Seeds the weights, the crops and the augmentation (of the first member; member ``k`` has
+        ``seed + k``).
     train_settings : dict, optional
         Overrides of :data:`CNN_TRAIN_DEFAULTS`.
     threads : int
         CPU threads for torch.
     progress : cellmap.core.progress.Progress, optional
-        Told ``(step, steps, "loss L")`` every 50 steps.
+        Told ``(step, steps, "loss L")`` every 50 steps (steps counted over all members).
     draw_weights : sequence of float, optional
         How often each pair's crops are drawn, relative to the others (default: its number of pixels, so
         each pixel is seen about equally often).
+    members : int
+        Networks trained, with seeds ``seed``, ``seed + 1``, ...; more than one are exported as one ONNX
+        graph (:func:`_build_ensemble`) whose maps, after the sigmoid, are the mean of the
+        members' maps, and the post-processing is chosen on those mean maps. 1: the single network (the
+        same file as before members existed).
     """
+    members = check_members(members)
     torch = import_torch()
     s = resolve_cnn_settings(settings or {})
     t = resolve_train_settings(train_settings or {})
     torch.set_num_threads(int(threads))
+    contact_weight = float(t["contact_weight"])
+    n_maps = 3 if contact_weight > 0 else 2
+    steps = int(t["steps"])
+    nets, losses = [], []
+    for k in range(members):
+        member_progress = progress if members == 1 else _offset_progress(progress, k * steps, members * steps)
+        net, running = _fit_member(torch, pairs, s, t, seed + k, member_progress, draw_weights)
+        nets.append(net)
+        losses.append(running)
+    metadata = {"seed": int(seed), "train_settings": t, "n_images": len(pairs), "final_loss": round(losses[0], 5),
+                "n_maps": n_maps,
+                "n_parameters": int(sum(p.numel() for net in nets for p in net.parameters())),
+                "torch": torch.__version__}
+    if members > 1:   # only an ensemble's sidecar names its members, so a single network's record is unchanged
+        metadata["members"] = members
+        metadata["member_seeds"] = [int(seed) + k for k in range(members)]
+        metadata["member_final_losses"] = [round(value, 5) for value in losses]
+        metadata["final_loss"] = round(float(np.mean(losses)), 5)
+    onnx, difference = export_onnx(torch, nets[0] if members == 1 else _build_ensemble(torch, nets))
+    metadata["onnx_max_abs_difference"] = difference
+    tuned, table = tune_post_processing(CnnModel(onnx=onnx, settings=s), pairs)
+    metadata["post_processing_tuning"] = {"on": "the training images (working grid)", "table": table}
+    return CnnModel(onnx=onnx, settings=tuned, metadata=metadata)
+
+
+def check_members(members) -> int:
+    """``members`` as an int >= 1, or a one-line :class:`~cellmap.segmentation_learned.ModelError`.
+
+    Examples
+    --------
+    >>> check_members(2)
+    2
+    """
+    from cellmap.segmentation_learned import ModelError
+
+    if isinstance(members, bool) or not isinstance(members, (int, np.integer)) or members < 1:
+        raise ModelError(f"members (networks in the ensemble) must be a whole number >= 1, got {members!r}")
+    return int(members)
+
+
+def _offset_progress(progress, offset: int, total: int):
+    """``progress`` told each member's steps as steps of the whole ensemble (``offset`` done before it)."""
+    if progress is None:
+        return None
+    return lambda done, _steps, what: report(progress, offset + done, total, what)
+
+
+#: An ensemble's mean probability is clipped to [EPS, 1 - EPS] before its logit, so the logit stays finite
+#: (|logit| <= 13.8; float32 holds 1 - 1e-6). Its maps differ from the members' mean by at most EPS.
+ENSEMBLE_EPS = 1e-6
+
+
+def _build_ensemble(torch, nets):
+    """One module that runs every member on the input and returns ``logit(mean(sigmoid(member logits)))``,
+    clipped by :data:`ENSEMBLE_EPS`: what one network returns (logits), so that the sigmoid of
+    :func:`~cellmap.segmentation_cnn.run_network` gives the mean of the members' maps."""
+    nn = torch.nn
+
+    class Ensemble(nn.Module):
+        """The members' maps averaged after the sigmoid, returned as logits."""
+
+        def __init__(self):
+            super().__init__()
+            self.members = nn.ModuleList(nets)
+
+        def forward(self, x):
+            total = None
+            for member in self.members:
+                p = torch.sigmoid(member(x))
+                total = p if total is None else total + p
+            mean = torch.clamp(total * (1.0 / len(self.members)), ENSEMBLE_EPS, 1.0 - ENSEMBLE_EPS)
+            return torch.log(mean) - torch.log(1.0 - mean)
+
+    return Ensemble().eval()
+
+
+def _fit_member(torch, pairs, s: dict, t: dict, seed: int, progress, draw_weights):
+    """One network trained from ``seed`` (resolved settings ``s`` and ``t``); returns ``(net in eval mode,
+    running loss)``. The same seed, inputs and thread count give the same network, alone or as a member."""
     torch.manual_seed(seed)
     torch.use_deterministic_algorithms(True)
     rng = np.random.default_rng([seed, 1])
@@ -408,16 +494,7 @@ def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dic
         running = value if math.isnan(running) else 0.95 * running + 0.05 * value
         if (step + 1) % 50 == 0 or step + 1 == steps:
             report(progress, step + 1, steps, f"loss {running:.4f}")
-    net = net.to(memory_format=torch.contiguous_format).eval()
-    metadata = {"seed": int(seed), "train_settings": t, "n_images": len(pairs), "final_loss": round(running, 5),
-                "n_maps": n_maps,
-                "n_parameters": int(sum(p.numel() for p in net.parameters())),
-                "torch": torch.__version__}
-    onnx, difference = export_onnx(torch, net)
-    metadata["onnx_max_abs_difference"] = difference
-    tuned, table = tune_post_processing(CnnModel(onnx=onnx, settings=s), pairs)
-    metadata["post_processing_tuning"] = {"on": "the training images (working grid)", "table": table}
-    return CnnModel(onnx=onnx, settings=tuned, metadata=metadata)
+    return net.to(memory_format=torch.contiguous_format).eval(), running
 
 
 def resolve_train_settings(overrides: dict) -> dict:
@@ -462,8 +539,11 @@ def export_onnx(torch, net) -> tuple[bytes, float]:
 
 def train_network(images, labels, *, pixel_size_um, seed: int = 0, settings: dict | None = None,
                   train_settings: dict | None = None, threads: int = 2, progress=None,
-                  small_cell_rule: bool = False) -> CnnModel:
+                  small_cell_rule: bool = False, members: int = 1) -> CnnModel:
     """Train the network from images and instance masks (checked like :func:`~cellmap.segmentation_learned.train_model`).
+
+    With ``members`` > 1, that many networks (seeds ``seed``, ``seed + 1``, ...) in one ONNX graph that
+    returns the mean of their maps (:func:`fit_network`).
 
     After training, the seeds are chosen on the training images (:func:`tune_post_processing`), then, with
     ``small_cell_rule``, whether fields of small cells are segmented on a finer grid
@@ -483,6 +563,7 @@ def train_network(images, labels, *, pixel_size_um, seed: int = 0, settings: dic
     """
     from cellmap.segmentation_learned import ModelError, _check_training_pair
 
+    members = check_members(members)
     images, labels = list(images), list(labels)
     if len(images) != len(labels):
         raise ModelError(f"{len(images)} images but {len(labels)} masks: give one mask per image")
@@ -499,7 +580,7 @@ def train_network(images, labels, *, pixel_size_um, seed: int = 0, settings: dic
     pairs = [prepare_pair(image, mask, pixel_size_um=px, settings=s) for image, mask, px in zip(images, labels, sizes)]
     start = time.perf_counter()
     model = fit_network(pairs, settings=s, seed=seed, train_settings=train_settings, threads=threads,
-                        progress=progress)
+                        progress=progress, members=members)
     if small_cell_rule:
         settings_with_rule, table = tune_small_cell_rule(model, images, labels, sizes)
         model.metadata["small_cell_rule_tuning"] = {"on": "the training images (full size)", "table": table}
@@ -509,5 +590,6 @@ def train_network(images, labels, *, pixel_size_um, seed: int = 0, settings: dic
     return model
 
 
-__all__ = ["CNN_DEFAULTS", "CNN_TRAIN_DEFAULTS", "TorchMissingError", "fit_network", "import_torch",
+__all__ = ["CNN_DEFAULTS", "CNN_TRAIN_DEFAULTS", "ENSEMBLE_EPS", "TorchMissingError", "check_members", "fit_network",
+           "import_torch",
            "prepare_pair", "resolve_train_settings", "train_network", "tune_small_cell_rule", "working_shape"]

@@ -470,3 +470,88 @@ def test_small_cell_rule_is_switched_off_unless_it_scores_better_and_needs_both_
     assert rule == {"small_cell_area_um2": 0.0, "small_cell_pixel_um": 0.0} and len(table) == 3
     with pytest.raises(ValueError, match="go together"):
         resolve_cnn_settings({"small_cell_area_um2": 1500})
+
+
+# ------------------------------------------------------------------------------------------------
+# ensembles: several networks in one ONNX graph (`cellmap train --members N`)
+# ------------------------------------------------------------------------------------------------
+
+
+def test_an_ensemble_graph_gives_the_mean_of_its_members_maps_and_its_seeds_are_chosen_on_them(torch, scenes):
+    from cellmap.segmentation_cnn import resolve_cnn_settings
+    from cellmap.training_cnn import ENSEMBLE_EPS, prepare_pair, train_network, tune_post_processing
+
+    images, labels = [s.image for s in scenes[:2]], [s.labels for s in scenes[:2]]
+    pair = train_network(images, labels, pixel_size_um=PX, seed=3, train_settings=TINY, threads=1, members=2)
+    first = train_network(images, labels, pixel_size_um=PX, seed=3, train_settings=TINY, threads=1)
+    second = train_network(images, labels, pixel_size_um=PX, seed=4, train_settings=TINY, threads=1)
+    x = np.random.default_rng(1).normal(size=(64, 72)).astype(np.float32)
+    mean = (run_network(first, x) + run_network(second, x)) / 2
+    ensemble = run_network(pair, x)
+    assert ensemble.shape == (2, 64, 72)
+    np.testing.assert_allclose(ensemble, mean, rtol=0, atol=1e-5 + ENSEMBLE_EPS)
+    assert not np.allclose(run_network(first, x), run_network(second, x), atol=1e-3)   # two different members
+    assert pair.metadata["members"] == 2 and pair.metadata["member_seeds"] == [3, 4] and pair.metadata["seed"] == 3
+    assert pair.metadata["n_parameters"] == first.metadata["n_parameters"] + second.metadata["n_parameters"]
+    assert pair.metadata["onnx_max_abs_difference"] < 1e-4
+    # the seed threshold, area and prominence are chosen on the ensemble's own maps, as for one network
+    s = resolve_cnn_settings({})
+    pairs = [prepare_pair(image, mask, pixel_size_um=PX, settings=s) for image, mask in zip(images, labels)]
+    tuned, table = tune_post_processing(CnnModel(onnx=pair.onnx, settings=s), pairs)
+    assert pair.settings == tuned and pair.metadata["post_processing_tuning"]["table"] == table
+
+
+def test_one_member_is_the_single_network_file_unchanged(torch, scenes):
+    from cellmap.training import cnn_sidecar
+    from cellmap.training_cnn import train_network
+
+    images, labels = [s.image for s in scenes[:2]], [s.labels for s in scenes[:2]]
+    default = train_network(images, labels, pixel_size_um=PX, seed=0, train_settings=TINY, threads=1)
+    one = train_network(images, labels, pixel_size_um=PX, seed=0, train_settings=TINY, threads=1, members=1)
+    assert one.onnx == default.onnx and one.settings == default.settings
+    assert "members" not in one.metadata and "member_seeds" not in cnn_sidecar(one)
+
+
+def _written_pairs(tmp_path, scenes):
+    paths = []
+    for k, scene in enumerate(scenes[:2]):
+        image, mask = tmp_path / f"img{k}.tif", tmp_path / f"mask{k}.tif"
+        tifffile.imwrite(image, scene.image.astype(np.uint16))
+        tifffile.imwrite(mask, scene.labels.astype(np.uint16))
+        paths.append((image, mask))
+    return [str(paths[0][0]), str(paths[1][0]), "--labels", str(paths[0][1]), str(paths[1][1]), "--pixel-size-um",
+            str(PX)]
+
+
+def test_train_command_records_the_members_and_their_seeds(torch, tmp_path, scenes, capsys):
+    model = tmp_path / "pair.onnx"
+    code = cli.main(["train", *_written_pairs(tmp_path, scenes), "-o", str(model), "--steps", "20", "--seed", "5",
+                     "--members", "2"])
+    assert code == 0, capsys.readouterr().err
+    meta = json.loads(sidecar_path(model).read_text())
+    assert "--members 2" in meta["command"] and meta["members"] == 2 and meta["member_seeds"] == [5, 6]
+    assert isinstance(load_model(model), CnnModel)
+
+
+@pytest.mark.parametrize("members", ["0", "-1", "two"])
+def test_bad_members_is_one_line_and_writes_nothing(tmp_path, scenes, capsys, members):
+    model = tmp_path / "m.onnx"
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["train", *_written_pairs(tmp_path, scenes), "-o", str(model), "--members", members])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "--members" in err and len(err.strip().splitlines()) == 1
+    assert not model.exists() and not sidecar_path(model).exists() and not list(tmp_path.glob(".m.onnx*"))
+
+
+def test_members_outside_the_network_or_below_one_are_one_clear_error(tmp_path, scenes):
+    from cellmap.training import train_from_files
+    from cellmap.training_cnn import train_network
+
+    images, labels = [s.image for s in scenes[:2]], [s.labels for s in scenes[:2]]
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ModelError, match="members .* must be a whole number >= 1"):
+            train_network(images, labels, pixel_size_um=PX, train_settings=TINY, threads=1, members=bad)
+    args = _written_pairs(tmp_path, scenes)
+    with pytest.raises(ModelError, match="members is a setting of --kind unet"):
+        train_from_files(args[:2], args[3:5], str(tmp_path / "f.joblib"), pixel_size_um=PX, kind="forest", members=2)
+    assert not list(tmp_path.glob("f.joblib*")) and not list(tmp_path.glob(".f.joblib*"))
