@@ -103,12 +103,9 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
     if kind == "forest" and members is not None:
         raise ModelError("members is a setting of --kind unet, not of the forest")
     if kind == "unet":
-        from cellmap.training_cnn import check_members
+        from cellmap.training_cnn import check_members, import_torch
 
         members = check_members(1 if members is None else members)
-    if kind == "unet":
-        from cellmap.training_cnn import import_torch
-
         import_torch()   # before any reading: without torch nothing is done
     if not output.resolve().parent.is_dir():
         raise FileNotFoundError(f"output folder does not exist: {output.parent}")
