@@ -42,10 +42,11 @@ from skimage.segmentation import watershed
 #: the texture-threshold pipeline below.
 METHODS = ("nuclei", "phase", "phase-classical")
 
-#: Centroid F1 on the held-out Usiigaci sets (set1, set20, set50; never trained or tuned on), measured by
-#: ``cellmap bench segmentation`` (docs/benchmarks/segmentation.md): ``auto`` takes the shipped learned model
-#: for phase contrast only while it beats the classical pipeline here.
-HELD_OUT_PHASE_F1 = {"phase": 0.653, "phase-classical": 0.531}
+#: Centroid F1 on the held-out Usiigaci sets (set1, set20, set50; never trained or tuned on): the shipped learned
+#: model's by the ship check that scored that very file (docs/benchmarks/segmentation_ship_check_v*.json, by its
+#: SHA-256), the classical pipeline's by ``cellmap bench segmentation`` (segmentation_summary.json). ``auto``
+#: takes the shipped learned model for phase contrast only while it beats the classical pipeline here.
+HELD_OUT_PHASE_F1 = {"phase": 0.713, "phase-classical": 0.531}
 
 #: Defaults of :func:`segment_nuclei` (lengths in µm, areas in µm²). Chosen once on all 9 BBBC039 images.
 NUCLEI_DEFAULTS: dict[str, float] = {

@@ -168,16 +168,24 @@ def test_auto_keeps_the_classical_pipeline_while_the_shipped_model_does_not_beat
 
 
 def test_auto_choice_matches_the_benchmarked_held_out_figures():
-    # The constants auto decides by are the ones docs/benchmarks/segmentation_summary.json measured.
+    # The constants auto decides by are measured ones: the shipped model's by a ship check that scored this very
+    # file (matched by SHA-256), the classical pipeline's by the bench (segmentation_summary.json).
+    import hashlib
     import json
     from pathlib import Path
 
     from cellmap.segmentation import HELD_OUT_PHASE_F1
+    from cellmap.segmentation_learned import DEFAULT_MODEL_PATH
 
-    summary = json.loads((Path(__file__).resolve().parents[1] / "docs" / "benchmarks"
-                          / "segmentation_summary.json").read_text())
-    for method, value in HELD_OUT_PHASE_F1.items():
-        assert round(summary[f"usiigaci / {method} defaults"]["centroid_f1"], 3) == value
+    bench = Path(__file__).resolve().parents[1] / "docs" / "benchmarks"
+    summary = json.loads((bench / "segmentation_summary.json").read_text())
+    assert round(summary["usiigaci / phase-classical defaults"]["centroid_f1"], 3) == HELD_OUT_PHASE_F1["phase-classical"]
+    shipped = hashlib.sha256(DEFAULT_MODEL_PATH.read_bytes()).hexdigest()
+    scored = [check["held_out"][role]["mean"]["centroid_f1"]
+              for check in (json.loads(p.read_text()) for p in sorted(bench.glob("segmentation_ship_check_v*.json")))
+              for role, model in check["models"].items() if model["sha256"] == shipped]
+    assert scored, "no ship check scored the shipped phase model"
+    assert {round(f1, 3) for f1 in scored} == {HELD_OUT_PHASE_F1["phase"]}
 
 
 @pytest.mark.data
