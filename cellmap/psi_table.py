@@ -117,10 +117,13 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
         d = np.hypot(*(pts[pairs[:, 1]] - pts[pairs[:, 0]]).T)
         too_close = np.zeros(n, dtype=bool)
         too_close[pairs[d > 0].ravel()] = True
-    model = np.full(n, "pair-rules", dtype=object)
+    # psi_model and state as codes into their texts, made text arrays at the end: a million Python strings in
+    # an object array cost about 0.5 s to fill, assign and convert
+    model_texts, model_codes = ["pair-rules"], np.zeros(n, dtype=np.intp)
     for i in np.flatnonzero(too_close):
-        model[i] = (f"none: a cell {nearest[i]:.3g} µm away, closer than the pair data's smallest distance "
-                    f"{pair_map.d_min_um:g} µm")
+        model_codes[i] = len(model_texts)
+        model_texts.append(f"none: a cell {nearest[i]:.3g} µm away, closer than the pair data's smallest distance "
+                           f"{pair_map.d_min_um:g} µm")
     keep = np.flatnonzero(~too_close)
     if too_close.any():
         notes.append(f"{int(too_close.sum())} cell(s) have a neighbour closer than the pair map's smallest distance "
@@ -155,15 +158,18 @@ def _calibrated_layout(positions_um, pair_map, *, rule, threshold, flow_angle_de
         np.cumsum(per_cell, out=indptr[1:])
         neighbours = Neighbours(indptr=indptr, rows=keep[lists.rows])
         if result.influenced is not None:
-            state = np.full(n, "no-psi", dtype=object)
-            state[keep] = np.where(result.influenced, "influenced", "isolated")
-            state[keep[~np.isfinite(result.psi[rule])]] = "no-psi"
+            state_codes = np.zeros(n, dtype=np.int8)  # 0 no-psi, 1 influenced, 2 isolated
+            state_codes[keep] = np.where(result.influenced, 1, 2)
+            state_codes[keep[~np.isfinite(result.psi[rule])]] = 0
+            state = np.array(["no-psi", "influenced", "isolated"])[state_codes]
     asked = psi_by_rule[rule]
     if asked is not None:
         unknown = np.flatnonzero(~np.isfinite(asked) & ~too_close)
-        model[unknown] = "none: a partner lies beyond the pair data, which have not reached psi = 1"
-    return LayoutPsi(psi_by_rule=psi_by_rule, psi_model=model.astype(str), state=state, neighbours=neighbours,
-                     pair_radius_um=None, extra={}, notes=tuple(notes))
+        if unknown.size:
+            model_codes[unknown] = len(model_texts)
+            model_texts.append("none: a partner lies beyond the pair data, which have not reached psi = 1")
+    return LayoutPsi(psi_by_rule=psi_by_rule, psi_model=np.array(model_texts)[model_codes], state=state,
+                     neighbours=neighbours, pair_radius_um=None, extra={}, notes=tuple(notes))
 
 
 def psi_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi) -> pd.DataFrame:
