@@ -1,5 +1,6 @@
 """Shared fixtures: the real images of ../shared/data (skipped with a reason where absent) and the example image."""
 
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -8,6 +9,13 @@ import pytest
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = PROJECT_ROOT.parent / "shared" / "data"
+
+# A suite started in the background of a non-interactive shell (`nohup make test &`) inherits SIGINT ignored, and
+# Python then installs no KeyboardInterrupt handler, here or in the runs the tests start: the Ctrl-C tests would
+# test nothing and fail. They test what a terminal's Ctrl-C does, so Ctrl-C is made to act as in a terminal (a
+# caught signal is reset to its default in the processes started from here).
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
