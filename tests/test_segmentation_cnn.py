@@ -285,16 +285,22 @@ def test_train_command_makes_a_network_that_segment_uses(torch, tmp_path, scenes
     assert code == 0 and "mine.onnx" in json.loads(out)["reason"]
 
 
-def test_train_without_torch_is_one_line_and_writes_nothing(tmp_path, scenes):
+def _written_pairs(tmp_path, scenes):
+    """Two scenes written as image and mask files; the `cellmap train` arguments that name them."""
     paths = []
     for k, scene in enumerate(scenes[:2]):
         image, mask = tmp_path / f"img{k}.tif", tmp_path / f"mask{k}.tif"
         tifffile.imwrite(image, scene.image.astype(np.uint16))
         tifffile.imwrite(mask, scene.labels.astype(np.uint16))
         paths.append((image, mask))
+    return [str(paths[0][0]), str(paths[1][0]), "--labels", str(paths[0][1]), str(paths[1][1]), "--pixel-size-um",
+            str(PX)]
+
+
+def test_train_without_torch_is_one_line_and_writes_nothing(tmp_path, scenes):
     model = tmp_path / "m.onnx"
     script = ("import sys; sys.modules['torch'] = None\nimport cli\n"
-              f"sys.exit(cli.main({[str(a) for a in ['train', paths[0][0], paths[1][0], '--labels', paths[0][1], paths[1][1], '--pixel-size-um', PX, '-o', model]]!r}))")
+              f"sys.exit(cli.main({['train', *_written_pairs(tmp_path, scenes), '-o', str(model)]!r}))")
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert run.returncode == 1
     assert "needs torch" in run.stderr and "cellmap[train]" in run.stderr and len(run.stderr.strip().splitlines()) == 1
@@ -510,17 +516,6 @@ def test_one_member_is_the_single_network_file_unchanged(torch, scenes):
     one = train_network(images, labels, pixel_size_um=PX, seed=0, train_settings=TINY, threads=1, members=1)
     assert one.onnx == default.onnx and one.settings == default.settings
     assert "members" not in one.metadata and "member_seeds" not in cnn_sidecar(one)
-
-
-def _written_pairs(tmp_path, scenes):
-    paths = []
-    for k, scene in enumerate(scenes[:2]):
-        image, mask = tmp_path / f"img{k}.tif", tmp_path / f"mask{k}.tif"
-        tifffile.imwrite(image, scene.image.astype(np.uint16))
-        tifffile.imwrite(mask, scene.labels.astype(np.uint16))
-        paths.append((image, mask))
-    return [str(paths[0][0]), str(paths[1][0]), "--labels", str(paths[0][1]), str(paths[1][1]), "--pixel-size-um",
-            str(PX)]
 
 
 def test_train_command_records_the_members_and_their_seeds(torch, tmp_path, scenes, capsys):
