@@ -236,6 +236,9 @@ def _read_csv_quickly(path):
 
 def _models_read_cells(path):
     """CELLS.csv -> (ids, positions (n, 2) in µm), checked; one clear error line otherwise."""
+    quick = _models_read_cells_by_arrow(path)
+    if quick is not None:
+        return quick
     import numpy as np
     import pandas as pd
 
@@ -273,14 +276,52 @@ def _models_read_cells(path):
     return ids, coords
 
 
+def _models_read_cells_by_arrow(path, *, from_bytes: int = 4_000_000):
+    """:func:`_models_read_cells` for a large, clean table (numbers only, integer ids if any, no empty value),
+    by Arrow without pandas (half a second of a million-cell run); None for anything else, which pandas' reader
+    then reads or explains (the same numbers: pandas reads large files by Arrow too)."""
+    import importlib.util
+    import os
+
+    import numpy as np
+
+    try:
+        if os.path.getsize(path) < from_bytes or importlib.util.find_spec("pyarrow") is None:
+            return None
+    except OSError:
+        return None
+    from cellmap.tables import read_numeric_csv_columns
+
+    columns = read_numeric_csv_columns(path, ("x_um", "y_um"), ("id", "radius_um"))
+    if columns is None or columns["x_um"].size == 0:
+        return None
+    coords = np.column_stack([columns["x_um"], columns["y_um"]]).astype(float)
+    if not np.isfinite(coords).all():
+        return None
+    if "radius_um" in columns:
+        radius = columns["radius_um"].astype(float)
+        if not (np.isfinite(radius) & (radius > 0)).all():
+            return None
+    if "id" not in columns:
+        return np.arange(1, coords.shape[0] + 1), coords
+    ids = columns["id"]
+    if ids.dtype != np.int64:
+        return None
+    if not (np.diff(ids) > 0).all():  # ids in order (as most tables are) are unique; else sort to see
+        ordered = np.sort(ids)
+        if (ordered[1:] == ordered[:-1]).any():
+            return None
+    return ids, coords
+
+
 def _run_psi(args) -> int:
     import itertools
     import json
     from pathlib import Path
 
     import numpy as np
-    from cellmap.psi_table import layout_psi, links_table, psi_table, relevant_id_lists
-    from cellmap.tables import table_format, write_csv_exact, write_table
+    from cellmap.psi_table import layout_psi, links_table, psi_arrow_table, psi_table, relevant_id_lists
+    from cellmap.tables import arrow_csv_writes, table_format, write_arrow_csv_exact, write_csv_exact, write_table
     from cellmap.core.atomicio import atomic_paths
     from cellmap.models import PairMap
     from cellmap.models.rules import INFLUENCE_STAGES, RULES
@@ -303,8 +344,13 @@ def _run_psi(args) -> int:
                             cell_radius_um=args.cell_radius_um, rules=args.rules or (args.rule,),
                             progress=lambda stage: progress(min(next(stages), INFLUENCE_STAGES), INFLUENCE_STAGES,
                                                             stage))
-    table = psi_table(ids, positions, result)
-    answered = np.isfinite(table[f"psi_{args.rule}"].to_numpy(float))
+    # a large table for a CSV is built and written by Arrow alone (no pandas import), the rest by pandas
+    quick = args.output and out_format == "csv" and not args.json and arrow_csv_writes(len(ids))
+    table = psi_arrow_table(ids, positions, result) if quick else None
+    if table is None:
+        table = psi_table(ids, positions, result)
+    asked = result.psi_by_rule[args.rule]
+    answered = np.isfinite(asked) if asked is not None else np.zeros(len(ids), dtype=bool)
     if not answered.any():
         raise ValueError(f"no cell got a ψ by the {args.rule} rule: " + "; ".join(result.notes or ("no notes",)))
     for note in result.notes:
@@ -332,6 +378,8 @@ def _run_psi(args) -> int:
         for tmp, content in zip(temps, files.values()):
             if isinstance(content, str):
                 tmp.write_text(content, encoding="utf-8")
+            elif content[0] == "csv" and not hasattr(content[1], "to_csv"):  # an Arrow table
+                write_arrow_csv_exact(content[1], tmp)
             elif content[0] == "csv":  # floats as repr: they read back exactly
                 write_csv_exact(content[1], tmp)
             else:

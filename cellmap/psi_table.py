@@ -21,11 +21,15 @@ import dataclasses
 import importlib.util
 import json
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from cellmap.models.rules import RULES
+
+if TYPE_CHECKING:
+    import pandas as pd
+    import pyarrow
 
 _CLOSE_RTOL = 1e-9  # as cellmap.models.rules: a pair at the map's smallest distance (to rounding) is covered
 _ARROW_FROM_ROWS = 10_000  # from this many cells the text columns are built by Arrow (pyarrow installed)
@@ -179,20 +183,53 @@ def psi_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi) -> pd.
     The text columns of large layouts are built without a Python string per cell: ``state`` and ``psi_model``
     as categoricals, ``relevant_ids`` by Arrow (:func:`relevant_id_texts`); the values are the same.
     """
+    import pandas as pd
+
     id_values = ids if isinstance(ids, np.ndarray) else list(ids)
-    bounds = result.neighbours.indptr
-    relevant = relevant_id_texts(ids, bounds, result.neighbours.rows)
-    n = len(id_values)
-    columns = {"id": id_values, "x_um": positions_um[:, 0], "y_um": positions_um[:, 1]}
+    relevant = relevant_id_texts(ids, result.neighbours.indptr, result.neighbours.rows)
+    if not isinstance(relevant, list):
+        relevant = pd.arrays.ArrowExtensionArray(relevant)
+    return pd.DataFrame(_psi_columns(id_values, positions_um, result, relevant, few_values))
+
+
+def psi_arrow_table(ids: np.ndarray, positions_um: np.ndarray, result: LayoutPsi) -> pyarrow.Table | None:
+    """:func:`psi_table` as an Arrow table built without pandas (its import is half a second of a million-cell
+    run), for Arrow's CSV writer (:func:`cellmap.tables.write_arrow_csv_exact` writes it as
+    :func:`cellmap.tables.write_csv_exact` writes :func:`psi_table`); None where a column is not of the kinds
+    this serves (then :func:`psi_table`). Needs pyarrow."""
+    import pyarrow
+
+    from cellmap.models.grid_search import id_list_texts
+    from cellmap.tables import arrow_column
+
+    ids = np.asarray(ids)
+    if ids.dtype.kind not in "iu":
+        return None
+    relevant = id_list_texts(ids, result.neighbours.indptr, result.neighbours.rows)  # None without numba
+    if relevant is None:
+        return None
+    columns = {}
+    for name, values in _psi_columns(ids, positions_um, result, relevant, lambda v: v).items():
+        column = arrow_column(values)
+        if column is None:
+            return None
+        columns[name] = column
+    return pyarrow.table(columns)
+
+
+def _psi_columns(ids, positions_um: np.ndarray, result: LayoutPsi, relevant, text_column) -> dict:
+    """The columns of :func:`psi_table` in order, the texts ``state`` and ``psi_model`` through ``text_column``."""
+    n = len(ids)
+    columns = {"id": ids, "x_um": positions_um[:, 0], "y_um": positions_um[:, 1]}
     for r in RULES:
         if r not in result.psi_by_rule:
             continue
         values = result.psi_by_rule[r]
         columns[f"psi_{r}"] = np.full(n, np.nan) if values is None else values
     state = result.state if result.state is not None else np.full(n, "", dtype=object)
-    columns.update({"n_relevant": np.diff(bounds), "relevant_ids": relevant, "state": few_values(state),
-                    "psi_model": few_values(result.psi_model), **result.extra})
-    return pd.DataFrame(columns)
+    columns.update({"n_relevant": np.diff(result.neighbours.indptr), "relevant_ids": relevant,
+                    "state": text_column(state), "psi_model": text_column(result.psi_model), **result.extra})
+    return columns
 
 
 def few_values(values, *, at_most: int = 16):
@@ -204,18 +241,15 @@ def few_values(values, *, at_most: int = 16):
     >>> list(few_values(np.array(["b", "a"] * 10_000)).categories)
     ['a', 'b']
     """
+    import pandas as pd
+
+    from cellmap.tables import few_value_codes
+
     values = np.asarray(values)
     if values.shape[0] < _ARROW_FROM_ROWS:
         return values
-    codes = np.empty(values.shape[0], dtype=np.int8)
-    found: list = []
-    todo = np.arange(values.shape[0])
-    while todo.size and len(found) < at_most:
-        hit = values[todo] == values[todo[0]]
-        codes[todo[hit]] = len(found)
-        found.append(values[todo[0]])
-        todo = todo[~hit]
-    if todo.size:
+    codes, found = few_value_codes(values, at_most=at_most)
+    if codes is None:
         return values
     order = np.argsort(np.asarray(found, dtype=object).astype(str))
     rank = np.empty(len(found), dtype=np.int8)
@@ -246,6 +280,8 @@ def links_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi, pair
         psi_pair = pair_map.evaluate_folded(read_at, folded, measurand, beyond="nan")
     except CoverageError:  # some angle or distance outside the map (a 2D map, say): those links alone get NaN
         psi_pair = np.array([_pair_or_nan(pair_map, dd, aa, measurand) for dd, aa in zip(read_at, folded)])
+    import pandas as pd
+
     id_values = np.array([_plain(v) for v in ids], dtype=object)
     return pd.DataFrame({"id_a": id_values[a], "id_b": id_values[b], "d_um": d_um, "alpha_deg": alpha,
                          "psi_pair": psi_pair})
@@ -292,8 +328,9 @@ def json_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray) -> list[str]
 
 
 def relevant_id_texts(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
-    """:func:`json_lists` as a table column: for integer ids of large layouts built by Arrow's string kernels
-    (pyarrow installed; the same text, a fraction of the time), else the list of :func:`json_lists`."""
+    """:func:`json_lists` as a table column: for integer ids of large layouts an Arrow string array built by
+    Arrow's string kernels (pyarrow installed; the same text, a fraction of the time), else the list of
+    :func:`json_lists`."""
     ids_array = np.asarray(ids)
     if ids_array.dtype.kind not in "iu" or len(indptr) <= _ARROW_FROM_ROWS or \
             importlib.util.find_spec("pyarrow") is None:
@@ -305,11 +342,10 @@ def relevant_id_texts(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
 
     compiled = id_list_texts(ids_array, indptr, rows)  # with numba: one compiled pass
     if compiled is not None:
-        return pd.arrays.ArrowExtensionArray(compiled)
+        return compiled
     lists = _arrow_id_lists(ids_array, indptr, rows)
     tokens = pyarrow.ListArray.from_arrays(lists.offsets, pyarrow.compute.cast(lists.values, pyarrow.string()))
-    texts = pyarrow.compute.binary_join_element_wise("[", pyarrow.compute.binary_join(tokens, ", "), "]", "")
-    return pd.arrays.ArrowExtensionArray(texts)
+    return pyarrow.compute.binary_join_element_wise("[", pyarrow.compute.binary_join(tokens, ", "), "]", "")
 
 
 def _arrow_id_lists(ids_array: np.ndarray, indptr: np.ndarray, rows: np.ndarray):
@@ -323,6 +359,8 @@ def _arrow_id_lists(ids_array: np.ndarray, indptr: np.ndarray, rows: np.ndarray)
 def relevant_id_lists(ids: Sequence, indptr: np.ndarray, rows: np.ndarray):
     """Per row, the list of ``ids[rows[indptr[r]:indptr[r + 1]]]`` as a column for Parquet: an Arrow list array
     built from the offsets for integer ids (no Python list per cell), else lists of plain values."""
+    import pandas as pd
+
     ids_array = np.asarray(ids)
     if ids_array.dtype.kind in "iu":
         return pd.arrays.ArrowExtensionArray(_arrow_id_lists(ids_array, indptr, rows))

@@ -3,6 +3,9 @@
 The format follows the file name (``.csv``, ``.parquet``/``.pq``), as pandas, napari and CellProfiler users
 expect. Parquet needs pyarrow (``pip install 'cellmap[parquet]'``); without it, or for an unknown suffix, the
 path is refused before any work, never written in another format than its name says.
+
+pandas is imported where a function needs it: a million-cell ``cellmap psi`` reads and writes its tables with
+Arrow alone (:func:`read_numeric_csv_columns`, :func:`write_arrow_csv_exact`), half a second less start-up.
 """
 
 from __future__ import annotations
@@ -10,9 +13,15 @@ from __future__ import annotations
 import importlib.util
 import os
 from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
+import numpy as np
+
+if TYPE_CHECKING:
+    import pandas as pd
+    import pyarrow
 
 #: File suffix (lower case) -> format.
 TABLE_FORMATS = {".csv": "csv", ".parquet": "parquet", ".pq": "parquet"}
@@ -50,7 +59,7 @@ def table_format(path: str | os.PathLike) -> str:
 def write_table(table: pd.DataFrame, path: str | os.PathLike, *, fmt: str | None = None) -> None:
     """Write ``table`` to ``path`` (not atomically: give it a temporary path) in ``fmt`` or its suffix's format."""
     fmt = fmt or table_format(path)
-    if fmt == "csv":
+    if fmt == "csv":  # pandas' own writer, for its float_format
         table.to_csv(path, index=False, float_format=CSV_FLOAT_FORMAT, lineterminator="\n")
     elif fmt == "parquet":
         # the metadata travel in the JSON sidecar (as for CSV), not in pandas' private Parquet key
@@ -69,25 +78,36 @@ def write_table(table: pd.DataFrame, path: str | os.PathLike, *, fmt: str | None
 def write_csv_exact(table: pd.DataFrame, path: str | os.PathLike) -> None:
     """Write ``table`` as CSV whose floats read back exactly (shortest round-trip digits), not atomically.
 
-    With pyarrow installed (``cellmap[parquet]``) Arrow's writer does it, about ten times quicker than pandas
-    for a million rows (8 s instead of 80 s here for ``cellmap psi`` of 1e6 cells); Arrow quotes every text
-    value, pandas only those that need it, and both read back the same. Booleans are written ``True``/``False``
-    either way.
+    With pyarrow installed (``cellmap[parquet]``) Arrow's writer does it (:func:`write_arrow_csv_exact`), about
+    ten times quicker than pandas for a million rows (8 s instead of 80 s here for ``cellmap psi`` of 1e6 cells);
+    Arrow quotes every text value, pandas only those that need it, and both read back the same. Booleans are
+    written ``True``/``False`` either way.
     """
-    if importlib.util.find_spec("pyarrow") is None or len(table) < 10_000:
+    if not arrow_csv_writes(len(table)):
         table.to_csv(path, index=False, lineterminator="\n")
         return
-    import numpy as np
     import pyarrow
-    import pyarrow.csv
 
     plain = table.copy(deep=False)
     plain.attrs = {}
     arrow = pyarrow.Table.from_pandas(plain, preserve_index=False)
     for k, field in enumerate(arrow.schema):
         if pyarrow.types.is_boolean(field.type):  # as pandas writes them: True/False, not true/false
-            flags = np.asarray(plain[field.name].to_numpy(), dtype=np.int8)
-            arrow = arrow.set_column(k, field.name, pyarrow.DictionaryArray.from_arrays(flags, ["False", "True"]))
+            arrow = arrow.set_column(k, field.name, arrow_column(plain[field.name].to_numpy(dtype=bool)))
+    write_arrow_csv_exact(arrow, path)
+
+
+def arrow_csv_writes(n_rows: int) -> bool:
+    """Whether :func:`write_csv_exact` writes a table of ``n_rows`` by Arrow (pyarrow installed, 10 000 rows or
+    more); below that, pandas' writer (its quoting differs: only the texts that need it)."""
+    return n_rows >= 10_000 and importlib.util.find_spec("pyarrow") is not None
+
+
+def write_arrow_csv_exact(arrow: pyarrow.Table, path: str | os.PathLike) -> None:
+    """Write an Arrow table as :func:`write_csv_exact` writes its frame (booleans already as ``True``/``False``
+    texts: :func:`arrow_column`), not atomically."""
+    import pyarrow.csv
+
     # the rows in two halves formatted on two threads (Arrow lets go of the interpreter lock), then joined: the
     # same bytes as one write, in about half the time
     halves = [arrow.slice(0, len(arrow) // 2), arrow.slice(len(arrow) // 2)]
@@ -105,6 +125,120 @@ def write_csv_exact(table: pd.DataFrame, path: str | os.PathLike) -> None:
             out.write(memoryview(part))
 
 
+def arrow_strings(texts: Sequence[str]) -> pyarrow.Array:
+    """A few texts as an Arrow string array, built from its buffers (``pyarrow.array`` of Python objects
+    imports pandas)."""
+    import pyarrow
+
+    encoded = [t.encode("utf-8") for t in texts]
+    offsets = np.zeros(len(encoded) + 1, dtype=np.int32)
+    np.cumsum([len(e) for e in encoded], out=offsets[1:])
+    return pyarrow.Array.from_buffers(pyarrow.string(), len(encoded),
+                                      [None, pyarrow.py_buffer(offsets), pyarrow.py_buffer(b"".join(encoded))])
+
+
+def arrow_column(values, *, few_at_most: int = 16):
+    """A table column as an Arrow array without pandas, or None for a kind not served here.
+
+    Served: Arrow arrays (as they are); numpy integers and floats (their buffer, no copy; NaN as null, an empty
+    CSV cell, as ``from_pandas`` makes it); booleans as the
+    texts ``False``/``True`` (as pandas writes them); texts with at most ``few_at_most`` distinct values as a
+    dictionary of them (one vectorised comparison per distinct value, as pandas' categoricals of
+    ``cellmap.psi_table.few_values``).
+
+    Examples
+    --------
+    >>> arrow_column(np.array(["b", "a", "b"])).to_pylist()
+    ['b', 'a', 'b']
+    >>> arrow_column(np.array([True, False])).to_pylist()
+    ['True', 'False']
+    >>> arrow_column(np.array([{}], dtype=object)) is None
+    True
+    """
+    import pyarrow
+
+    if isinstance(values, (pyarrow.Array, pyarrow.ChunkedArray)):
+        return values
+    values = np.asarray(values)
+    if values.ndim != 1:
+        return None
+    if values.dtype.kind == "b":
+        return pyarrow.DictionaryArray.from_arrays(_arrow_plain(values.astype(np.int8)), arrow_strings(["False", "True"]))
+    if values.dtype.kind in "iuf":
+        return _arrow_plain(values)
+    if values.dtype.kind not in "UO" or values.shape[0] == 0:
+        return None
+    codes, found = few_value_codes(values, at_most=few_at_most)
+    if codes is None or not all(isinstance(v, str) for v in found):
+        return None
+    order = np.argsort(np.asarray(found, dtype=object).astype(str))  # sorted, as pandas orders categories
+    rank = np.empty(len(found), dtype=np.int8)
+    rank[order] = np.arange(len(found), dtype=np.int8)
+    return pyarrow.DictionaryArray.from_arrays(_arrow_plain(rank[codes]), arrow_strings([found[k] for k in order]))
+
+
+def few_value_codes(values: np.ndarray, *, at_most: int = 16) -> tuple[np.ndarray | None, list]:
+    """(codes int8, the distinct values in order of first appearance) of ``values`` when it holds at most
+    ``at_most`` distinct values, else (None, []): one vectorised comparison per distinct value, no hashing.
+
+    >>> few_value_codes(np.array(["b", "a", "b"]))
+    (array([0, 1, 0], dtype=int8), [np.str_('b'), np.str_('a')])
+    """
+    codes = np.empty(values.shape[0], dtype=np.int8)
+    found: list = []
+    todo = np.arange(values.shape[0])
+    while todo.size and len(found) < at_most:
+        hit = values[todo] == values[todo[0]]
+        codes[todo[hit]] = len(found)
+        found.append(values[todo[0]])
+        todo = todo[~hit]
+    return (None, []) if todo.size else (codes, found)
+
+
+def _arrow_plain(values: np.ndarray):
+    """A numpy array of numbers as an Arrow array on the same memory, NaN as null (as ``from_pandas``: the CSV
+    cell is left empty)."""
+    import pyarrow
+
+    values = np.ascontiguousarray(values)
+    kind = pyarrow.from_numpy_dtype(values.dtype)
+    valid = None
+    if values.dtype.kind == "f":
+        present = ~np.isnan(values)
+        if not present.all():
+            valid = pyarrow.py_buffer(np.packbits(present, bitorder="little"))
+    return pyarrow.Array.from_buffers(kind, values.shape[0], [valid, pyarrow.py_buffer(values)])
+
+
+def read_numeric_csv_columns(path: str | os.PathLike, required: Sequence[str],
+                             optional: Sequence[str] = ()) -> dict[str, np.ndarray] | None:
+    """The ``required`` and present ``optional`` columns of a CSV as numpy arrays, read by Arrow without pandas,
+    when every one of them holds numbers only (integers as int64, else float64), no empty value; None when the
+    file is anything else (unreadable, a column missing, a text or an empty value): the caller's pandas reader
+    then reads it, or says what is wrong. pyarrow must be installed."""
+    import pyarrow
+    import pyarrow.csv
+
+    try:
+        table = pyarrow.csv.read_csv(path)
+    except (OSError, pyarrow.ArrowException):
+        return None
+    names = [c for c in (*required, *optional) if c in table.column_names]
+    if any(c not in names for c in required) or len(set(table.column_names)) != len(table.column_names):
+        return None
+    out = {}
+    for name in names:
+        column = table.column(name)
+        if column.null_count or not (pyarrow.types.is_float64(column.type) or pyarrow.types.is_int64(column.type)):
+            return None
+        dtype = np.float64 if pyarrow.types.is_float64(column.type) else np.int64
+        # from each chunk's buffer (Array.to_numpy imports pandas)
+        parts = [np.frombuffer(chunk.buffers()[1], dtype=dtype, count=len(chunk), offset=chunk.offset * 8)
+                 for chunk in column.chunks]
+        out[name] = np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
+    return out
+
+
 def _plain_text(arrow):
     """Dictionary (categorical) columns of an Arrow table as plain strings: Parquet readers get text, as from
     the CSV."""
@@ -118,6 +252,8 @@ def _plain_text(arrow):
 
 def read_table(path: str | os.PathLike) -> pd.DataFrame:
     """Read a CSV or Parquet table by its suffix (anything else is read as CSV)."""
+    import pandas as pd
+
     if TABLE_FORMATS.get(Path(path).suffix.lower()) == "parquet":
         if importlib.util.find_spec("pyarrow") is None:
             raise TableFormatError(f"{Path(path).name}: reading Parquet needs pyarrow "

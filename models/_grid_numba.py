@@ -208,25 +208,25 @@ def _digits(magnitude):
 
 
 @njit(cache=True, nogil=True)
-def id_list_texts(values, indptr):
-    """The text ``[a, b, c]`` of every row's integers ``values[indptr[r]:indptr[r + 1]]`` (``json.dumps`` of the
-    list), as the byte buffer and the offsets of an Arrow string array."""
-    n = indptr.size - 1
-    offsets = np.zeros(n + 1, dtype=np.int64)
-    widths = np.empty(values.size, dtype=np.int64)
-    magnitudes = np.empty(values.size, dtype=np.uint64)
-    for m in range(values.size):  # unsigned: division by 10 compiles to a multiplication
-        v = values[m]
-        magnitudes[m] = np.uint64(v) if v >= 0 else np.uint64(-(v + 1)) + np.uint64(1)
-        widths[m] = _digits(magnitudes[m]) + (1 if v < 0 else 0)
-    for r in range(n):
+def id_list_lengths(values, indptr, first_row, end_row, widths, magnitudes, lengths):
+    """For the rows ``first_row:end_row``: the digits of each of their integers ``values[indptr[r]:indptr[r +
+    1]]`` (sign included) and their magnitudes, and the length of each row's text ``[a, b, c]``."""
+    for r in range(first_row, end_row):
         length = 2
         for m in range(indptr[r], indptr[r + 1]):
+            v = values[m]  # unsigned: division by 10 compiles to a multiplication
+            magnitudes[m] = np.uint64(v) if v >= 0 else np.uint64(-(v + 1)) + np.uint64(1)
+            widths[m] = _digits(magnitudes[m]) + (1 if v < 0 else 0)
             length += widths[m] + (2 if m > indptr[r] else 0)
-        offsets[r + 1] = offsets[r] + length
-    data = np.empty(offsets[n], dtype=np.uint8)
+        lengths[r] = length
+
+
+@njit(cache=True, nogil=True)
+def id_list_fill(values, indptr, widths, magnitudes, offsets, first_row, end_row, data):
+    """The text ``[a, b, c]`` (``json.dumps`` of the list) of the rows ``first_row:end_row`` into the byte buffer
+    ``data`` of an Arrow string array at ``offsets`` (the lengths of :func:`id_list_lengths` summed)."""
     ten = np.uint64(10)
-    for r in range(n):
+    for r in range(first_row, end_row):
         at = offsets[r]
         data[at] = 91  # [
         at += 1
@@ -243,7 +243,14 @@ def id_list_texts(values, indptr):
                 u //= ten
             at += widths[m]
         data[at] = 93  # ]
-    return offsets, data
+
+
+@njit(cache=True, nogil=True)
+def grouped_products(obs, values, out):
+    """``out[obs[k]] *= values[k]`` for every k in order: ``np.multiply.at(out, obs, values)``, the same
+    products in the same order."""
+    for k in range(obs.size):
+        out[obs[k]] *= values[k]
 
 
 @njit(inline="always")

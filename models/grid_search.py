@@ -208,12 +208,31 @@ def id_list_texts(ids: np.ndarray, indptr: np.ndarray, rows: np.ndarray):
 
     from cellmap.models import _grid_numba
 
-    # gathered first, in numpy: the kernel then reads them in order
+    # gathered first, in numpy: the kernels then read them in order
     values = np.ascontiguousarray(ids[np.asarray(rows, dtype=np.intp)], dtype=np.int64)
-    offsets, data = _grid_numba.id_list_texts(values, np.asarray(indptr, dtype=np.intp))
+    indptr = np.ascontiguousarray(indptr, dtype=np.intp)
+    n = indptr.size - 1
+    widths, magnitudes = np.empty(values.size, dtype=np.int64), np.empty(values.size, dtype=np.uint64)
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    _on_threads(_grid_numba.id_list_lengths, n, values, indptr, after=(widths, magnitudes, offsets[1:]))
+    np.cumsum(offsets, out=offsets)
+    data = np.empty(int(offsets[-1]), dtype=np.uint8)
+    _on_threads(_grid_numba.id_list_fill, n, values, indptr, widths, magnitudes, offsets, after=(data,))
     kind = pyarrow.string() if offsets[-1] < 2**31 else pyarrow.large_string()
     offsets = offsets.astype(np.int32) if kind == pyarrow.string() else offsets
     return pyarrow.Array.from_buffers(kind, indptr.size - 1, [None, pyarrow.py_buffer(offsets), pyarrow.py_buffer(data)])
+
+
+def grouped_products(obs: np.ndarray, values: np.ndarray, n: int) -> np.ndarray | None:
+    """The product of ``values`` grouped by ``obs`` (1 where a cell has none), multiplied in input order as
+    ``np.multiply.at`` does, in one compiled loop; None without numba or for few values."""
+    if not grid_available(obs.size):
+        return None
+    from cellmap.models import _grid_numba
+
+    out = np.ones(n)
+    _grid_numba.grouped_products(np.asarray(obs, dtype=np.intp), np.asarray(values, dtype=float), out)
+    return out
 
 
 def patch_values_both(d_um: np.ndarray, alpha_folded_deg: np.ndarray, coef: np.ndarray, d_locator,
@@ -245,5 +264,5 @@ def _on_threads(kernel, n_points: int, *args, after: tuple) -> None:
             done.result()
 
 
-__all__ = ["GRID_FROM_CELLS", "MAX_PER_GRID_CELL", "grid_available", "id_list_texts", "kd_tree", "nearest_distances",
+__all__ = ["GRID_FROM_CELLS", "MAX_PER_GRID_CELL", "grid_available", "grouped_products", "id_list_texts", "kd_tree", "nearest_distances",
            "neighbour_rows", "pairs_within", "patch_values_both"]

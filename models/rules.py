@@ -36,7 +36,7 @@ import numpy as np
 
 from cellmap.models.critical import DEFAULT_THRESHOLD, CriticalArea, _check_threshold, critical_area
 from cellmap.models.errors import CoverageError, LayoutError, ModelError
-from cellmap.models.grid_search import grid_available, kd_tree, neighbour_rows, pairs_within
+from cellmap.models.grid_search import grid_available, grouped_products, kd_tree, neighbour_rows, pairs_within
 from cellmap.models.pair_map import PairMap
 
 if TYPE_CHECKING:
@@ -239,34 +239,37 @@ class _PairEvaluator:
                           f"{int((d_scaled < self.map.d_min_um * (1 - 1e-9)).sum())} such pairs in this part of the "
                           "layout); the map never extrapolates")
 
-    def stream(self, i: np.ndarray, j: np.ndarray, consume: Callable, beyond: str = "raise") -> None:
+    def stream(self, i: np.ndarray, j: np.ndarray, consume: Callable, beyond: str = "raise",
+               prepare: Callable | None = None) -> None:
         """Evaluate the pairs chunk by chunk and hand each chunk to ``consume(sl, fwd, bwd)`` in pair order.
 
         Only a few chunks are in flight at once, so no arrays the size of the whole pair list are made (fresh
         memory is slow to fault in); ``consume`` runs in the calling thread, in order, so accumulations made
-        there are exactly those of one pass over the whole list.
+        there are exactly those of one pass over the whole list. With ``prepare``, ``consume(sl,
+        *prepare(sl, fwd, bwd))`` instead: what depends on the chunk alone is worked out on the workers.
         """
         starts = range(0, i.size, _PAIR_CHUNK)
 
         def run(start):
             sl = slice(start, start + _PAIR_CHUNK)
-            return sl, self._chunk(i[sl], j[sl], beyond)
+            fwd, bwd = self._chunk(i[sl], j[sl], beyond)
+            return sl, (fwd, bwd) if prepare is None else prepare(sl, fwd, bwd)
 
         if self.workers == 1 or i.size <= _PAIR_CHUNK:
             for s in starts:
-                sl, (fwd, bwd) = run(s)
-                consume(sl, fwd, bwd)
+                sl, chunk = run(s)
+                consume(sl, *chunk)
             return
         window = 2 * self.workers
         with ThreadPoolExecutor(self.workers) as pool:
             pending = [pool.submit(run, s) for s in starts[:window]]
             nxt = window
             while pending:
-                sl, (fwd, bwd) = pending.pop(0).result()
+                sl, chunk = pending.pop(0).result()
                 if nxt < len(starts):
                     pending.append(pool.submit(run, starts[nxt]))
                     nxt += 1
-                consume(sl, fwd, bwd)
+                consume(sl, *chunk)
 
     def __call__(self, i: np.ndarray, j: np.ndarray, beyond: str = "raise"):
         fwd = np.empty(i.size)
@@ -562,8 +565,10 @@ def _row_edges(centred: np.ndarray) -> np.ndarray:
 def _exact_products(obs: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """prod of ``values`` grouped by ``obs`` (1 where a cell has none), multiplied directly in input order (no
     logs: a cell with two factors gets exactly their product, as the row formula)."""
-    out = np.ones(n)
-    np.multiply.at(out, obs, values)
+    out = grouped_products(obs, values, n)  # many: a compiled loop, the same products
+    if out is None:
+        out = np.ones(n)
+        np.multiply.at(out, obs, values)
     return out
 
 
@@ -754,46 +759,63 @@ class _PairSums:
 
     def __init__(self, i: np.ndarray, j: np.ndarray, m: int, *, threshold: float, product: bool,
                  product_lists: bool, critical: bool) -> None:
-        self.i, self.j, self.threshold = i, j, threshold
+        self.i, self.j, self.m, self.threshold = i, j, m, threshold
         self.product, self.product_lists, self.critical = product, product_lists, critical
         self.log_i, self.log_j = np.zeros(m), np.zeros(m)
-        self.rel_i, self.rel_j = np.zeros(m, dtype=np.intp), np.zeros(m, dtype=np.intp)
-        # critical: observers and factors below the threshold, both directions, and the neighbour seen
+        # observers with a factor below the threshold, both directions (the relevant neighbours' counts), and
+        # for the critical rule those factors and the neighbour seen
         self.crit_obs_fwd, self.crit_obs_bwd, self.crit_fwd, self.crit_bwd = [], [], [], []
         self.crit_nb_fwd, self.crit_nb_bwd = [], []
         # product: observers with a factor other than 1, both directions, and the neighbour seen
         self.prod_obs_fwd, self.prod_obs_bwd, self.prod_nb_fwd, self.prod_nb_bwd = [], [], [], []
 
-    def __call__(self, sl: slice, fwd: np.ndarray, bwd: np.ndarray) -> None:
+    def select(self, sl: slice, fwd: np.ndarray, bwd: np.ndarray) -> tuple:
+        """What one chunk gives, from the chunk alone (run on the stream's workers): the factors for the product
+        rule, then the selections below the threshold and other than 1."""
         ii, jj = self.i[sl], self.j[sl]
+        rf, rb = fwd < self.threshold, bwd < self.threshold
+        below = (ii[rf], jj[rb], fwd[rf], bwd[rb], jj[rf], ii[rb]) if self.critical else (ii[rf], jj[rb])
+        other = ()
+        if self.product_lists:
+            df, db = fwd != 1.0, bwd != 1.0
+            other = (ii[df], jj[db], jj[df], ii[db])
+        return fwd, bwd, below, other
+
+    def __call__(self, sl: slice, fwd: np.ndarray, bwd: np.ndarray, below: tuple | None = None,
+                 other: tuple = ()) -> None:
+        if below is None:  # a chunk not prepared by select
+            fwd, bwd, below, other = self.select(sl, fwd, bwd)
         if self.product:
+            ii, jj = self.i[sl], self.j[sl]
             np.add.at(self.log_i, ii, np.log(fwd))
             np.add.at(self.log_j, jj, np.log(bwd))
-            if self.product_lists:
-                df, db = fwd != 1.0, bwd != 1.0
-                self.prod_obs_fwd.append(ii[df])
-                self.prod_obs_bwd.append(jj[db])
-                self.prod_nb_fwd.append(jj[df])
-                self.prod_nb_bwd.append(ii[db])
-        rf, rb = fwd < self.threshold, bwd < self.threshold
-        ir, jr = ii[rf], jj[rb]
-        np.add.at(self.rel_i, ir, 1)
-        np.add.at(self.rel_j, jr, 1)
+        if other:
+            for kept, found in zip((self.prod_obs_fwd, self.prod_obs_bwd, self.prod_nb_fwd, self.prod_nb_bwd), other):
+                kept.append(found)
+        self.crit_obs_fwd.append(below[0])
+        self.crit_obs_bwd.append(below[1])
         if self.critical:
-            self.crit_obs_fwd.append(ir)
-            self.crit_obs_bwd.append(jr)
-            self.crit_fwd.append(fwd[rf])
-            self.crit_bwd.append(bwd[rb])
-            self.crit_nb_fwd.append(jj[rf])
-            self.crit_nb_bwd.append(ii[rb])
+            for kept, found in zip((self.crit_fwd, self.crit_bwd, self.crit_nb_fwd, self.crit_nb_bwd), below[2:]):
+                kept.append(found)
+
+    def n_relevant(self) -> np.ndarray:
+        """Per cell, how many neighbours give it a factor below the threshold."""
+        return np.bincount(_cat(self.crit_obs_fwd, self.i.dtype), minlength=self.m) + \
+            np.bincount(_cat(self.crit_obs_bwd, self.j.dtype), minlength=self.m)
 
     def product_neighbours(self, m: int) -> Neighbours:
         i, j = self.i, self.j
         return _csr(np.concatenate([_cat(self.prod_obs_fwd, i.dtype), _cat(self.prod_obs_bwd, j.dtype)]),
                     np.concatenate([_cat(self.prod_nb_fwd, j.dtype), _cat(self.prod_nb_bwd, i.dtype)]), m)
 
-    def critical_observers(self) -> np.ndarray:
+    @functools.cached_property
+    def _critical_observers(self) -> np.ndarray:
         return np.concatenate([_cat(self.crit_obs_fwd, self.i.dtype), _cat(self.crit_obs_bwd, self.j.dtype)])
+
+    def critical_observers(self) -> np.ndarray:
+        """Observer of each factor below the threshold, forward then backward (concatenated once, after the
+        stream)."""
+        return self._critical_observers
 
     def critical_psi(self, m: int) -> np.ndarray:
         return _exact_products(self.critical_observers(),
@@ -846,7 +868,8 @@ def _pair_rules(layout: _Layout, evaluate: _PairEvaluator, pair_map: PairMap, fa
     sums = _PairSums(i, j, m, threshold=threshold, product=want_product,
                      product_lists=want_product and "product" in neighbours_for,
                      critical="critical" in rules or "critical" in neighbours_for)
-    evaluate.stream(i, j, sums, beyond=beyond)  # one streamed pass (no whole-list copies of the factors)
+    # one streamed pass (no whole-list copies of the factors), the selections made on the workers
+    evaluate.stream(i, j, sums, beyond=beyond, prepare=sums.select)
 
     psi: dict[str, np.ndarray] = {}
     neighbours: dict[str, Neighbours] = {}
@@ -870,7 +893,7 @@ def _pair_rules(layout: _Layout, evaluate: _PairEvaluator, pair_map: PairMap, fa
         psi["critical"] = sums.critical_psi(m)
     if "critical" in neighbours_for:
         neighbours["critical"] = sums.critical_neighbours(m)
-    return _Answer(psi, neighbours, tuple(notes), n_relevant=sums.rel_i + sums.rel_j if area is not None else None)
+    return _Answer(psi, neighbours, tuple(notes), n_relevant=sums.n_relevant() if area is not None else None)
 
 
 def _nearest_rule(layout: _Layout, evaluate: _PairEvaluator, edges: np.ndarray, pair_map: PairMap, *,

@@ -136,6 +136,82 @@ def test_only_the_rules_asked_are_computed_and_a_large_table_reads_back_exactly(
     assert [len(v) for v in lists] == outputs["critical"]["n_relevant"].tolist()
 
 
+@pytest.mark.parametrize("layout", ["crowded", "calibrated"])
+def test_the_arrow_table_writes_the_bytes_of_the_pandas_table(tmp_path, layout):
+    """A large layout's table built and written by Arrow alone is the file the pandas table gives, byte for
+    byte: the crowded model's columns (booleans, radii, densities) and the calibrated rules' (too-close cells'
+    notes in psi_model, empty state)."""
+    pytest.importorskip("pyarrow")
+    pytest.importorskip("numba")
+    from importlib.resources import files
+
+    from cellmap.bench.psi import confluent_layout
+    from cellmap.models.grid_search import GRID_FROM_CELLS
+    from cellmap.models.pair_map import synthetic_pair_map
+    from cellmap.psi_table import layout_psi, psi_arrow_table, psi_table
+    from cellmap.tables import write_arrow_csv_exact, write_csv_exact
+
+    n = GRID_FROM_CELLS + 1000
+    if layout == "crowded":
+        pts = confluent_layout(n, density_per_mm2=10_000.0)
+        pair_map = PairMap.load(files("cellmap.data") / "pair_map_3d_hemisphere_default.csv")
+    else:
+        pts = confluent_layout(n)
+        pts[5] = pts[4] + [3.0, 0.0]  # closer than the map's smallest distance: "none: ..." in psi_model
+        pair_map = synthetic_pair_map()
+    result = layout_psi(pts, pair_map, rule="critical", threshold=0.95, flow_angle_deg=0.0, measurand="psi_mis",
+                        rules=("critical",))
+    ids = np.arange(n) * 3 - 7  # negative ids too
+    by_arrow = psi_arrow_table(ids, pts, result)
+    assert by_arrow is not None
+    write_arrow_csv_exact(by_arrow, tmp_path / "arrow.csv")
+    write_csv_exact(psi_table(ids, pts, result), tmp_path / "pandas.csv")
+    assert (tmp_path / "arrow.csv").read_bytes() == (tmp_path / "pandas.csv").read_bytes()
+    if layout == "calibrated":
+        assert "none: a cell 3 µm away" in (tmp_path / "arrow.csv").read_text()
+    # text ids are not served here: the caller builds the pandas table
+    assert psi_arrow_table(ids.astype(str), pts, result) is None
+
+
+def test_a_large_layout_runs_without_pandas_and_problem_tables_still_get_their_error(tmp_path, capsys):
+    """``cellmap psi`` on a large clean CSV reads and writes by Arrow (pandas is never imported: half a second
+    of start-up); a large table with a duplicate id or an empty coordinate still gets pandas' reader and its
+    one-line error."""
+    pytest.importorskip("pyarrow")
+    pytest.importorskip("numba")
+    from cellmap.bench.psi import confluent_layout
+    from cellmap.models.grid_search import GRID_FROM_CELLS
+    from cellmap.models.pair_map import synthetic_pair_map
+
+    synthetic_pair_map().save(tmp_path / "map.csv")
+    pts = confluent_layout(GRID_FROM_CELLS + 1000)
+    frame = pd.DataFrame({"id": np.arange(len(pts)), "x_um": pts[:, 0], "y_um": pts[:, 1]})
+    frame.to_csv(tmp_path / "c.csv", index=False)
+    assert (tmp_path / "c.csv").stat().st_size > 4_000_000  # the size from which Arrow reads
+    script = ("import sys\nfrom cellmap import cli\ncode = cli.main(sys.argv[1:])\n"
+              "print('pandas' in sys.modules, code)")
+    done = subprocess.run([sys.executable, "-c", script, "psi", str(tmp_path / "c.csv"), "--pair-map",
+                           str(tmp_path / "map.csv"), "-o", str(tmp_path / "o.csv")],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert done.stdout.split() == ["False", "0"], done.stderr[-500:]
+    back = pd.read_csv(tmp_path / "o.csv")
+    np.testing.assert_array_equal(back["x_um"].to_numpy(), pts[:, 0])
+    np.testing.assert_array_equal(back["id"].to_numpy(), np.arange(len(pts)))
+    for problem, message in (("duplicate", "id 17 appears twice"), ("empty", "in data row 11")):
+        bad = frame.copy()
+        if problem == "duplicate":
+            bad.loc[40, "id"] = 17
+        else:
+            bad["x_um"] = bad["x_um"].astype(object)
+            bad.loc[10, "x_um"] = ""
+        bad.to_csv(tmp_path / "bad.csv", index=False)
+        assert cli.main(["psi", str(tmp_path / "bad.csv"), "--pair-map", str(tmp_path / "map.csv"), "-o",
+                         str(tmp_path / "bad_out.csv")]) == 1
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "bad_out.csv").exists()
+
+
 def test_psi_rules_flag_refuses_unknown_rules(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(["psi", str(tmp_path / "c.csv"), "--pair-map", "m.csv", "--rules", "critical,median"])

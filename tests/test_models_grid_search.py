@@ -149,6 +149,16 @@ def test_id_list_texts_are_the_json_lists():
     assert grid_search.id_list_texts(ids.astype(str), indptr, rows) is None  # text ids: the caller's way
 
 
+def test_grouped_products_are_numpys_multiply_at_bit_for_bit():
+    rng = np.random.default_rng(8)
+    obs = rng.integers(0, N // 3, 3 * N)
+    values = rng.uniform(0.2, 1.0, obs.size)
+    expected = np.ones(N)
+    np.multiply.at(expected, obs, values)
+    np.testing.assert_array_equal(grid_search.grouped_products(obs, values, N), expected)
+    assert grid_search.grouped_products(obs[:100], values[:100], N) is None  # few: the caller's numpy
+
+
 @pytest.mark.parametrize("measurand", ["psi_mis", "psi_sz_bp"])
 def test_compiled_patch_values_are_the_numpy_values_bit_for_bit(monkeypatch, measurand):
     rng = np.random.default_rng(7)
