@@ -276,19 +276,24 @@ def _models_read_cells(path):
     return ids, coords
 
 
+def _models_large_table(path, from_bytes: int = 4_000_000) -> bool:
+    """Whether the cell table at ``path`` is large enough (about 100 000 rows) for Arrow's reader and the
+    compiled searches."""
+    try:
+        return os.path.getsize(path) >= from_bytes
+    except OSError:
+        return False
+
+
 def _models_read_cells_by_arrow(path, *, from_bytes: int = 4_000_000):
     """:func:`_models_read_cells` for a large, clean table (numbers only, integer ids if any, no empty value),
     by Arrow without pandas (half a second of a million-cell run); None for anything else, which pandas' reader
     then reads or explains (the same numbers: pandas reads large files by Arrow too)."""
     import importlib.util
-    import os
 
     import numpy as np
 
-    try:
-        if os.path.getsize(path) < from_bytes or importlib.util.find_spec("pyarrow") is None:
-            return None
-    except OSError:
+    if not _models_large_table(path, from_bytes) or importlib.util.find_spec("pyarrow") is None:
         return None
     from cellmap.tables import read_numeric_csv_columns
 
@@ -315,6 +320,10 @@ def _models_read_cells_by_arrow(path, *, from_bytes: int = 4_000_000):
 
 
 def _run_psi(args) -> int:
+    if _models_large_table(args.cells):  # numba's start-up (most of a second) while the table is read
+        from cellmap.models.grid_search import load_in_background
+
+        load_in_background()
     import itertools
     import json
     from pathlib import Path

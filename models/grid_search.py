@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import importlib.util
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -38,6 +39,27 @@ def grid_available(n_cells: int) -> bool:
     """Whether the compiled grid searches serve a layout of ``n_cells`` (numba installed, not turned off, and
     enough cells to be worth it)."""
     return n_cells >= GRID_FROM_CELLS and os.environ.get("CELLMAP_NUMBA", "1") != "0" and _numba_installed()
+
+
+def load_in_background() -> threading.Thread | None:
+    """Start importing the compiled kernels on a thread (numba's import and its CPU target: most of a second
+    of a million-cell run) while the caller reads its input; the first kernel call waits for that import.
+
+    Returns the thread, or None where the kernels are not used (numba absent or turned off). A failure is
+    not reported there: the first kernel call imports again and raises it.
+    """
+    if os.environ.get("CELLMAP_NUMBA", "1") == "0" or not _numba_installed():
+        return None
+
+    def load() -> None:
+        try:
+            from cellmap.models import _grid_numba  # noqa: F401 - imported for its side effect
+        except Exception:  # noqa: BLE001 - see the docstring
+            pass
+
+    loader = threading.Thread(target=load, name="cellmap-kernel-loader", daemon=True)
+    loader.start()
+    return loader
 
 
 @dataclass(frozen=True, eq=False)
@@ -264,5 +286,5 @@ def _on_threads(kernel, n_points: int, *args, after: tuple) -> None:
             done.result()
 
 
-__all__ = ["GRID_FROM_CELLS", "MAX_PER_GRID_CELL", "grid_available", "grouped_products", "id_list_texts", "kd_tree", "nearest_distances",
-           "neighbour_rows", "pairs_within", "patch_values_both"]
+__all__ = ["GRID_FROM_CELLS", "MAX_PER_GRID_CELL", "grid_available", "grouped_products", "id_list_texts", "kd_tree",
+           "load_in_background", "nearest_distances", "neighbour_rows", "pairs_within", "patch_values_both"]

@@ -1,5 +1,7 @@
 """The compiled grid searches (numba) against scipy's KD-tree, and the ψ of large layouts with and without them."""
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +198,25 @@ print("ok")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "ok"
+
+
+def test_the_kernels_load_on_a_thread_while_the_caller_goes_on(monkeypatch):
+    """load_in_background imports the kernels on its own thread; the searches then use them as usual; turned
+    off, nothing is started."""
+    script = """
+import sys
+from cellmap.models import grid_search
+loader = grid_search.load_in_background()
+import numpy as np
+pts = np.random.default_rng(0).uniform(0, 3000, (grid_search.GRID_FROM_CELLS + 10, 2))
+d = grid_search.nearest_distances(pts, 2)
+loader.join()
+print(loader.name, 'cellmap.models._grid_numba' in sys.modules, d is not None and bool((d[:, 0] > 0).all()))
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["cellmap-kernel-loader", "True", "True"], done.stderr[-500:]
+    monkeypatch.setenv("CELLMAP_NUMBA", "0")
+    assert grid_search.load_in_background() is None
 
 
 def test_scipy_linalg_is_hidden_from_the_loading_thread_only():
