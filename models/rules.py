@@ -745,6 +745,7 @@ def _critical_area_if_any(pair_map: PairMap, critical: CriticalArea | None, *, t
 
 
 def _cat(parts: list[np.ndarray], dtype) -> np.ndarray:
+    """The parts end to end, in one copy (fresh memory is slow to fault in: no intermediate arrays)."""
     return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
 
 
@@ -800,17 +801,16 @@ class _PairSums:
 
     def n_relevant(self) -> np.ndarray:
         """Per cell, how many neighbours give it a factor below the threshold."""
-        return np.bincount(_cat(self.crit_obs_fwd, self.i.dtype), minlength=self.m) + \
-            np.bincount(_cat(self.crit_obs_bwd, self.j.dtype), minlength=self.m)
+        return np.bincount(self.critical_observers(), minlength=self.m)
 
     def product_neighbours(self, m: int) -> Neighbours:
         i, j = self.i, self.j
-        return _csr(np.concatenate([_cat(self.prod_obs_fwd, i.dtype), _cat(self.prod_obs_bwd, j.dtype)]),
-                    np.concatenate([_cat(self.prod_nb_fwd, j.dtype), _cat(self.prod_nb_bwd, i.dtype)]), m)
+        return _csr(_cat(self.prod_obs_fwd + self.prod_obs_bwd, i.dtype),
+                    _cat(self.prod_nb_fwd + self.prod_nb_bwd, j.dtype), m)
 
     @functools.cached_property
     def _critical_observers(self) -> np.ndarray:
-        return np.concatenate([_cat(self.crit_obs_fwd, self.i.dtype), _cat(self.crit_obs_bwd, self.j.dtype)])
+        return _cat(self.crit_obs_fwd + self.crit_obs_bwd, self.i.dtype)
 
     def critical_observers(self) -> np.ndarray:
         """Observer of each factor below the threshold, forward then backward (concatenated once, after the
@@ -819,11 +819,11 @@ class _PairSums:
 
     def critical_psi(self, m: int) -> np.ndarray:
         return _exact_products(self.critical_observers(),
-                               np.concatenate([_cat(self.crit_fwd, float), _cat(self.crit_bwd, float)]), m)
+                               _cat(self.crit_fwd + self.crit_bwd, float), m)
 
     def critical_neighbours(self, m: int) -> Neighbours:
         return _csr(self.critical_observers(),
-                    np.concatenate([_cat(self.crit_nb_fwd, self.j.dtype), _cat(self.crit_nb_bwd, self.i.dtype)]), m)
+                    _cat(self.crit_nb_fwd + self.crit_nb_bwd, self.j.dtype), m)
 
 
 def _pairs_within_reach(layout: _Layout, evaluate: _PairEvaluator, pair_map: PairMap,
