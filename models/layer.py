@@ -222,9 +222,16 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
     psi_rule = by_rule[pair_rule]
     n_relevant = np.zeros(n, dtype=int)
     influenced = np.zeros(n, dtype=bool)
-    model = np.empty(n, dtype=object)
+    # each cell's model as a code into its texts, made a text array at the end: a million Python strings in an
+    # object array cost about 0.35 s to assign and convert
+    model_texts: dict[str, int] = {"crowded": 0, "scaled": 1, "pair-rules": 2}
+    model = np.zeros(n, dtype=np.intp)  # every cell's code is set below
+
+    def model_code(text: str) -> int:
+        return model_texts.setdefault(text, len(model_texts))
+
     for i in np.flatnonzero(feet.overlapping):
-        model[i] = f"none: overlaps a cell {feet.nearest_um[i]:.3g} µm away"
+        model[i] = model_code(f"none: overlaps a cell {feet.nearest_um[i]:.3g} µm away")
     keep = np.flatnonzero(~feet.overlapping)
     neighbours = Neighbours(indptr=np.zeros(n + 1, dtype=np.intp), rows=np.empty(0, dtype=np.intp))
     own_size = np.isclose(feet.radius_um, r_map, rtol=1e-9, atol=0.0)
@@ -248,18 +255,19 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
         owner = np.repeat(np.arange(keep.size), counts)
         nb_clipped = np.zeros(keep.size, dtype=bool)
         nb_scaled = np.zeros(keep.size, dtype=bool)
-        np.logical_or.at(nb_clipped, owner, feet.clipped[keep[lists.rows]])
-        np.logical_or.at(nb_scaled, owner, ~own_size[keep[lists.rows]])
+        nb_clipped[owner[feet.clipped[keep[lists.rows]]]] = True  # any counted neighbour clipped
+        nb_scaled[owner[~own_size[keep[lists.rows]]]] = True
         clipped_k = feet.clipped[keep] | nb_clipped
         scaled_k = ~own_size[keep] | nb_scaled
-        model[keep] = np.where(clipped_k, "crowded", np.where(scaled_k, "scaled", "pair-rules"))
+        model[keep] = np.where(clipped_k, 0, np.where(scaled_k, 1, 2))
         per_cell = np.zeros(n, dtype=np.intp)
         per_cell[keep] = counts
         indptr = np.zeros(n + 1, dtype=np.intp)
         np.cumsum(per_cell, out=indptr[1:])
         neighbours = Neighbours(indptr=indptr, rows=keep[lists.rows])
         unknown = keep[~np.isfinite(psi_rule[keep])]
-        model[unknown] = "none: a partner lies beyond the pair data, which have not reached psi = 1"
+        if unknown.size:
+            model[unknown] = model_code("none: a partner lies beyond the pair data, which have not reached psi = 1")
         if feet.overlapping.any():
             notes.append(f"{int(feet.overlapping.sum())} cell(s) overlap a neighbour (nearest closer than "
                          f"{2 * min_radius_um:g} µm): no ψ, and their neighbours' ψ leaves them out")
@@ -269,11 +277,18 @@ def layer_psi(positions_um, preset_radius_um, pair_map: PairMap, *, bounds_um, r
                               flow_angle_deg=flow_angle_deg, measurand=measurand, reynolds=reynolds)
     if rule == "density":
         main = np.where(feet.overlapping, np.nan, psi_density)
-        for i in keep:
-            model[i] = "density" if np.isfinite(main[i]) else "none: denser than cells can be"
+        answered = np.isfinite(main[keep])
+        if keep.size:
+            model[keep] = np.where(answered, model_code("density") if answered.any() else 0,
+                                   model_code("none: denser than cells can be") if not answered.all() else 0)
     else:
         main = psi_rule
-    return LayerPsi(psi=main, psi_model=model.astype(str), footprint_radius_um=feet.radius_um,
+    # the texts of the codes in use only (an unused longer text would widen the array's dtype)
+    used = np.flatnonzero(np.bincount(model, minlength=len(model_texts)))
+    rank = np.zeros(len(model_texts), dtype=np.intp)
+    rank[used] = np.arange(used.size)
+    psi_model = np.array(list(model_texts))[used][rank[model]] if n else np.array([], dtype=str)
+    return LayerPsi(psi=main, psi_model=psi_model, footprint_radius_um=feet.radius_um,
                     preset_radius_um=feet.preset_radius_um, nearest_um=feet.nearest_um, clipped=feet.clipped,
                     overlapping=feet.overlapping, n_relevant=n_relevant, influenced=influenced,
                     density_per_mm2=dens.density_per_mm2, psi_density=psi_density,
