@@ -174,15 +174,17 @@ def pair_fill(xs, ys, ids, cx, cy, start, nx, ny, radius, scale, reach_by_cos, r
 
 
 @njit(cache=True, nogil=True)
-def sorted_rows(obs, nb, indptr, rows):
-    """Neighbour lists in CSR form: ``rows[indptr[o]:indptr[o + 1]]`` the neighbours ``nb`` of observer ``o``,
-    ascending (a counting sort by observer, then each short list sorted in place)."""
-    fill = indptr[:-1].copy()
+def sorted_rows(obs, nb, indptr, first_observer, end_observer, rows):
+    """Neighbour lists in CSR form for the observers ``first_observer:end_observer``: ``rows[indptr[o]:indptr[o +
+    1]]`` the neighbours ``nb`` of observer ``o``, ascending (a counting sort by observer, then each short list
+    sorted in place). Every entry is read; only those of these observers are written."""
+    fill = indptr[first_observer:end_observer].copy()
     for e in range(obs.size):
         o = obs[e]
-        rows[fill[o]] = nb[e]
-        fill[o] += 1
-    for o in range(indptr.size - 1):
+        if first_observer <= o < end_observer:
+            rows[fill[o - first_observer]] = nb[e]
+            fill[o - first_observer] += 1
+    for o in range(first_observer, end_observer):
         a, b = indptr[o], indptr[o + 1]
         if b - a > 32:
             rows[a:b] = np.sort(rows[a:b])
@@ -246,11 +248,13 @@ def id_list_fill(values, indptr, widths, magnitudes, offsets, first_row, end_row
 
 
 @njit(cache=True, nogil=True)
-def grouped_products(obs, values, out):
-    """``out[obs[k]] *= values[k]`` for every k in order: ``np.multiply.at(out, obs, values)``, the same
-    products in the same order."""
+def grouped_products(obs, values, first_observer, end_observer, out):
+    """``out[obs[k]] *= values[k]`` for every k in order whose observer lies in ``first_observer:end_observer``:
+    ``np.multiply.at(out, obs, values)`` for those observers, the same products in the same order."""
     for k in range(obs.size):
-        out[obs[k]] *= values[k]
+        o = obs[k]
+        if first_observer <= o < end_observer:
+            out[o] *= values[k]
 
 
 @njit(inline="always")

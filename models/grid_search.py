@@ -205,8 +205,9 @@ def neighbour_rows(obs: np.ndarray, nb: np.ndarray, indptr: np.ndarray) -> np.nd
     from cellmap.models import _grid_numba
 
     rows = np.empty(obs.size, dtype=np.intp)
-    _grid_numba.sorted_rows(np.asarray(obs, dtype=np.intp), np.asarray(nb, dtype=np.intp),
-                            np.asarray(indptr, dtype=np.intp), rows)
+    # two halves of the observers on two threads (each reads every entry, writes its own observers' lists)
+    _on_threads(_grid_numba.sorted_rows, indptr.size - 1, np.asarray(obs, dtype=np.intp),
+                np.asarray(nb, dtype=np.intp), np.asarray(indptr, dtype=np.intp), after=(rows,), slices=_THREADS)
     return rows
 
 
@@ -253,7 +254,9 @@ def grouped_products(obs: np.ndarray, values: np.ndarray, n: int) -> np.ndarray 
     from cellmap.models import _grid_numba
 
     out = np.ones(n)
-    _grid_numba.grouped_products(np.asarray(obs, dtype=np.intp), np.asarray(values, dtype=float), out)
+    # two halves of the observers on two threads (each reads every value, multiplies its own observers')
+    _on_threads(_grid_numba.grouped_products, n, np.asarray(obs, dtype=np.intp), np.asarray(values, dtype=float),
+                after=(out,), slices=_THREADS)
     return out
 
 
@@ -277,10 +280,11 @@ def patch_values_both(d_um: np.ndarray, alpha_folded_deg: np.ndarray, coef: np.n
     return fwd, bwd
 
 
-def _on_threads(kernel, n_points: int, *args, after: tuple) -> None:
-    """Run ``kernel(*args, first_point, end_point, *after)`` over the sorted points in slices on two threads
-    (the kernels let go of the interpreter lock; each slice writes only its own points' output)."""
-    bounds = np.linspace(0, n_points, _THREADS * 4 + 1).astype(np.int64)  # several slices: uneven work evens out
+def _on_threads(kernel, n_points: int, *args, after: tuple, slices: int = _THREADS * 4) -> None:
+    """Run ``kernel(*args, first_point, end_point, *after)`` over the sorted points in ``slices`` slices on two
+    threads (the kernels let go of the interpreter lock; each slice writes only its own points' output; several
+    slices by default, so that uneven work evens out)."""
+    bounds = np.linspace(0, n_points, slices + 1).astype(np.int64)
     with ThreadPoolExecutor(_THREADS) as pool:
         for done in [pool.submit(kernel, *args, int(a), int(b), *after) for a, b in zip(bounds[:-1], bounds[1:])]:
             done.result()

@@ -10,7 +10,10 @@ Two layouts of 1e6 cells, each written once as a CSV:
   :func:`cellmap.models.pair_map.synthetic_pair_map` (smallest distance 10 µm: the rules as calibrated).
 
 Each run is a fresh process (start-up, reading, ψ, the table and the output file included); wall time by the
-clock around it, CPU and peak memory from ``wait4``. Variants: the default (``--rule critical``, which now
+clock around it, CPU and peak memory from ``wait4``. As in ``analyze_bench.py``, one untimed run of each
+variant comes first and the runs may write bytecode (``PYTHONDONTWRITEBYTECODE`` is dropped from their
+environment): a user's second run finds cellmap compiled (pip compiles an installed package) and numba's kernels
+in its cache; without it every run compiles the changed modules again. Variants: the default (``--rule critical``, which now
 computes that rule alone) to CSV and to Parquet, ``--rules all`` to CSV, and with ``--baseline TREE`` that
 tree's command for the same work (``--rules critical``), run alternately with the others so that the load of a
 shared machine falls on all alike. Writes ``psi_command_bench.csv`` here.
@@ -53,10 +56,13 @@ def write_layout(path: Path, n: int, density_per_mm2: float) -> None:
     pd.DataFrame({"id": np.arange(len(pts)), "x_um": pts[:, 0], "y_um": pts[:, 1]}).to_csv(path, index=False)
 
 
+ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def timed(command: list[str], cwd: Path) -> dict:
     probe = probe_s()  # the machine's speed this minute (machine_probe.py)
     start = time.perf_counter()
-    proc = subprocess.Popen(command, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(command, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - start
     err = proc.stderr.read().decode(errors="replace")
@@ -100,6 +106,8 @@ def main() -> None:
         wanted = [w for w in args.only.split(";") if w] or [""]
         variants = {name: v for name, v in variants.items() if any(w in name for w in wanted)}
         rows = []
+        for name, (command, cwd) in variants.items():  # untimed: bytecode and numba's cache as after a first run
+            timed(command, cwd)
         for rep in range(args.repeats):
             for name, (command, cwd) in variants.items():
                 row = {"variant": name, "n_cells": args.n_cells, "repeat": rep} | timed(command, cwd)
