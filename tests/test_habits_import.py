@@ -71,3 +71,25 @@ def test_points_without_radius_have_no_outline_footprints(example, tmp_path):
         analyze(image, tmp_path / "o", no_simulate=True, method="points", import_path=str(points), shape="auto",
                 say=lambda s: None)
     assert not (tmp_path / "o").exists()
+
+
+def test_cells_left_without_psi_are_said_everywhere_and_a_run_with_none_fails(example, tmp_path):
+    """Issue 12: a run that leaves cells without ψ says so on stderr, in cells.csv (psi_model) and in run.json;
+    a run where no cell gets one exits non-zero with one line and writes nothing."""
+    image, _ = example
+    points = tmp_path / "p.csv"
+    # two nuclei 1 µm apart (an overlap beyond the physical limit) and a lone cell
+    pd.DataFrame({"x_um": [20.0, 21.0, 80.0], "y_um": [20.0, 20.0, 60.0]}).to_csv(points, index=False)
+    out = tmp_path / "some"
+    done = _cli("analyze", image, "--method", "points", "--import", points, "--no-simulate", "-o", out)
+    assert done.returncode == 0, done.stderr
+    assert "2 of 3 cells have no ψ" in done.stderr
+    cells = pd.read_csv(out / "cells.csv")
+    assert cells["psi"].isna().sum() == 2 and np.isfinite(cells["psi"]).sum() == 1
+    assert cells["psi_model"].str.startswith("none: overlaps a cell 1 µm away").sum() == 2
+    run = json.loads((out / "run.json").read_text())
+    assert run["summary"]["n_without_psi"] == 2
+    pd.DataFrame({"x_um": [20.0, 21.0], "y_um": [20.0, 20.0]}).to_csv(points, index=False)
+    done = _cli("analyze", image, "--method", "points", "--import", points, "--no-simulate", "-o", tmp_path / "none")
+    assert done.returncode == 1 and done.stderr.count("\n") == 1 and "no cell got a ψ" in done.stderr
+    assert not (tmp_path / "none").exists()
