@@ -14,7 +14,9 @@ data reach, in units of radius, and never closer.
 Shape rule: a clipped cell is the preset shape scaled down (same height over radius), not a taller cap of the
 same volume: the scaled shape keeps the map's dimensionless ψ(d/r, α) valid (see
 :func:`cellmap.models.rules.influence` with ``radii_um``), while a volume-conserving cap would change the shape ratio
-and need pair data of its own for every clipping. docs/benchmarks/dense.md compares the two on solved pairs.
+and need pair data of its own for every clipping. docs/benchmarks/dense.md ("The shape rule") compares the two
+on solved pairs at contact: they differ by up to 0.165 in ψ_Mis (the downstream cell of an aligned pair; the
+taller cap shields more), and the crowded model reproduces the scaled pair's direct solve within 0.025.
 
 Two nuclei closer than twice the smallest footprint a cell can have (:data:`MIN_FOOTPRINT_RADIUS_UM`) are not a
 crowded pair but an overlap (a segmentation merge, a dividing or stacked cell): such cells get no footprint
