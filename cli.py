@@ -236,7 +236,9 @@ def _read_csv_quickly(path):
 
 def _models_read_cells(path):
     """CELLS.csv -> (ids, positions (n, 2) in µm), checked; one clear error line otherwise."""
-    quick = _models_read_cells_by_arrow(path)
+    from cellmap.tables import read_cell_layout_by_arrow
+
+    quick = read_cell_layout_by_arrow(path)  # a large clean table: Arrow alone, no pandas
     if quick is not None:
         return quick
     import numpy as np
@@ -276,51 +278,10 @@ def _models_read_cells(path):
     return ids, coords
 
 
-def _models_large_table(path, from_bytes: int = 4_000_000) -> bool:
-    """Whether the cell table at ``path`` is large enough (about 100 000 rows) for Arrow's reader and the
-    compiled searches."""
-    try:
-        return os.path.getsize(path) >= from_bytes
-    except OSError:
-        return False
-
-
-def _models_read_cells_by_arrow(path, *, from_bytes: int = 4_000_000):
-    """:func:`_models_read_cells` for a large, clean table (numbers only, integer ids if any, no empty value),
-    by Arrow without pandas (half a second of a million-cell run); None for anything else, which pandas' reader
-    then reads or explains (the same numbers: pandas reads large files by Arrow too)."""
-    import importlib.util
-
-    import numpy as np
-
-    if not _models_large_table(path, from_bytes) or importlib.util.find_spec("pyarrow") is None:
-        return None
-    from cellmap.tables import read_numeric_csv_columns
-
-    columns = read_numeric_csv_columns(path, ("x_um", "y_um"), ("id", "radius_um"))
-    if columns is None or columns["x_um"].size == 0:
-        return None
-    coords = np.column_stack([columns["x_um"], columns["y_um"]]).astype(float)
-    if not np.isfinite(coords).all():
-        return None
-    if "radius_um" in columns:
-        radius = columns["radius_um"].astype(float)
-        if not (np.isfinite(radius) & (radius > 0)).all():
-            return None
-    if "id" not in columns:
-        return np.arange(1, coords.shape[0] + 1), coords
-    ids = columns["id"]
-    if ids.dtype != np.int64:
-        return None
-    if not (np.diff(ids) > 0).all():  # ids in order (as most tables are) are unique; else sort to see
-        ordered = np.sort(ids)
-        if (ordered[1:] == ordered[:-1]).any():
-            return None
-    return ids, coords
-
-
 def _run_psi(args) -> int:
-    if _models_large_table(args.cells):  # numba's start-up (most of a second) while the table is read
+    from cellmap.tables import large_table
+
+    if large_table(args.cells):  # numba's start-up (most of a second) while the table is read
         from cellmap.models.grid_search import load_in_background
 
         load_in_background()

@@ -210,6 +210,47 @@ def _arrow_plain(values: np.ndarray):
     return pyarrow.Array.from_buffers(kind, values.shape[0], [valid, pyarrow.py_buffer(values)])
 
 
+#: From this file size (about 100 000 cells) a cell table is read by Arrow and searched by the compiled grid.
+LARGE_TABLE_BYTES = 4_000_000
+
+
+def large_table(path: str | os.PathLike, from_bytes: int = LARGE_TABLE_BYTES) -> bool:
+    """Whether the table at ``path`` has at least ``from_bytes`` bytes (False where it cannot be read)."""
+    try:
+        return os.path.getsize(path) >= from_bytes
+    except OSError:
+        return False
+
+
+def read_cell_layout_by_arrow(path: str | os.PathLike, *, from_bytes: int = LARGE_TABLE_BYTES):
+    """``(ids, positions (n, 2) in µm)`` of a large, clean cell table (``x_um``, ``y_um``, optional integer
+    ``id`` and ``radius_um`` > 0; numbers only, no empty value, unique ids) read by Arrow without pandas (half
+    a second of a million-cell run); None for anything else, which the caller's pandas reader then reads or
+    explains (the same numbers: pandas reads large files by Arrow too). Ids default to 1..n."""
+    if not large_table(path, from_bytes) or importlib.util.find_spec("pyarrow") is None:
+        return None
+    columns = read_numeric_csv_columns(path, ("x_um", "y_um"), ("id", "radius_um"))
+    if columns is None or columns["x_um"].size == 0:
+        return None
+    coords = np.column_stack([columns["x_um"], columns["y_um"]]).astype(float)
+    if not np.isfinite(coords).all():
+        return None
+    if "radius_um" in columns:
+        radius = columns["radius_um"].astype(float)
+        if not (np.isfinite(radius) & (radius > 0)).all():
+            return None
+    if "id" not in columns:
+        return np.arange(1, coords.shape[0] + 1), coords
+    ids = columns["id"]
+    if ids.dtype != np.int64:
+        return None
+    if not (np.diff(ids) > 0).all():  # ids in order (as most tables are) are unique; else sort to see
+        ordered = np.sort(ids)
+        if (ordered[1:] == ordered[:-1]).any():
+            return None
+    return ids, coords
+
+
 def read_numeric_csv_columns(path: str | os.PathLike, required: Sequence[str],
                              optional: Sequence[str] = ()) -> dict[str, np.ndarray] | None:
     """The ``required`` and present ``optional`` columns of a CSV as numpy arrays, read by Arrow without pandas,
