@@ -34,7 +34,15 @@ out.mkdir(parents=True, exist_ok=True)
 items = load_training_set(Path("/work/shared/data"))
 train, test = learned_fits(len(items))[fit]
 t0 = time.perf_counter()
-pairs = [prepare_flow_pair(items[k]["data"], items[k]["truth"], pixel_size_um=0.87, settings=CNN_DEFAULTS) for k in train]
+cache = out / f"pairs_{fit}.npz"   # the targets of a fold, made once (they depend on the images only)
+if cache.is_file():
+    with np.load(cache) as z:
+        pairs = [(z[f"x{j}"], z[f"y{j}"], z[f"l{j}"]) for j in range(len(train))]
+else:
+    pairs = [prepare_flow_pair(items[k]["data"], items[k]["truth"], pixel_size_um=0.87, settings=CNN_DEFAULTS) for k in train]
+    tmp = out / f"pairs_{fit}.{os.getpid()}.npz"
+    np.savez(tmp, **{f"{c}{j}": a for j, p in enumerate(pairs) for c, a in zip("xyl", p)})
+    os.replace(tmp, cache)
 prep_s = time.perf_counter() - t0
 print(f"targets of {len(pairs)} images: {prep_s:.0f} s", flush=True)
 loads = []
@@ -47,7 +55,10 @@ def progress(done, total, msg=""):
 
 onnx_path = out / f"{name}.onnx"
 if onnx_path.is_file() and os.environ.get("REUSE"):   # re-tune / re-score a kept fit
-    onnx, loss, diff, wall, cpu = onnx_path.read_bytes(), None, None, None, None
+    kept = json.loads((out / f"{name}.json").read_text())   # the fit's own record (times, loss)
+    onnx, loss, diff, wall, cpu = (onnx_path.read_bytes(), kept["final_loss"], kept["onnx_max_abs_difference"],
+                                   kept["wall_s"], kept["cpu_s"])
+    loads = [kept["load_median"]]
 else:
     from flows import fit_flow_network
 
@@ -62,8 +73,13 @@ net = cv2.dnn.readNetFromONNX(str(onnx_path))
 t2, c2 = time.perf_counter(), time.process_time()
 chosen = np.unique(np.linspace(0, len(pairs) - 1, min(16, len(pairs))).round().astype(int))
 tune_maps = [(flow_maps(net, pairs[k][0], 4), pairs[k][2]) for k in chosen]
-grid = {"foreground_threshold": (0.4, 0.5, 0.6), "cluster_radius_px": (1, 2, 3), "min_bin_count": (1, 3),
-        "flow_steps": (200,)}
+# GRID=narrow: the first grid (radii 1-3; both fold-0 fits chose 3, its edge); default: radii up to 6
+if os.environ.get("GRID") == "narrow":
+    grid = {"foreground_threshold": (0.4, 0.5, 0.6), "cluster_radius_px": (1, 2, 3), "min_bin_count": (1, 3),
+            "flow_steps": (200,)}
+else:
+    grid = {"foreground_threshold": (0.4, 0.5, 0.6), "cluster_radius_px": (2, 3, 4, 5, 6), "min_bin_count": (1, 3),
+            "flow_steps": (200,)}
 table = []
 ends_cache = {}
 for values in itertools.product(*grid.values()):
