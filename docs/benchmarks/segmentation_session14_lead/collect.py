@@ -1,7 +1,7 @@
 """Session 14 (lead): the flow fits' scores by kind of field beside the shipped recipe's (S1200) fits of the same
 folds and seeds (kept per-image scores of sessions 9, 12 and 13), and per image: summary.csv, per_image.csv.
 
-    /work/cvenv/bin/python docs/benchmarks/segmentation_session14_lead/collect.py [/tmp/flow14]
+    /work/cvenv/bin/python docs/benchmarks/segmentation_session14_lead/collect.py [FITS_DIR, default /tmp/flow14; kept: fits]
 """
 import json
 import sys
@@ -44,6 +44,8 @@ for (fold, seed), path in SHIPPED.items():
     images.append(scores.assign(method="shipped", seed=seed))
 for meta_path in sorted(FITS.glob("F*.json")):
     meta = json.loads(meta_path.read_text())
+    if meta_path.stem != meta["name"]:   # the narrow-grid records (*_narrow.json) choose the same settings
+        continue
     scores = pd.read_csv(FITS / f"{meta['name']}_scores.csv")
     s = meta["settings"]
     rows.append(dict(fold=meta["fit"], method=f"flows ({meta['steps']} steps)", seed=meta["seed"], **summary(scores),
