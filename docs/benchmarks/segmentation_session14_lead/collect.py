@@ -44,15 +44,18 @@ for (fold, seed), path in SHIPPED.items():
     images.append(scores.assign(method="shipped", seed=seed))
 for meta_path in sorted(FITS.glob("F*.json")):
     meta = json.loads(meta_path.read_text())
-    if meta_path.stem != meta["name"]:   # the narrow-grid records (*_narrow.json) choose the same settings
+    if meta_path.stem.endswith("_narrow"):   # the narrow grid chose what the wide grid chose (same scores)
         continue
-    scores = pd.read_csv(FITS / f"{meta['name']}_scores.csv")
-    s = meta["settings"]
-    rows.append(dict(fold=meta["fit"], method=f"flows ({meta['steps']} steps)", seed=meta["seed"], **summary(scores),
+    wide = meta_path.stem.endswith("_wide")   # post-processing grid without the area / faint-object filter
+    scores = pd.read_csv(FITS / f"{meta_path.stem}_scores.csv")
+    s = {"min_mean_foreground": 0.0, **meta["settings"]}
+    method = f"flows ({meta['steps']} steps)" + (", grid without area/faint filter" if wide else "")
+    rows.append(dict(fold=meta["fit"], method=method, seed=meta["seed"], **summary(scores),
                      train_wall_s=round(meta["wall_s"]) if meta["wall_s"] else "",
                      train_cpu_s=round(meta["cpu_s"]) if meta["cpu_s"] else "",
-                     settings=json.dumps({k: s[k] for k in ("foreground_threshold", "cluster_radius_px", "min_bin_count", "flow_steps")})))
-    images.append(scores.assign(method="flows", seed=meta["seed"]))
+                     settings=json.dumps({k: s[k] for k in ("foreground_threshold", "cluster_radius_px", "min_bin_count", "flow_steps",
+                                                     "min_area_um2", "min_mean_foreground")})))
+    images.append(scores.assign(method="flows, no area/faint filter" if wide else "flows", seed=meta["seed"]))
 table = pd.DataFrame(rows).sort_values(["fold", "method", "seed"])
 table.to_csv(HERE / "summary.csv", index=False)
 per = pd.concat(images)[["fit", "image", "method", "seed", "centroid_f1", "ap50", "n_pred", "n_true"]]

@@ -20,7 +20,8 @@ Inference (numpy/OpenCV only; the network through ``cv2.dnn``): the maps average
 flow's components rotated back with the maps), foreground = p > ``foreground_threshold``; every foreground
 pixel follows the flow by ``flow_steps`` Euler steps (bilinear flow, ``cv2.remap``); end points are binned, the
 bins holding at least ``min_bin_count`` end points are dilated by ``cluster_radius_px`` and cut into connected
-clusters; each pixel takes its end point's cluster; clusters smaller than ``min_area_um2`` are dropped.
+clusters; each pixel takes its end point's cluster; clusters smaller than ``min_area_um2`` are dropped, and
+(``min_mean_foreground`` > 0) those whose mean foreground probability is lower than that.
 """
 from __future__ import annotations
 
@@ -34,7 +35,8 @@ FLOW_SCALE = 5.0
 
 #: Post-processing settings of a flow model (lengths on the working grid unless said).
 FLOW_DEFAULTS = {"foreground_threshold": 0.5, "flow_steps": 200, "cluster_radius_px": 2, "min_bin_count": 1,
-                 "min_area_um2": 100.0, "test_time_flips": 4, "working_pixel_um": 1.5}
+                 "min_area_um2": 100.0, "test_time_flips": 4, "working_pixel_um": 1.5,
+                 "min_mean_foreground": 0.0}
 
 
 # ------------------------------------------------------------------------------------------------ targets
@@ -251,6 +253,9 @@ def labels_from_flows(maps: np.ndarray, settings: dict, *, ends=None) -> np.ndar
     labels[ys, xs] = clusters[by, bx]
     area = np.bincount(labels.ravel())
     keep = area >= s["min_area_um2"] / s["working_pixel_um"] ** 2
+    if s["min_mean_foreground"] > 0:   # faint blobs (the shipped recipe's seed threshold rejects them)
+        mean_p = np.bincount(labels.ravel(), weights=maps[0].ravel(), minlength=len(area)) / np.maximum(area, 1)
+        keep &= mean_p >= s["min_mean_foreground"]
     keep[0] = False
     new_id = np.zeros(len(area), np.int32)
     new_id[keep] = np.arange(1, int(keep.sum()) + 1, dtype=np.int32)

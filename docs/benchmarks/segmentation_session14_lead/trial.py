@@ -73,13 +73,17 @@ net = cv2.dnn.readNetFromONNX(str(onnx_path))
 t2, c2 = time.perf_counter(), time.process_time()
 chosen = np.unique(np.linspace(0, len(pairs) - 1, min(16, len(pairs))).round().astype(int))
 tune_maps = [(flow_maps(net, pairs[k][0], 4), pairs[k][2]) for k in chosen]
-# GRID=narrow: the first grid (radii 1-3; both fold-0 fits chose 3, its edge); default: radii up to 6
+# GRID=narrow: the first grid (radii 1-3; both fold-0 fits chose 3, its edge); GRID=wide: radii up to 6 (the
+# same choice); default ("area"): with the smallest object area and mean foreground probability
 if os.environ.get("GRID") == "narrow":
     grid = {"foreground_threshold": (0.4, 0.5, 0.6), "cluster_radius_px": (1, 2, 3), "min_bin_count": (1, 3),
             "flow_steps": (200,)}
-else:
+elif os.environ.get("GRID") == "wide":
     grid = {"foreground_threshold": (0.4, 0.5, 0.6), "cluster_radius_px": (2, 3, 4, 5, 6), "min_bin_count": (1, 3),
             "flow_steps": (200,)}
+else:   # "area": the objects' smallest area and mean foreground probability too (the flows' false positives)
+    grid = {"foreground_threshold": (0.4, 0.5, 0.6), "cluster_radius_px": (2, 3, 4), "min_bin_count": (1,),
+            "flow_steps": (200,), "min_area_um2": (100.0, 200.0, 300.0), "min_mean_foreground": (0.0, 0.7, 0.8)}
 table = []
 ends_cache = {}
 for values in itertools.product(*grid.values()):
