@@ -1,6 +1,6 @@
 """Session 14 (lead): wall and CPU time of segmenting one 1024 x 1024 image (a usiigaci-train field, reflected to
 1024 x 1024) with a flow fit and with the shipped model, in one command, 2 OpenCV threads, median of REPEATS after
-a warm-up.
+a warm-up (INTERLEAVE=1: the two alternated).
 
     cd /work/wt-flow && /work/cvenv/bin/python docs/benchmarks/segmentation_session14_lead/timing.py /tmp/flow14/F1200_fold0_seed0 [REPEATS]
 """
@@ -58,9 +58,23 @@ def flows_all():
     flow_parts()
 
 
+def ship():
+    segment_learned(image, pixel_size_um=0.87, model=shipped, n_jobs=2)
+
+
 parts = [flow_parts()[:3] for _ in range(repeats)]
-flow_wall, flow_cpu = timed(flows_all)
-ship_wall, ship_cpu = timed(lambda: segment_learned(image, pixel_size_um=0.87, model=shipped, n_jobs=2))
+if os.environ.get("INTERLEAVE"):   # the two methods alternated, one run each per repeat (the machine's load drifts)
+    flows_all(), ship()
+    runs = {"flows": [], "shipped": []}
+    for _ in range(repeats):
+        for key, fn in (("flows", flows_all), ("shipped", ship)):
+            w, c = time.perf_counter(), time.process_time()
+            fn()
+            runs[key].append((time.perf_counter() - w, time.process_time() - c))
+    (flow_wall, flow_cpu), (ship_wall, ship_cpu) = (tuple(np.median(np.array(runs[k]), axis=0)) for k in ("flows", "shipped"))
+else:
+    flow_wall, flow_cpu = timed(flows_all)
+    ship_wall, ship_cpu = timed(ship)
 net_s, follow_s, group_s = (float(np.median([p[k] for p in parts])) for k in range(3))
 print(json.dumps({"image": "usiigaci-train set2 reflected to 1024 x 1024", "threads": 2, "repeats": repeats,
                   "load_1min": os.getloadavg()[0], "flows_wall_s": round(flow_wall, 3), "flows_cpu_s": round(flow_cpu, 3),
