@@ -16,6 +16,9 @@ S12 = BENCH / "segmentation_session12_lead"
 # the shipped recipe's fits of folds 0-1 that segmentation_session13_lead/summary.csv reads
 SHIPPED = {("fold0", 0): S12 / "S1200_fold0_scores_session9.csv", ("fold0", 1): S12 / "S1200_seed1_scores.csv",
            ("fold1", 0): S12 / "S1200_fold1_scores_session9.csv", ("fold1", 1): S12 / "S1200_fold1_seed1_scores.csv"}
+for f in (2, 3, 4):   # session 13 (lead)'s fits on this machine
+    for seed in (0, 1):
+        SHIPPED[(f"fold{f}", seed)] = BENCH / "segmentation_session13_lead" / f"S1200_fold{f}_seed{seed}_scores.csv"
 # small-cell fields: true median cell area below 1600 µm² (sessions 11-13)
 from cellmap.bench.segmentation import load_training_set  # noqa: E402
 import numpy as np  # noqa: E402
