@@ -1,7 +1,7 @@
 """Session 14 (lead): the flow fits' scores by kind of field beside the shipped recipe's (S1200) fits of the same
 folds and seeds (kept per-image scores of sessions 9, 12 and 13), and per image: summary.csv, per_image.csv.
 
-    /work/cvenv/bin/python docs/benchmarks/segmentation_session14_lead/collect.py [FITS_DIR, default /tmp/flow14; kept: fits]
+    .venv/bin/python docs/benchmarks/segmentation_session14_lead/collect.py [FITS_DIR, default /tmp/flow14; kept: fits]
 """
 import json
 import sys

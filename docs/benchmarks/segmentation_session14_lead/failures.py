@@ -1,7 +1,7 @@
 """Session 14 (lead): the error classes of session 11's failures.py (ok / merged / split / missed / false_pos ...)
 per test image, for flow fits and for the shipped recipe's kept fold-0 fit (session 9's S1200.onnx, seed 0).
 
-    cd /work/wt-flow && /work/cvenv/bin/python docs/benchmarks/segmentation_session14_lead/failures.py /tmp/flow14 F1200_fold0_seed0 F1200_fold0_seed1 > failures_fold0.csv
+    .venv/bin/python docs/benchmarks/segmentation_session14_lead/failures.py /tmp/flow14 F1200_fold0_seed0 F1200_fold0_seed1 > failures_fold0.csv
 """
 import json
 import sys

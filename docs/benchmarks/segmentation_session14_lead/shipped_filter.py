@@ -3,7 +3,7 @@
 chosen on the same 16 training images the fit chose its seeds on, then scored on fold 0's test images: is the
 flows' gain the filter's?
 
-    cd /work/wt-flow && nice -n 19 /work/cvenv/bin/python docs/benchmarks/segmentation_session14_lead/shipped_filter.py
+    nice -n 19 .venv/bin/python docs/benchmarks/segmentation_session14_lead/shipped_filter.py
 """
 import itertools
 import json

@@ -2,7 +2,7 @@
 1024 x 1024) with a flow fit and with the shipped model, in one command, 2 OpenCV threads, median of REPEATS after
 a warm-up (INTERLEAVE=1: the two alternated).
 
-    cd /work/wt-flow && /work/cvenv/bin/python docs/benchmarks/segmentation_session14_lead/timing.py /tmp/flow14/F1200_fold0_seed0 [REPEATS]
+    .venv/bin/python docs/benchmarks/segmentation_session14_lead/timing.py /tmp/flow14/F1200_fold0_seed0 [REPEATS]
 """
 import json
 import os

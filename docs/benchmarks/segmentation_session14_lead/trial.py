@@ -1,7 +1,7 @@
 """Session 14 (lead): one fit of a CV fold with the flow representation (flows.py), its post-processing chosen on
 its own training images, scored on the fold's test images as the bench scores (full-size labels, ``_scores``).
 
-    cd /work/wt-flow && TRIAL_SEED=0 nice -n 19 /work/cvenv/bin/python docs/benchmarks/segmentation_session14_lead/trial.py NAME fold0 [STEPS]
+    TRIAL_SEED=0 nice -n 19 .venv/bin/python docs/benchmarks/segmentation_session14_lead/trial.py NAME fold0 [STEPS]
 
 Only /work/shared/data/usiigaci-train is read (the bench's folds: ``learned_fits``, as session 9's trial.py).
 Writes /tmp/flow14/NAME.onnx, NAME.json (times, loss, the tuning table, the chosen settings), NAME_scores.csv.
