@@ -304,8 +304,11 @@ def tune_small_cell_rule(model: CnnModel, images, labels, pixel_sizes) -> tuple[
     return {**model.settings, **rule}, table
 
 
-def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):
-    """One random crop with flips, a 90° rotation, gain/offset, noise and blur (input only)."""
+def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int, turn_target=None):
+    """One random crop with flips, a 90° rotation, gain/offset, noise and blur (input only).
+
+    ``turn_target(y, k, mirror)``: how the target maps follow ``np.rot90(·, k)`` and the mirror (default: moved
+    as images; a vector field's components must turn too)."""
     import cv2
 
     rows, cols = x.shape
@@ -317,9 +320,15 @@ def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int):
     r0, c0 = int(rng.integers(0, rows - crop + 1)), int(rng.integers(0, cols - crop + 1))
     x, y = x[r0:r0 + crop, c0:c0 + crop], y[:, r0:r0 + crop, c0:c0 + crop]
     k = int(rng.integers(0, 4))
-    x, y = np.rot90(x, k), np.rot90(y, k, axes=(1, 2))
-    if rng.random() < 0.5:
-        x, y = x[:, ::-1], y[:, :, ::-1]
+    x = np.rot90(x, k)
+    mirror = rng.random() < 0.5
+    if mirror:
+        x = x[:, ::-1]
+    if turn_target is not None:
+        y = turn_target(y, k, mirror)
+    else:
+        y = np.rot90(y, k, axes=(1, 2))
+        y = y[:, :, ::-1] if mirror else y
     x = np.ascontiguousarray(x, dtype=np.float32)
     if rng.random() < 0.3:
         x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.2)))

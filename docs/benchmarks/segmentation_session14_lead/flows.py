@@ -114,27 +114,9 @@ def transform_maps(maps: np.ndarray, k: int, mirror: bool) -> np.ndarray:
 def augment_flow(x, y, rng, crop: int):
     """:func:`cellmap.training_cnn._augment` (the same random draws in the same order) with the flow's
     components turned and mirrored with the crop."""
-    rows, cols = x.shape
-    if rows < crop or cols < crop:
-        pr, pc = max(crop - rows, 0), max(crop - cols, 0)
-        x = np.pad(x, ((0, pr), (0, pc)), mode="reflect")
-        y = np.pad(y, ((0, 0), (0, pr), (0, pc)), mode="constant")
-        rows, cols = x.shape
-    r0, c0 = int(rng.integers(0, rows - crop + 1)), int(rng.integers(0, cols - crop + 1))
-    x, y = x[r0:r0 + crop, c0:c0 + crop], y[:, r0:r0 + crop, c0:c0 + crop]
-    k = int(rng.integers(0, 4))
-    x = np.rot90(x, k)
-    mirror = rng.random() < 0.5
-    if mirror:
-        x = x[:, ::-1]
-    y = transform_maps(y, k, mirror)
-    x = np.ascontiguousarray(x, dtype=np.float32)
-    if rng.random() < 0.3:
-        x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.2)))
-    x = x * float(rng.uniform(0.7, 1.4)) + float(rng.normal(0, 0.3))
-    if rng.random() < 0.5:
-        x = x + rng.normal(0, rng.uniform(0.05, 0.6), x.shape).astype(np.float32)
-    return x.astype(np.float32), y
+    from cellmap.training_cnn import _augment
+
+    return _augment(x, y, rng, crop, turn_target=transform_maps)
 
 
 # ------------------------------------------------------------------------------------------------ training
