@@ -243,7 +243,7 @@ def few_values(values, *, at_most: int = 16):
     """
     import pandas as pd
 
-    from cellmap.tables import few_value_codes
+    from cellmap.tables import few_value_codes, sorted_categories
 
     values = np.asarray(values)
     if values.shape[0] < _ARROW_FROM_ROWS:
@@ -251,10 +251,7 @@ def few_values(values, *, at_most: int = 16):
     codes, found = few_value_codes(values, at_most=at_most)
     if codes is None:
         return values
-    order = np.argsort(np.asarray(found, dtype=object).astype(str))
-    rank = np.empty(len(found), dtype=np.int8)
-    rank[order] = np.arange(len(found), dtype=np.int8)
-    return pd.Categorical.from_codes(rank[codes], [str(found[k]) for k in order])
+    return pd.Categorical.from_codes(*sorted_categories(codes, found))
 
 
 def links_table(ids: Sequence, positions_um: np.ndarray, result: LayoutPsi, pair_map, *, flow_angle_deg: float,

@@ -171,10 +171,21 @@ def arrow_column(values, *, few_at_most: int = 16):
     codes, found = few_value_codes(values, at_most=few_at_most)
     if codes is None or not all(isinstance(v, str) for v in found):
         return None
-    order = np.argsort(np.asarray(found, dtype=object).astype(str))  # sorted, as pandas orders categories
+    codes, categories = sorted_categories(codes, found)
+    return pyarrow.DictionaryArray.from_arrays(_arrow_plain(codes), arrow_strings(categories))
+
+
+def sorted_categories(codes: np.ndarray, found: list) -> tuple[np.ndarray, list[str]]:
+    """The codes of :func:`few_value_codes` renumbered so that the distinct values come sorted as texts (as
+    pandas orders a categorical's categories), and those texts.
+
+    >>> sorted_categories(np.array([0, 1, 0], dtype=np.int8), ["b", "a"])
+    (array([1, 0, 1], dtype=int8), ['a', 'b'])
+    """
+    order = np.argsort(np.asarray(found, dtype=object).astype(str))
     rank = np.empty(len(found), dtype=np.int8)
     rank[order] = np.arange(len(found), dtype=np.int8)
-    return pyarrow.DictionaryArray.from_arrays(_arrow_plain(rank[codes]), arrow_strings([found[k] for k in order]))
+    return rank[codes], [str(found[k]) for k in order]
 
 
 def few_value_codes(values: np.ndarray, *, at_most: int = 16) -> tuple[np.ndarray | None, list]:
