@@ -329,13 +329,20 @@ def _augment(x: np.ndarray, y: np.ndarray, rng: np.random.Generator, crop: int, 
     else:
         y = np.rot90(y, k, axes=(1, 2))
         y = y[:, :, ::-1] if mirror else y
-    x = np.ascontiguousarray(x, dtype=np.float32)
+    x = _intensity_augment(np.ascontiguousarray(x, dtype=np.float32), rng)
+    return x, np.ascontiguousarray(y, dtype=np.float32)
+
+
+def _intensity_augment(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Blur (30 %), gain and offset, and noise (50 %) of a float32 input crop."""
+    import cv2
+
     if rng.random() < 0.3:
         x = cv2.GaussianBlur(x, (0, 0), float(rng.uniform(0.3, 1.2)))
     x = x * float(rng.uniform(0.7, 1.4)) + float(rng.normal(0, 0.3))
     if rng.random() < 0.5:
         x = x + rng.normal(0, rng.uniform(0.05, 0.6), x.shape).astype(np.float32)
-    return x.astype(np.float32), np.ascontiguousarray(y, dtype=np.float32)
+    return x.astype(np.float32)
 
 
 def fit_network(pairs: Sequence[tuple[np.ndarray, np.ndarray]], *, settings: dict | None = None, seed: int = 0,

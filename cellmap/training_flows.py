@@ -126,7 +126,7 @@ def resolve_flow_train_settings(overrides: dict) -> dict:
 
 def fit_flow_network(pairs: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], *, settings: dict | None = None,
                      seed: int = 0, train_settings: dict | None = None, threads: int = 2,
-                     progress=None) -> FlowModel:
+                     progress=None, draw_weights: Sequence[float] | None = None) -> FlowModel:
     """Train the flow network on prepared pairs (:func:`prepare_flow_pair`), export it to ONNX and choose its
     post-processing on the same images (:func:`tune_flow_post_processing`).
 
@@ -143,6 +143,8 @@ def fit_flow_network(pairs: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
         CPU threads for torch.
     progress : cellmap.core.progress.Progress, optional
         Told ``(step, steps, "loss L")`` every 50 steps.
+    draw_weights : sequence of float, optional
+        How often each pair is drawn for a crop, relative (default: its number of pixels).
     """
     from cellmap.training_cnn import _augment, _build_unet, export_onnx, import_torch
 
@@ -158,7 +160,8 @@ def fit_flow_network(pairs: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
     optimiser = torch.optim.AdamW(net.parameters(), lr=t["learning_rate"], weight_decay=t["weight_decay"])
     schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, max_lr=t["learning_rate"], total_steps=steps,
                                                    pct_start=0.1)
-    weights = np.array([p[0].size for p in pairs], float)   # each pixel seen about equally often
+    # by default each pixel is seen about equally often
+    weights = np.array([p[0].size for p in pairs] if draw_weights is None else draw_weights, float)
     weights /= weights.sum()
     net.train()
     running = math.nan
