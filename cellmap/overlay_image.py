@@ -5,14 +5,22 @@ output pixels, and converting back to 8 bits: at 300 dpi about 0.3 s of the over
 Nearest-neighbour resampling only copies pixels, so :class:`NearestRGBImage` resamples the 8-bit RGBA image
 itself, with the same output box and transform as :meth:`matplotlib.image._ImageBase._make_image`: the same
 pixels (tests compare the two), in half the time. Vector backends (SVG, PDF) embed the image unsampled, as
-before; any other case (other interpolation, alpha, non-8-bit data) is matplotlib's own.
+before; any other case (other interpolation, alpha, non-8-bit data) is matplotlib's own, and so is every case
+on matplotlib before 3.11, whose resampling gives other pixels (3.8-3.10: 42 % of the pixels differ).
 """
 
 from __future__ import annotations
 
+import re
+
+import matplotlib
 import numpy as np
 from matplotlib import image as mimage
 from matplotlib.transforms import Affine2D, Bbox, IdentityTransform
+
+
+#: The matplotlib versions whose 8-bit resampling this artist reproduces pixel for pixel (tested).
+SAME_PIXELS_AS_MATPLOTLIB = tuple(int(part) for part in re.findall(r"\d+", matplotlib.__version__)[:2]) >= (3, 11)
 
 
 class NearestRGBImage(mimage.AxesImage):
@@ -21,8 +29,8 @@ class NearestRGBImage(mimage.AxesImage):
 
     def _make_image(self, A, in_bbox, out_bbox, clip_bbox, magnification=1.0, unsampled=False,
                     round_to_pixel_border=True):
-        if (unsampled or not round_to_pixel_border or A.dtype != np.uint8 or A.ndim != 3
-                or A.shape[2] not in (3, 4) or self.get_interpolation() not in ("none", "nearest")
+        if (not SAME_PIXELS_AS_MATPLOTLIB or unsampled or not round_to_pixel_border or A.dtype != np.uint8
+                or A.ndim != 3 or A.shape[2] not in (3, 4) or self.get_interpolation() not in ("none", "nearest")
                 or self.get_alpha() is not None):
             return super()._make_image(A, in_bbox, out_bbox, clip_bbox, magnification, unsampled=unsampled,
                                        round_to_pixel_border=round_to_pixel_border)
