@@ -11,16 +11,15 @@ on matplotlib before 3.11, whose resampling gives other pixels (3.8-3.10: 42 % o
 
 from __future__ import annotations
 
-import re
-
 import matplotlib
 import numpy as np
 from matplotlib import image as mimage
 from matplotlib.transforms import Affine2D, Bbox, IdentityTransform
+from packaging.version import Version   # a dependency of matplotlib
 
 
 #: The matplotlib versions whose 8-bit resampling this artist reproduces pixel for pixel (tested).
-SAME_PIXELS_AS_MATPLOTLIB = tuple(int(part) for part in re.findall(r"\d+", matplotlib.__version__)[:2]) >= (3, 11)
+SAME_PIXELS_AS_MATPLOTLIB = Version(matplotlib.__version__).release >= (3, 11)
 
 
 class NearestRGBImage(mimage.AxesImage):

@@ -12,6 +12,7 @@ import pytest
 from cellmap import cli
 from cellmap.models.pair_map import PairMap
 from cellmap.models.rules import influence
+from cellmap.tables import exact_float_reading
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -125,7 +126,7 @@ def test_only_the_rules_asked_are_computed_and_a_large_table_reads_back_exactly(
     for name, extra in (("all", ["--rules", "all"]), ("critical", [])):  # the default: --rule critical alone
         assert cli.main(["psi", str(tmp_path / "c.csv"), "--pair-map", pair_map, "-o", str(tmp_path / f"{name}.csv"),
                          *extra]) == 0
-        outputs[name] = pd.read_csv(tmp_path / f"{name}.csv", float_precision="round_trip")   # the file, not the parser
+        outputs[name] = pd.read_csv(tmp_path / f"{name}.csv", **exact_float_reading())   # the file, not the parser
     assert {"psi_product", "psi_nearest", "psi_critical"} <= set(outputs["all"].columns)
     assert "psi_product" not in outputs["critical"] and "psi_nearest" not in outputs["critical"]
     np.testing.assert_array_equal(outputs["critical"]["psi_critical"], outputs["all"]["psi_critical"])
