@@ -572,6 +572,9 @@ def _add_train_command(sub) -> None:
                     "(default 0)")
     tr.add_argument("--steps", type=_positive_int, help="unet, flows: training steps (default 600 for unet, "
                     "1200 for flows)")
+    tr.add_argument("--base-channels", type=_positive_int, metavar="C",
+                    help="unet, flows: channels of the network's first level, doubling per level (default 8); "
+                    "more follow thinner cells but take longer to train and to run")
     tr.add_argument("--members", type=_positive_int, metavar="N",
                     help="unet: N networks (seeds SEED, SEED+1, ...) in one model file that gives the mean of "
                     "their maps (default 1)")
@@ -591,7 +594,8 @@ def _run_train(args) -> int:
     # The command as parsed (canonical flags), so that the sidecar can be replayed as is.
     argv = ["cellmap", "train", *args.images, "--labels", *args.labels, "-o", args.output, "--kind", args.kind,
             "--seed", str(args.seed), "--jobs", str(args.jobs)]
-    for flag, value in (("--pixel-size-um", args.pixel_size_um), ("--steps", args.steps), ("--members", args.members),
+    for flag, value in (("--pixel-size-um", args.pixel_size_um), ("--steps", args.steps),
+                        ("--base-channels", args.base_channels), ("--members", args.members),
                         ("--trees", args.trees),
                         ("--samples-per-image", args.samples_per_image), ("--channel", args.channel)):
         if value is not None:
@@ -608,7 +612,8 @@ def _run_train(args) -> int:
         summary = train_from_files(args.images, args.labels, args.output, pixel_size_um=args.pixel_size_um,
                                    seed=args.seed, kind=args.kind, trees=args.trees, steps=args.steps,
                                    samples_per_image=args.samples_per_image, jobs=args.jobs, channel=args.channel,
-                                   argv=argv, progress=progress, members=args.members)
+                                   argv=argv, progress=progress, members=args.members,
+                                   base_channels=args.base_channels)
     if args.json:
         print(json.dumps(summary))
     else:

@@ -60,7 +60,7 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
                      pixel_size_um: float | None = None, seed: int = 0, kind: str = "flows",
                      trees: int | None = None, samples_per_image: int | None = None, steps: int | None = None,
                      jobs: int = 1, channel: int | None = None, argv: Sequence[str] | None = None,
-                     progress=None, members: int | None = None) -> dict:
+                     progress=None, members: int | None = None, base_channels: int | None = None) -> dict:
     """Train a model on image files and write ``output`` and ``output.json``; return a summary.
 
     Parameters
@@ -82,6 +82,9 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
     steps : int, optional
         Networks only: training steps (default :data:`cellmap.training_cnn.CNN_TRAIN_DEFAULTS`,
         :data:`cellmap.training_flows.FLOW_TRAIN_DEFAULTS`).
+    base_channels : int, optional
+        Networks only: channels of the network's first level, doubling per level (default 8; twice as many
+        channels take about four times the arithmetic per pixel).
     members : int, optional
         ``unet`` only: networks trained with seeds ``seed``, ``seed + 1``, ... and written as one ONNX graph
         whose maps are the mean of theirs (default 1: one network).
@@ -101,8 +104,8 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
         raise ModelError(f"unknown model kind {kind!r}; expected one of {', '.join(KINDS)}")
     if kind != "forest" and (trees is not None or samples_per_image is not None):
         raise ModelError("trees and samples per image are settings of --kind forest, not of the network")
-    if kind == "forest" and steps is not None:
-        raise ModelError("steps is a setting of --kind unet or flows, not of the forest")
+    if kind == "forest" and (steps is not None or base_channels is not None):
+        raise ModelError("steps and base channels are settings of --kind unet or flows, not of the forest")
     if kind != "unet" and members is not None:
         raise ModelError(f"members is a setting of --kind unet, not of --kind {kind}")
     if kind in ("unet", "flows"):
@@ -119,13 +122,13 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
 
         model = train_network([p["image"] for p in pairs], [p["labels"] for p in pairs],
                               pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
-                              train_settings={"steps": steps}, threads=jobs, progress=progress, members=members)
+                              train_settings={"steps": steps, "base_channels": base_channels}, threads=jobs, progress=progress, members=members)
     elif kind == "flows":
         from cellmap.training_flows import train_flow_network
 
         model = train_flow_network([p["image"] for p in pairs], [p["labels"] for p in pairs],
                                    pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
-                                   train_settings={"steps": steps}, threads=jobs, progress=progress)
+                                   train_settings={"steps": steps, "base_channels": base_channels}, threads=jobs, progress=progress)
     else:
         train_settings = {}
         if trees is not None:

@@ -260,6 +260,21 @@ def test_train_command_makes_a_flow_model_that_segment_and_analyze_use(torch, tm
         load_model(model)
 
 
+def test_train_command_builds_the_network_with_the_base_channels_asked_for(torch, tmp_path, scenes, capsys):
+    paths = _written_pairs(tmp_path, scenes[:2])
+    sizes = {}
+    for channels in (4, 8):
+        model = tmp_path / f"c{channels}.onnx"
+        code = cli.main(["train", paths[0][0], paths[1][0], "--labels", paths[0][1], paths[1][1], "--pixel-size-um",
+                         str(PX), "-o", str(model), "--kind", "flows", "--steps", "5", "--base-channels", str(channels)])
+        assert code == 0, capsys.readouterr().err
+        meta = json.loads(sidecar_path(model).read_text())
+        assert f"--base-channels {channels}" in meta["command"] and meta["train_settings"]["base_channels"] == channels
+        sizes[channels] = meta["n_parameters"]
+    # twice the channels at every level: about four times the weights of each convolution
+    assert 3.5 < sizes[8] / sizes[4] < 4.1
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--members", "2"], "members is a setting of --kind unet, not of --kind flows"),
     (["--trees", "5"], "settings of --kind forest"),

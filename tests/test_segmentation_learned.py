@@ -119,6 +119,16 @@ def test_train_command_then_segment_with_the_model(tmp_path, scenes, capsys):
     assert code == 1 and "--model is for --method phase" in err
 
 
+@pytest.mark.parametrize("extra", [["--steps", "20"], ["--base-channels", "4"]])
+def test_network_settings_are_refused_for_the_forest_and_nothing_is_written(tmp_path, scenes, capsys, extra):
+    pairs = [_write_pair(tmp_path, k, s) for k, s in enumerate(scenes[:2])]
+    model = tmp_path / "m.joblib"
+    code, out, err = _run(["train", pairs[0][0], pairs[1][0], "--labels", pairs[0][1], pairs[1][1], "-o", model,
+                           "--kind", "forest", *extra], capsys)
+    assert code == 1 and "settings of --kind unet or flows, not of the forest" in err
+    assert len(err.strip().splitlines()) == 1 and not model.exists() and not sidecar_path(model).exists()
+
+
 @pytest.mark.parametrize("case, message", [
     ("count", "2 images but 1 masks"),
     ("one", "at least 2 annotated images"),
