@@ -122,13 +122,15 @@ def train_from_files(images: Sequence[str], masks: Sequence[str], output: str, *
 
         model = train_network([p["image"] for p in pairs], [p["labels"] for p in pairs],
                               pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
-                              train_settings={"steps": steps, "base_channels": base_channels}, threads=jobs, progress=progress, members=members)
+                              train_settings={"steps": steps, "base_channels": base_channels}, threads=jobs,
+                              progress=progress, members=members)
     elif kind == "flows":
         from cellmap.training_flows import train_flow_network
 
         model = train_flow_network([p["image"] for p in pairs], [p["labels"] for p in pairs],
                                    pixel_size_um=[p["pixel_size_um"] for p in pairs], seed=seed,
-                                   train_settings={"steps": steps, "base_channels": base_channels}, threads=jobs, progress=progress)
+                                   train_settings={"steps": steps, "base_channels": base_channels}, threads=jobs,
+                                   progress=progress)
     else:
         train_settings = {}
         if trees is not None:
