@@ -532,11 +532,11 @@ def resolve_train_settings(overrides: dict) -> dict:
     return t
 
 
-def export_onnx(torch, net, *, raw: bool = False) -> tuple[bytes, float]:
+def export_onnx(torch, net, *, raw: bool = False, size_multiple: int = SIZE_MULTIPLE) -> tuple[bytes, float]:
     """The network as ONNX bytes (opset 17, dynamic height and width), checked by reading it back with
-    ``cv2.dnn``: returns ``(onnx, max_abs_difference)`` of the maps on a random input (after the sigmoid, or
-    with ``raw`` the outputs as they are: a flow network's vectors); an export that OpenCV computes differently
-    (more than 1e-3) is an error."""
+    ``cv2.dnn``: returns ``(onnx, max_abs_difference)`` of the maps on a random input whose sides are multiples
+    of ``size_multiple`` (after the sigmoid, or with ``raw`` the outputs as they are: a flow network's vectors);
+    an export that OpenCV computes differently (more than 1e-3) is an error."""
     import cv2
 
     buffer = io.BytesIO()
@@ -545,7 +545,7 @@ def export_onnx(torch, net, *, raw: bool = False) -> tuple[bytes, float]:
         torch.onnx.export(net, (dummy,), buffer, input_names=["image"], output_names=["maps"], opset_version=17,
                           dynamic_axes={"image": {2: "height", 3: "width"}, "maps": {2: "height", 3: "width"}},
                           dynamo=False)
-        x = np.random.default_rng(0).normal(size=(88, 120)).astype(np.float32)   # multiples of SIZE_MULTIPLE
+        x = np.random.default_rng(0).normal(size=(11 * size_multiple, 15 * size_multiple)).astype(np.float32)
         expected = net(torch.from_numpy(x[None, None])).numpy()[0]
     onnx = buffer.getvalue()
     reader = cv2.dnn.readNetFromONNX(np.frombuffer(onnx, np.uint8))

@@ -190,6 +190,22 @@ def test_same_seed_gives_the_same_network(torch, scenes):
     assert first.metadata["onnx_max_abs_difference"] < 1e-4
 
 
+def test_the_export_is_checked_on_an_input_the_network_can_take(torch):
+    from cellmap.training_cnn import export_onnx
+
+    class SkipOverFourPoolings(torch.nn.Module):
+        """Needs sides that are multiples of 16, as a U-Net of four levels does."""
+
+        def forward(self, x):
+            return x + torch.nn.functional.interpolate(torch.nn.functional.max_pool2d(x, 16), scale_factor=16)
+
+    net = SkipOverFourPoolings().eval()
+    with pytest.raises(RuntimeError):   # the default check input (multiples of 8) does not fit it
+        export_onnx(torch, net, raw=True)
+    onnx, difference = export_onnx(torch, net, raw=True, size_multiple=16)
+    assert onnx and difference < 1e-4
+
+
 def test_touching_weight_and_gap_change_the_training_and_are_recorded(torch):
     from cellmap.training_cnn import resolve_train_settings, touching_outline, touching_weight, train_network
 
