@@ -188,10 +188,11 @@ def transform_maps(maps: np.ndarray, quarter_turns: int, mirror: bool) -> np.nda
 # ------------------------------------------------------------------------------------------------
 
 
-def run_flow_network(model: FlowModel, x: np.ndarray) -> np.ndarray:
-    """(foreground probability, dy, dx), shape (3, P, Q) float32, for a working-grid input ``x`` (P, Q)."""
+def run_flow_network(model: FlowModel, x: np.ndarray, *, size_multiple: int = 8) -> np.ndarray:
+    """(foreground probability, dy, dx), shape (3, P, Q) float32, for a working-grid input ``x`` (P, Q), padded
+    by reflection to sides that are multiples of ``size_multiple`` (8: every shipped network's three levels)."""
     rows, cols = x.shape
-    pad_r, pad_c = (-rows) % 8, (-cols) % 8
+    pad_r, pad_c = (-rows) % size_multiple, (-cols) % size_multiple
     padded = np.pad(x, ((0, pad_r), (0, pad_c)), mode="reflect") if (pad_r or pad_c) else x
     net = model.net
     net.setInput(np.ascontiguousarray(padded[None, None], dtype=np.float32))

@@ -144,7 +144,7 @@ def touching_weight(labels: np.ndarray, *, sigma_px: float) -> np.ndarray:
     return np.where(total <= reach, weight, 0.0).astype(np.float32)
 
 
-def _build_unet(torch, base: int, maps: int = 2):
+def _build_unet(torch, base: int, maps: int = 2, levels: int = 3):
     nn = torch.nn
 
     def block(c_in: int, c_out: int):
@@ -153,16 +153,18 @@ def _build_unet(torch, base: int, maps: int = 2):
                              nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
 
     class UNet(nn.Module):
-        """Three levels down, three up, skip connections; ``maps`` output maps (logits)."""
+        """``levels`` levels down (3: every shipped network), as many up, skip connections; ``maps`` output maps
+        (logits). Inputs need sides that are multiples of ``2 ** levels``."""
 
         def __init__(self):
             super().__init__()
-            widths = [base, 2 * base, 4 * base, 8 * base]
-            self.down = nn.ModuleList([block(1, widths[0]), block(widths[0], widths[1]),
-                                       block(widths[1], widths[2])])
-            self.bottom = block(widths[2], widths[3])
-            self.up = nn.ModuleList([nn.Conv2d(widths[k + 1], widths[k], 1) for k in (2, 1, 0)])
-            self.merge = nn.ModuleList([block(2 * widths[k], widths[k]) for k in (2, 1, 0)])
+            widths = [base * 2 ** k for k in range(levels + 1)]
+            self.down = nn.ModuleList([block(1, widths[0])] + [block(widths[k - 1], widths[k])
+                                                               for k in range(1, levels)])
+            self.bottom = block(widths[levels - 1], widths[levels])
+            upward = list(reversed(range(levels)))
+            self.up = nn.ModuleList([nn.Conv2d(widths[k + 1], widths[k], 1) for k in upward])
+            self.merge = nn.ModuleList([block(2 * widths[k], widths[k]) for k in upward])
             self.pool = nn.MaxPool2d(2)
             self.upsample = nn.Upsample(scale_factor=2, mode="nearest")
             self.head = nn.Conv2d(widths[0], maps, 1)
